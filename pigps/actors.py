@@ -1,0 +1,26 @@
+"""Turn a policy into an `Actor` for lockstep rollouts of N samples."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pigps.lingauss import LinearGaussianController
+from pigps.policy import GlobalPolicy
+from pigps.types import Actor
+
+
+def controller_actor(controller: LinearGaussianController) -> Actor:
+    def act(t: int, x: np.ndarray, o: np.ndarray, noise: np.ndarray) -> np.ndarray:
+        return controller.act(t, x, noise)
+
+    return act
+
+
+def policy_actor(policy: GlobalPolicy, noise_scale: float = 1.0) -> Actor:
+    """u = f(o) + chol(noise_scale * C_pi) eps; noise_scale 0 gives the noiseless policy."""
+    chol = np.sqrt(noise_scale) * policy.chol
+
+    def act(t: int, x: np.ndarray, o: np.ndarray, noise: np.ndarray) -> np.ndarray:
+        return policy.mean_actions(o) + noise @ chol.T
+
+    return act

@@ -1,0 +1,88 @@
+"""Algorithm configuration: pydantic models with documented defaults that reject unknown keys."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class PolicyConfig(_Strict):
+    """The neural-network global policy and its supervised fit."""
+
+    hidden: tuple[int, ...] = Field((40, 40), description="Hidden layer widths (ReLU).")
+    lr_init: float = Field(5e-3, gt=0, description="Adam learning rate while initialising.")
+    lr_global: float = Field(
+        1e-3, gt=0, description="Adam learning rate after initialisation (paper: 5x-50x lower)."
+    )
+    steps: int = Field(400, ge=0, description="Gradient steps per supervised fit.")
+    batch_size: int = Field(64, ge=1, description="Minibatch size of the supervised fit.")
+    weight_decay: float = Field(0.0, ge=0, description="Adam weight decay.")
+
+
+class AlgorithmConfig(_Strict):
+    """MDGPS with PI² (paper Algorithm 1) and the simulated-comparison baselines."""
+
+    method: Literal["pigps", "pigps_w", "reps"] = Field(
+        "pigps",
+        description=(
+            "pigps: fit the global policy to the PI²-optimised local controls; "
+            "pigps_w: PI² local step, global fit on samples weighted by P_it; "
+            "reps: no local policy, global policy sampled and fit on reweighted samples."
+        ),
+    )
+    epsilon: float = Field(1.0, gt=0, description="KL bound of each PI² step, per time step.")
+    n_samples: int = Field(10, ge=2, description="Rollouts per instance per iteration.")
+    init_iterations: int = Field(
+        2, ge=0, description="Iterations of local policy sampling on the fixed instances."
+    )
+    iterations: int = Field(7, ge=1, description="Total iterations, initialisation included.")
+    after_init: Literal["global", "global_fixed", "local"] = Field(
+        "global",
+        description=(
+            "global: new random instances each iteration, noisy global policy sampled; "
+            "global_fixed: the noisy global policy sampled on the fixed instances; "
+            "local: keep sampling the local controllers on the fixed instances."
+        ),
+    )
+    instances_per_iteration: int = Field(
+        5, ge=1, description="Random instances drawn per global-sampling iteration."
+    )
+    cov_floor: float = Field(
+        1e-6, gt=0, description="Minimum eigenvalue of every optimised covariance."
+    )
+    kl_penalty: float = Field(
+        0.0,
+        ge=0,
+        description=(
+            "Weight of the KL-to-global penalty added to the cost during local sampling "
+            "(Levine et al. 2016 app. A); 0 disables it."
+        ),
+    )
+    global_noise_scale: float = Field(
+        1.0, gt=0, description="Multiplier of C_pi when sampling the global policy."
+    )
+    initial_variance: float = Field(1.0, gt=0, description="Initial global-policy variance.")
+    continuation_iterations: int = Field(
+        0,
+        ge=0,
+        description=(
+            "Global-sampling iterations over which the instance area grows from "
+            "`continuation_start` to the full range (0: full range at once)."
+        ),
+    )
+    continuation_start: float = Field(
+        1.0, gt=0, le=1, description="Fraction of the instance range at the first global iteration."
+    )
+    seed: int = Field(0, ge=0, description="Seed of instances, noise and network initialisation.")
+    policy: PolicyConfig = Field(default_factory=PolicyConfig)
+
+    @model_validator(mode="after")
+    def _check(self) -> AlgorithmConfig:
+        if self.init_iterations > self.iterations:
+            raise ValueError("init_iterations cannot exceed iterations")
+        return self

@@ -1,0 +1,332 @@
+"""MDGPS with PI² and global policy sampling (paper Algorithm 1) as a state machine.
+
+No transport and no simulator: `plan()` says what to roll out this iteration,
+`submit()` takes one instance's samples whenever they arrive and runs its PI² step
+at once, `finish_iteration()` trains the global policy when every instance is in.
+The in-process driver and the learner service drive the same object.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from pigps.config import AlgorithmConfig
+from pigps.lingauss import LinearGaussianController
+from pigps.pi2 import pi2_step, solve_temperatures, weighted_moments
+from pigps.policy import GlobalPolicy
+from pigps.samples import SampleBatch
+from pigps.tasks.spec import TaskSpec
+
+Mode = Literal["local", "global"]
+Phase = Literal["init", "global", "global_fixed", "local"]
+
+_INSTANCE_STREAM = 1
+_NOISE_STREAM = 2
+_FIT_STREAM = 3
+
+
+@dataclass(frozen=True)
+class RolloutRequest:
+    """One instance's rollouts for one iteration.
+
+    params: [dP] instance parameters; mode: which policy to sample (the local
+    `controller`, or the global policy of `policy_version` with its covariance scaled
+    by `noise_scale`); seed: the seed of the explicit noise and of the simulator.
+    """
+
+    iteration: int
+    instance: int
+    params: np.ndarray
+    mode: Mode
+    n_samples: int
+    seed: int
+    noise_scale: float
+    policy_version: int
+    controller: LinearGaussianController | None = None
+
+
+@dataclass(frozen=True)
+class InstanceUpdate:
+    """The outcome of one instance's PI² step. kl, eta: [T]."""
+
+    instance: int
+    mean_cost: float
+    success_rate: float
+    kl: np.ndarray
+    eta: np.ndarray
+    clamped_steps: int
+
+
+@dataclass(frozen=True)
+class IterationReport:
+    iteration: int
+    phase: Phase
+    samples: int
+    mean_cost: float
+    success_rate: float
+    mean_kl: float
+    mean_eta: float
+    fit_initial_loss: float
+    fit_final_loss: float
+
+
+@dataclass
+class _Accepted:
+    update: InstanceUpdate
+    O: np.ndarray  # [M, dO]
+    targets: np.ndarray  # [M, dU]
+    precision: np.ndarray  # [M, dU, dU]
+    weights: np.ndarray  # [M]
+    covariance: np.ndarray  # [T, dU, dU]
+    total_cost: float
+
+
+def derive_seed(*words: int) -> int:
+    """A 63-bit seed from a tuple of integers, stable across runs and machines."""
+    return int(np.random.SeedSequence(list(words)).generate_state(1, dtype=np.uint64)[0] >> 1)
+
+
+class MDGPS:
+    """The algorithm's whole state between iterations, and its transitions."""
+
+    def __init__(
+        self,
+        config: AlgorithmConfig,
+        spec: TaskSpec,
+        fixed_instances: np.ndarray,
+        initial_controllers: Sequence[LinearGaussianController],
+    ):
+        fixed_instances = np.atleast_2d(np.asarray(fixed_instances, dtype=np.float64))
+        if len(initial_controllers) != len(fixed_instances):
+            raise ValueError(
+                f"{len(fixed_instances)} fixed instances but {len(initial_controllers)} controllers"
+            )
+        for c in initial_controllers:
+            if (c.T, c.dU, c.dX) != (spec.T, spec.dU, spec.dX):
+                raise ValueError(
+                    f"controller shape (T, dU, dX)={(c.T, c.dU, c.dX)} does not fit task "
+                    f"{(spec.T, spec.dU, spec.dX)}"
+                )
+        self.config = config
+        self.spec = spec
+        self.fixed_instances = fixed_instances
+        self.local = list(initial_controllers)
+        self.policy = GlobalPolicy(
+            spec.dO,
+            spec.dU,
+            config.policy.hidden,
+            config.initial_variance,
+            seed=derive_seed(config.seed, _FIT_STREAM),
+        )
+        self.iteration = 0
+        self.policy_version = 0
+        self.policy_trained = False
+        self._plan: list[RolloutRequest] | None = None
+        self._accepted: dict[int, _Accepted] = {}
+
+    # -- schedule -------------------------------------------------------------------
+    @property
+    def done(self) -> bool:
+        return self.iteration >= self.config.iterations
+
+    def phase(self, iteration: int | None = None) -> Phase:
+        it = self.iteration if iteration is None else iteration
+        if it < self.config.init_iterations:
+            return "init"
+        return self.config.after_init
+
+    def _mode(self, phase: Phase) -> Mode:
+        if self.config.method == "reps" or phase in ("global", "global_fixed"):
+            return "global"
+        return "local"
+
+    def _instances(self, phase: Phase) -> np.ndarray:
+        if phase != "global":
+            return self.fixed_instances
+        cfg = self.config
+        g = self.iteration - cfg.init_iterations
+        fraction = 1.0
+        if cfg.continuation_iterations > 0:
+            ramp = min(1.0, g / cfg.continuation_iterations)
+            fraction = cfg.continuation_start + (1.0 - cfg.continuation_start) * ramp
+        rng = np.random.default_rng(derive_seed(cfg.seed, _INSTANCE_STREAM, self.iteration))
+        return self.spec.instances.sample(rng, cfg.instances_per_iteration, fraction)
+
+    def plan(self) -> list[RolloutRequest]:
+        """This iteration's rollout requests (the same list until the iteration ends)."""
+        if self.done:
+            raise RuntimeError("training is finished: no iteration left to plan")
+        if self._plan is None:
+            phase = self.phase()
+            mode = self._mode(phase)
+            self._plan = [
+                RolloutRequest(
+                    iteration=self.iteration,
+                    instance=i,
+                    params=params,
+                    mode=mode,
+                    n_samples=self.config.n_samples,
+                    seed=derive_seed(self.config.seed, _NOISE_STREAM, self.iteration, i),
+                    noise_scale=self.config.global_noise_scale if mode == "global" else 1.0,
+                    policy_version=self.policy_version,
+                    controller=self.local[i] if mode == "local" else None,
+                )
+                for i, params in enumerate(self._instances(phase))
+            ]
+        return self._plan
+
+    @property
+    def pending(self) -> list[int]:
+        return [r.instance for r in self.plan() if r.instance not in self._accepted]
+
+    @property
+    def complete(self) -> bool:
+        return not self.done and not self.pending
+
+    # -- per-instance PI² step ------------------------------------------------------
+    def submit(self, instance: int, batch: SampleBatch) -> InstanceUpdate:
+        """Run one instance's PI² step on its samples. Raises ValueError on a bad batch."""
+        plan = self.plan()
+        if not 0 <= instance < len(plan):
+            raise ValueError(f"iteration {self.iteration} has no instance {instance}")
+        if instance in self._accepted:
+            raise ValueError(f"instance {instance} of iteration {self.iteration} already submitted")
+        request = plan[instance]
+        batch.check(self.spec, request.n_samples)
+        accepted = self._pi2(request, batch)
+        self._accepted[instance] = accepted
+        return accepted.update
+
+    def _kl_penalty(self, batch: SampleBatch) -> np.ndarray:
+        """nu * (-log pi(u|o)) up to a constant, per sample and step: [N, T]."""
+        err = batch.U - self.policy.mean_actions(batch.O)
+        prec = np.linalg.inv(self.policy.cov)
+        return self.config.kl_penalty * 0.5 * np.einsum("ntu,uv,ntv->nt", err, prec, err)
+
+    def _pi2(self, request: RolloutRequest, batch: SampleBatch) -> _Accepted:
+        cfg = self.config
+        N, T = batch.costs.shape
+        costs = batch.costs
+        if request.mode == "local":
+            controller = self.local[request.instance]
+            kbar = controller.feedforward_samples(batch.X, batch.U)
+            if cfg.kl_penalty > 0 and self.policy_trained:
+                costs = costs + self._kl_penalty(batch)
+        else:
+            kbar = batch.U - self.policy.mean_actions(batch.O)
+
+        if cfg.method == "reps":
+            # Episodic weights: one temperature for the whole trajectory, no local policy.
+            temps = solve_temperatures(costs.sum(axis=1, keepdims=True), cfg.epsilon)
+            weights = np.repeat(temps.weights, T, axis=1)
+            _, C = weighted_moments(kbar, weights, cfg.cov_floor)
+            eta, kl, clamped = temps.eta.repeat(T), temps.kl.repeat(T), temps.clamped.repeat(T)
+            targets = batch.U
+        else:
+            result = pi2_step(kbar, costs, cfg.epsilon, cfg.cov_floor)
+            weights, C = result.temperatures.weights, result.C
+            eta, kl = result.temperatures.eta, result.temperatures.kl
+            clamped = result.temperatures.clamped
+            if request.mode == "local":
+                self.local[request.instance] = controller.with_feedforward(result.k, result.C)
+                optimised = self.local[request.instance].mean_actions(batch.X)
+            else:
+                optimised = batch.U - kbar + result.k[None]
+            targets = optimised if cfg.method == "pigps" else batch.U
+
+        if cfg.method == "pigps":
+            sample_weights = np.ones((N, T))
+        else:
+            sample_weights = weights * N
+        precision = np.broadcast_to(np.linalg.inv(C)[None], (N, T, *C.shape[1:]))
+        update = InstanceUpdate(
+            instance=request.instance,
+            mean_cost=float(batch.costs.sum(axis=1).mean()),
+            success_rate=float(np.mean(batch.success)),
+            kl=kl,
+            eta=eta,
+            clamped_steps=int(np.sum(clamped)),
+        )
+        return _Accepted(
+            update=update,
+            O=batch.O.reshape(N * T, -1),
+            targets=targets.reshape(N * T, -1),
+            precision=precision.reshape(N * T, *C.shape[1:]),
+            weights=sample_weights.reshape(N * T),
+            covariance=C,
+            total_cost=float(batch.costs.sum()),
+        )
+
+    # -- global step ----------------------------------------------------------------
+    def finish_iteration(self) -> IterationReport:
+        """Train the global policy on every instance's optimised controls; advance."""
+        if not self.complete:
+            raise RuntimeError(f"iteration {self.iteration} still waits for instances {self.pending}")
+        cfg = self.config
+        accepted = [self._accepted[i] for i in sorted(self._accepted)]
+        lr = cfg.policy.lr_init if self.phase() == "init" else cfg.policy.lr_global
+        fit = self.policy.fit(
+            np.concatenate([a.O for a in accepted]),
+            np.concatenate([a.targets for a in accepted]),
+            np.concatenate([a.precision for a in accepted]),
+            np.concatenate([a.weights for a in accepted]),
+            lr=lr,
+            steps=cfg.policy.steps,
+            batch_size=cfg.policy.batch_size,
+            seed=derive_seed(cfg.seed, _FIT_STREAM, self.iteration),
+            weight_decay=cfg.policy.weight_decay,
+        )
+        # Paper IV-B: C_pi = sum_{i,t} C_{p_i,t} / (N T), averaged over instances and time.
+        self.policy.cov = np.mean([a.covariance.mean(axis=0) for a in accepted], axis=0)
+        updates = [a.update for a in accepted]
+        report = IterationReport(
+            iteration=self.iteration,
+            phase=self.phase(),
+            samples=sum(r.n_samples for r in self.plan()),
+            mean_cost=float(np.mean([u.mean_cost for u in updates])),
+            success_rate=float(np.mean([u.success_rate for u in updates])),
+            mean_kl=float(np.mean([u.kl.mean() for u in updates])),
+            mean_eta=float(np.mean([u.eta.mean() for u in updates])),
+            fit_initial_loss=fit.initial_loss,
+            fit_final_loss=fit.final_loss,
+        )
+        self.iteration += 1
+        self.policy_version += 1
+        self.policy_trained = True
+        self._plan = None
+        self._accepted = {}
+        return report
+
+    # -- checkpoints: flat arrays only ---------------------------------------------
+    def state_arrays(self) -> dict[str, np.ndarray]:
+        """The state between iterations as named arrays (a checkpoint's content)."""
+        arrays = {f"policy/{k}": v for k, v in self.policy.to_arrays().items()}
+        for i, c in enumerate(self.local):
+            arrays.update({f"local/{i}/{k}": v for k, v in c.to_arrays().items()})
+        arrays["iteration"] = np.array(self.iteration)
+        arrays["policy_version"] = np.array(self.policy_version)
+        arrays["policy_trained"] = np.array(self.policy_trained)
+        arrays["fixed_instances"] = self.fixed_instances
+        return arrays
+
+    def load_state_arrays(self, arrays: dict[str, np.ndarray]) -> None:
+        if not np.allclose(arrays["fixed_instances"], self.fixed_instances):
+            raise ValueError("checkpoint was made with other fixed instances")
+        self.policy.load_arrays(
+            {k[len("policy/"):]: v for k, v in arrays.items() if k.startswith("policy/")}
+        )
+        self.local = [
+            LinearGaussianController.from_arrays(
+                {k: arrays[f"local/{i}/{k}"] for k in ("K", "k", "C")}
+            )
+            for i in range(len(self.local))
+        ]
+        self.iteration = int(arrays["iteration"])
+        self.policy_version = int(arrays["policy_version"])
+        self.policy_trained = bool(arrays["policy_trained"])
+        self._plan = None
+        self._accepted = {}

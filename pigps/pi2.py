@@ -1,0 +1,169 @@
+"""PI² with a per-time-step KL-constrained temperature (paper III-B, IV-A).
+
+Everything here is a pure function of arrays. Shapes use N samples, T time steps,
+dU action dimensions.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+
+# Bracket of the bisection, in units of the per-step cost range (costs are shifted and
+# scaled to [0, 1] first, so the bracket is independent of the cost's magnitude).
+_LOG_ETA_LO = np.log(1e-6)
+_LOG_ETA_HI = np.log(1e6)
+_BISECTION_STEPS = 60
+
+
+class PI2Warning(UserWarning):
+    """The KL bound cannot bind: the update is as greedy as the bracket allows."""
+
+
+@dataclass(frozen=True)
+class Temperatures:
+    """Solution of the dual at every time step.
+
+    eta: [T] temperatures, positive and finite.
+    weights: [N, T] sample probabilities P_it; each column sums to one.
+    kl: [T] achieved KL(P_t || uniform), the sample estimate of KL(new || old).
+    clamped: [T] True where epsilon was not reachable and eta sits at the bracket's end.
+    """
+
+    eta: np.ndarray
+    weights: np.ndarray
+    kl: np.ndarray
+    clamped: np.ndarray
+
+
+@dataclass(frozen=True)
+class PI2Result:
+    """One PI² step on one instance.
+
+    k: [T, dU] new feedforward terms.
+    C: [T, dU, dU] new covariances (floored).
+    temperatures: the dual's solution that produced the weights.
+    """
+
+    k: np.ndarray
+    C: np.ndarray
+    temperatures: Temperatures
+
+
+def cost_to_go(costs: np.ndarray) -> np.ndarray:
+    """S_it = sum_{j >= t} l_ij.  costs: [N, T] -> [N, T]."""
+    costs = np.asarray(costs, dtype=np.float64)
+    return np.flip(np.cumsum(np.flip(costs, axis=-1), axis=-1), axis=-1)
+
+
+def _check_costs(S: np.ndarray) -> None:
+    if S.ndim != 2:
+        raise ValueError(f"cost-to-go must be [N, T], got shape {S.shape}")
+    if S.shape[0] < 2:
+        raise ValueError(f"PI² needs at least 2 samples, got {S.shape[0]}")
+    bad = ~np.isfinite(S)
+    if bad.any():
+        i, t = np.argwhere(bad)[0]
+        raise ValueError(
+            f"costs must be finite: {int(bad.sum())} non-finite cost-to-go values "
+            f"(first at sample {i}, time step {t})"
+        )
+
+
+def _weights_and_kl(d: np.ndarray, log_eta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """d: [N, T] shifted costs >= 0, log_eta: [T] -> weights [N, T], kl [T]."""
+    logits = -d / np.exp(log_eta)[None, :]
+    logits -= logits.max(axis=0, keepdims=True)
+    log_w = logits - np.log(np.exp(logits).sum(axis=0, keepdims=True))
+    w = np.exp(log_w)
+    kl = np.log(d.shape[0]) + np.sum(w * log_w, axis=0)
+    return w, np.maximum(kl, 0.0)
+
+
+def solve_temperatures(S: np.ndarray, epsilon: float) -> Temperatures:
+    """Minimise g(eta_t) = eta_t*eps + eta_t*log mean_i exp(-S_it/eta_t) for all t at once.
+
+    g'(eta) = eps - KL(P_t || uniform), and that KL falls monotonically in eta, so the
+    optimum is the eta at which the weights' KL equals epsilon. A vectorised bisection
+    on log eta finds it, keeping the side whose KL is <= epsilon, so the returned
+    weights never exceed the bound.
+
+    S: [N, T] cost-to-go; epsilon > 0.
+    """
+    S = np.asarray(S, dtype=np.float64)
+    _check_costs(S)
+    if not (np.isfinite(epsilon) and epsilon > 0):
+        raise ValueError(f"epsilon must be positive and finite, got {epsilon}")
+    n, horizon = S.shape
+    if epsilon >= np.log(n):
+        warnings.warn(
+            f"epsilon={epsilon:.3g} >= log N={np.log(n):.3g}: a sample-based KL can never "
+            "reach it, so the bound does not bind and the update is nearly greedy",
+            PI2Warning,
+            stacklevel=2,
+        )
+
+    d = S - S.min(axis=0, keepdims=True)
+    scale = d.max(axis=0)
+    flat = scale <= 1e-12 * np.maximum(1.0, np.abs(S).max(axis=0))
+    d = d / np.where(flat, 1.0, scale)[None, :]
+    d[:, flat] = 0.0
+
+    lo = np.full(horizon, _LOG_ETA_LO)  # KL(lo) >= eps unless clamped
+    hi = np.full(horizon, _LOG_ETA_HI)  # KL(hi) <= eps
+    _, kl_lo = _weights_and_kl(d, lo)
+    clamped = (kl_lo <= epsilon) & ~flat
+    for _ in range(_BISECTION_STEPS):
+        mid = 0.5 * (lo + hi)
+        _, kl_mid = _weights_and_kl(d, mid)
+        above = kl_mid > epsilon
+        lo = np.where(above, mid, lo)
+        hi = np.where(above, hi, mid)
+    log_eta = np.where(clamped, _LOG_ETA_LO, hi)
+    weights, kl = _weights_and_kl(d, log_eta)
+    eta = np.exp(log_eta) * np.where(flat, 1.0, scale)
+    return Temperatures(eta=eta, weights=weights, kl=kl, clamped=clamped)
+
+
+def floor_covariance(C: np.ndarray, floor: float) -> np.ndarray:
+    """Raise every eigenvalue to at least `floor` so exploration never collapses.
+
+    C: [..., d, d] symmetric -> [..., d, d] symmetric positive definite.
+    """
+    C = 0.5 * (C + np.swapaxes(C, -1, -2))
+    w, V = np.linalg.eigh(C)
+    w = np.maximum(w, floor)
+    return np.einsum("...ij,...j,...kj->...ik", V, w, V)
+
+
+def weighted_moments(
+    kbar: np.ndarray, weights: np.ndarray, cov_floor: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Weighted mean and covariance of the sampled feedforward controls.
+
+    kbar: [N, T, dU], weights: [N, T] (columns sum to one) -> k: [T, dU], C: [T, dU, dU].
+    """
+    k = np.einsum("nt,ntu->tu", weights, kbar)
+    diff = kbar - k[None]
+    C = np.einsum("nt,ntu,ntv->tuv", weights, diff, diff)
+    return k, floor_covariance(C, cov_floor)
+
+
+def pi2_step(kbar: np.ndarray, costs: np.ndarray, epsilon: float, cov_floor: float) -> PI2Result:
+    """One KL-constrained PI² update of the feedforward terms and covariances.
+
+    kbar: [N, T, dU] sampled feedforward controls (u - K x for a local controller,
+        u - mean of the global policy when the old policy is the global one).
+    costs: [N, T] per-step costs l_it (already augmented by any KL penalty).
+    """
+    kbar = np.asarray(kbar, dtype=np.float64)
+    costs = np.asarray(costs, dtype=np.float64)
+    if kbar.ndim != 3 or kbar.shape[:2] != costs.shape:
+        raise ValueError(f"kbar [N, T, dU] {kbar.shape} does not match costs [N, T] {costs.shape}")
+    if not np.isfinite(kbar).all():
+        raise ValueError("sampled controls must be finite")
+    temps = solve_temperatures(cost_to_go(costs), epsilon)
+    k, C = weighted_moments(kbar, temps.weights, cov_floor)
+    return PI2Result(k=k, C=C, temperatures=temps)

@@ -1,0 +1,166 @@
+"""The neural-network global policy pi_theta(u | o) = N(f_theta(o), C_pi) and its supervised fit."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+_NET_PREFIX = "net."
+_MIN_OBS_STD = 1e-3
+
+
+def build_mlp(d_in: int, d_out: int, hidden: Sequence[int]) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    width = d_in
+    for h in hidden:
+        layers += [nn.Linear(width, h), nn.ReLU()]
+        width = h
+    layers.append(nn.Linear(width, d_out))
+    return nn.Sequential(*layers)
+
+
+@dataclass(frozen=True)
+class FitReport:
+    """Losses of the first and last 10% of gradient steps (mean), and the step count."""
+
+    initial_loss: float
+    final_loss: float
+    steps: int
+
+
+class GlobalPolicy:
+    """MLP mean, frozen observation normalisation, a shared noise covariance.
+
+    The whole state is flat named float arrays (`to_arrays`), which is what checkpoints
+    and the wire carry; `from_arrays` rebuilds an identical policy.
+    """
+
+    def __init__(self, dO: int, dU: int, hidden: Sequence[int], variance: float, seed: int):
+        self.dO, self.dU, self.hidden = dO, dU, tuple(int(h) for h in hidden)
+        with torch.random.fork_rng():
+            torch.manual_seed(seed)
+            self.net = build_mlp(dO, dU, self.hidden).to(torch.float32)
+        self.obs_mean = np.zeros(dO)
+        self.obs_scale = np.ones(dO)
+        self.normaliser_fitted = False
+        self.cov = variance * np.eye(dU)
+
+    # -- acting ---------------------------------------------------------------------
+    def mean_actions(self, O: np.ndarray) -> np.ndarray:
+        """O: [..., dO] -> [..., dU] (float64)."""
+        O = np.asarray(O, dtype=np.float64)
+        z = torch.from_numpy(((O - self.obs_mean) * self.obs_scale).astype(np.float32))
+        with torch.no_grad():
+            return self.net(z).numpy().astype(np.float64)
+
+    @property
+    def chol(self) -> np.ndarray:
+        return np.linalg.cholesky(self.cov)
+
+    # -- supervised learning --------------------------------------------------------
+    def fit(
+        self,
+        O: np.ndarray,
+        targets: np.ndarray,
+        precision: np.ndarray,
+        weights: np.ndarray,
+        *,
+        lr: float,
+        steps: int,
+        batch_size: int,
+        seed: int,
+        weight_decay: float = 0.0,
+    ) -> FitReport:
+        """Minimise mean_m w_m (mu_m - f(o_m))^T Lambda_m (mu_m - f(o_m)) with Adam.
+
+        O: [M, dO], targets: [M, dU], precision: [M, dU, dU], weights: [M] (>= 0).
+        The precisions are rescaled to unit mean trace per dimension so the learning
+        rate means the same whatever the local covariances' magnitude. The observation
+        normalisation is frozen at the first call.
+        """
+        M = O.shape[0]
+        if targets.shape != (M, self.dU) or precision.shape != (M, self.dU, self.dU):
+            raise ValueError(
+                f"fit: O {O.shape}, targets {targets.shape}, precision {precision.shape} "
+                "do not agree"
+            )
+        if weights.shape != (M,) or (weights < 0).any():
+            raise ValueError("fit: weights must be [M] and non-negative")
+        for name, a in (("O", O), ("targets", targets), ("precision", precision)):
+            if not np.isfinite(a).all():
+                raise ValueError(f"fit: {name} has non-finite values")
+        if not self.normaliser_fitted:
+            self.obs_mean = O.mean(axis=0)
+            self.obs_scale = 1.0 / np.maximum(O.std(axis=0), _MIN_OBS_STD)
+            self.normaliser_fitted = True
+        scale = np.trace(precision, axis1=1, axis2=2).mean() / self.dU
+        weights = weights / max(weights.mean(), 1e-300)
+        z = torch.from_numpy(((O - self.obs_mean) * self.obs_scale).astype(np.float32))
+        y = torch.from_numpy(targets.astype(np.float32))
+        lam = torch.from_numpy((precision / scale).astype(np.float32))
+        w = torch.from_numpy(weights.astype(np.float32))
+
+        gen = torch.Generator().manual_seed(seed)
+        opt = torch.optim.Adam(self.net.parameters(), lr=lr, weight_decay=weight_decay)
+        losses = []
+        batch = min(batch_size, M)
+        for _ in range(steps):
+            idx = torch.randint(0, M, (batch,), generator=gen)
+            err = y[idx] - self.net(z[idx])
+            loss = (w[idx] * torch.einsum("bu,buv,bv->b", err, lam[idx], err)).mean()
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            losses.append(loss.item())
+        tenth = max(1, steps // 10)
+        return FitReport(
+            initial_loss=float(np.mean(losses[:tenth])) if losses else 0.0,
+            final_loss=float(np.mean(losses[-tenth:])) if losses else 0.0,
+            steps=steps,
+        )
+
+    # -- flat named arrays ----------------------------------------------------------
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        arrays = {
+            _NET_PREFIX + name: p.detach().numpy().copy() for name, p in self.net.state_dict().items()
+        }
+        arrays["obs_mean"] = self.obs_mean.copy()
+        arrays["obs_scale"] = self.obs_scale.copy()
+        arrays["cov"] = self.cov.copy()
+        arrays["normaliser_fitted"] = np.array(self.normaliser_fitted)
+        return arrays
+
+    def load_arrays(self, arrays: dict[str, np.ndarray]) -> None:
+        """Load `to_arrays` output; raises ValueError on a missing, extra or misshapen array."""
+        expected = self.to_arrays()
+        if set(arrays) != set(expected):
+            missing = sorted(set(expected) - set(arrays))
+            extra = sorted(set(arrays) - set(expected))
+            raise ValueError(f"policy arrays mismatch: missing {missing}, unexpected {extra}")
+        for name, ref in expected.items():
+            a = np.asarray(arrays[name])
+            if a.shape != ref.shape:
+                raise ValueError(f"policy array {name}: shape {a.shape}, expected {ref.shape}")
+            if a.dtype.kind == "f" and not np.isfinite(a).all():
+                raise ValueError(f"policy array {name} has non-finite values")
+        state = {
+            name[len(_NET_PREFIX):]: torch.from_numpy(np.array(arrays[name], dtype=np.float32))
+            for name in expected
+            if name.startswith(_NET_PREFIX)
+        }
+        self.net.load_state_dict(state)
+        self.obs_mean = np.array(arrays["obs_mean"], dtype=np.float64)
+        self.obs_scale = np.array(arrays["obs_scale"], dtype=np.float64)
+        cov = np.array(arrays["cov"], dtype=np.float64)
+        np.linalg.cholesky(cov)  # raises LinAlgError if not positive definite
+        self.cov = cov
+        self.normaliser_fitted = bool(arrays["normaliser_fitted"])
+
+    def copy(self) -> GlobalPolicy:
+        other = GlobalPolicy(self.dO, self.dU, self.hidden, 1.0, seed=0)
+        other.load_arrays(self.to_arrays())
+        return other

@@ -1,0 +1,54 @@
+"""A batch of rollouts of one instance, and the noise that produced it."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pigps.tasks.spec import TaskSpec
+
+
+def standard_noise(seed: int, n: int, T: int, dU: int) -> np.ndarray:
+    """The explicit exploration noise of a job: [n, T, dU] standard normal from `seed`."""
+    return np.random.default_rng(seed).standard_normal((n, T, dU))
+
+
+@dataclass(frozen=True)
+class SampleBatch:
+    """N rollouts of one instance.
+
+    X: [N, T, dX] states at which actions were taken; U: [N, T, dU] actions;
+    O: [N, T, dO] policy observations; costs: [N, T] per-step costs (the last step
+    includes any terminal cost); success: [N] task success of each rollout.
+    """
+
+    X: np.ndarray
+    U: np.ndarray
+    O: np.ndarray
+    costs: np.ndarray
+    success: np.ndarray
+
+    @property
+    def n(self) -> int:
+        return self.X.shape[0]
+
+    def check(self, spec: TaskSpec, n: int | None = None) -> None:
+        """Raise ValueError unless shapes match `spec` (and `n` samples) and values are finite."""
+        N = self.X.shape[0] if n is None else n
+        want = {
+            "X": (N, spec.T, spec.dX),
+            "U": (N, spec.T, spec.dU),
+            "O": (N, spec.T, spec.dO),
+            "costs": (N, spec.T),
+            "success": (N,),
+        }
+        for name, shape in want.items():
+            a = getattr(self, name)
+            if a.shape != shape:
+                raise ValueError(f"sample batch {name}: shape {a.shape}, expected {shape}")
+            if name != "success" and not np.isfinite(a).all():
+                raise ValueError(f"sample batch {name} has non-finite values")
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        return {k: getattr(self, k) for k in ("X", "U", "O", "costs", "success")}

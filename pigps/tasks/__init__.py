@@ -1,0 +1,1 @@
+"""Task specifications as plain data, and the pure-numpy point mass."""

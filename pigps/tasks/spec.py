@@ -1,0 +1,52 @@
+"""What the algorithm needs to know about a task: dimensions, horizon, instance space."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class InstanceSpace:
+    """A box of instance parameters (e.g. door pose x, y, yaw), sampled uniformly.
+
+    names: parameter names; low, high: [dP] bounds.
+    """
+
+    names: tuple[str, ...]
+    low: np.ndarray
+    high: np.ndarray
+
+    def __post_init__(self) -> None:
+        low = np.asarray(self.low, dtype=np.float64)
+        high = np.asarray(self.high, dtype=np.float64)
+        if low.shape != (len(self.names),) or high.shape != low.shape or (high < low).any():
+            raise ValueError(f"bad instance space: names {self.names}, low {low}, high {high}")
+        object.__setattr__(self, "low", low)
+        object.__setattr__(self, "high", high)
+
+    @property
+    def center(self) -> np.ndarray:
+        return 0.5 * (self.low + self.high)
+
+    def sample(self, rng: np.random.Generator, n: int, fraction: float = 1.0) -> np.ndarray:
+        """n instances from the box shrunk to `fraction` of its size about its centre -> [n, dP]."""
+        half = 0.5 * fraction * (self.high - self.low)
+        return self.center + rng.uniform(-1.0, 1.0, size=(n, len(self.names))) * half
+
+    def contains(self, params: np.ndarray, tol: float = 1e-9) -> bool:
+        params = np.asarray(params)
+        return bool(((params >= self.low - tol) & (params <= self.high + tol)).all())
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """T control steps; state x: [dX], action u: [dU], policy observation o: [dO]."""
+
+    name: str
+    T: int
+    dX: int
+    dU: int
+    dO: int
+    instances: InstanceSpace
