@@ -88,9 +88,7 @@ class LinearGaussianController:
         return cls(K=arrays["K"], k=arrays["k"], C=arrays["C"])
 
 
-def gaussian_kl(
-    mu_p: np.ndarray, C_p: np.ndarray, mu_q: np.ndarray, C_q: np.ndarray
-) -> np.ndarray:
+def gaussian_kl(mu_p: np.ndarray, C_p: np.ndarray, mu_q: np.ndarray, C_q: np.ndarray) -> np.ndarray:
     """KL(N(mu_p, C_p) || N(mu_q, C_q)), broadcast over leading axes.
 
     mu_*: [..., d], C_*: [..., d, d] -> [...].

@@ -238,10 +238,8 @@ class MDGPS:
                 optimised = batch.U - kbar + result.k[None]
             targets = optimised if cfg.method == "pigps" else batch.U
 
-        if cfg.method == "pigps":
-            sample_weights = np.ones((N, T))
-        else:
-            sample_weights = weights * N
+        # PI-GPS fits every optimised control equally; the baselines reuse P_it.
+        sample_weights = np.ones((N, T)) if cfg.method == "pigps" else weights * N
         precision = np.broadcast_to(np.linalg.inv(C)[None], (N, T, *C.shape[1:]))
         update = InstanceUpdate(
             instance=request.instance,
@@ -265,7 +263,9 @@ class MDGPS:
     def finish_iteration(self) -> IterationReport:
         """Train the global policy on every instance's optimised controls; advance."""
         if not self.complete:
-            raise RuntimeError(f"iteration {self.iteration} still waits for instances {self.pending}")
+            raise RuntimeError(
+                f"iteration {self.iteration} still waits for instances {self.pending}"
+            )
         cfg = self.config
         accepted = [self._accepted[i] for i in sorted(self._accepted)]
         lr = cfg.policy.lr_init if self.phase() == "init" else cfg.policy.lr_global
@@ -317,7 +317,7 @@ class MDGPS:
         if not np.allclose(arrays["fixed_instances"], self.fixed_instances):
             raise ValueError("checkpoint was made with other fixed instances")
         self.policy.load_arrays(
-            {k[len("policy/"):]: v for k, v in arrays.items() if k.startswith("policy/")}
+            {k[len("policy/") :]: v for k, v in arrays.items() if k.startswith("policy/")}
         )
         self.local = [
             LinearGaussianController.from_arrays(

@@ -126,7 +126,8 @@ class GlobalPolicy:
     # -- flat named arrays ----------------------------------------------------------
     def to_arrays(self) -> dict[str, np.ndarray]:
         arrays = {
-            _NET_PREFIX + name: p.detach().numpy().copy() for name, p in self.net.state_dict().items()
+            _NET_PREFIX + name: p.detach().numpy().copy()
+            for name, p in self.net.state_dict().items()
         }
         arrays["obs_mean"] = self.obs_mean.copy()
         arrays["obs_scale"] = self.obs_scale.copy()
@@ -148,7 +149,7 @@ class GlobalPolicy:
             if a.dtype.kind == "f" and not np.isfinite(a).all():
                 raise ValueError(f"policy array {name} has non-finite values")
         state = {
-            name[len(_NET_PREFIX):]: torch.from_numpy(np.array(arrays[name], dtype=np.float32))
+            name[len(_NET_PREFIX) :]: torch.from_numpy(np.array(arrays[name], dtype=np.float32))
             for name in expected
             if name.startswith(_NET_PREFIX)
         }

@@ -1,0 +1,1 @@
+"""pigps services: the learner, the local launcher, the CLI, checkpoints and metrics."""

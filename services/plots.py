@@ -1,0 +1,50 @@
+"""Training-curve figures (matplotlib, written as PNG)."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+
+os.environ.setdefault("MPLBACKEND", "Agg")
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+
+
+def plot_curves(
+    path: Path,
+    curves: Mapping[str, np.ndarray],
+    *,
+    title: str,
+    xlabel: str,
+    ylabel: str,
+    x: np.ndarray | None = None,
+    logy: bool = False,
+    dashed: Mapping[str, float] | None = None,
+) -> None:
+    """One line per label, mean over rows of [seeds, iterations] with a min-max band."""
+    fig, ax = plt.subplots(figsize=(5.5, 3.8), dpi=120)
+    for label, values in curves.items():
+        values = np.atleast_2d(values)
+        xs = np.arange(1, values.shape[1] + 1) if x is None else x
+        (line,) = ax.plot(xs, values.mean(axis=0), label=label)
+        if values.shape[0] > 1:
+            ax.fill_between(
+                xs, values.min(axis=0), values.max(axis=0), alpha=0.2, color=line.get_color()
+            )
+    for label, level in (dashed or {}).items():
+        ax.axhline(level, linestyle="--", color="gray", label=label)
+    if logy:
+        ax.set_yscale("log")
+    ax.set(title=title, xlabel=xlabel, ylabel=ylabel)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)

@@ -1,0 +1,148 @@
+"""The MDGPS state machine, driven in process on the point mass."""
+
+import numpy as np
+import pytest
+
+from pigps.actors import policy_actor
+from pigps.config import AlgorithmConfig, PolicyConfig
+from pigps.driver import execute, train_in_process
+from pigps.mdgps import MDGPS
+from pigps.tasks.pointmass import PointMass
+
+SIM = PointMass()
+GOAL = SIM.spec.instances.center
+
+
+def _algo(**overrides) -> MDGPS:
+    base = dict(
+        n_samples=10,
+        init_iterations=1,
+        iterations=3,
+        instances_per_iteration=3,
+        policy=PolicyConfig(steps=20),
+    )
+    cfg = AlgorithmConfig(**{**base, **overrides})
+    fixed = np.stack([GOAL, GOAL + 0.1])
+    return MDGPS(cfg, SIM.spec, fixed, [SIM.initial_controller(1.0)] * 2)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_pointmass_pigps_reaches_the_goal(seed):
+    cfg = AlgorithmConfig(
+        method="pigps",
+        n_samples=30,
+        init_iterations=0,
+        iterations=20,
+        after_init="global_fixed",
+        epsilon=1.0,
+        seed=seed,
+        policy=PolicyConfig(steps=200, lr_global=3e-3),
+    )
+    algo = MDGPS(cfg, SIM.spec, GOAL[None], [SIM.initial_controller(1.0)])
+    reports = train_in_process(algo, SIM)
+    assert reports[-1].mean_cost < 0.2 * reports[0].mean_cost
+    batch = SIM.rollout(GOAL, policy_actor(algo.policy, 0.0), np.zeros((1, SIM.spec.T, 2)))
+    assert SIM.final_distance(batch, GOAL)[0] < 0.1
+
+
+def test_phases_modes_and_new_instances_each_global_iteration():
+    algo = _algo()
+    plan0 = algo.plan()
+    assert algo.phase() == "init" and {r.mode for r in plan0} == {"local"}
+    np.testing.assert_array_equal(np.stack([r.params for r in plan0]), algo.fixed_instances)
+    assert algo.plan() is plan0  # stable until the iteration ends
+    train_in_process_one(algo)
+    plan1 = algo.plan()
+    assert algo.phase() == "global" and {r.mode for r in plan1} == {"global"}
+    assert len(plan1) == 3 and plan1[0].policy_version == 1
+    train_in_process_one(algo)
+    plan2 = algo.plan()
+    p1 = np.stack([r.params for r in plan1])
+    p2 = np.stack([r.params for r in plan2])
+    assert not np.allclose(p1, p2)
+    assert all(SIM.spec.instances.contains(p) for p in p2)
+
+
+def train_in_process_one(algo: MDGPS) -> None:
+    for r in algo.plan():
+        algo.submit(r.instance, execute(SIM, r, algo.policy))
+    algo.finish_iteration()
+
+
+def test_submit_rejects_duplicates_unknown_instances_and_bad_batches():
+    algo = _algo()
+    r = algo.plan()[0]
+    batch = execute(SIM, r, algo.policy)
+    algo.submit(0, batch)
+    with pytest.raises(ValueError, match="already submitted"):
+        algo.submit(0, batch)
+    with pytest.raises(ValueError, match="no instance"):
+        algo.submit(7, batch)
+    short = type(batch)(batch.X[:5], batch.U[:5], batch.O[:5], batch.costs[:5], batch.success[:5])
+    with pytest.raises(ValueError, match="shape"):
+        algo.submit(1, short)
+    assert algo.pending == [1]
+    with pytest.raises(RuntimeError, match="waits"):
+        algo.finish_iteration()
+
+
+def test_local_step_respects_the_kl_bound_against_the_previous_controller():
+    algo = _algo(epsilon=0.5)
+    r = algo.plan()[0]
+    update = algo.submit(0, execute(SIM, r, algo.policy))
+    assert (update.kl <= 0.5 + 1e-6).all()
+    assert not np.allclose(algo.local[0].k, r.controller.k)
+
+
+def test_checkpoint_arrays_resume_identically():
+    a = _algo()
+    train_in_process_one(a)
+    b = _algo()
+    b.load_state_arrays(a.state_arrays())
+    ra = train_in_process(a, SIM)
+    rb = train_in_process(b, SIM)
+    assert [x.mean_cost for x in ra] == [x.mean_cost for x in rb]
+    np.testing.assert_array_equal(
+        a.policy.mean_actions(np.ones((1, 6))), b.policy.mean_actions(np.ones((1, 6)))
+    )
+
+
+def test_same_seed_same_run_and_different_seed_differs():
+    costs = [[r.mean_cost for r in train_in_process(_algo(seed=s), SIM)] for s in (0, 0, 1)]
+    assert costs[0] == costs[1]
+    assert costs[0] != costs[2]
+
+
+@pytest.mark.parametrize("method", ["pigps_w", "reps"])
+def test_baselines_run_and_improve(method):
+    cfg = AlgorithmConfig(
+        method=method,
+        n_samples=20,
+        init_iterations=0,
+        iterations=6,
+        after_init="global_fixed",
+        policy=PolicyConfig(steps=100),
+    )
+    algo = MDGPS(cfg, SIM.spec, GOAL[None], [SIM.initial_controller(1.0)])
+    reports = train_in_process(algo, SIM)
+    assert reports[-1].mean_cost < reports[0].mean_cost
+
+
+def test_kl_penalty_changes_the_local_step_once_a_global_policy_exists():
+    runs = []
+    for nu in (0.0, 10.0):
+        algo = _algo(kl_penalty=nu, init_iterations=2, iterations=2)
+        train_in_process_one(algo)
+        r = algo.plan()[0]
+        algo.submit(0, execute(SIM, r, algo.policy))
+        runs.append(algo.local[0].k)
+    assert not np.allclose(runs[0], runs[1])
+
+
+def test_config_rejects_unknown_keys_and_bad_values():
+    with pytest.raises(ValueError):
+        AlgorithmConfig(epsilonn=1.0)
+    with pytest.raises(ValueError):
+        AlgorithmConfig(epsilon=-1.0)
+    with pytest.raises(ValueError, match="init_iterations"):
+        AlgorithmConfig(init_iterations=5, iterations=3)

@@ -1,0 +1,130 @@
+"""Property tests of the KL-constrained PI² step."""
+
+import warnings
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+
+from pigps.pi2 import PI2Warning, cost_to_go, floor_covariance, pi2_step, solve_temperatures
+
+N_T = st.tuples(st.integers(2, 30), st.integers(1, 40))
+
+
+@st.composite
+def cost_matrices(draw, low=0.0, high=1e3):
+    n, t = draw(N_T)
+    values = st.floats(low, high, allow_nan=False, allow_infinity=False)
+    return draw(arrays(np.float64, (n, t), elements=values))
+
+
+def test_cost_to_go_sums_the_future():
+    costs = np.array([[1.0, 2.0, 3.0], [0.0, 0.0, 1.0]])
+    np.testing.assert_allclose(cost_to_go(costs), [[6.0, 5.0, 3.0], [1.0, 1.0, 1.0]])
+
+
+@settings(max_examples=200, deadline=None)
+@given(S=cost_matrices(), eps=st.floats(0.01, 5.0))
+def test_weights_form_a_distribution_at_every_step(S, eps):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", PI2Warning)
+        temps = solve_temperatures(S, eps)
+    assert temps.weights.shape == S.shape
+    assert (temps.weights >= 0).all()
+    np.testing.assert_allclose(temps.weights.sum(axis=0), 1.0, atol=1e-9)
+
+
+@settings(max_examples=200, deadline=None)
+@given(S=cost_matrices(), frac=st.floats(0.01, 0.99))
+def test_achieved_kl_respects_the_bound(S, frac):
+    eps = frac * np.log(S.shape[0])
+    temps = solve_temperatures(S, eps)
+    assert (temps.kl <= eps + 1e-6).all()
+    # Where the bound is reachable the dual's optimum sits on it, not far inside it
+    # (costs equal up to rounding are ties: nothing to prefer, KL 0).
+    distinct = np.ptp(S, axis=0) > 1e-9 * np.maximum(1.0, np.abs(S).max(axis=0))
+    active = ~temps.clamped & distinct
+    assert (temps.kl[active] >= eps - 1e-3).all()
+
+
+def test_unreachable_bound_warns_and_clamps():
+    S = np.random.default_rng(0).uniform(0, 10, size=(5, 8))
+    with pytest.warns(PI2Warning, match="log N"):
+        temps = solve_temperatures(S, epsilon=np.log(5) + 0.1)
+    assert temps.clamped.all()
+    assert np.isfinite(temps.eta).all() and (temps.eta > 0).all()
+    # As greedy as allowed: (almost) all the weight on the best sample.
+    best = S.argmin(axis=0)
+    assert (temps.weights[best, np.arange(8)] > 0.99).all()
+
+
+@settings(max_examples=100, deadline=None)
+@given(S=cost_matrices())
+def test_lower_cost_never_gets_less_weight(S):
+    temps = solve_temperatures(S, 0.5 * np.log(S.shape[0]))
+    for t in range(S.shape[1]):
+        order = np.argsort(S[:, t], kind="stable")
+        w = temps.weights[order, t]
+        assert (np.diff(w) <= 1e-12).all()
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    n=st.integers(2, 20),
+    t=st.integers(1, 20),
+    exponent=st.floats(-6, 6),
+    seed=st.integers(0, 2**31),
+)
+def test_temperatures_positive_and_finite_across_cost_scales(n, t, exponent, seed):
+    rng = np.random.default_rng(seed)
+    S = 10.0**exponent * rng.uniform(0.0, 1.0, size=(n, t))
+    temps = solve_temperatures(S, 0.5 * np.log(n))
+    assert np.isfinite(temps.eta).all() and (temps.eta > 0).all()
+    assert np.isfinite(temps.weights).all()
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_non_finite_costs_are_refused(bad):
+    costs = np.ones((4, 5))
+    costs[2, 3] = bad
+    kbar = np.zeros((4, 5, 2))
+    with pytest.raises(ValueError, match="finite"):
+        pi2_step(kbar, costs, 1.0, 1e-6)
+
+
+def test_bad_epsilon_and_shapes_are_refused():
+    with pytest.raises(ValueError, match="epsilon"):
+        solve_temperatures(np.ones((3, 2)), 0.0)
+    with pytest.raises(ValueError, match="at least 2 samples"):
+        solve_temperatures(np.ones((1, 2)), 1.0)
+    with pytest.raises(ValueError, match="does not match"):
+        pi2_step(np.zeros((3, 4, 2)), np.ones((3, 5)), 1.0, 1e-6)
+
+
+@settings(max_examples=50, deadline=None)
+@given(n=st.integers(1, 10), t=st.integers(1, 10), du=st.integers(1, 4), seed=st.integers(0, 999))
+def test_equal_costs_leave_the_mean_unchanged(n, t, du, seed):
+    rng = np.random.default_rng(seed)
+    k_old = rng.normal(size=(t, du))
+    eps = rng.normal(size=(n, t, du))
+    kbar = k_old[None] + np.concatenate([eps, -eps])  # antithetic: sample mean is k_old
+    result = pi2_step(kbar, np.full((2 * n, t), 3.7), 0.5, 1e-9)
+    np.testing.assert_allclose(result.temperatures.weights, 1.0 / (2 * n))
+    np.testing.assert_allclose(result.k, k_old, atol=1e-10)
+
+
+def test_update_moves_toward_low_cost_samples_and_keeps_exploring():
+    rng = np.random.default_rng(1)
+    kbar = rng.normal(size=(20, 10, 3))
+    costs = np.sum((kbar - 1.0) ** 2, axis=2)  # cost per step: distance of the control from 1
+    result = pi2_step(kbar, costs, 1.0, 1e-4)
+    assert np.linalg.norm(result.k - 1.0) < np.linalg.norm(kbar.mean(axis=0) - 1.0)
+    assert (np.linalg.eigvalsh(result.C) >= 1e-4 - 1e-12).all()
+
+
+def test_floor_covariance_only_raises_small_eigenvalues():
+    C = np.diag([1e-9, 0.5, 2.0])[None]
+    floored = floor_covariance(C, 1e-3)
+    np.testing.assert_allclose(np.linalg.eigvalsh(floored)[0], [1e-3, 0.5, 2.0])
