@@ -22,9 +22,19 @@ def _command_line() -> str:
     return "pigps " + " ".join(shlex.quote(a) for a in sys.argv[1:])
 
 
+def parse_seeds(text: str) -> list[int]:
+    try:
+        seeds = [int(s) for s in text.split(",") if s.strip()]
+    except ValueError:
+        raise typer.BadParameter(f"seeds must be comma-separated integers, got {text!r}") from None
+    if not seeds or any(s < 0 for s in seeds):
+        raise typer.BadParameter(f"need at least one non-negative seed, got {text!r}")
+    return seeds
+
+
 @experiment.command("pointmass")
 def experiment_pointmass(
-    seeds: Annotated[list[int], typer.Option(help="Seeds per grid point.")] = [0, 1, 2],  # noqa: B006
+    seeds: Annotated[str, typer.Option(help="Comma-separated seeds per grid point.")] = "0,1,2",
     iterations: Annotated[int, typer.Option(min=2, help="Iterations per run.")] = 50,
     samples: Annotated[int, typer.Option(min=2, help="Samples per iteration.")] = 30,
     fit_steps: Annotated[int, typer.Option(min=1, help="Gradient steps per fit.")] = 200,
@@ -35,7 +45,7 @@ def experiment_pointmass(
     """PI-GPS vs PI-GPS-W vs REPS on the point mass (paper V-B), with a grid search."""
     from services.experiments import pointmass
 
-    specs = pointmass.grid(seeds, iterations, samples, fit_steps)
+    specs = pointmass.grid(parse_seeds(seeds), iterations, samples, fit_steps)
     results = pointmass.run_grid(specs, workers)
     report = pointmass.write_report(results, out, docs, _command_line())
     typer.echo(f"wrote {report}")

@@ -1,0 +1,54 @@
+"""Tasks by name, as the algorithm sees them: spec, fixed instances, initial controllers.
+
+Tasks whose initial controllers come from demonstrations recorded in a simulator (the
+MuJoCo arm tasks) leave `initial_controllers` to the workers, which record them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from pigps.lingauss import LinearGaussianController
+from pigps.tasks.pointmass import PointMass
+from pigps.tasks.spec import TaskSpec
+
+
+@dataclass(frozen=True)
+class TaskDefinition:
+    spec: TaskSpec
+    fixed_instances: np.ndarray  # [I, dP]
+    initial_controllers: list[LinearGaussianController] | None
+
+
+def _pointmass(options: dict, initial_variance: float) -> TaskDefinition:
+    unknown = set(options) - {"fixed_instances"}
+    if unknown:
+        raise ValueError(f"unknown point-mass options {sorted(unknown)}; known: fixed_instances")
+    n = int(options.get("fixed_instances", 1))
+    if n < 1:
+        raise ValueError("fixed_instances must be >= 1")
+    sim = PointMass()
+    space = sim.spec.instances
+    if n == 1:
+        fixed = space.center[None]
+    else:  # evenly spread on a circle inside the goal box
+        angles = 2 * np.pi * np.arange(n) / n
+        fixed = space.center + 0.5 * 0.5 * (space.high - space.low) * np.stack(
+            [np.cos(angles), np.sin(angles)], axis=1
+        )
+    controllers = [sim.initial_controller(initial_variance) for _ in range(n)]
+    return TaskDefinition(sim.spec, fixed, controllers)
+
+
+TASKS: dict[str, Callable[[dict, float], TaskDefinition]] = {"pointmass": _pointmass}
+
+
+def task_definition(name: str, options: dict, initial_variance: float) -> TaskDefinition:
+    try:
+        factory = TASKS[name]
+    except KeyError:
+        raise ValueError(f"unknown task {name!r}; known: {sorted(TASKS)}") from None
+    return factory(options, initial_variance)

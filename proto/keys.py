@@ -1,0 +1,70 @@
+"""The only place key expressions are built."""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+_NAME = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+
+
+def check_name(kind: str, value: str) -> str:
+    """Run and worker ids become key chunks: no '/', '*', '$', '?' or '#'."""
+    if not _NAME.match(value):
+        raise ValueError(f"{kind} must be 1-64 characters of [A-Za-z0-9_-], got {value!r}")
+    return value
+
+
+@dataclass(frozen=True)
+class Keys:
+    """Key expressions of one run: `pigps/<run>/...`."""
+
+    run_id: str
+    prefix: str = "pigps"
+
+    def __post_init__(self) -> None:
+        check_name("run id", self.run_id)
+
+    @property
+    def root(self) -> str:
+        return f"{self.prefix}/{self.run_id}"
+
+    @property
+    def policy(self) -> str:
+        """Publication of each new policy version, and a queryable for the latest one."""
+        return f"{self.root}/policy"
+
+    @property
+    def hello(self) -> str:
+        """Queryable: a worker introduces itself and learns the run's task."""
+        return f"{self.root}/hello"
+
+    @property
+    def jobs(self) -> str:
+        """Queryable: an idle worker asks for a rollout job."""
+        return f"{self.root}/jobs"
+
+    @property
+    def results(self) -> str:
+        """Queryable: a worker submits a trajectory batch and gets an ack."""
+        return f"{self.root}/results"
+
+    @property
+    def status(self) -> str:
+        """Queryable: iteration, jobs in flight, workers, success, throughput."""
+        return f"{self.root}/status"
+
+    def worker(self, worker_id: str) -> str:
+        """Liveliness token of one worker."""
+        return f"{self.root}/workers/{check_name('worker id', worker_id)}"
+
+    @property
+    def workers(self) -> str:
+        return f"{self.root}/workers/*"
+
+    def worker_id_of(self, key: str) -> str | None:
+        head = f"{self.root}/workers/"
+        if not key.startswith(head):
+            return None
+        rest = key[len(head) :]
+        return rest if _NAME.match(rest) else None

@@ -1,0 +1,180 @@
+"""Every message on the wire. Each carries protocol version, run id, kind and policy version."""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from proto.arrays import WireArray
+from proto.version import PROTOCOL_VERSION
+
+Name = Annotated[str, Field(pattern=r"^[A-Za-z0-9_-]{1,64}$")]
+JobId = Annotated[str, Field(pattern=r"^[A-Za-z0-9_:-]{1,128}$")]
+Text = Annotated[str, Field(max_length=512)]
+Count = Annotated[int, Field(ge=0)]
+ArrayMap = Annotated[dict[Annotated[str, Field(max_length=128)], WireArray], Field(max_length=256)]
+
+
+class Message(BaseModel):
+    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
+
+    protocol_version: int = PROTOCOL_VERSION
+    run_id: Name
+    policy_version: Count = 0
+
+
+class WorkerHello(Message):
+    """A worker introduces itself; the reply is `RunInfo`."""
+
+    kind: Literal["hello"] = "hello"
+    worker_id: Name
+    host: Text = ""
+    pid: Count = 0
+
+
+class RunInfo(Message):
+    """What a worker must know to serve a run: the task and its options."""
+
+    kind: Literal["run_info"] = "run_info"
+    task: Name
+    task_options: dict[Annotated[str, Field(max_length=64)], float | int | str | bool] = Field(
+        default_factory=dict, max_length=64
+    )
+    T: Count
+    dX: Count
+    dU: Count
+    dO: Count
+    hidden: list[Count] = Field(max_length=16)
+
+
+class PolicyRequest(Message):
+    """Ask for the latest policy (a late joiner, or a worker that missed a publication)."""
+
+    kind: Literal["policy_request"] = "policy_request"
+    worker_id: Name
+
+
+class PolicyUpdate(Message):
+    """One global-policy version: the network, normalisation and noise covariance."""
+
+    kind: Literal["policy"] = "policy"
+    iteration: Count
+    arrays: ArrayMap
+
+
+class JobRequest(Message):
+    kind: Literal["job_request"] = "job_request"
+    worker_id: Name
+
+
+class RolloutJob(Message):
+    """Roll out `n_samples` of one instance with the policy of `policy_version`.
+
+    mode local: act with `controller` (K, k, C); mode global: the global policy with its
+    covariance scaled by `noise_scale`. The explicit noise comes from `seed`.
+    """
+
+    kind: Literal["job"] = "job"
+    job_id: JobId
+    iteration: Count
+    instance: Count
+    params: WireArray
+    mode: Literal["local", "global"]
+    n_samples: Annotated[int, Field(ge=1, le=10_000)]
+    seed: Count
+    noise_scale: Annotated[float, Field(ge=0)]
+    lease_s: Annotated[float, Field(gt=0)]
+    controller: ArrayMap | None = None
+
+
+class NoJob(Message):
+    """Nothing to do now (`wait`: ask again after `retry_after_s`) or ever (`done`)."""
+
+    kind: Literal["no_job"] = "no_job"
+    reason: Literal["wait", "done"]
+    retry_after_s: Annotated[float, Field(ge=0)] = 0.1
+
+
+class TrajectoryBatch(Message):
+    """The samples of one job. X: [N, T, dX], U: [N, T, dU], O: [N, T, dO], costs: [N, T]."""
+
+    kind: Literal["batch"] = "batch"
+    job_id: JobId
+    worker_id: Name
+    iteration: Count
+    instance: Count
+    X: WireArray
+    U: WireArray
+    O: WireArray
+    costs: WireArray
+    success: WireArray
+    rollout_s: Annotated[float, Field(ge=0)] = 0.0
+    env_steps: Count = 0
+
+
+class Ack(Message):
+    kind: Literal["ack"] = "ack"
+    job_id: JobId
+    status: Literal["accepted", "duplicate", "rejected"]
+    reason: Text = ""
+
+
+class StatusRequest(Message):
+    kind: Literal["status_request"] = "status_request"
+
+
+class Status(Message):
+    kind: Literal["status"] = "status"
+    task: Name
+    iteration: Count
+    iterations: Count
+    phase: Text
+    done: bool
+    jobs_pending: Count
+    jobs_in_flight: Count
+    jobs_done: Count
+    live_workers: list[Name] = Field(max_length=4096)
+    last_success_rate: float | None = None
+    last_mean_cost: float | None = None
+    samples_per_s: float = 0.0
+    samples_total: Count = 0
+    rejected: dict[Annotated[str, Field(max_length=64)], Count] = Field(
+        default_factory=dict, max_length=64
+    )
+
+
+class ErrorReply(Message):
+    """The reply to a request that could not be decoded or served."""
+
+    kind: Literal["error"] = "error"
+    reason: Text
+
+
+ALL_MESSAGES: tuple[type[Message], ...] = (
+    WorkerHello,
+    RunInfo,
+    PolicyRequest,
+    PolicyUpdate,
+    JobRequest,
+    RolloutJob,
+    NoJob,
+    TrajectoryBatch,
+    Ack,
+    StatusRequest,
+    Status,
+    ErrorReply,
+)
+KINDS: dict[str, type[Message]] = {m.model_fields["kind"].default: m for m in ALL_MESSAGES}
+
+
+def batch_arrays(msg: TrajectoryBatch, n: int, T: int, dX: int, dU: int, dO: int) -> dict:
+    """The batch's arrays after checking every shape, dtype and value."""
+    floats = ("float64", "float32")
+    return {
+        "X": msg.X.numpy((n, T, dX), floats).astype("float64"),
+        "U": msg.U.numpy((n, T, dU), floats).astype("float64"),
+        "O": msg.O.numpy((n, T, dO), floats).astype("float64"),
+        "costs": msg.costs.numpy((n, T), floats).astype("float64"),
+        "success": msg.success.numpy((n,), "bool"),
+    }

@@ -1,0 +1,50 @@
+"""How to reach the other side: Zenoh session settings as plain data (no zenoh import)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+class ZenohSettings(BaseModel):
+    """The embedded default: peers on loopback, the learner listening, no router, no scouting."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    mode: Literal["peer", "client", "router"] = Field("peer", description="Zenoh session mode.")
+    listen: list[str] = Field(default_factory=list, description="Endpoints to listen on.")
+    connect: list[str] = Field(default_factory=list, description="Endpoints to connect to.")
+    multicast_scouting: bool = Field(False, description="Discover peers by UDP multicast.")
+    lease_ms: int = Field(
+        10_000, ge=500, description="Link lease: a silent peer is dropped after this long."
+    )
+    max_message_bytes: int = Field(
+        256 * 1024 * 1024, ge=1024, description="Largest message a link accepts."
+    )
+    config_file: Path | None = Field(
+        None,
+        description=(
+            "A Zenoh JSON5 config (TLS, user/password, access control) loaded first; "
+            "the fields above are applied on top of it."
+        ),
+    )
+
+    def items(self) -> list[tuple[str, str]]:
+        """(key, JSON5 value) pairs for `zenoh.Config.insert_json5`."""
+        pairs = [
+            ("mode", json.dumps(self.mode)),
+            ("scouting/multicast/enabled", json.dumps(self.multicast_scouting)),
+            ("transport/link/tx/lease", json.dumps(self.lease_ms)),
+            ("transport/link/tx/keep_alive", json.dumps(4)),
+            ("transport/link/rx/max_message_size", json.dumps(self.max_message_bytes)),
+        ]
+        if self.listen:
+            pairs.append(("listen/endpoints", json.dumps(self.listen)))
+        if self.connect:
+            pairs.append(("connect/endpoints", json.dumps(self.connect)))
+        return pairs

@@ -1,0 +1,85 @@
+"""Checkpoints: safetensors of the algorithm's flat arrays plus a JSON pointer. No pickle."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+from dataclasses import asdict, fields
+from pathlib import Path
+
+import numpy as np
+from safetensors.numpy import load_file, save_file
+
+from pigps.mdgps import IterationReport
+
+LATEST = "latest.json"
+
+
+def _atomic_write(path: Path, text: str) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def save_checkpoint(run_dir: Path, arrays: dict[str, np.ndarray], iteration: int) -> Path:
+    """Write checkpoints/iter_NNNN.safetensors, then point latest.json at it (atomically)."""
+    ckpt_dir = run_dir / "checkpoints"
+    ckpt_dir.mkdir(parents=True, exist_ok=True)
+    path = ckpt_dir / f"iter_{iteration:04d}.safetensors"
+    tmp = path.with_suffix(".tmp")
+    save_file({k: np.ascontiguousarray(v) for k, v in arrays.items()}, str(tmp))
+    os.replace(tmp, path)
+    _atomic_write(ckpt_dir / LATEST, json.dumps({"iteration": iteration, "file": path.name}))
+    return path
+
+
+def load_latest(run_dir: Path) -> dict[str, np.ndarray] | None:
+    """The newest checkpoint's arrays, or None if the run has none yet."""
+    pointer = run_dir / "checkpoints" / LATEST
+    if not pointer.exists():
+        return None
+    meta = json.loads(pointer.read_text())
+    return load_file(str(run_dir / "checkpoints" / meta["file"]))
+
+
+def append_metrics(run_dir: Path, report: IterationReport, extra: dict[str, float]) -> None:
+    """One CSV row per iteration in metrics.csv (header written once)."""
+    path = run_dir / "metrics.csv"
+    row = {**asdict(report), **extra}
+    new = not path.exists()
+    with path.open("a", newline="") as fh:
+        writer = csv.DictWriter(fh, fieldnames=list(row))
+        if new:
+            writer.writeheader()
+        writer.writerow(row)
+
+
+def read_metrics(run_dir: Path) -> list[dict[str, str]]:
+    path = run_dir / "metrics.csv"
+    if not path.exists():
+        return []
+    with path.open(newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def report_from_row(row: dict[str, str]) -> IterationReport:
+    values = {}
+    for f in fields(IterationReport):
+        kind = {"int": int, "float": float}.get(str(f.type), str)
+        values[f.name] = kind(float(row[f.name])) if kind is int else kind(row[f.name])
+    return IterationReport(**values)
+
+
+def truncate_metrics(run_dir: Path, iterations: int) -> list[IterationReport]:
+    """Keep the rows of the first `iterations` iterations; return them as reports."""
+    rows = [r for r in read_metrics(run_dir) if int(float(r["iteration"])) < iterations]
+    path = run_dir / "metrics.csv"
+    if rows:
+        with path.open("w", newline="") as fh:
+            writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
+            writer.writeheader()
+            writer.writerows(rows)
+    elif path.exists():
+        path.unlink()
+    return [report_from_row(r) for r in rows]

@@ -1,0 +1,115 @@
+"""The run's configuration: one pydantic model, from a TOML/YAML file plus CLI overrides."""
+
+from __future__ import annotations
+
+import json
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from pigps.config import AlgorithmConfig
+from proto.keys import check_name
+from proto.settings import DEFAULT_ENDPOINT, ZenohSettings
+
+
+class ServiceConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    lease_s: float = Field(
+        120.0, gt=0, description="A leased job not submitted within this long is re-queued."
+    )
+    query_timeout_s: float = Field(30.0, gt=0, description="Timeout of one worker request.")
+    max_message_mb: float = Field(64.0, gt=0, description="Largest message the learner decodes.")
+    linger_s: float = Field(
+        2.0,
+        ge=0,
+        description="How long the learner keeps answering 'done' after the last iteration.",
+    )
+
+
+class RunConfig(BaseModel):
+    """Everything a run needs; saved as `config.json` in the run directory."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    run_id: str = Field("default", description="Names the run's keys: pigps/<run_id>/...")
+    task: str = Field("pointmass", description="Task name (pointmass, door, bottle).")
+    task_options: dict[str, float | int | str | bool] = Field(
+        default_factory=dict, description="Task-specific options."
+    )
+    algorithm: AlgorithmConfig = Field(default_factory=AlgorithmConfig)
+    service: ServiceConfig = Field(default_factory=ServiceConfig)
+    learner_zenoh: ZenohSettings = Field(
+        default_factory=lambda: ZenohSettings(listen=[DEFAULT_ENDPOINT]),
+        description="The learner's session (listens by default).",
+    )
+    worker_zenoh: ZenohSettings = Field(
+        default_factory=lambda: ZenohSettings(connect=[DEFAULT_ENDPOINT]),
+        description="The workers' sessions (connect to the learner by default).",
+    )
+
+    @field_validator("run_id")
+    @classmethod
+    def _run_id(cls, v: str) -> str:
+        return check_name("run id", v)
+
+
+def _set_path(tree: dict[str, Any], dotted: str, value: Any) -> None:
+    *parents, leaf = dotted.split(".")
+    node = tree
+    for p in parents:
+        node = node.setdefault(p, {})
+        if not isinstance(node, dict):
+            raise ValueError(f"override {dotted!r}: {p!r} is not a section")
+    node[leaf] = value
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """'algorithm.epsilon=0.5' -> ('algorithm.epsilon', 0.5); values are JSON or plain strings."""
+    if "=" not in text:
+        raise ValueError(f"override {text!r} is not KEY=VALUE")
+    key, raw = text.split("=", 1)
+    try:
+        value = json.loads(raw)
+    except json.JSONDecodeError:
+        value = raw
+    return key.strip(), value
+
+
+def load_config(
+    path: Path | None = None, overrides: list[str] | None = None, base: dict | None = None
+) -> RunConfig:
+    """Defaults <- `base` <- the file (TOML or YAML) <- KEY=VALUE overrides."""
+    tree: dict[str, Any] = json.loads(json.dumps(base or {}))
+    if path is not None:
+        text = path.read_text()
+        if path.suffix == ".toml":
+            loaded = tomllib.loads(text)
+        elif path.suffix in (".yaml", ".yml"):
+            loaded = yaml.safe_load(text) or {}
+        elif path.suffix == ".json":
+            loaded = json.loads(text)
+        else:
+            raise ValueError(f"config {path}: use .toml, .yaml or .json")
+        _merge(tree, loaded)
+    for item in overrides or []:
+        _set_path(tree, *parse_override(item))
+    return RunConfig.model_validate(tree)
+
+
+def _merge(into: dict, other: dict) -> None:
+    for k, v in other.items():
+        if isinstance(v, dict) and isinstance(into.get(k), dict):
+            _merge(into[k], v)
+        else:
+            into[k] = v
+
+
+def save_config(config: RunConfig, run_dir: Path) -> Path:
+    run_dir.mkdir(parents=True, exist_ok=True)
+    path = run_dir / "config.json"
+    path.write_text(config.model_dump_json(indent=2))
+    return path

@@ -1,0 +1,44 @@
+"""Learner and workers wired in one process, without Zenoh (debugging, fast tests).
+
+Messages still go through the codec as bytes, so this exercises everything but the wire.
+"""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+from services.config import RunConfig
+from services.learner import Learner
+from workers.worker import Worker, WorkerStats
+
+
+class LocalLink:
+    def __init__(self, learner: Learner):
+        self.learner = learner
+
+    def request(self, endpoint: str, payload: bytes, timeout: float) -> bytes:
+        return self.learner.handle(endpoint, payload)
+
+    def latest_policy(self) -> bytes | None:
+        return None
+
+
+def train_local(
+    config: RunConfig, run_dir: Path, workers: int = 2
+) -> tuple[Learner, list[WorkerStats]]:
+    """Run a whole training with `workers` worker threads; returns the learner and stats."""
+    learner = Learner(config, run_dir)
+    stop = threading.Event()
+    pool = [Worker(LocalLink(learner), config.run_id, f"local-{i}") for i in range(workers)]
+    stats: list[WorkerStats] = []
+    threads = [threading.Thread(target=lambda w=w: stats.append(w.run(stop))) for w in pool]
+    for t in threads:
+        t.start()
+    try:
+        learner.run(stop)
+    finally:
+        stop.set()
+        for t in threads:
+            t.join()
+    return learner, stats

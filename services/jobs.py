@@ -1,0 +1,109 @@
+"""Leased rollout jobs of one iteration: hand out, time out, re-queue, count once."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from enum import StrEnum
+
+
+class Outcome(StrEnum):
+    ACCEPTED = "accepted"
+    DUPLICATE = "duplicate"
+    UNKNOWN = "unknown"
+
+
+@dataclass
+class _Lease:
+    worker: str
+    deadline: float
+
+
+def job_id(iteration: int, instance: int) -> str:
+    """Stable across retries: a re-queued job keeps its id, so a late submit is a duplicate."""
+    return f"it{iteration}:inst{instance}"
+
+
+class JobBoard:
+    """The jobs of the current iteration. Time is passed in (`now`), never read here."""
+
+    def __init__(self, iteration: int, instances: Sequence[int], lease_s: float):
+        self.iteration = iteration
+        self.lease_s = lease_s
+        self._ids = {job_id(iteration, i): i for i in instances}
+        self._queue = [job_id(iteration, i) for i in instances]
+        self._leases: dict[str, _Lease] = {}
+        self._done: set[str] = set()
+        self.requeued = 0
+
+    def instance_of(self, jid: str) -> int | None:
+        return self._ids.get(jid)
+
+    @property
+    def pending(self) -> int:
+        return len(self._queue)
+
+    @property
+    def in_flight(self) -> int:
+        return len(self._leases)
+
+    @property
+    def done(self) -> int:
+        return len(self._done)
+
+    @property
+    def complete(self) -> bool:
+        return len(self._done) == len(self._ids)
+
+    def lease(self, worker: str, now: float) -> str | None:
+        """The next job for `worker`, leased until now + lease_s; None when none is queued."""
+        self.expire(now)
+        if not self._queue:
+            return None
+        jid = self._queue.pop(0)
+        self._leases[jid] = _Lease(worker, now + self.lease_s)
+        return jid
+
+    def complete_job(self, jid: str) -> Outcome:
+        """Count a submitted job once, whoever submits it first (it is deterministic)."""
+        if jid not in self._ids:
+            return Outcome.UNKNOWN
+        if jid in self._done:
+            return Outcome.DUPLICATE
+        self._leases.pop(jid, None)
+        if jid in self._queue:
+            self._queue.remove(jid)
+        self._done.add(jid)
+        return Outcome.ACCEPTED
+
+    def release(self, jid: str) -> None:
+        """Give a job back to the queue (its submission was rejected)."""
+        if jid in self._ids and jid not in self._done and jid not in self._queue:
+            self._leases.pop(jid, None)
+            self._queue.insert(0, jid)
+            self.requeued += 1
+
+    def reopen(self, jid: str) -> None:
+        """Undo an accepted submission that could not be used; the job is done again."""
+        if jid in self._done:
+            self._done.discard(jid)
+            self.release(jid)
+
+    def expire(self, now: float) -> list[str]:
+        """Re-queue jobs whose lease ran out; returns their ids."""
+        late = [jid for jid, lease in self._leases.items() if lease.deadline <= now]
+        for jid in late:
+            self.release(jid)
+        return late
+
+    def worker_lost(self, worker: str) -> list[str]:
+        """Re-queue every job leased to `worker`."""
+        lost = [jid for jid, lease in self._leases.items() if lease.worker == worker]
+        for jid in lost:
+            self.release(jid)
+        return lost
+
+    def renew(self, worker: str, now: float) -> None:
+        for lease in self._leases.values():
+            if lease.worker == worker:
+                lease.deadline = max(lease.deadline, now + self.lease_s)

@@ -1,0 +1,313 @@
+"""The learner: owns MDGPS, leases jobs, acks batches, trains, checkpoints, publishes.
+
+Transport-free. A transport hands it (endpoint, request bytes) and sends back the
+reply bytes; handlers only touch the job board and pre-encoded messages under a short
+lock, so they answer at once even while the compute thread trains the global policy.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from pigps.mdgps import MDGPS, IterationReport, RolloutRequest
+from pigps.samples import SampleBatch
+from pigps.tasks.registry import task_definition
+from proto.arrays import WireArray, pack_arrays
+from proto.codec import DecodeError, Limits, decode, encode
+from proto.messages import (
+    Ack,
+    ErrorReply,
+    JobRequest,
+    Message,
+    NoJob,
+    PolicyRequest,
+    PolicyUpdate,
+    RolloutJob,
+    RunInfo,
+    Status,
+    StatusRequest,
+    TrajectoryBatch,
+    WorkerHello,
+    batch_arrays,
+)
+from services.checkpoint import append_metrics, load_latest, save_checkpoint, truncate_metrics
+from services.config import RunConfig, save_config
+from services.jobs import JobBoard, Outcome, job_id
+
+log = logging.getLogger("pigps.learner")
+
+ENDPOINTS: dict[str, tuple[type[Message], ...]] = {
+    "hello": (WorkerHello,),
+    "policy": (PolicyRequest,),
+    "jobs": (JobRequest,),
+    "results": (TrajectoryBatch,),
+    "status": (StatusRequest,),
+}
+
+
+@dataclass
+class _Arrival:
+    instance: int
+    jid: str
+    batch: SampleBatch
+    env_steps: int
+
+
+class Learner:
+    def __init__(
+        self,
+        config: RunConfig,
+        run_dir: Path,
+        clock: Callable[[], float] = time.monotonic,
+    ):
+        self.config = config
+        self.run_dir = run_dir
+        self.clock = clock
+        alg = config.algorithm
+        task = task_definition(config.task, dict(config.task_options), alg.initial_variance)
+        if task.initial_controllers is None:
+            raise ValueError(f"task {config.task} has no initial controllers on the learner")
+        self.spec = task.spec
+        self.algo = MDGPS(alg, task.spec, task.fixed_instances, task.initial_controllers)
+        self.limits = Limits(
+            max_message_bytes=int(config.service.max_message_mb * 1024 * 1024),
+            max_array_bytes=int(config.service.max_message_mb * 1024 * 1024),
+        )
+        self._lock = threading.Lock()
+        self._inbox: queue.Queue[_Arrival] = queue.Queue()
+        self.rejected: Counter[str] = Counter()
+        self.live_workers: set[str] = set()
+        self.reports: list[IterationReport] = []
+        self.samples_total = 0
+        self.done_event = threading.Event()
+        self.on_policy: Callable[[bytes], None] | None = None
+        self._started = clock()
+        self._resume()
+        save_config(config, run_dir)
+        self._training = False
+        self._open_iteration()
+
+    # -- lifecycle -------------------------------------------------------------------
+    def _resume(self) -> None:
+        arrays = load_latest(self.run_dir)
+        if arrays is None:
+            return
+        self.algo.load_state_arrays(arrays)
+        # Rows written after the checkpoint belong to an iteration that will be redone.
+        self.reports = truncate_metrics(self.run_dir, self.algo.iteration)
+        log.info("resumed run %s at iteration %d", self.config.run_id, self.algo.iteration)
+
+    def _open_iteration(self) -> None:
+        """Encode this iteration's policy and jobs once; reset the job board."""
+        policy_msg = PolicyUpdate(
+            run_id=self.config.run_id,
+            policy_version=self.algo.policy_version,
+            iteration=self.algo.iteration,
+            arrays=pack_arrays(self.algo.policy.to_arrays()),
+        )
+        policy_bytes = encode(policy_msg)
+        with self._lock:
+            self._policy_bytes = policy_bytes
+            if self.algo.done:
+                self.board = None
+                self._jobs = {}
+            else:
+                plan = self.algo.plan()
+                self.board = JobBoard(
+                    self.algo.iteration, [r.instance for r in plan], self.config.service.lease_s
+                )
+                self._jobs = {job_id(r.iteration, r.instance): self._job(r) for r in plan}
+        if self.on_policy is not None:
+            self.on_policy(policy_bytes)
+
+    def _job(self, r: RolloutRequest) -> RolloutJob:
+        return RolloutJob(
+            run_id=self.config.run_id,
+            policy_version=r.policy_version,
+            job_id=job_id(r.iteration, r.instance),
+            iteration=r.iteration,
+            instance=r.instance,
+            params=WireArray.of(r.params),
+            mode=r.mode,
+            n_samples=r.n_samples,
+            seed=r.seed,
+            noise_scale=r.noise_scale,
+            lease_s=self.config.service.lease_s,
+            controller=pack_arrays(r.controller.to_arrays()) if r.controller else None,
+        )
+
+    # -- request handling (any thread) ---------------------------------------------
+    def handle(self, endpoint: str, payload: bytes) -> bytes:
+        """Serve one request; never raises on bad input: rejects it with a counted reason."""
+        try:
+            msg = decode(payload, ENDPOINTS[endpoint], self.config.run_id, self.limits)
+        except DecodeError as exc:
+            return self._reject(endpoint, exc.reason, exc.detail, payload)
+        except KeyError:
+            return self._reject(endpoint, "unknown_endpoint", endpoint, payload)
+        try:
+            if isinstance(msg, WorkerHello):
+                return encode(self._run_info())
+            if isinstance(msg, PolicyRequest):
+                with self._lock:
+                    return self._policy_bytes
+            if isinstance(msg, JobRequest):
+                return encode(self._next_job(msg.worker_id))
+            if isinstance(msg, TrajectoryBatch):
+                return encode(self._accept(msg))
+            return encode(self.status())
+        except Exception as exc:  # a bug must not take the service down
+            log.exception("handler %s failed", endpoint)
+            return self._reject(endpoint, "internal", type(exc).__name__, payload)
+
+    def _reject(self, endpoint: str, reason: str, detail: str, payload: bytes) -> bytes:
+        self.rejected[reason] += 1
+        log.warning("rejected %s request (%d bytes): %s %s", endpoint, len(payload), reason, detail)
+        return encode(ErrorReply(run_id=self.config.run_id, reason=f"{reason}: {detail}"[:512]))
+
+    def _run_info(self) -> RunInfo:
+        s = self.spec
+        return RunInfo(
+            run_id=self.config.run_id,
+            policy_version=self.algo.policy_version,
+            task=self.config.task,
+            task_options=dict(self.config.task_options),
+            T=s.T,
+            dX=s.dX,
+            dU=s.dU,
+            dO=s.dO,
+            hidden=list(self.config.algorithm.policy.hidden),
+        )
+
+    def _next_job(self, worker: str) -> RolloutJob | NoJob:
+        with self._lock:
+            self.live_workers.add(worker)
+            if self.board is None:
+                return NoJob(run_id=self.config.run_id, reason="done")
+            jid = None if self._training else self.board.lease(worker, self.clock())
+            if jid is None:
+                return NoJob(run_id=self.config.run_id, reason="wait", retry_after_s=0.05)
+            log.debug("leased %s to %s", jid, worker)
+            return self._jobs[jid]
+
+    def _accept(self, msg: TrajectoryBatch) -> Ack:
+        def ack(status: str, reason: str = "") -> Ack:
+            if status == "rejected":
+                self.rejected[reason.split(":")[0]] += 1
+                log.warning("rejected batch %s from %s: %s", msg.job_id, msg.worker_id, reason)
+            return Ack(run_id=self.config.run_id, job_id=msg.job_id, status=status, reason=reason)
+
+        with self._lock:
+            board = self.board
+            if board is None or msg.iteration < board.iteration:
+                return ack("duplicate", "stale: iteration already trained")
+            if msg.iteration > board.iteration:
+                return ack("rejected", "future_iteration")
+            instance = board.instance_of(msg.job_id)
+            job = self._jobs.get(msg.job_id)
+            if instance is None or job is None or instance != msg.instance:
+                return ack("rejected", "unknown_job")
+            if msg.policy_version != job.policy_version:
+                return ack("rejected", "policy_version")
+            try:
+                arrays = batch_arrays(
+                    msg, job.n_samples, self.spec.T, self.spec.dX, self.spec.dU, self.spec.dO
+                )
+            except ValueError as exc:
+                return ack("rejected", f"bad_arrays: {exc}")
+            outcome = board.complete_job(msg.job_id)
+            if outcome is Outcome.DUPLICATE:
+                return ack("duplicate", "already counted")
+            if outcome is not Outcome.ACCEPTED:
+                return ack("rejected", "unknown_job")
+        self._inbox.put(_Arrival(instance, msg.job_id, SampleBatch(**arrays), msg.env_steps))
+        return ack("accepted")
+
+    def worker_joined(self, worker: str) -> None:
+        with self._lock:
+            self.live_workers.add(worker)
+        log.info("worker %s joined", worker)
+
+    def worker_left(self, worker: str) -> None:
+        with self._lock:
+            self.live_workers.discard(worker)
+            lost = self.board.worker_lost(worker) if self.board else []
+        log.info("worker %s left; re-queued %s", worker, lost)
+
+    def status(self) -> Status:
+        with self._lock:
+            board = self.board
+            last = self.reports[-1] if self.reports else None
+            elapsed = max(self.clock() - self._started, 1e-9)
+            return Status(
+                run_id=self.config.run_id,
+                policy_version=self.algo.policy_version,
+                task=self.config.task,
+                iteration=self.algo.iteration,
+                iterations=self.config.algorithm.iterations,
+                phase="done" if self.algo.done else self.algo.phase(),
+                done=self.algo.done,
+                jobs_pending=board.pending if board else 0,
+                jobs_in_flight=board.in_flight if board else 0,
+                jobs_done=board.done if board else 0,
+                live_workers=sorted(self.live_workers),
+                last_success_rate=last.success_rate if last else None,
+                last_mean_cost=last.mean_cost if last else None,
+                samples_per_s=self.samples_total / elapsed,
+                samples_total=self.samples_total,
+                rejected=dict(self.rejected),
+            )
+
+    # -- compute loop (one thread) --------------------------------------------------
+    def step(self, timeout: float = 0.1) -> IterationReport | None:
+        """Take one arrived batch (PI² step); train when the iteration is complete."""
+        with self._lock:
+            if self.board is not None:
+                for jid in self.board.expire(self.clock()):
+                    log.warning("lease of %s expired; re-queued", jid)
+        try:
+            arrival = self._inbox.get(timeout=timeout)
+        except queue.Empty:
+            return None
+        try:
+            self.algo.submit(arrival.instance, arrival.batch)
+        except ValueError as exc:
+            log.error("PI² step on %s failed (%s); the job is redone", arrival.jid, exc)
+            with self._lock:
+                if self.board is not None:
+                    self.board.reopen(arrival.jid)
+            return None
+        self.samples_total += arrival.batch.n
+        if not self.algo.complete:
+            return None
+        with self._lock:
+            self._training = True
+        report = self.algo.finish_iteration()
+        self.reports.append(report)
+        append_metrics(self.run_dir, report, {"samples_per_s": self.status().samples_per_s})
+        save_checkpoint(self.run_dir, self.algo.state_arrays(), self.algo.iteration)
+        log.info(
+            "iteration %d (%s): cost %.3f success %.2f kl %.3f",
+            report.iteration, report.phase, report.mean_cost, report.success_rate,
+            report.mean_kl,
+        )  # fmt: skip
+        self._open_iteration()
+        with self._lock:
+            self._training = False
+        if self.algo.done:
+            self.done_event.set()
+        return report
+
+    def run(self, stop: threading.Event) -> None:
+        """Drive the compute loop until training is done or `stop` is set."""
+        if self.algo.done:
+            self.done_event.set()
+        while not stop.is_set() and not self.algo.done:
+            self.step()

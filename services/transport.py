@@ -1,0 +1,141 @@
+"""The learner side's only Zenoh module: queryables, policy publication, membership, router.
+
+Zenoh callbacks never block: they hand queries and liveliness events to our own
+queues, drained by our threads (a blocked callback would stall Zenoh's own threads and,
+with congestion control BLOCK, get a slow peer's link closed).
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+from collections.abc import Callable
+
+import zenoh
+
+from proto.codec import decode, encode
+from proto.keys import Keys
+from proto.messages import Status, StatusRequest
+from proto.settings import ZenohSettings
+from services.learner import ENDPOINTS, Learner
+
+log = logging.getLogger("pigps.transport")
+
+
+def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
+    if settings.config_file is not None:
+        conf = zenoh.Config.from_file(str(settings.config_file))
+    else:
+        conf = zenoh.Config()
+    for key, value in settings.items():
+        conf.insert_json5(key, value)
+    return conf
+
+
+def open_session(settings: ZenohSettings) -> zenoh.Session:
+    return zenoh.open(zenoh_config(settings))
+
+
+class LearnerServer:
+    """Serves a `Learner` over Zenoh until `close()`."""
+
+    def __init__(self, learner: Learner, settings: ZenohSettings, threads: int = 2):
+        self.learner = learner
+        self.keys = Keys(learner.config.run_id)
+        self._queries: queue.Queue = queue.Queue()
+        self._events: queue.Queue = queue.Queue()
+        self._stop = threading.Event()
+        self.session = open_session(settings)
+        self._publisher = self.session.declare_publisher(
+            self.keys.policy, congestion_control=zenoh.CongestionControl.BLOCK
+        )
+        self._queryables = [
+            self.session.declare_queryable(
+                getattr(self.keys, endpoint), self._enqueue(endpoint), complete=True
+            )
+            for endpoint in ENDPOINTS
+        ]
+        self._liveliness = self.session.liveliness().declare_subscriber(
+            self.keys.workers, lambda sample: self._events.put(sample), history=True
+        )
+        self._threads = [
+            threading.Thread(target=self._serve, name=f"pigps-serve-{i}", daemon=True)
+            for i in range(threads)
+        ] + [threading.Thread(target=self._membership, name="pigps-members", daemon=True)]
+        for t in self._threads:
+            t.start()
+        learner.on_policy = self.publish
+        log.info("learner serving %s on %s", self.keys.root, settings.listen or settings.connect)
+
+    def _enqueue(self, endpoint: str) -> Callable[[zenoh.Query], None]:
+        def callback(query: zenoh.Query) -> None:
+            self._queries.put((endpoint, query))
+
+        return callback
+
+    def _serve(self) -> None:
+        while not self._stop.is_set():
+            try:
+                endpoint, query = self._queries.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            try:
+                query.reply(query.key_expr, self.learner.handle(endpoint, payload))
+            except zenoh.ZError as exc:  # the asker went away
+                log.warning("could not reply on %s: %s", endpoint, exc)
+            finally:
+                query.drop()
+
+    def _membership(self) -> None:
+        while not self._stop.is_set():
+            try:
+                sample = self._events.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            worker = self.keys.worker_id_of(str(sample.key_expr))
+            if worker is None:
+                continue
+            if sample.kind == zenoh.SampleKind.DELETE:
+                self.learner.worker_left(worker)
+            else:
+                self.learner.worker_joined(worker)
+
+    def publish(self, policy_bytes: bytes) -> None:
+        self._publisher.put(policy_bytes)
+
+    def close(self) -> None:
+        self._stop.set()
+        for t in self._threads:
+            t.join(timeout=2.0)
+        for q in self._queryables:
+            q.undeclare()
+        self._liveliness.undeclare()
+        self._publisher.undeclare()
+        self.session.close()
+
+
+def fetch_status(settings: ZenohSettings, run_id: str, timeout: float = 5.0) -> Status | None:
+    """Ask a running learner for its status; None if no learner answered in time."""
+    keys = Keys(run_id)
+    with open_session(settings) as session:
+        return query_status(session, keys, timeout)
+
+
+def query_status(session: zenoh.Session, keys: Keys, timeout: float) -> Status | None:
+    payload = encode(StatusRequest(run_id=keys.run_id))
+    for reply in session.get(keys.status, payload=payload, timeout=timeout):
+        if reply.ok is not None:
+            msg = decode(reply.ok.payload.to_bytes(), (Status,), keys.run_id)
+            assert isinstance(msg, Status)
+            return msg
+    return None
+
+
+def run_router(settings: ZenohSettings, stop: threading.Event) -> None:
+    """A zenoh-python session in router mode routes for clients until `stop` is set."""
+    settings = settings.model_copy(update={"mode": "router"})
+    with open_session(settings):
+        log.info("router listening on %s", settings.listen)
+        stop.wait()

@@ -1,0 +1,1 @@
+"""Rollout workers: simulation, scripted demonstrations, the rollout loop, the worker process."""

@@ -1,0 +1,25 @@
+"""Simulators by task name, as the workers run them."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from pigps.driver import Simulator
+from pigps.tasks.pointmass import PointMass
+
+
+def _pointmass(options: dict) -> Simulator:
+    return PointMass()
+
+
+SIMULATORS: dict[str, Callable[[dict], Simulator]] = {"pointmass": _pointmass}
+
+
+def make_simulator(task: str, options: dict) -> Simulator:
+    try:
+        factory = SIMULATORS[task]
+    except KeyError:
+        raise ValueError(
+            f"this worker cannot simulate task {task!r}; known: {sorted(SIMULATORS)}"
+        ) from None
+    return factory(options)

@@ -1,0 +1,63 @@
+"""The worker side's only Zenoh module: requests to the learner, liveliness, policy pushes."""
+
+from __future__ import annotations
+
+import logging
+import threading
+
+import zenoh
+
+from proto.keys import Keys
+from proto.settings import ZenohSettings
+from workers.worker import LinkError
+
+log = logging.getLogger("pigps.worker.transport")
+
+
+class ZenohLink:
+    """A worker's session: declares its liveliness token, keeps the newest policy push."""
+
+    def __init__(self, settings: ZenohSettings, run_id: str, worker_id: str):
+        if settings.config_file is not None:
+            conf = zenoh.Config.from_file(str(settings.config_file))
+        else:
+            conf = zenoh.Config()
+        for key, value in settings.items():
+            conf.insert_json5(key, value)
+        self.keys = Keys(run_id)
+        self.session = zenoh.open(conf)
+        self._latest: bytes | None = None
+        self._lock = threading.Lock()
+        self._subscriber = self.session.declare_subscriber(self.keys.policy, self._on_policy)
+        self._token = self.session.liveliness().declare_token(self.keys.worker(worker_id))
+
+    def _on_policy(self, sample: zenoh.Sample) -> None:
+        data = sample.payload.to_bytes()  # copy out and return: never block a callback
+        with self._lock:
+            self._latest = data
+
+    def latest_policy(self) -> bytes | None:
+        with self._lock:
+            return self._latest
+
+    def request(self, endpoint: str, payload: bytes, timeout: float) -> bytes:
+        key = getattr(self.keys, endpoint)
+        try:
+            for reply in self.session.get(key, payload=payload, timeout=timeout):
+                if reply.ok is not None:
+                    return reply.ok.payload.to_bytes()
+                log.warning("error reply on %s: %s", endpoint, reply.err)
+        except zenoh.ZError as exc:
+            raise LinkError(f"{endpoint}: {exc}") from exc
+        raise LinkError(f"no reply on {key} within {timeout:.1f}s")
+
+    def close(self) -> None:
+        self._token.undeclare()
+        self._subscriber.undeclare()
+        self.session.close()
+
+    def __enter__(self) -> ZenohLink:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -1,0 +1,217 @@
+"""The rollout worker: pull a job, roll out N samples in lockstep, submit until acked.
+
+Transport-free: it talks through a `WorkerLink` (Zenoh in `workers.transport`, or the
+in-process link of `services.inprocess`), which moves encoded bytes.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass
+from typing import Protocol
+
+from pigps.driver import execute
+from pigps.lingauss import LinearGaussianController
+from pigps.mdgps import RolloutRequest
+from pigps.policy import GlobalPolicy
+from proto.arrays import WireArray, unpack_arrays
+from proto.codec import DecodeError, decode, encode
+from proto.messages import (
+    Ack,
+    ErrorReply,
+    JobRequest,
+    NoJob,
+    PolicyRequest,
+    PolicyUpdate,
+    RolloutJob,
+    RunInfo,
+    TrajectoryBatch,
+    WorkerHello,
+)
+from workers.tasks import make_simulator
+
+log = logging.getLogger("pigps.worker")
+
+
+class LinkError(RuntimeError):
+    """No reply in time (learner busy, restarting or unreachable): retry later."""
+
+
+class WorkerLink(Protocol):
+    def request(self, endpoint: str, payload: bytes, timeout: float) -> bytes:
+        """Send a request to the learner's `endpoint`; the reply bytes, or LinkError."""
+        ...
+
+    def latest_policy(self) -> bytes | None:
+        """The newest policy publication received, if any."""
+        ...
+
+
+@dataclass
+class WorkerStats:
+    jobs: int = 0
+    samples: int = 0
+    env_steps: int = 0
+    rollout_s: float = 0.0
+    duplicates: int = 0
+    rejected: int = 0
+    retries: int = 0
+
+
+class Worker:
+    def __init__(
+        self,
+        link: WorkerLink,
+        run_id: str,
+        worker_id: str,
+        timeout: float = 30.0,
+        retry_s: float = 0.2,
+    ):
+        self.link = link
+        self.run_id = run_id
+        self.worker_id = worker_id
+        self.timeout = timeout
+        self.retry_s = retry_s
+        self.stats = WorkerStats()
+        self.info: RunInfo | None = None
+        self.policy: GlobalPolicy | None = None
+        self.policy_version = -1
+
+    # -- plumbing -------------------------------------------------------------------
+    def _call(self, endpoint: str, message, expect: tuple, stop: threading.Event):
+        """Request until a decodable reply of an expected kind arrives (or stop is set)."""
+        payload = encode(message)
+        while not stop.is_set():
+            try:
+                raw = self.link.request(endpoint, payload, self.timeout)
+                reply = decode(raw, (*expect, ErrorReply), self.run_id)
+            except (LinkError, DecodeError) as exc:
+                self.stats.retries += 1
+                log.warning("%s: %s request failed (%s); retrying", self.worker_id, endpoint, exc)
+                stop.wait(self.retry_s)
+                continue
+            if isinstance(reply, ErrorReply):
+                # A refusal is not transient for a hello (wrong run, wrong version).
+                if endpoint == "hello":
+                    raise RuntimeError(f"learner refused this worker: {reply.reason}")
+                self.stats.rejected += 1
+                log.error("%s: learner refused %s: %s", self.worker_id, endpoint, reply.reason)
+                stop.wait(self.retry_s)
+                return None if endpoint == "results" else reply
+            return reply
+        return None
+
+    def _ensure_policy(self, version: int, stop: threading.Event) -> bool:
+        if self.policy_version == version:
+            return True
+        candidates = []
+        pushed = self.link.latest_policy()
+        if pushed is not None:
+            candidates.append(pushed)
+        for raw in candidates:
+            try:
+                update = decode(raw, (PolicyUpdate,), self.run_id)
+            except DecodeError:
+                continue
+            if update.policy_version == version:
+                self._load_policy(update)
+                return True
+        reply = self._call("policy", PolicyRequest(run_id=self.run_id, worker_id=self.worker_id),
+                           (PolicyUpdate,), stop)  # fmt: skip
+        if not isinstance(reply, PolicyUpdate):
+            return False
+        self._load_policy(reply)
+        return self.policy_version == version
+
+    def _load_policy(self, update: PolicyUpdate) -> None:
+        assert self.policy is not None
+        self.policy.load_arrays(unpack_arrays(update.arrays))
+        self.policy_version = update.policy_version
+
+    # -- the loop -------------------------------------------------------------------
+    def connect(self, stop: threading.Event) -> RunInfo | None:
+        hello = WorkerHello(run_id=self.run_id, worker_id=self.worker_id)
+        info = self._call("hello", hello, (RunInfo,), stop)
+        if info is None:
+            return None
+        self.info = info
+        self.sim = make_simulator(info.task, dict(info.task_options))
+        spec = self.sim.spec
+        if (spec.T, spec.dX, spec.dU, spec.dO) != (info.T, info.dX, info.dU, info.dO):
+            raise RuntimeError(
+                f"task {info.task}: learner dims {(info.T, info.dX, info.dU, info.dO)} "
+                f"!= this worker's {(spec.T, spec.dX, spec.dU, spec.dO)}"
+            )
+        self.policy = GlobalPolicy(spec.dO, spec.dU, info.hidden, 1.0, seed=0)
+        log.info("%s serving run %s (task %s)", self.worker_id, self.run_id, info.task)
+        return info
+
+    def run(self, stop: threading.Event, max_jobs: int | None = None) -> WorkerStats:
+        """Serve jobs until the learner says done, `stop` is set, or `max_jobs` ran."""
+        if self.info is None and self.connect(stop) is None:
+            return self.stats
+        while not stop.is_set() and (max_jobs is None or self.stats.jobs < max_jobs):
+            reply = self._call("jobs", JobRequest(run_id=self.run_id, worker_id=self.worker_id),
+                               (RolloutJob, NoJob), stop)  # fmt: skip
+            if reply is None:
+                break
+            if isinstance(reply, ErrorReply):
+                continue
+            if isinstance(reply, NoJob):
+                if reply.reason == "done":
+                    log.info("%s: training is done", self.worker_id)
+                    break
+                stop.wait(reply.retry_after_s)
+                continue
+            self._serve(reply, stop)
+        return self.stats
+
+    def _serve(self, job: RolloutJob, stop: threading.Event) -> None:
+        if not self._ensure_policy(job.policy_version, stop):
+            log.warning("%s: policy %d unavailable; skipping %s", self.worker_id,
+                        job.policy_version, job.job_id)  # fmt: skip
+            return
+        request = RolloutRequest(
+            iteration=job.iteration,
+            instance=job.instance,
+            params=job.params.numpy(),
+            mode=job.mode,
+            n_samples=job.n_samples,
+            seed=job.seed,
+            noise_scale=job.noise_scale,
+            policy_version=job.policy_version,
+            controller=(
+                LinearGaussianController.from_arrays(unpack_arrays(job.controller))
+                if job.controller
+                else None
+            ),
+        )
+        start = time.perf_counter()
+        batch = execute(self.sim, request, self.policy)
+        elapsed = time.perf_counter() - start
+        steps = batch.n * self.sim.spec.T
+        message = TrajectoryBatch(
+            run_id=self.run_id,
+            policy_version=job.policy_version,
+            job_id=job.job_id,
+            worker_id=self.worker_id,
+            iteration=job.iteration,
+            instance=job.instance,
+            rollout_s=elapsed,
+            env_steps=steps,
+            **{k: WireArray.of(v) for k, v in batch.to_arrays().items()},
+        )
+        ack = self._call("results", message, (Ack,), stop)
+        if ack is None:
+            return
+        self.stats.jobs += 1
+        self.stats.samples += batch.n
+        self.stats.env_steps += steps
+        self.stats.rollout_s += elapsed
+        if ack.status == "duplicate":
+            self.stats.duplicates += 1
+        elif ack.status == "rejected":
+            self.stats.rejected += 1
+            log.warning("%s: %s rejected: %s", self.worker_id, job.job_id, ack.reason)
