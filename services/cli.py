@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import json
 import shlex
 import sys
+import threading
+import time
 from pathlib import Path
 from typing import Annotated
 
@@ -17,9 +20,181 @@ app = typer.Typer(
 experiment = typer.Typer(help="Reproduce the paper's experiments.", no_args_is_help=True)
 app.add_typer(experiment, name="experiment")
 
+ConfigOpt = Annotated[
+    Path | None,
+    typer.Option("--config", "-c", exists=True, dir_okay=False, help="TOML/YAML/JSON run config."),
+]
+SetOpt = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--set", "-s", help="Override a config value: KEY=VALUE, e.g. algorithm.epsilon=0.5."
+    ),
+]
+LogOpt = Annotated[str, typer.Option(help="Log level (DEBUG, INFO, WARNING).")]
+
 
 def _command_line() -> str:
     return "pigps " + " ".join(shlex.quote(a) for a in sys.argv[1:])
+
+
+def _load(config: Path | None, overrides: list[str] | None, base: dict | None = None):
+    from pydantic import ValidationError
+
+    from services.config import load_config
+
+    try:
+        return load_config(config, overrides or [], base)
+    except ValidationError as exc:
+        raise typer.BadParameter(_pydantic_message(exc), param_hint="--config/--set") from None
+    except (ValueError, OSError) as exc:
+        raise typer.BadParameter(str(exc), param_hint="--config/--set") from None
+
+
+def _pydantic_message(exc) -> str:
+    lines = []
+    for err in exc.errors():
+        where = ".".join(str(p) for p in err["loc"])
+        lines.append(f"{where}: {err['msg']}")
+    return "; ".join(lines)
+
+
+def _check_task(config) -> None:
+    from pigps.tasks.registry import task_definition
+
+    try:
+        task_definition(config.task, dict(config.task_options), config.algorithm.initial_variance)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="task") from None
+
+
+def _stop_event() -> threading.Event:
+    from services.serve import stop_on_signals
+
+    stop = threading.Event()
+    stop_on_signals(stop)
+    return stop
+
+
+@app.command()
+def train(
+    task: Annotated[str, typer.Argument(help="Task to train: pointmass.")],
+    workers: Annotated[int, typer.Option("--workers", "-w", min=1, max=256)] = 2,
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    run_dir: Annotated[
+        Path | None, typer.Option(help="Run directory (resumes if it has one).")
+    ] = None,
+    log_level: LogOpt = "INFO",
+) -> None:
+    """Train locally: the learner and N worker processes, Zenoh peers on loopback."""
+    from services.launcher import launch
+    from services.presets import preset
+
+    try:
+        base = preset(task)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="TASK") from None
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    cfg = _load(config, [f"run_id={task}-{stamp}", *(set_ or [])], base)
+    _check_task(cfg)
+    run_dir = run_dir or Path("runs") / cfg.run_id
+    raise typer.Exit(launch(cfg, run_dir, workers, log_level=log_level))
+
+
+@app.command()
+def learner(
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    run_dir: Annotated[
+        Path, typer.Option(help="Run directory: config, checkpoints, metrics.")
+    ] = Path("runs/default"),
+    log_file: Annotated[bool, typer.Option(help="Also log to RUN_DIR/learner.log.")] = True,
+    log_level: LogOpt = "INFO",
+) -> None:
+    """Serve a run: hand out rollout jobs, run PI² and the global fit, publish policies."""
+    from services.logs import setup_logging
+    from services.serve import serve_learner
+
+    cfg = _load(config, set_)
+    _check_task(cfg)
+    setup_logging(log_level, run_dir / "learner.log" if log_file else None)
+    learner = serve_learner(cfg, run_dir, _stop_event())
+    raise typer.Exit(0 if learner.algo.done else 1)
+
+
+@app.command()
+def worker(
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    id_: Annotated[str | None, typer.Option("--id", help="Worker id (default: host-pid).")] = None,
+    max_jobs: Annotated[int | None, typer.Option(min=1, help="Exit after this many jobs.")] = None,
+    log_level: LogOpt = "INFO",
+) -> None:
+    """Serve rollouts: pull jobs from the learner, simulate, submit until acked."""
+    from proto.keys import check_name
+    from services.logs import setup_logging
+    from workers.main import default_worker_id, serve_worker
+
+    cfg = _load(config, set_)
+    worker_id = id_ or default_worker_id()
+    try:
+        check_name("worker id", worker_id)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--id") from None
+    setup_logging(log_level)
+    stats = serve_worker(cfg.worker_zenoh, cfg.run_id, worker_id, _stop_event(),
+                         timeout=cfg.service.query_timeout_s, max_jobs=max_jobs)  # fmt: skip
+    typer.echo(json.dumps(stats.__dict__), err=True)
+
+
+@app.command()
+def router(
+    listen: Annotated[list[str] | None, typer.Option(help="Endpoint(s) to listen on.")] = None,
+    zenoh_config: Annotated[
+        Path | None,
+        typer.Option(exists=True, dir_okay=False, help="Zenoh JSON5 config: TLS, users, ACL."),
+    ] = None,
+    log_level: LogOpt = "INFO",
+) -> None:
+    """A Zenoh router for runs across hosts (a zenoh-python session in router mode)."""
+    from proto.settings import ZenohSettings
+    from services.logs import setup_logging
+    from services.transport import run_router
+
+    setup_logging(log_level)
+    settings = ZenohSettings(mode="router", listen=listen or ["tcp/0.0.0.0:7447"],
+                             config_file=zenoh_config)  # fmt: skip
+    run_router(settings, _stop_event())
+
+
+@app.command()
+def status(
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    as_json: Annotated[bool, typer.Option("--json", help="Print the raw status as JSON.")] = False,
+    timeout: Annotated[float, typer.Option(min=0.1)] = 5.0,
+) -> None:
+    """Ask a running learner for iteration, phase, jobs, workers, success and throughput."""
+    from services.transport import fetch_status
+
+    cfg = _load(config, set_)
+    st = fetch_status(cfg.worker_zenoh, cfg.run_id, timeout)
+    if st is None:
+        typer.echo(
+            f"no learner of run {cfg.run_id!r} answered at {cfg.worker_zenoh.connect}", err=True
+        )
+        raise typer.Exit(1)
+    if as_json:
+        typer.echo(st.model_dump_json(indent=2))
+        return
+    success = "-" if st.last_success_rate is None else f"{st.last_success_rate:.1%}"
+    typer.echo(
+        f"run {st.run_id} ({st.task}): iteration {st.iteration}/{st.iterations} [{st.phase}]\n"
+        f"jobs: {st.jobs_pending} pending, {st.jobs_in_flight} in flight, {st.jobs_done} done\n"
+        f"workers: {', '.join(st.live_workers) or 'none'}\n"
+        f"last success rate: {success}; {st.samples_total} samples, {st.samples_per_s:.1f}/s\n"
+        f"rejected messages: {st.rejected or 'none'}"
+    )
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -51,5 +226,5 @@ def experiment_pointmass(
     typer.echo(f"wrote {report}")
 
 
-def main() -> None:  # pragma: no cover
+if __name__ == "__main__":
     app()

@@ -5,11 +5,12 @@ from __future__ import annotations
 from collections.abc import Callable
 
 from pigps.driver import Simulator
-from pigps.tasks.pointmass import PointMass
+from pigps.tasks.pointmass import PointMass, PointMassConfig
 
 
 def _pointmass(options: dict) -> Simulator:
-    return PointMass()
+    # fixed_instances is the learner's; the worker only needs the simulation options.
+    return PointMass(PointMassConfig(step_delay_s=float(options.get("step_delay_s", 0.0))))
 
 
 SIMULATORS: dict[str, Callable[[dict], Simulator]] = {"pointmass": _pointmass}

@@ -6,6 +6,7 @@ goal position. Pure numpy: N rollouts step in lockstep as one array.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -24,6 +25,7 @@ class PointMassConfig:
     control_weight: float = 1e-2
     terminal_weight: float = 10.0
     success_distance: float = 0.1
+    step_delay_s: float = 0.0  # wall-clock pause per control step, to emulate a real system
 
 
 class PointMass:
@@ -62,6 +64,8 @@ class PointMass:
             o = self.observe(x, goal)
             u = actor(t, x, o, noise[:, t])
             X[:, t], O[:, t], U[:, t] = x, o, u
+            if cfg.step_delay_s > 0:
+                time.sleep(cfg.step_delay_s)
             v = x[:, 2:] + cfg.dt * u
             p = x[:, :2] + cfg.dt * v
             x = np.concatenate([p, v], axis=1)

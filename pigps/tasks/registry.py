@@ -24,9 +24,10 @@ class TaskDefinition:
 
 
 def _pointmass(options: dict, initial_variance: float) -> TaskDefinition:
-    unknown = set(options) - {"fixed_instances"}
+    known = {"fixed_instances", "step_delay_s"}
+    unknown = set(options) - known
     if unknown:
-        raise ValueError(f"unknown point-mass options {sorted(unknown)}; known: fixed_instances")
+        raise ValueError(f"unknown point-mass options {sorted(unknown)}; known: {sorted(known)}")
     n = int(options.get("fixed_instances", 1))
     if n < 1:
         raise ValueError("fixed_instances must be >= 1")

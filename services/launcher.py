@@ -1,0 +1,140 @@
+"""`pigps train`: the learner and N workers as separate processes on this machine.
+
+The embedded default: Zenoh peers on loopback, the learner listening on a free port,
+the workers connecting to it, no router, no multicast. Progress comes from the
+learner's status queryable; Ctrl-C (or the end of training) stops every process.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from rich.console import Console
+from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+from proto.keys import Keys
+from proto.messages import Status
+from proto.settings import ZenohSettings
+from services.config import RunConfig, save_config
+from services.transport import open_session, query_status
+
+log = logging.getLogger("pigps.launcher")
+_CLI = [sys.executable, "-m", "services.cli"]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def local_config(config: RunConfig, port: int) -> RunConfig:
+    """The run's config with the learner listening on, and the workers connecting to, `port`."""
+    endpoint = f"tcp/127.0.0.1:{port}"
+    return config.model_copy(
+        update={
+            "learner_zenoh": config.learner_zenoh.model_copy(update={"listen": [endpoint]}),
+            "worker_zenoh": config.worker_zenoh.model_copy(update={"connect": [endpoint]}),
+        }
+    )
+
+
+def _stop(procs: list[subprocess.Popen], grace_s: float, natural_s: float = 0.0) -> None:
+    """Let processes exit for `natural_s`, then SIGTERM, then SIGKILL after `grace_s`."""
+    deadline = time.monotonic() + natural_s
+    for p in procs:
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            p.wait(timeout=max(0.0, deadline - time.monotonic()))
+    for p in procs:
+        if p.poll() is None:
+            p.terminate()
+    deadline = time.monotonic() + grace_s
+    for p in procs:
+        try:
+            p.wait(timeout=max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+def _describe(status: Status | None) -> str:
+    if status is None:
+        return "waiting for the learner"
+    success = "-" if status.last_success_rate is None else f"{status.last_success_rate:.0%}"
+    return (
+        f"{status.phase:<12} success {success:>4}  {status.samples_per_s:6.1f} samples/s  "
+        f"workers {len(status.live_workers)}  jobs {status.jobs_in_flight} in flight"
+    )
+
+
+def launch(
+    config: RunConfig,
+    run_dir: Path,
+    workers: int,
+    log_level: str = "INFO",
+    console: Console | None = None,
+) -> int:
+    """Run a whole training locally; returns the learner's exit code (0 when done)."""
+    console = console or Console(stderr=True)
+    config = local_config(config, free_port())
+    config_path = save_config(config, run_dir)
+    common = ["--config", str(config_path), "--log-level", log_level]
+
+    def start(args: list[str], log_name: str) -> subprocess.Popen:
+        out = (run_dir / log_name).open("ab")
+        return subprocess.Popen([*_CLI, *args, *common], stdout=out, stderr=subprocess.STDOUT)
+
+    learner = start(["learner", "--run-dir", str(run_dir), "--no-log-file"], "learner.log")
+    pool = [start(["worker", "--id", f"worker-{i}"], f"worker-{i}.log") for i in range(workers)]
+    procs = [learner, *pool]
+    (run_dir / "processes.json").write_text(
+        json.dumps({"learner": learner.pid, "workers": [p.pid for p in pool]})
+    )
+    keys = Keys(config.run_id)
+    watcher = ZenohSettings(connect=list(config.worker_zenoh.connect))
+    status: Status | None = None
+    try:
+        with (
+            open_session(watcher) as session,
+            Progress(
+                TextColumn("[bold]{task.fields[task_name]}"),
+                BarColumn(),
+                TextColumn("iteration {task.completed}/{task.total}"),
+                TextColumn("{task.description}"),
+                TimeElapsedColumn(),
+                console=console,
+                transient=False,
+            ) as progress,
+        ):
+            bar = progress.add_task(
+                "starting", total=config.algorithm.iterations, task_name=config.task
+            )
+            while learner.poll() is None:
+                status = query_status(session, keys, timeout=1.0) or status
+                if status is not None:
+                    progress.update(bar, completed=status.iteration)
+                progress.update(bar, description=_describe(status))
+                if any(p.poll() is not None and p.returncode != 0 for p in pool):
+                    dead = [p.pid for p in pool if p.poll() is not None and p.returncode != 0]
+                    console.print(f"[yellow]worker process(es) {dead} exited with an error")
+                    pool = [p for p in pool if p.poll() is None]
+                time.sleep(0.5)
+    except KeyboardInterrupt:
+        console.print("[yellow]interrupted: stopping the learner and the workers")
+        _stop(procs, grace_s=10.0)
+        return 130
+    # Training is over: workers hear 'done' and exit; stop any that do not.
+    _stop([p for p in procs if p is not learner], grace_s=10.0, natural_s=10.0)
+    code = learner.wait()
+    if code == 0:
+        console.print(f"training done: run directory {run_dir}")
+    else:
+        console.print(f"[red]learner exited with {code}: see {run_dir / 'learner.log'}")
+    return code

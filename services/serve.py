@@ -1,0 +1,39 @@
+"""The learner process: a Learner served over Zenoh until training is done or stopped."""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+from pathlib import Path
+
+from services.config import RunConfig
+from services.learner import Learner
+from services.transport import LearnerServer
+
+log = logging.getLogger("pigps.learner")
+
+
+def stop_on_signals(stop: threading.Event) -> None:
+    """SIGINT and SIGTERM set `stop`, so sessions close cleanly (main thread only)."""
+
+    def handler(signum: int, _frame: object) -> None:
+        log.info("signal %d: stopping", signum)
+        stop.set()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+
+
+def serve_learner(config: RunConfig, run_dir: Path, stop: threading.Event) -> Learner:
+    learner = Learner(config, run_dir)
+    server = LearnerServer(learner, config.learner_zenoh)
+    try:
+        learner.run(stop)
+        if learner.algo.done:
+            log.info("training done after %d iterations; run dir %s", learner.algo.iteration,
+                     run_dir)  # fmt: skip
+            stop.wait(config.service.linger_s)  # let idle workers hear 'done'
+    finally:
+        server.close()
+    return learner

@@ -1,0 +1,28 @@
+"""The worker process: one simulator, one Zenoh session, jobs until the learner says done."""
+
+from __future__ import annotations
+
+import os
+import socket
+import threading
+
+from proto.settings import ZenohSettings
+from workers.transport import ZenohLink
+from workers.worker import Worker, WorkerStats
+
+
+def default_worker_id() -> str:
+    host = "".join(c if c.isalnum() or c in "-_" else "-" for c in socket.gethostname())[:40]
+    return f"{host}-{os.getpid()}"
+
+
+def serve_worker(
+    settings: ZenohSettings,
+    run_id: str,
+    worker_id: str,
+    stop: threading.Event,
+    timeout: float = 30.0,
+    max_jobs: int | None = None,
+) -> WorkerStats:
+    with ZenohLink(settings, run_id, worker_id) as link:
+        return Worker(link, run_id, worker_id, timeout=timeout).run(stop, max_jobs=max_jobs)
