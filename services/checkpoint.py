@@ -28,7 +28,7 @@ def save_checkpoint(run_dir: Path, arrays: dict[str, np.ndarray], iteration: int
     ckpt_dir.mkdir(parents=True, exist_ok=True)
     path = ckpt_dir / f"iter_{iteration:04d}.safetensors"
     tmp = path.with_suffix(".tmp")
-    save_file({k: np.ascontiguousarray(v) for k, v in arrays.items()}, str(tmp))
+    save_file({k: np.array(v, order="C") for k, v in arrays.items()}, str(tmp))
     os.replace(tmp, path)
     _atomic_write(ckpt_dir / LATEST, json.dumps({"iteration": iteration, "file": path.name}))
     return path

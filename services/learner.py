@@ -86,6 +86,7 @@ class Learner:
         self.live_workers: set[str] = set()
         self.reports: list[IterationReport] = []
         self.samples_total = 0
+        self.requeued_total = 0
         self.done_event = threading.Event()
         self.on_policy: Callable[[bytes], None] | None = None
         self._started = clock()
@@ -239,6 +240,7 @@ class Learner:
         with self._lock:
             self.live_workers.discard(worker)
             lost = self.board.worker_lost(worker) if self.board else []
+            self.requeued_total += len(lost)
         log.info("worker %s left; re-queued %s", worker, lost)
 
     def status(self) -> Status:
@@ -271,6 +273,7 @@ class Learner:
         with self._lock:
             if self.board is not None:
                 for jid in self.board.expire(self.clock()):
+                    self.requeued_total += 1
                     log.warning("lease of %s expired; re-queued", jid)
         try:
             arrival = self._inbox.get(timeout=timeout)

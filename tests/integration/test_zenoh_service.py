@@ -1,0 +1,151 @@
+"""Learner and workers over real Zenoh sessions on loopback (no multicast, no router)."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from pigps.driver import train_in_process
+from pigps.mdgps import MDGPS
+from pigps.tasks.registry import task_definition
+from proto.settings import ZenohSettings
+from services.config import save_config
+from services.learner import Learner
+from services.transport import LearnerServer, fetch_status
+from tests.conftest import small_config
+from workers.transport import ZenohLink
+from workers.worker import Worker
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def _serve(learner, endpoint):
+    return LearnerServer(learner, ZenohSettings(listen=[endpoint]))
+
+
+def test_training_over_zenoh_equals_the_in_process_driver(tmp_path, endpoint):
+    config = small_config()
+    learner = Learner(config, tmp_path)
+    server = _serve(learner, endpoint)
+    stop = threading.Event()
+    links = [ZenohLink(ZenohSettings(connect=[endpoint]), config.run_id, f"w{i}") for i in range(2)]
+    workers = [Worker(link, config.run_id, f"w{i}") for i, link in enumerate(links)]
+    stats = []
+    threads = [threading.Thread(target=lambda w=w: stats.append(w.run(stop))) for w in workers]
+    try:
+        for t in threads:
+            t.start()
+        learner.run(stop)
+        for t in threads:
+            t.join(timeout=30)
+    finally:
+        stop.set()
+        for link in links:
+            link.close()
+        server.close()
+    assert learner.algo.done
+    assert all(s.jobs > 0 for s in stats), "both workers must have served jobs"
+    assert sum(s.jobs for s in stats) == 2 + 3 + 3
+
+    alg = config.algorithm
+    task = task_definition(config.task, dict(config.task_options), alg.initial_variance)
+    reference = MDGPS(alg, task.spec, task.fixed_instances, task.initial_controllers)
+    from workers.tasks import make_simulator
+
+    expected = train_in_process(reference, make_simulator(config.task, {}))
+    assert [r.mean_cost for r in learner.reports] == [r.mean_cost for r in expected]
+    assert [r.fit_final_loss for r in learner.reports] == [r.fit_final_loss for r in expected]
+    ours, theirs = learner.algo.policy.to_arrays(), reference.policy.to_arrays()
+    for name in theirs:
+        np.testing.assert_array_equal(ours[name], theirs[name], err_msg=name)
+
+
+def _worker_process(config_path, worker_id, log):
+    return subprocess.Popen(
+        [sys.executable, "-m", "services.cli", "worker", "--config", str(config_path),
+         "--id", worker_id],
+        cwd=ROOT, stdout=log, stderr=subprocess.STDOUT,
+    )  # fmt: skip
+
+
+def test_sigkilled_worker_mid_iteration_loses_nothing_and_counts_once(tmp_path, endpoint):
+    config = small_config(
+        "task_options.step_delay_s=0.003",
+        f'learner_zenoh.listen=["{endpoint}"]',
+        f'worker_zenoh.connect=["{endpoint}"]',
+        "service.lease_s=30",
+    )
+    config_path = save_config(config, tmp_path / "cfg")
+    learner = Learner(config, tmp_path)
+    server = _serve(learner, endpoint)
+    stop = threading.Event()
+    compute = threading.Thread(target=learner.run, args=(stop,))
+    compute.start()
+    log = (tmp_path / "workers.log").open("wb")
+    victim = _worker_process(config_path, "victim", log)
+    survivor = _worker_process(config_path, "survivor", log)
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            with learner._lock:
+                leased = learner.board and any(
+                    lease.worker == "victim" for lease in learner.board._leases.values()
+                )
+            if leased and learner.algo.iteration == 1:
+                break
+            time.sleep(0.01)
+        else:
+            pytest.fail("the victim never held a job in iteration 1")
+        victim.send_signal(signal.SIGKILL)
+        victim.wait()
+        compute.join(timeout=120)
+        assert not compute.is_alive(), "training did not finish after the kill"
+    finally:
+        stop.set()
+        survivor.wait(timeout=30)
+        server.close()
+    assert learner.algo.done
+    # Every job exactly once: 2 fixed + 3 + 3 random instances of 8 samples.
+    assert learner.samples_total == 8 * (2 + 3 + 3)
+    assert [r.samples for r in learner.reports] == [16, 24, 24]
+    assert survivor.returncode == 0
+    # The victim's liveliness token vanished and its leased job was re-queued.
+    assert "victim" not in learner.live_workers
+    assert learner.requeued_total >= 1
+
+
+def test_status_queryable_answers_a_separate_session(tmp_path, endpoint):
+    config = small_config()
+    learner = Learner(config, tmp_path)
+    server = _serve(learner, endpoint)
+    try:
+        status = fetch_status(ZenohSettings(connect=[endpoint]), config.run_id, timeout=5.0)
+    finally:
+        server.close()
+    assert status is not None and status.iteration == 0 and status.jobs_pending == 2
+
+
+def test_pigps_train_as_a_user_runs_it(tmp_path):
+    run_dir = tmp_path / "run"
+    proc = subprocess.run(
+        [sys.executable, "-m", "services.cli", "train", "pointmass", "--workers", "2",
+         "--run-dir", str(run_dir), "--set", "algorithm.iterations=3",
+         "--set", "algorithm.policy.steps=30", "--set", "algorithm.n_samples=8"],
+        cwd=ROOT, capture_output=True, text=True, timeout=240,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "training done" in proc.stderr
+    pids = json.loads((run_dir / "processes.json").read_text())
+    for pid in [pids["learner"], *pids["workers"]]:
+        with pytest.raises(ProcessLookupError):
+            os.kill(pid, 0)
+    assert (run_dir / "config.json").exists()
+    rows = (run_dir / "metrics.csv").read_text().strip().splitlines()
+    assert len(rows) == 1 + 3
+    assert json.loads((run_dir / "checkpoints" / "latest.json").read_text())["iteration"] == 3

@@ -1,0 +1,47 @@
+from services.jobs import JobBoard, Outcome, job_id
+
+
+def test_leases_expire_and_are_requeued():
+    board = JobBoard(3, [0, 1], lease_s=10.0)
+    a = board.lease("w1", now=0.0)
+    b = board.lease("w2", now=1.0)
+    assert {a, b} == {job_id(3, 0), job_id(3, 1)}
+    assert board.lease("w3", now=2.0) is None
+    assert board.expire(now=10.5) == [a]
+    assert board.lease("w3", now=10.5) == a
+    assert board.complete_job(a) is Outcome.ACCEPTED
+    assert board.complete_job(a) is Outcome.DUPLICATE  # the late first holder
+    assert not board.complete
+    assert board.complete_job(b) is Outcome.ACCEPTED
+    assert board.complete and board.done == 2
+
+
+def test_lost_worker_gives_its_jobs_back():
+    board = JobBoard(0, [0, 1, 2], lease_s=100.0)
+    board.lease("dead", 0.0)
+    board.lease("dead", 0.0)
+    board.lease("alive", 0.0)
+    assert len(board.worker_lost("dead")) == 2
+    assert board.pending == 2 and board.in_flight == 1
+
+
+def test_unknown_and_other_iterations_jobs():
+    board = JobBoard(1, [0], lease_s=1.0)
+    assert board.complete_job(job_id(0, 0)) is Outcome.UNKNOWN
+    assert board.complete_job("nonsense") is Outcome.UNKNOWN
+
+
+def test_a_job_done_before_its_lease_expiry_is_not_requeued():
+    board = JobBoard(0, [0], lease_s=1.0)
+    jid = board.lease("w", 0.0)
+    board.complete_job(jid)
+    assert board.expire(5.0) == []
+    assert board.lease("w", 5.0) is None
+
+
+def test_reopen_redoes_an_unusable_submission():
+    board = JobBoard(0, [0], lease_s=1.0)
+    jid = board.lease("w", 0.0)
+    board.complete_job(jid)
+    board.reopen(jid)
+    assert not board.complete and board.lease("w", 0.0) == jid

@@ -1,0 +1,183 @@
+"""The learner's handlers, fed bytes directly: acks, idempotence, hostile input."""
+
+import msgpack
+import numpy as np
+import pytest
+
+from pigps.driver import execute
+from proto.arrays import WireArray, unpack_arrays
+from proto.codec import decode, encode
+from proto.messages import (
+    Ack,
+    ErrorReply,
+    JobRequest,
+    NoJob,
+    PolicyRequest,
+    PolicyUpdate,
+    RolloutJob,
+    RunInfo,
+    Status,
+    StatusRequest,
+    TrajectoryBatch,
+    WorkerHello,
+)
+from services.inprocess import train_local
+from services.learner import Learner
+from tests.conftest import small_config
+from workers.tasks import make_simulator
+from workers.worker import Worker
+
+RUN = "default"
+
+
+class Clock:
+    def __init__(self):
+        self.now = 0.0
+
+    def __call__(self):
+        return self.now
+
+
+@pytest.fixture
+def learner(tmp_path):
+    return Learner(small_config(), tmp_path, clock=Clock())
+
+
+def ask(learner, endpoint, msg, expect):
+    return decode(learner.handle(endpoint, encode(msg)), expect, RUN)
+
+
+def lease(learner, worker="w0") -> RolloutJob:
+    job = ask(learner, "jobs", JobRequest(run_id=RUN, worker_id=worker), (RolloutJob, NoJob))
+    assert isinstance(job, RolloutJob)
+    return job
+
+
+def rollout(learner, job: RolloutJob, **override) -> TrajectoryBatch:
+    w = Worker(None, RUN, "w0")
+    w.sim = make_simulator("pointmass", {})
+    from pigps.mdgps import RolloutRequest
+    from pigps.lingauss import LinearGaussianController
+
+    request = RolloutRequest(
+        iteration=job.iteration, instance=job.instance, params=job.params.numpy(),
+        mode=job.mode, n_samples=job.n_samples, seed=job.seed, noise_scale=job.noise_scale,
+        policy_version=job.policy_version,
+        controller=LinearGaussianController.from_arrays(unpack_arrays(job.controller))
+        if job.controller else None,
+    )  # fmt: skip
+    batch = execute(w.sim, request, learner.algo.policy)
+    arrays = {k: WireArray.of(v) for k, v in batch.to_arrays().items()}
+    fields = dict(
+        run_id=RUN, policy_version=job.policy_version, job_id=job.job_id, worker_id="w0",
+        iteration=job.iteration, instance=job.instance, **arrays,
+    )  # fmt: skip
+    fields.update(override)
+    return TrajectoryBatch(**fields)
+
+
+def submit(learner, batch) -> Ack:
+    return ask(learner, "results", batch, (Ack,))
+
+
+def test_hello_policy_and_status(learner):
+    info = ask(learner, "hello", WorkerHello(run_id=RUN, worker_id="w0"), (RunInfo,))
+    assert (info.task, info.T, info.dX, info.dU, info.dO) == ("pointmass", 100, 4, 2, 6)
+    pol = ask(learner, "policy", PolicyRequest(run_id=RUN, worker_id="w0"), (PolicyUpdate,))
+    assert pol.policy_version == 0 and "cov" in pol.arrays
+    st = ask(learner, "status", StatusRequest(run_id=RUN), (Status,))
+    assert st.iteration == 0 and st.jobs_pending == 2 and not st.done
+
+
+def test_submit_is_acked_once_and_duplicates_are_not_counted(learner):
+    job = lease(learner)
+    batch = rollout(learner, job)
+    assert submit(learner, batch).status == "accepted"
+    assert submit(learner, batch).status == "duplicate"
+    assert learner._inbox.qsize() == 1
+
+
+def test_expired_lease_is_redone_and_the_late_submit_is_a_duplicate(learner):
+    first = lease(learner, "slow")
+    learner.clock.now += learner.config.service.lease_s / 2
+    lease(learner, "other")
+    learner.clock.now += learner.config.service.lease_s / 2 + 1
+    learner.step(timeout=0.0)  # expires leases
+    again = lease(learner, "fast")
+    assert again.job_id == first.job_id
+    assert submit(learner, rollout(learner, again)).status == "accepted"
+    assert submit(learner, rollout(learner, first)).status == "duplicate"
+
+
+def test_flood_of_job_requests_gets_wait_once_all_are_leased(learner):
+    replies = [
+        ask(learner, "jobs", JobRequest(run_id=RUN, worker_id=f"w{i}"), (RolloutJob, NoJob))
+        for i in range(200)
+    ]
+    assert sum(isinstance(r, RolloutJob) for r in replies) == 2
+    assert all(r.reason == "wait" for r in replies if isinstance(r, NoJob))
+
+
+@pytest.mark.parametrize(
+    ("override", "reason"),
+    [
+        ({"X": WireArray.of(np.zeros((8, 100, 5)))}, "bad_arrays"),
+        ({"costs": WireArray.of(np.full((8, 100), np.nan))}, "bad_arrays"),
+        ({"U": WireArray.of(np.zeros((8, 100, 2), dtype=np.float32) + np.inf)}, "bad_arrays"),
+        ({"success": WireArray.of(np.zeros(8))}, "bad_arrays"),
+        ({"policy_version": 5}, "policy_version"),
+        ({"iteration": 7}, "future_iteration"),
+        ({"job_id": "it0:inst99"}, "unknown_job"),
+        ({"instance": 1}, "unknown_job"),
+    ],
+)
+def test_bad_batches_are_rejected_with_counted_reasons(learner, override, reason):
+    job = lease(learner)
+    ack = submit(learner, rollout(learner, job, **override))
+    assert ack.status == "rejected" and ack.reason.startswith(reason)
+    assert learner.rejected[reason] == 1
+    assert learner._inbox.qsize() == 0
+    # The genuine batch is still accepted afterwards.
+    assert submit(learner, rollout(learner, job)).status == "accepted"
+
+
+@pytest.mark.parametrize(
+    "payload",
+    [b"", b"\x00\xff" * 50, msgpack.packb({"kind": "batch"}), msgpack.packb([1, 2])],
+)
+@pytest.mark.parametrize("endpoint", ["hello", "policy", "jobs", "results", "status"])
+def test_garbage_gets_an_error_reply_not_a_crash(learner, endpoint, payload):
+    reply = decode(learner.handle(endpoint, payload), (ErrorReply,), RUN)
+    assert reply.reason
+    assert sum(learner.rejected.values()) == 1
+
+
+def test_other_runs_messages_are_rejected(learner):
+    reply = learner.handle("jobs", encode(JobRequest(run_id="other", worker_id="w")))
+    assert isinstance(decode(reply, (ErrorReply,), RUN), ErrorReply)
+    assert learner.rejected["run_id"] == 1
+
+
+def test_stale_iteration_submit_is_a_duplicate_after_training(tmp_path):
+    learner = Learner(small_config(), tmp_path, clock=Clock())
+    jobs = [lease(learner, f"w{i}") for i in range(2)]
+    batches = [rollout(learner, j) for j in jobs]
+    for b in batches:
+        assert submit(learner, b).status == "accepted"
+    while learner.algo.iteration == 0:
+        learner.step(timeout=0.1)
+    assert submit(learner, batches[0]).status == "duplicate"
+
+
+def test_local_wiring_trains_and_resumes_from_checkpoints(tmp_path):
+    learner, stats = train_local(small_config(), tmp_path)
+    assert learner.algo.done and learner.samples_total == 8 * (2 + 3 + 3)
+    assert sum(s.jobs for s in stats) == 2 + 3 + 3
+    assert (tmp_path / "checkpoints" / "latest.json").exists()
+    again = Learner(small_config(), tmp_path)
+    assert again.algo.iteration == 3 and again.algo.done
+    assert len(again.reports) == 3
+    np.testing.assert_array_equal(
+        again.algo.policy.mean_actions(np.ones((1, 6))),
+        learner.algo.policy.mean_actions(np.ones((1, 6))),
+    )
