@@ -15,7 +15,7 @@ import numpy as np
 # scaled to [0, 1] first, so the bracket is independent of the cost's magnitude).
 _LOG_ETA_LO = np.log(1e-6)
 _LOG_ETA_HI = np.log(1e6)
-_BISECTION_STEPS = 60
+_BISECTION_STEPS = 36  # bracket width 27.6 / 2**36: ~4e-10 in log eta
 
 
 class PI2Warning(UserWarning):
@@ -73,12 +73,17 @@ def _check_costs(S: np.ndarray) -> None:
 
 
 def _weights_and_kl(d: np.ndarray, log_eta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """d: [N, T] shifted costs >= 0, log_eta: [T] -> weights [N, T], kl [T]."""
-    logits = -d / np.exp(log_eta)[None, :]
-    logits -= logits.max(axis=0, keepdims=True)
-    log_w = logits - np.log(np.exp(logits).sum(axis=0, keepdims=True))
-    w = np.exp(log_w)
-    kl = np.log(d.shape[0]) + np.sum(w * log_w, axis=0)
+    """d: [N, T] shifted costs with a zero in every column, log_eta: [T] -> weights, kl [T].
+
+    Because min_i d_it = 0, the largest logit is exactly 0: exp cannot overflow and
+    Z_t = sum_i exp(-d_it/eta_t) >= 1, so no max-shift is needed. With w = e / Z,
+    KL(w || uniform) = log N - E_w[d]/eta - log Z.
+    """
+    inv_eta = np.exp(-log_eta)
+    e = np.exp(-d * inv_eta)
+    Z = e.sum(axis=0)
+    w = e / Z
+    kl = np.log(d.shape[0]) - inv_eta * np.sum(w * d, axis=0) - np.log(Z)
     return w, np.maximum(kl, 0.0)
 
 

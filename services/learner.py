@@ -87,7 +87,10 @@ class Learner:
         self.reports: list[IterationReport] = []
         self.samples_total = 0
         self.requeued_total = 0
+        self.first_lease_at: float | None = None
+        self.last_accept_at: float | None = None
         self.done_event = threading.Event()
+        self.paused = False  # while True, job requests are answered 'wait'
         self.on_policy: Callable[[bytes], None] | None = None
         self._started = clock()
         self._resume()
@@ -192,9 +195,12 @@ class Learner:
             self.live_workers.add(worker)
             if self.board is None:
                 return NoJob(run_id=self.config.run_id, reason="done")
-            jid = None if self._training else self.board.lease(worker, self.clock())
+            busy = self._training or self.paused
+            jid = None if busy else self.board.lease(worker, self.clock())
             if jid is None:
                 return NoJob(run_id=self.config.run_id, reason="wait", retry_after_s=0.05)
+            if self.first_lease_at is None:
+                self.first_lease_at = self.clock()
             log.debug("leased %s to %s", jid, worker)
             return self._jobs[jid]
 
@@ -228,6 +234,7 @@ class Learner:
                 return ack("duplicate", "already counted")
             if outcome is not Outcome.ACCEPTED:
                 return ack("rejected", "unknown_job")
+        self.last_accept_at = self.clock()
         self._inbox.put(_Arrival(instance, msg.job_id, SampleBatch(**arrays), msg.env_steps))
         return ack("accepted")
 

@@ -24,5 +24,9 @@ def serve_worker(
     timeout: float = 30.0,
     max_jobs: int | None = None,
 ) -> WorkerStats:
+    import torch
+
+    # One worker per core: torch's intra-op threads would only fight the other workers.
+    torch.set_num_threads(1)
     with ZenohLink(settings, run_id, worker_id) as link:
         return Worker(link, run_id, worker_id, timeout=timeout).run(stop, max_jobs=max_jobs)

@@ -7,6 +7,7 @@ in-process link of `services.inprocess`), which moves encoded bytes.
 from __future__ import annotations
 
 import logging
+import queue
 import threading
 import time
 from dataclasses import dataclass
@@ -68,6 +69,7 @@ class Worker:
         worker_id: str,
         timeout: float = 30.0,
         retry_s: float = 0.2,
+        pipeline: int = 1,
     ):
         self.link = link
         self.run_id = run_id
@@ -78,6 +80,7 @@ class Worker:
         self.info: RunInfo | None = None
         self.policy: GlobalPolicy | None = None
         self.policy_version = -1
+        self._outbox: queue.Queue[TrajectoryBatch | None] = queue.Queue(maxsize=pipeline)
 
     # -- plumbing -------------------------------------------------------------------
     def _call(self, endpoint: str, message, expect: tuple, stop: threading.Event):
@@ -152,7 +155,19 @@ class Worker:
         """Serve jobs until the learner says done, `stop` is set, or `max_jobs` ran."""
         if self.info is None and self.connect(stop) is None:
             return self.stats
-        while not stop.is_set() and (max_jobs is None or self.stats.jobs < max_jobs):
+        submitter = threading.Thread(target=self._submitter, args=(stop,), daemon=True,
+                                     name=f"{self.worker_id}-submit")  # fmt: skip
+        submitter.start()
+        try:
+            self._pull(stop, max_jobs)
+        finally:
+            self._outbox.put(None)  # finish the pending submits first: nothing is dropped
+            submitter.join()
+        return self.stats
+
+    def _pull(self, stop: threading.Event, max_jobs: int | None) -> None:
+        started = 0
+        while not stop.is_set() and (max_jobs is None or started < max_jobs):
             reply = self._call("jobs", JobRequest(run_id=self.run_id, worker_id=self.worker_id),
                                (RolloutJob, NoJob), stop)  # fmt: skip
             if reply is None:
@@ -166,28 +181,14 @@ class Worker:
                 stop.wait(reply.retry_after_s)
                 continue
             self._serve(reply, stop)
-        return self.stats
+            started += 1
 
     def _serve(self, job: RolloutJob, stop: threading.Event) -> None:
         if not self._ensure_policy(job.policy_version, stop):
             log.warning("%s: policy %d unavailable; skipping %s", self.worker_id,
                         job.policy_version, job.job_id)  # fmt: skip
             return
-        request = RolloutRequest(
-            iteration=job.iteration,
-            instance=job.instance,
-            params=job.params.numpy(),
-            mode=job.mode,
-            n_samples=job.n_samples,
-            seed=job.seed,
-            noise_scale=job.noise_scale,
-            policy_version=job.policy_version,
-            controller=(
-                LinearGaussianController.from_arrays(unpack_arrays(job.controller))
-                if job.controller
-                else None
-            ),
-        )
+        request = request_from_job(job)
         start = time.perf_counter()
         batch = execute(self.sim, request, self.policy)
         elapsed = time.perf_counter() - start
@@ -203,15 +204,43 @@ class Worker:
             env_steps=steps,
             **{k: WireArray.of(v) for k, v in batch.to_arrays().items()},
         )
-        ack = self._call("results", message, (Ack,), stop)
-        if ack is None:
-            return
+        self._outbox.put(message)  # blocks while `pipeline` submits are still in flight
+
+    def _submitter(self, stop: threading.Event) -> None:
+        """Submit finished batches, each until acked, while the next rollout runs."""
+        while True:
+            message = self._outbox.get()
+            if message is None:
+                return
+            ack = self._call("results", message, (Ack,), stop)
+            if ack is not None:
+                self._record(message, ack)
+
+    def _record(self, message: TrajectoryBatch, ack: Ack) -> None:
         self.stats.jobs += 1
-        self.stats.samples += batch.n
-        self.stats.env_steps += steps
-        self.stats.rollout_s += elapsed
+        self.stats.samples += message.costs.shape[0]
+        self.stats.env_steps += message.env_steps
+        self.stats.rollout_s += message.rollout_s
         if ack.status == "duplicate":
             self.stats.duplicates += 1
         elif ack.status == "rejected":
             self.stats.rejected += 1
-            log.warning("%s: %s rejected: %s", self.worker_id, job.job_id, ack.reason)
+            log.warning("%s: %s rejected: %s", self.worker_id, message.job_id, ack.reason)
+
+
+def request_from_job(job: RolloutJob) -> RolloutRequest:
+    """The algorithm's view of a job received over the wire."""
+    controller = None
+    if job.controller:
+        controller = LinearGaussianController.from_arrays(unpack_arrays(job.controller))
+    return RolloutRequest(
+        iteration=job.iteration,
+        instance=job.instance,
+        params=job.params.numpy(),
+        mode=job.mode,
+        n_samples=job.n_samples,
+        seed=job.seed,
+        noise_scale=job.noise_scale,
+        policy_version=job.policy_version,
+        controller=controller,
+    )

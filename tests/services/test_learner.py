@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from pigps.driver import execute
-from proto.arrays import WireArray, unpack_arrays
+from proto.arrays import WireArray
 from proto.codec import decode, encode
 from proto.messages import (
     Ack,
@@ -25,7 +25,7 @@ from services.inprocess import train_local
 from services.learner import Learner
 from tests.conftest import small_config
 from workers.tasks import make_simulator
-from workers.worker import Worker
+from workers.worker import request_from_job
 
 RUN = "default"
 
@@ -54,19 +54,7 @@ def lease(learner, worker="w0") -> RolloutJob:
 
 
 def rollout(learner, job: RolloutJob, **override) -> TrajectoryBatch:
-    w = Worker(None, RUN, "w0")
-    w.sim = make_simulator("pointmass", {})
-    from pigps.mdgps import RolloutRequest
-    from pigps.lingauss import LinearGaussianController
-
-    request = RolloutRequest(
-        iteration=job.iteration, instance=job.instance, params=job.params.numpy(),
-        mode=job.mode, n_samples=job.n_samples, seed=job.seed, noise_scale=job.noise_scale,
-        policy_version=job.policy_version,
-        controller=LinearGaussianController.from_arrays(unpack_arrays(job.controller))
-        if job.controller else None,
-    )  # fmt: skip
-    batch = execute(w.sim, request, learner.algo.policy)
+    batch = execute(make_simulator("pointmass", {}), request_from_job(job), learner.algo.policy)
     arrays = {k: WireArray.of(v) for k, v in batch.to_arrays().items()}
     fields = dict(
         run_id=RUN, policy_version=job.policy_version, job_id=job.job_id, worker_id="w0",
