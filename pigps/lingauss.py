@@ -112,3 +112,24 @@ def controller_kl(
     mu_q = q.mean_actions(X)
     kl = gaussian_kl(mu_p, p.C[None], mu_q, q.C[None])
     return kl.mean(axis=0)
+
+
+def controllers_to_arrays(
+    instances: np.ndarray, controllers: list[LinearGaussianController]
+) -> dict[str, np.ndarray]:
+    """Flat named arrays of a set of controllers and their instances (a demos file)."""
+    arrays = {"instances": np.asarray(instances, dtype=np.float64)}
+    for i, c in enumerate(controllers):
+        arrays.update({f"{i}/{k}": v for k, v in c.to_arrays().items()})
+    return arrays
+
+
+def controllers_from_arrays(
+    arrays: dict[str, np.ndarray],
+) -> tuple[np.ndarray, list[LinearGaussianController]]:
+    instances = arrays["instances"]
+    controllers = [
+        LinearGaussianController.from_arrays({k: arrays[f"{i}/{k}"] for k in ("K", "k", "C")})
+        for i in range(len(instances))
+    ]
+    return instances, controllers

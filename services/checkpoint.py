@@ -11,9 +11,19 @@ from pathlib import Path
 import numpy as np
 from safetensors.numpy import load_file, save_file
 
+from pigps.lingauss import LinearGaussianController, controllers_from_arrays
 from pigps.mdgps import IterationReport
 
 LATEST = "latest.json"
+DEMOS = "demos.safetensors"
+
+
+def load_demos(run_dir: Path) -> tuple[np.ndarray, list[LinearGaussianController]] | None:
+    """The run's recorded demonstrations (`pigps demos`), or None if it has none."""
+    path = run_dir / DEMOS
+    if not path.exists():
+        return None
+    return controllers_from_arrays(load_file(str(path)))
 
 
 def _atomic_write(path: Path, text: str) -> None:

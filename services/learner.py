@@ -16,6 +16,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
+
 from pigps.mdgps import MDGPS, IterationReport, RolloutRequest
 from pigps.samples import SampleBatch
 from pigps.tasks.registry import task_definition
@@ -37,7 +39,14 @@ from proto.messages import (
     WorkerHello,
     batch_arrays,
 )
-from services.checkpoint import append_metrics, load_latest, save_checkpoint, truncate_metrics
+from services.checkpoint import (
+    DEMOS,
+    append_metrics,
+    load_demos,
+    load_latest,
+    save_checkpoint,
+    truncate_metrics,
+)
 from services.config import RunConfig, save_config
 from services.jobs import JobBoard, Outcome, job_id
 
@@ -72,10 +81,21 @@ class Learner:
         self.clock = clock
         alg = config.algorithm
         task = task_definition(config.task, dict(config.task_options), alg.initial_variance)
-        if task.initial_controllers is None:
-            raise ValueError(f"task {config.task} has no initial controllers on the learner")
+        instances, controllers = task.fixed_instances, task.initial_controllers
+        if controllers is None:
+            demos = load_demos(run_dir)
+            if demos is None:
+                raise ValueError(
+                    f"task {config.task} starts from demonstrations: record them first with "
+                    f"`pigps demos {config.task} --run-dir {run_dir}`"
+                )
+            instances, controllers = demos
+            if not np.allclose(instances, task.fixed_instances):
+                raise ValueError(
+                    f"{run_dir / DEMOS} was recorded for other poses than this config's"
+                )
         self.spec = task.spec
-        self.algo = MDGPS(alg, task.spec, task.fixed_instances, task.initial_controllers)
+        self.algo = MDGPS(alg, task.spec, instances, controllers)
         self.limits = Limits(
             max_message_bytes=int(config.service.max_message_mb * 1024 * 1024),
             max_array_bytes=int(config.service.max_message_mb * 1024 * 1024),

@@ -13,7 +13,23 @@ def _pointmass(options: dict) -> Simulator:
     return PointMass(PointMassConfig(step_delay_s=float(options.get("step_delay_s", 0.0))))
 
 
-SIMULATORS: dict[str, Callable[[dict], Simulator]] = {"pointmass": _pointmass}
+def _door(options: dict) -> Simulator:
+    from workers.door import DoorTask
+
+    return DoorTask()
+
+
+def _bottle(options: dict) -> Simulator:
+    from workers.bottle import BottleTask
+
+    return BottleTask()
+
+
+SIMULATORS: dict[str, Callable[[dict], Simulator]] = {
+    "pointmass": _pointmass,
+    "door": _door,
+    "bottle": _bottle,
+}
 
 
 def make_simulator(task: str, options: dict) -> Simulator:

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pigps.lingauss import LinearGaussianController
+from pigps.tasks.arm import SPECS, demo_poses
 from pigps.tasks.pointmass import PointMass
 from pigps.tasks.spec import TaskSpec
 
@@ -44,7 +45,24 @@ def _pointmass(options: dict, initial_variance: float) -> TaskDefinition:
     return TaskDefinition(sim.spec, fixed, controllers)
 
 
-TASKS: dict[str, Callable[[dict, float], TaskDefinition]] = {"pointmass": _pointmass}
+def _arm(name: str) -> Callable[[dict, float], TaskDefinition]:
+    def define(options: dict, initial_variance: float) -> TaskDefinition:
+        known = {"demos"}
+        unknown = set(options) - known
+        if unknown:
+            raise ValueError(f"unknown {name} options {sorted(unknown)}; known: {sorted(known)}")
+        spec = SPECS[name]
+        # The demonstrations are recorded in the simulator (`pigps demos`), not here.
+        return TaskDefinition(spec, demo_poses(spec, int(options.get("demos", 5))), None)
+
+    return define
+
+
+TASKS: dict[str, Callable[[dict, float], TaskDefinition]] = {
+    "pointmass": _pointmass,
+    "door": _arm("door"),
+    "bottle": _arm("bottle"),
+}
 
 
 def task_definition(name: str, options: dict, initial_variance: float) -> TaskDefinition:

@@ -1,0 +1,52 @@
+"""The arm tasks as the algorithm sees them (plain data; the simulation is in workers/).
+
+State x (dX = 34): joint angles (7) and velocities (7), finger closure and rate (2),
+three points on the hand (9) and their velocities (9). Action u (dU = 8): seven joint
+torques and the finger force. Observation o (dO = 37): x and the object's pose
+(x, y, yaw). The instance is that pose.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from pigps.tasks.spec import InstanceSpace, TaskSpec
+
+DX, DU, DO = 34, 8, 37
+
+DOOR = TaskSpec(
+    name="door",
+    T=100,
+    dX=DX,
+    dU=DU,
+    dO=DO,
+    instances=InstanceSpace(
+        ("x", "y", "yaw"), low=[0.44, -0.04, -np.pi / 6], high=[0.60, 0.04, np.pi / 6]
+    ),
+)
+BOTTLE = TaskSpec(
+    name="bottle",
+    T=200,
+    dX=DX,
+    dU=DU,
+    dO=DO,
+    instances=InstanceSpace(
+        ("x", "y", "yaw"), low=[0.35, -0.30, -np.pi / 3], high=[0.65, 0.10, np.pi / 3]
+    ),
+)
+SPECS = {"door": DOOR, "bottle": BOTTLE}
+
+
+def demo_poses(spec: TaskSpec, n: int = 5) -> np.ndarray:
+    """The n demonstrated poses: the centre, then corners of the box at 60% of its range.
+
+    -> [n, 3]
+    """
+    space = spec.instances
+    half = 0.3 * (space.high - space.low)
+    corners = np.array([[1, 1, 1], [-1, -1, -1], [1, -1, -1], [-1, 1, 1], [1, 1, -1],
+                        [-1, -1, 1], [1, -1, 1], [-1, 1, -1]])  # fmt: skip
+    poses = [space.center] + [space.center + c * half for c in corners]
+    if not 1 <= n <= len(poses):
+        raise ValueError(f"between 1 and {len(poses)} demonstrated poses, got {n}")
+    return np.array(poses[:n])

@@ -1,0 +1,200 @@
+"""What the door and bottle tasks share: the arm's state, 20 Hz torque stepping, lockstep
+rollouts of N samples, and the PD-tracking controllers scripted demonstrations become.
+
+State x (dX = 34): joint angles (7), joint velocities (7), finger closure and its rate
+(2), three points on the hand (9) and their velocities (9). Action u (dU = 8): torques
+of the seven joints and the finger force, clipped to the actuator limits. Observation
+o = x + the object's pose (x, y, yaw): what the state-based global policy sees.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+
+import mujoco
+import numpy as np
+
+from pigps.lingauss import LinearGaussianController
+from pigps.samples import SampleBatch
+from pigps.tasks.arm import DU, DX
+from pigps.tasks.spec import TaskSpec
+from pigps.types import Actor
+from workers.kinematics import min_jerk, solve_ik
+from workers.mjcf import ARM_JOINTS, SUBSTEPS
+
+# Joint-space PD gains of the demonstration controllers (the fixed feedback K).
+KP = np.array([300.0, 300.0, 160.0, 160.0, 60.0, 30.0, 10.0, 30.0])
+KD = np.array([10.0, 10.0, 6.0, 6.0, 2.0, 1.0, 0.3, 0.5])
+# Hand 0.35 m in front of the base, 0.55 m up, pointing down.
+HOME = np.array([0.0, -0.1, 0.0, 1.62, 0.0, 1.62, 1.57])
+
+
+class ArmTask(ABC):
+    """One MuJoCo model, N MjData stepped in lockstep; instance = the object's pose."""
+
+    spec_template: TaskSpec  # dimensions, horizon and instance space (pigps.tasks.arm)
+    nominal: np.ndarray  # the demonstrated pose of the single-instance experiments
+
+    def __init__(self, xml: str):
+        self.spec = self.spec_template
+        self.name, self.T, self.instances = self.spec.name, self.spec.T, self.spec.instances
+        self.model = mujoco.MjModel.from_xml_string(xml)
+        m = self.model
+        self.arm_qpos = np.array([m.jnt_qposadr[m.joint(j).id] for j in ARM_JOINTS])
+        self.arm_dofs = np.array([m.jnt_dofadr[m.joint(j).id] for j in ARM_JOINTS])
+        self.finger_qpos = m.jnt_qposadr[m.joint("finger_l").id]
+        self.finger_dof = m.jnt_dofadr[m.joint("finger_l").id]
+        self.ee_site = m.site("ee").id
+        self.point_sites = [m.site(n).id for n in ("ee_a", "ee_b", "ee_c")]
+        self.ctrl_lo, self.ctrl_hi = m.actuator_ctrlrange[:, 0], m.actuator_ctrlrange[:, 1]
+        self._scratch = mujoco.MjData(m)
+
+    # -- instance and state ---------------------------------------------------------
+    @abstractmethod
+    def apply_instance(self, params: np.ndarray) -> None:
+        """Move the object to pose `params` in the (shared) model, without recompiling."""
+
+    @abstractmethod
+    def reset_data(self, data: mujoco.MjData, params: np.ndarray) -> None:
+        """Initial state of one rollout on instance `params` (the model already posed)."""
+
+    def new_data(self, params: np.ndarray) -> mujoco.MjData:
+        data = mujoco.MjData(self.model)
+        self.reset_data(data, params)
+        return data
+
+    def _reset_arm(self, data: mujoco.MjData, finger: float = 0.0) -> None:
+        mujoco.mj_resetData(self.model, data)
+        data.qpos[self.arm_qpos] = HOME
+        data.qpos[self.finger_qpos] = finger
+        mujoco.mj_forward(self.model, data)
+
+    def state(self, data: mujoco.MjData) -> np.ndarray:
+        """x: [34] (see the module docstring)."""
+        points = np.concatenate([data.site_xpos[s] for s in self.point_sites])
+        vel = np.zeros(6)
+        velocities = []
+        for s in self.point_sites:
+            mujoco.mj_objectVelocity(self.model, data, mujoco.mjtObj.mjOBJ_SITE, s, vel, 0)
+            lin = vel[3:]
+            velocities.append(lin.copy())
+        return np.concatenate(
+            [
+                data.qpos[self.arm_qpos],
+                data.qvel[self.arm_dofs],
+                [data.qpos[self.finger_qpos], data.qvel[self.finger_dof]],
+                points,
+                np.concatenate(velocities),
+            ]
+        )
+
+    def observe(self, x: np.ndarray, params: np.ndarray) -> np.ndarray:
+        return np.concatenate([x, params])
+
+    # -- stepping -------------------------------------------------------------------
+    def step(self, data: mujoco.MjData, u: np.ndarray) -> None:
+        """One 20 Hz control step: 25 physics steps of 2 ms with the torques held."""
+        data.ctrl[:] = np.clip(u, self.ctrl_lo, self.ctrl_hi)
+        mujoco.mj_step(self.model, data, nstep=SUBSTEPS)
+        self.after_step(data)
+
+    def after_step(self, data: mujoco.MjData) -> None:  # noqa: B027 - optional hook
+        """Task logic between control steps (the door's latch)."""
+
+    @abstractmethod
+    def step_cost(self, data: mujoco.MjData, t: int, u: np.ndarray, params: np.ndarray) -> float:
+        """l(x_t, u_t) after the step taken at time t."""
+
+    @abstractmethod
+    def success(self, data: mujoco.MjData, params: np.ndarray) -> bool: ...
+
+    def rollout(self, params: np.ndarray, actor: Actor, noise: np.ndarray) -> SampleBatch:
+        """N rollouts in lockstep: one actor call (one batched policy forward) per step.
+
+        params: [3] object pose; noise: [N, T, dU] standard normal.
+        """
+        params = np.asarray(params, dtype=np.float64)
+        self.apply_instance(params)
+        n, T = noise.shape[0], self.T
+        datas = [self.new_data(params) for _ in range(n)]
+        X = np.empty((n, T, DX))
+        U = np.empty((n, T, DU))
+        O = np.empty((n, T, DX + 3))
+        costs = np.empty((n, T))
+        for t in range(T):
+            x = np.stack([self.state(d) for d in datas])
+            o = np.stack([self.observe(xi, params) for xi in x])
+            u = actor(t, x, o, noise[:, t])
+            X[:, t], O[:, t], U[:, t] = x, o, u
+            for i, d in enumerate(datas):
+                self.step(d, u[i])
+                costs[i, t] = self.step_cost(d, t, u[i], params)
+        success = np.array([self.success(d, params) for d in datas])
+        return SampleBatch(X=X, U=U, O=O, costs=costs, success=success)
+
+    # -- demonstrations -------------------------------------------------------------
+    def ik(self, pos: np.ndarray, R: np.ndarray, q0: np.ndarray) -> np.ndarray:
+        """Joint angles reaching (pos, R): seeded at q0, then at HOME turned towards pos."""
+        turned = HOME.copy()
+        turned[0] = np.arctan2(pos[1], pos[0])
+        residual = np.inf
+        for seed in (q0, turned):
+            q, residual = solve_ik(
+                self.model, self._scratch, self.ee_site, self.arm_qpos, pos, R, seed, turned
+            )
+            if residual <= 5e-3:
+                return q
+        raise ValueError(f"{self.name}: IK target {pos} not reached (residual {residual:.3g})")
+
+    def tracking_controller(
+        self,
+        q_des: np.ndarray,
+        qd_des: np.ndarray,
+        finger_des: np.ndarray,
+        variance: float,
+        finger_force: np.ndarray | None = None,
+    ) -> LinearGaussianController:
+        """PD tracking of a joint path as a linear-Gaussian controller.
+
+        u_t = KP (q*_t - q_t) + KD (qd*_t - qd_t) + b qd*_t: K_t = [-KP, -KD] on the
+        joint part of x (zero elsewhere), k_t = KP q*_t + (KD + b) qd*_t, where b is the
+        joint damping the feedforward cancels. q_des, qd_des: [T, 7], finger_des: [T];
+        finger_force: [T] feedforward finger force (a squeeze while grasping).
+        """
+        T = self.T
+        damping = np.append(self.model.dof_damping[self.arm_dofs], 0.0)
+        q_all = np.concatenate([q_des, finger_des[:, None]], axis=1)
+        qd_all = np.concatenate([qd_des, np.zeros((T, 1))], axis=1)
+        K = np.zeros((T, DU, DX))
+        for j in range(7):
+            K[:, j, j] = -KP[j]
+            K[:, j, 7 + j] = -KD[j]
+        K[:, 7, 14] = -KP[7]
+        K[:, 7, 15] = -KD[7]
+        k = KP * q_all + (KD + damping) * qd_all
+        if finger_force is not None:
+            k[:, 7] += finger_force
+        C = np.tile(variance * np.eye(DU), (T, 1, 1))
+        return LinearGaussianController(K=K, k=k, C=C)
+
+    @abstractmethod
+    def demonstration(self, params: np.ndarray, variance: float) -> LinearGaussianController:
+        """A scripted demonstration for pose `params`, as the initial local controller."""
+
+    def path(self, waypoints: list[tuple[int, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
+        """Min-jerk joint path through (time step, q) waypoints, held after the last.
+
+        -> q_des, qd_des: [T, 7] (rates per second).
+        """
+        dt = SUBSTEPS * self.model.opt.timestep
+        q_des = np.empty((self.T, 7))
+        qd_des = np.zeros((self.T, 7))
+        t_prev, q_prev = 0, HOME
+        for t_next, q_next in waypoints:
+            n = t_next - t_prev
+            q_seg, rate = min_jerk(q_prev, q_next, n)
+            q_des[t_prev:t_next] = q_seg
+            qd_des[t_prev:t_next] = rate / (n * dt)
+            t_prev, q_prev = t_next, q_next
+        q_des[t_prev:] = q_prev
+        return q_des, qd_des

@@ -1,0 +1,144 @@
+"""Bottle pick-and-place: pick a flat bottle anywhere in a 30 x 40 cm area, place it
+upright at the goal.
+
+The instance is the bottle's starting pose (x, y, yaw): x in 0.50 +- 0.15 m, y in
+-0.10 +- 0.20 m, yaw +- 60 deg (120 deg in all; the gripper is symmetric under a half
+turn, so this covers every grasp orientation). Cost: the squared distance of three
+points on the bottle's axis (bottom, middle, top) from their goal positions at the end,
+plus small joint-velocity and control costs at every step. Success: at the end the
+bottle stands upright (tilt < 15 deg), within 4 cm of the goal, released on the table.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from pigps.lingauss import LinearGaussianController
+from pigps.tasks.arm import BOTTLE
+from workers.arm_env import HOME, ArmTask
+from workers.mjcf import TORQUE_LIMITS, scene_xml
+
+TABLE_TOP = 0.12
+HALF = np.array([0.03, 0.0225, 0.08])  # bottle half sizes: 6 x 4.5 x 16 cm
+GOAL = np.array([0.42, 0.32])
+AXIS_POINTS = np.array([[0.0, 0.0, -HALF[2]], [0.0, 0.0, 0.0], [0.0, 0.0, HALF[2]]])
+GRASP_HEIGHT = 0.03  # above the bottle's centre: slightly above its centre of mass
+SUCCESS_DISTANCE = 0.04
+SUCCESS_TILT = np.deg2rad(15.0)
+
+_OBJECTS = f"""
+<body name="table" pos="0.5 0.05 {TABLE_TOP / 2}">
+  <geom type="box" size="0.3 0.42 {TABLE_TOP / 2}" rgba=".55 .45 .35 1"
+        friction="0.8 0.005 0.0001"/>
+</body>
+<site name="goal" pos="{GOAL[0]} {GOAL[1]} {TABLE_TOP + 0.001}" type="cylinder" size="0.04 0.001"
+      rgba="0 .8 0 .5"/>
+<body name="bottle" pos="0.5 -0.1 {TABLE_TOP + HALF[2]}">
+  <freejoint name="bottle"/>
+  <geom name="bottle" type="box" size="{HALF[0]} {HALF[1]} {HALF[2]}" mass="0.3"
+        friction="1.2 0.01 0.001" condim="4" rgba=".2 .45 .85 1"/>
+  <geom type="cylinder" size="0.012 0.02" pos="0 0 {HALF[2] + 0.02}" mass="0.02"
+        rgba=".9 .9 .9 1"/>
+</body>
+"""
+
+
+def _yaw(angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+class BottleTask(ArmTask):
+    spec_template = BOTTLE
+    nominal = BOTTLE.instances.center
+
+    def __init__(self, final_weight: float = 100.0, velocity_weight: float = 1e-3,
+                 control_weight: float = 1e-3):  # fmt: skip
+        super().__init__(scene_xml(_OBJECTS))
+        m = self.model
+        self.bottle = m.body("bottle").id
+        self.bottle_q = m.jnt_qposadr[m.joint("bottle").id]
+        self.weights = final_weight, velocity_weight, control_weight
+        self.torque_scale = np.append(TORQUE_LIMITS, 40.0)
+        self.goal_points = np.array([GOAL[0], GOAL[1], TABLE_TOP + HALF[2]]) + AXIS_POINTS
+
+    # -- instance -------------------------------------------------------------------
+    def apply_instance(self, params: np.ndarray) -> None:
+        """The bottle is a free body: its pose is set per rollout in `reset_data`."""
+
+    def reset_data(self, data: mujoco.MjData, params: np.ndarray) -> None:
+        self._reset_arm(data, finger=0.0)
+        x, y, yaw = params
+        adr = self.bottle_q
+        data.qpos[adr : adr + 3] = [x, y, TABLE_TOP + HALF[2]]
+        data.qpos[adr + 3 : adr + 7] = [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)]
+        mujoco.mj_forward(self.model, data)
+
+    def bottle_points(self, data: mujoco.MjData) -> np.ndarray:
+        """[3, 3]: the bottle's bottom, middle and top points in the world."""
+        R = data.xmat[self.bottle].reshape(3, 3)
+        return data.xpos[self.bottle] + AXIS_POINTS @ R.T
+
+    def tilt(self, data: mujoco.MjData) -> float:
+        return float(np.arccos(np.clip(data.xmat[self.bottle].reshape(3, 3)[2, 2], -1.0, 1.0)))
+
+    # -- cost -----------------------------------------------------------------------
+    def step_cost(self, data: mujoco.MjData, t: int, u: np.ndarray, params: np.ndarray) -> float:
+        w_final, w_vel, w_u = self.weights
+        qd = data.qvel[self.arm_dofs]
+        cost = w_vel * qd @ qd + w_u * np.sum((u / self.torque_scale) ** 2)
+        if t == self.T - 1:
+            cost += w_final * np.sum((self.bottle_points(data) - self.goal_points) ** 2)
+        return float(cost)
+
+    def success(self, data: mujoco.MjData, params: np.ndarray) -> bool:
+        centre = data.xpos[self.bottle]
+        near = np.linalg.norm(centre[:2] - GOAL) < SUCCESS_DISTANCE
+        on_table = abs(centre[2] - (TABLE_TOP + HALF[2])) < 0.01
+        return bool(near and on_table and self.tilt(data) < SUCCESS_TILT)
+
+    # -- demonstration ----------------------------------------------------------------
+    def _hand(self, yaw: float) -> np.ndarray:
+        """Hand pointing down, fingers across the bottle's narrow side (its local y)."""
+        R_local = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])
+        return _yaw(yaw) @ R_local
+
+    def _reachable_yaw(self, pos: np.ndarray, yaw: float) -> float:
+        """yaw or yaw + pi (the gripper is symmetric under a half turn), whichever IK reaches."""
+        for candidate in (yaw, yaw + np.pi, yaw - np.pi):
+            try:
+                self.ik(pos, self._hand(candidate), HOME)
+                return candidate
+            except ValueError:
+                continue
+        raise ValueError(f"bottle: no reachable grasp orientation at {pos} for yaw {yaw:.2f}")
+
+    def demonstration(self, params: np.ndarray, variance: float) -> LinearGaussianController:
+        """Reach above the bottle, descend, squeeze, lift, carry, lower, release, retreat."""
+        x, y, yaw = params
+        centre_z = TABLE_TOP + HALF[2]
+        grasp_z = centre_z + GRASP_HEIGHT
+        above = np.array([x, y, grasp_z + 0.15])
+        grasp = np.array([x, y, grasp_z])
+        lifted = np.array([x, y, grasp_z + 0.12])
+        over_goal = np.array([GOAL[0], GOAL[1], grasp_z + 0.12])
+        place = np.array([GOAL[0], GOAL[1], grasp_z + 0.005])
+        retreat = np.array([GOAL[0], GOAL[1], grasp_z + 0.15])
+        q = HOME
+        waypoints = []
+        pick_yaw = self._reachable_yaw(above, yaw)
+        for t, pos, hand_yaw in (
+            (30, above, pick_yaw), (50, grasp, pick_yaw), (70, grasp, pick_yaw),
+            (95, lifted, pick_yaw), (135, over_goal, None), (155, place, None),
+            (170, place, None), (195, retreat, None),
+        ):  # fmt: skip
+            if hand_yaw is None:  # after the grasp: keep the hand's yaw reachable
+                hand_yaw = self._reachable_yaw(over_goal, pick_yaw)
+            q = self.ik(pos, self._hand(hand_yaw), q)
+            waypoints.append((t, q))
+        q_des, qd_des = self.path(waypoints)
+        closed = np.zeros(self.T)
+        closed[52:165] = 0.046
+        squeeze = np.where(closed > 0, 12.0, -3.0)
+        return self.tracking_controller(q_des, qd_des, closed, variance, finger_force=squeeze)

@@ -1,0 +1,45 @@
+"""Scripted demonstrations (the simulator's kinesthetic teaching) as initial controllers.
+
+Saved as plain arrays (safetensors): the learner loads them without a simulator.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from safetensors.numpy import save_file
+
+from pigps.lingauss import LinearGaussianController, controllers_to_arrays
+from pigps.tasks.registry import task_definition
+from workers.tasks import make_simulator
+
+DEMOS_FILE = "demos.safetensors"
+
+
+def record_demos(
+    task: str, options: dict, variance: float
+) -> tuple[np.ndarray, list[LinearGaussianController], np.ndarray]:
+    """The task's demonstrated poses, their controllers, and whether each demo succeeds.
+
+    -> poses [n, 3], controllers, success [n] (a noiseless rollout of each controller).
+    """
+    from pigps.actors import controller_actor
+
+    definition = task_definition(task, options, variance)
+    sim = make_simulator(task, options)
+    poses = definition.fixed_instances
+    controllers = [sim.demonstration(p, variance) for p in poses]
+    quiet = np.zeros((1, sim.spec.T, sim.spec.dU))
+    success = np.array(
+        [
+            bool(sim.rollout(p, controller_actor(c), quiet).success[0])
+            for p, c in zip(poses, controllers, strict=True)
+        ]
+    )
+    return poses, controllers, success
+
+
+def save_demos(path: Path, poses: np.ndarray, controllers: list[LinearGaussianController]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_file(controllers_to_arrays(poses, controllers), str(path))
