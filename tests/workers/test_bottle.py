@@ -1,0 +1,38 @@
+import numpy as np
+import pytest
+
+from pigps.actors import controller_actor
+from workers.bottle import BottleTask
+
+
+@pytest.fixture(scope="module")
+def task():
+    return BottleTask()
+
+
+def test_demonstrations_place_the_bottle_across_the_whole_range(task):
+    rng = np.random.default_rng(99)
+    space = task.instances
+    poses = np.vstack([space.sample(rng, 20), space.low, space.high])
+    successes = [
+        task.rollout(
+            p, controller_actor(task.demonstration(p, 1e-6)), np.zeros((1, 200, 8))
+        ).success[0]
+        for p in poses
+    ]
+    assert np.mean(successes) >= 0.9
+
+
+def test_randomisation_covers_exactly_the_stated_ranges(task):
+    space = task.instances
+    np.testing.assert_allclose(space.high - space.low, [0.30, 0.40, np.deg2rad(120)])
+
+
+def test_untouched_bottle_fails_and_costs_more_than_a_placed_one(task):
+    pose = task.nominal
+    idle = task.rollout(pose, lambda t, x, o, e: np.zeros((1, 8)), np.zeros((1, 200, 8)))
+    demo = task.rollout(
+        pose, controller_actor(task.demonstration(pose, 1e-6)), np.zeros((1, 200, 8))
+    )
+    assert not idle.success[0] and demo.success[0]
+    assert idle.costs.sum() > 10 * demo.costs.sum()

@@ -1,0 +1,30 @@
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import workers.gym_envs  # noqa: F401 - registers the ids
+
+
+@pytest.mark.parametrize("env_id", ["pigps/Door-v0", "pigps/Bottle-v0"])
+def test_check_env_passes(env_id):
+    env = gym.make(env_id)
+    check_env(env.unwrapped, skip_render_check=True)
+    env.close()
+
+
+def test_episode_is_truncated_at_the_horizon_and_reports_success():
+    env = gym.make("pigps/Door-v0").unwrapped
+    obs, info = env.reset(seed=3)
+    assert obs.shape == (37,) and env.task.instances.contains(info["pose"])
+    for _ in range(99):
+        _, reward, terminated, truncated, info = env.step(np.zeros(8))
+        assert not truncated and reward <= 0
+    _, _, _, truncated, info = env.step(np.zeros(8))
+    assert truncated and info["success"] is False
+
+
+def test_bad_pose_is_refused():
+    env = gym.make("pigps/Door-v0").unwrapped
+    with pytest.raises(ValueError, match="pose"):
+        env.reset(options={"pose": [5.0, 0.0, 0.0]})

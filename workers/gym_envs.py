@@ -1,0 +1,102 @@
+"""Gymnasium environments of the arm tasks: `pigps/Door-v0` and `pigps/Bottle-v0`.
+
+One episode is one rollout of T control steps at 20 Hz on a random pose (or
+`options={"pose": [x, y, yaw]}`); reward = -cost; truncated at T.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from workers.arm_env import ArmTask
+
+
+class ArmEnv(gym.Env):
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
+
+    def __init__(self, task: ArmTask, render_mode: str | None = None):
+        if render_mode not in (None, "rgb_array"):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        self.task = task
+        self.render_mode = render_mode
+        spec = task.spec
+        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(spec.dO,), dtype=np.float64)
+        self.action_space = spaces.Box(
+            task.ctrl_lo.astype(np.float64), task.ctrl_hi.astype(np.float64), dtype=np.float64
+        )
+        self._renderer = None
+        self._data = None
+        self._pose = task.nominal.copy()
+        self._t = 0
+
+    def _obs(self) -> np.ndarray:
+        return self.task.observe(self.task.state(self._data), self._pose)
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict]:
+        super().reset(seed=seed)
+        space = self.task.instances
+        if options and "pose" in options:
+            pose = np.asarray(options["pose"], dtype=np.float64)
+            if pose.shape != (3,) or not space.contains(pose):
+                raise ValueError(f"pose must be [x, y, yaw] within {space.low}..{space.high}")
+        else:
+            pose = space.sample(self.np_random, 1)[0]
+        self._pose = pose
+        self.task.apply_instance(pose)
+        self._data = self.task.new_data(pose)
+        self._t = 0
+        return self._obs(), {"pose": pose.copy()}
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
+        if self._data is None:
+            raise RuntimeError("call reset() before step()")
+        action = np.asarray(action, dtype=np.float64)
+        self.task.apply_instance(self._pose)
+        self.task.step(self._data, action)
+        cost = self.task.step_cost(self._data, self._t, action, self._pose)
+        self._t += 1
+        truncated = self._t >= self.task.T
+        info = {"success": self.task.success(self._data, self._pose) if truncated else False}
+        return self._obs(), -cost, False, truncated, info
+
+    def render(self) -> np.ndarray | None:
+        if self.render_mode != "rgb_array" or self._data is None:
+            return None
+        if self._renderer is None:
+            from workers.render import FrameRenderer
+
+            self._renderer = FrameRenderer(self.task)
+        return self._renderer.frame(self._data)
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+
+def make_door(render_mode: str | None = None) -> ArmEnv:
+    from workers.door import DoorTask
+
+    return ArmEnv(DoorTask(), render_mode)
+
+
+def make_bottle(render_mode: str | None = None) -> ArmEnv:
+    from workers.bottle import BottleTask
+
+    return ArmEnv(BottleTask(), render_mode)
+
+
+def register() -> None:
+    """Register the environments with gymnasium (idempotent)."""
+    for env_id, entry in (("pigps/Door-v0", make_door), ("pigps/Bottle-v0", make_bottle)):
+        if env_id not in gym.registry:
+            gym.register(env_id, entry_point=entry, max_episode_steps=None)
+
+
+register()
