@@ -6,7 +6,7 @@ One episode is one rollout of T control steps at 20 Hz on a random pose (or
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -16,7 +16,7 @@ from workers.arm_env import ArmTask
 
 
 class ArmEnv(gym.Env):
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
+    metadata: ClassVar[dict] = {"render_modes": ["rgb_array"], "render_fps": 20}
 
     def __init__(self, task: ArmTask, render_mode: str | None = None):
         if render_mode not in (None, "rgb_array"):

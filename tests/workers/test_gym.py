@@ -19,7 +19,7 @@ def test_episode_is_truncated_at_the_horizon_and_reports_success():
     assert obs.shape == (37,) and env.task.instances.contains(info["pose"])
     for _ in range(99):
         _, reward, terminated, truncated, info = env.step(np.zeros(8))
-        assert not truncated and reward <= 0
+        assert not terminated and not truncated and reward <= 0
     _, _, _, truncated, info = env.step(np.zeros(8))
     assert truncated and info["success"] is False
 
