@@ -233,7 +233,7 @@ class MDGPS:
             clamped = result.temperatures.clamped
             if request.mode == "local":
                 self.local[request.instance] = controller.with_feedforward(result.k, result.C)
-                optimised = self.local[request.instance].mean_actions(batch.X)
+                optimised = self.local[request.instance].mean_actions(batch.X)  # K x + k_new
             else:
                 optimised = batch.U - kbar + result.k[None]
             targets = optimised if cfg.method == "pigps" else batch.U

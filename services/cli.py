@@ -226,5 +226,33 @@ def experiment_pointmass(
     typer.echo(f"wrote {report}")
 
 
+@experiment.command("single")
+def experiment_single(
+    cases: Annotated[str, typer.Option(help="Comma-separated: door-along, door-away, bottle.")] = (
+        "door-along,door-away,bottle"
+    ),
+    optimisers: Annotated[str, typer.Option(help="Comma-separated: pi2, lqr.")] = "pi2",
+    seeds: Annotated[str, typer.Option(help="Comma-separated seeds.")] = "0,1,2,3,4",
+    epsilon: Annotated[float, typer.Option(min=1e-6, help="KL bound per step.")] = 1.0,
+    workers: Annotated[int, typer.Option(min=1, help="Parallel processes.")] = 2,
+    name: Annotated[str, typer.Option(help="Report name under docs/.")] = "single_instance",
+    out: Annotated[Path, typer.Option(help="Where raw results go.")] = Path("runs/single"),
+    docs: Annotated[Path, typer.Option(help="Where the table and figures go.")] = Path("docs"),
+) -> None:
+    """Adapt a demonstration to a displaced door or bottle (paper V-B): PI² (and LQR)."""
+    from services.experiments import single
+
+    chosen = [c.strip() for c in cases.split(",") if c.strip()]
+    unknown = sorted(set(chosen) - set(single.CASES))
+    if unknown or not chosen:
+        raise typer.BadParameter(f"unknown cases {unknown}; known: {sorted(single.CASES)}")
+    opts = [o.strip() for o in optimisers.split(",") if o.strip()]
+    if not opts or set(opts) - {"pi2", "lqr"}:
+        raise typer.BadParameter(f"optimisers must be pi2 and/or lqr, got {optimisers!r}")
+    calibrations, results = single.run_all(chosen, opts, parse_seeds(seeds), epsilon, workers)
+    report = single.write_report(calibrations, results, out, docs, _command_line(), name)
+    typer.echo(f"wrote {report}")
+
+
 if __name__ == "__main__":
     app()

@@ -108,6 +108,10 @@ class ArmTask(ABC):
     @abstractmethod
     def success(self, data: mujoco.MjData, params: np.ndarray) -> bool: ...
 
+    @abstractmethod
+    def touched(self, data: mujoco.MjData) -> bool:
+        """Whether the object has been touched meaningfully (for calibrating the noise)."""
+
     def rollout(self, params: np.ndarray, actor: Actor, noise: np.ndarray) -> SampleBatch:
         """N rollouts in lockstep: one actor call (one batched policy forward) per step.
 
@@ -121,6 +125,7 @@ class ArmTask(ABC):
         U = np.empty((n, T, DU))
         O = np.empty((n, T, DX + 3))
         costs = np.empty((n, T))
+        touched = np.zeros(n, dtype=bool)
         for t in range(T):
             x = np.stack([self.state(d) for d in datas])
             o = np.stack([self.observe(xi, params) for xi in x])
@@ -129,7 +134,9 @@ class ArmTask(ABC):
             for i, d in enumerate(datas):
                 self.step(d, u[i])
                 costs[i, t] = self.step_cost(d, t, u[i], params)
+                touched[i] |= self.touched(d)
         success = np.array([self.success(d, params) for d in datas])
+        self.last_touched = touched  # a side channel for noise calibration, not on the wire
         return SampleBatch(X=X, U=U, O=O, costs=costs, success=success)
 
     # -- demonstrations -------------------------------------------------------------

@@ -98,6 +98,10 @@ class BottleTask(ArmTask):
         on_table = abs(centre[2] - (TABLE_TOP + HALF[2])) < 0.01
         return bool(near and on_table and self.tilt(data) < SUCCESS_TILT)
 
+    def touched(self, data: mujoco.MjData) -> bool:
+        """Grasped or partly grasped: the bottle lifted off the table by 1 cm."""
+        return bool(data.xpos[self.bottle][2] > TABLE_TOP + HALF[2] + 0.01)
+
     # -- demonstration ----------------------------------------------------------------
     def _hand(self, yaw: float) -> np.ndarray:
         """Hand pointing down, fingers across the bottle's narrow side (its local y)."""

@@ -130,6 +130,9 @@ class DoorTask(ArmTask):
     def success(self, data: mujoco.MjData, params: np.ndarray) -> bool:
         return self.door_angle(data) > OPEN_ANGLE
 
+    def touched(self, data: mujoco.MjData) -> bool:
+        return self.handle_angle(data) > 0.1 or self.door_angle(data) > 0.02
+
     def _record_imu_target(self) -> np.ndarray:
         """The IMU readings of the demonstration on the nominal pose: [T, 6]."""
         self.imu_target = np.zeros((self.T, 6))

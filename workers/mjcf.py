@@ -72,7 +72,7 @@ def arm_xml(finger_gap: float = 0.10) -> str:
             f'<body name="finger_{side}" pos="0 {sign * opening:g} 0.03" gravcomp="1">',
             f'<joint name="finger_{side}" type="slide" axis="0 {-sign} 0"'
             f' range="0 {opening - 0.004:g}" damping="10" armature="0.1"/>',
-            f'<geom name="finger_{side}" type="box" size="0.012 0.006 0.045" pos="0 0 0.045"'
+            f'<geom name="finger_{side}" type="box" size="0.025 0.006 0.045" pos="0 0 0.045"'
             ' mass="0.05" friction="1.5 0.01 0.001" rgba=".25 .25 .25 1"'
             ' contype="2" conaffinity="1" condim="4"/>',
             "</body>",

@@ -1,0 +1,56 @@
+"""Optimising one local controller on one instance (the paper's single-instance runs)."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from pigps.lingauss import LinearGaussianController
+from pigps.pi2 import PI2Result, pi2_step
+from pigps.samples import SampleBatch
+
+
+def pi2_local_update(
+    controller: LinearGaussianController, batch: SampleBatch, costs: np.ndarray,
+    epsilon: float, cov_floor: float,
+) -> tuple[LinearGaussianController, PI2Result]:  # fmt: skip
+    """PI² on k and C with K fixed, KL-bounded against `controller` (which sampled batch)."""
+    result = pi2_step(controller.feedforward_samples(batch.X, batch.U), costs, epsilon, cov_floor)
+    return controller.with_feedforward(result.k, result.C), result
+
+
+LocalStep = Callable[[LinearGaussianController, SampleBatch], LinearGaussianController]
+"""One optimiser step: (controller that sampled, its samples) -> the next controller."""
+
+
+@dataclass(frozen=True)
+class LocalIteration:
+    iteration: int
+    success_rate: float
+    mean_cost: float
+
+
+def pi2_optimiser(epsilon: float, cov_floor: float) -> LocalStep:
+    def step(controller: LinearGaussianController, batch: SampleBatch) -> LinearGaussianController:
+        return pi2_local_update(controller, batch, batch.costs, epsilon, cov_floor)[0]
+
+    return step
+
+
+def optimise_local(
+    controller: LinearGaussianController,
+    sample: Callable[[LinearGaussianController, int], SampleBatch],
+    optimiser: LocalStep,
+    iterations: int,
+) -> tuple[LinearGaussianController, list[LocalIteration]]:
+    """Sample `sample(controller, iteration)`, step, repeat; report each iteration's samples."""
+    history = []
+    for it in range(iterations):
+        batch = sample(controller, it)
+        history.append(
+            LocalIteration(it, float(np.mean(batch.success)), float(batch.costs.sum(axis=1).mean()))
+        )
+        controller = optimiser(controller, batch)
+    return controller, history

@@ -1,0 +1,223 @@
+"""The prior GPS local optimiser: fitted linear dynamics and KL-constrained LQR.
+
+Given linear-Gaussian dynamics and a quadratic model of the cost, the step minimises
+E[cost]/eta - E[log p_old(u|x)] - H(p) by a backward Riccati pass (so the result is
+again a linear-Gaussian controller N(K x + k, C)), with the temperature eta found by a
+bisection so that the mean per-step KL(p_new || p_old) under the new trajectory
+distribution is epsilon. The bound is adapted between iterations from the predicted
+against the actual improvement (Levine & Abbeel 2014).
+
+Shapes: T steps, dX state, dU action, dXU = dX + dU; z = [x; u].
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from pigps.dynamics import GaussianMixture, LinearDynamics, fit_dynamics, tuples
+from pigps.lingauss import LinearGaussianController
+from pigps.local import LocalStep
+from pigps.samples import SampleBatch
+from pigps.tasks.spec import TaskSpec
+
+
+@dataclass(frozen=True)
+class QuadraticCost:
+    """l_t(z) ~ 0.5 z^T Cm_t z + cv_t^T z + c0_t.  Cm: [T, dXU, dXU], cv: [T, dXU], c0: [T]."""
+
+    Cm: np.ndarray
+    cv: np.ndarray
+    c0: np.ndarray
+
+
+def fit_quadratic_cost(
+    X: np.ndarray, U: np.ndarray, costs: np.ndarray, window: int = 0, ridge: float = 1e-2
+) -> QuadraticCost:
+    """Per step, ridge regression of l on [z, z^2/2] (a diagonal Hessian, clamped convex)
+    over the samples of steps t-window..t+window. The task's cost is a black box to us:
+    this is the best quadratic model the samples support.
+    """
+    N, T, dX = X.shape
+    Z = np.concatenate([X, U], axis=2)
+    dXU = Z.shape[2]
+    Cm = np.zeros((T, dXU, dXU))
+    cv = np.zeros((T, dXU))
+    c0 = np.zeros(T)
+    for t in range(T):
+        lo, hi = max(0, t - window), min(T, t + window + 1)
+        z = Z[:, lo:hi].reshape(-1, dXU)
+        y = costs[:, lo:hi].reshape(-1)
+        mean, std = z.mean(axis=0), z.std(axis=0)
+        # A (near-)constant input says nothing about the cost's slope or curvature.
+        varied = std > 1e-6 * max(std.max(), 1e-12)
+        std = np.where(varied, std, 1.0)
+        zs = np.where(varied, (z - mean) / std, 0.0)
+        phi = np.concatenate([zs, 0.5 * zs**2], axis=1)
+        phi_mean = phi.mean(axis=0)
+        A = phi - phi_mean
+        coef = np.linalg.solve(A.T @ A + ridge * len(y) * np.eye(A.shape[1]), A.T @ (y - y.mean()))
+        g_s = np.where(varied, coef[:dXU], 0.0)
+        h_s = np.where(varied, np.maximum(coef[dXU:], 1e-6), 0.0)
+        # Back to unscaled z: l = c + g_s.(z-m)/s + 0.5 h_s ((z-m)/s)^2
+        h = h_s / std**2
+        g = g_s / std - h * mean
+        Cm[t] = np.diag(h)
+        cv[t] = g
+        # The intercept that fits best given the (clamped) slopes and curvatures.
+        zt = Z[:, t]
+        c0[t] = np.mean(costs[:, t] - 0.5 * np.sum(h * zt**2, axis=1) - zt @ g)
+    return QuadraticCost(Cm, cv, c0)
+
+
+def forward(dyn: LinearDynamics, ctrl: LinearGaussianController) -> tuple[np.ndarray, np.ndarray]:
+    """The trajectory distribution: mu [T, dXU], sigma [T, dXU, dXU]."""
+    T, dU, dX = ctrl.K.shape
+    mu = np.empty((T, dX + dU))
+    sigma = np.empty((T, dX + dU, dX + dU))
+    m, S = dyn.x0_mean, dyn.x0_cov
+    for t in range(T):
+        K = ctrl.K[t]
+        mu[t] = np.concatenate([m, K @ m + ctrl.k[t]])
+        SK = S @ K.T
+        sigma[t] = np.block([[S, SK], [SK.T, K @ SK + ctrl.C[t]]])
+        if t < T - 1:
+            m = dyn.F[t] @ mu[t] + dyn.f[t]
+            S = dyn.F[t] @ sigma[t] @ dyn.F[t].T + dyn.cov[t]
+            S = 0.5 * (S + S.T)
+    return mu, sigma
+
+
+def expected_cost(cost: QuadraticCost, mu: np.ndarray, sigma: np.ndarray) -> float:
+    quad = 0.5 * np.einsum("tij,tji->t", cost.Cm, sigma) + 0.5 * np.einsum(
+        "ti,tij,tj->t", mu, cost.Cm, mu
+    )
+    return float(np.sum(quad + np.einsum("ti,ti->t", cost.cv, mu) + cost.c0))
+
+
+def expected_kl(
+    new: LinearGaussianController, old: LinearGaussianController, mu: np.ndarray,
+    sigma: np.ndarray,
+) -> np.ndarray:  # fmt: skip
+    """E_x[KL(new(u|x) || old(u|x))] per step under x ~ N(mu_x, Sigma_x): [T]."""
+    T, dU, dX = new.K.shape
+    P = np.linalg.inv(old.C)
+    D = new.K - old.K
+    d = new.k - old.k
+    mx, Sx = mu[:, :dX], sigma[:, :dX, :dX]
+    mean_diff = np.einsum("tux,tx->tu", D, mx) + d
+    maha = np.einsum("tu,tuv,tv->t", mean_diff, P, mean_diff)
+    spread = np.einsum("tux,tuv,tvy,tyx->t", D, P, D, Sx)
+    trace = np.einsum("tij,tji->t", P, new.C)
+    logdet = np.linalg.slogdet(old.C)[1] - np.linalg.slogdet(new.C)[1]
+    return np.maximum(0.5 * (trace + maha + spread - dU + logdet), 0.0)
+
+
+def backward(
+    dyn: LinearDynamics, cost: QuadraticCost, old: LinearGaussianController, eta: float,
+    reg: float = 1e-8,
+) -> LinearGaussianController:  # fmt: skip
+    """The controller minimising E[cost]/eta - E[log p_old] - H under the dynamics."""
+    T, dU, dX = old.K.shape
+    P = np.linalg.inv(old.C)
+    Vxx = np.zeros((dX, dX))
+    Vx = np.zeros(dX)
+    K = np.empty_like(old.K)
+    k = np.empty_like(old.k)
+    C = np.empty_like(old.C)
+    for t in reversed(range(T)):
+        # -log p_old(u|x) = 0.5 (u - K x - k)^T P (u - K x - k) + const, in z = [x; u]
+        Ko, ko, Pt = old.K[t], old.k[t], P[t]
+        Q = cost.Cm[t] / eta + np.block([[Ko.T @ Pt @ Ko, -Ko.T @ Pt], [-Pt @ Ko, Pt]])
+        q = cost.cv[t] / eta + np.concatenate([Ko.T @ Pt @ ko, -Pt @ ko])
+        if t < T - 1:
+            F, f = dyn.F[t], dyn.f[t]
+            Q = Q + F.T @ Vxx @ F
+            q = q + F.T @ (Vx + Vxx @ f)
+        Q = 0.5 * (Q + Q.T)
+        Quu = Q[dX:, dX:] + reg * np.eye(dU)
+        L = np.linalg.cholesky(Quu)
+        inv = np.linalg.solve(L.T, np.linalg.solve(L, np.eye(dU)))
+        K[t] = -inv @ Q[dX:, :dX]
+        k[t] = -inv @ q[dX:]
+        C[t] = 0.5 * (inv + inv.T)
+        Vxx = Q[:dX, :dX] + Q[:dX, dX:] @ K[t]
+        Vxx = 0.5 * (Vxx + Vxx.T)
+        Vx = q[:dX] + Q[:dX, dX:] @ k[t]
+    return LinearGaussianController(K=K, k=k, C=C)
+
+
+@dataclass(frozen=True)
+class LQRStep:
+    controller: LinearGaussianController
+    eta: float
+    kl: float  # mean per-step KL to the old controller (predicted under the model)
+    predicted_cost: float
+
+
+def kl_constrained_step(
+    dyn: LinearDynamics, cost: QuadraticCost, old: LinearGaussianController, epsilon: float,
+    log_eta_range: tuple[float, float] = (-12.0, 30.0), steps: int = 50,
+) -> LQRStep:  # fmt: skip
+    """Bisection on log eta (KL falls as eta grows) to the largest step within epsilon."""
+    lo, hi = log_eta_range  # lo: greedy (KL large), hi: conservative (KL ~ 0)
+
+    def solve(log_eta: float) -> tuple[LinearGaussianController, float, np.ndarray, np.ndarray]:
+        ctrl = backward(dyn, cost, old, float(np.exp(log_eta)))
+        mu, sigma = forward(dyn, ctrl)
+        return ctrl, float(expected_kl(ctrl, old, mu, sigma).mean()), mu, sigma
+
+    best = solve(hi)
+    if best[1] > epsilon:  # even the most conservative step breaks the bound
+        ctrl, kl, mu, sigma = best
+        return LQRStep(ctrl, float(np.exp(hi)), kl, expected_cost(cost, mu, sigma))
+    for _ in range(steps):
+        mid = 0.5 * (lo + hi)
+        try:
+            candidate = solve(mid)
+        except np.linalg.LinAlgError:
+            lo = mid
+            continue
+        if candidate[1] > epsilon:
+            lo = mid
+        else:
+            hi, best = mid, candidate
+    ctrl, kl, mu, sigma = best
+    return LQRStep(ctrl, float(np.exp(hi)), kl, expected_cost(cost, mu, sigma))
+
+
+@dataclass
+class _LQRState:
+    history: list[np.ndarray] = field(default_factory=list)
+    multiplier: float = 1.0
+    predicted: float | None = None  # model's cost of the controller now being sampled
+    previous: float | None = None  # model's cost of the controller sampled before
+
+
+def lqr_optimiser(
+    epsilon: float, spec: TaskSpec, prior_iterations: int = 3, components: int = 4,
+    seed: int = 0,
+) -> LocalStep:  # fmt: skip
+    """A `LocalStep` for `pigps.local.optimise_local`: fit, then one KL-constrained LQR step."""
+    state = _LQRState()
+
+    def step(controller: LinearGaussianController, batch: SampleBatch) -> LinearGaussianController:
+        state.history = [*state.history, tuples(batch.X, batch.U)][-prior_iterations:]
+        prior = GaussianMixture(components, seed=seed).fit(np.concatenate(state.history))
+        dyn = fit_dynamics(batch.X, batch.U, prior)
+        cost = fit_quadratic_cost(batch.X, batch.U, batch.costs)
+        mu, sigma = forward(dyn, controller)
+        current = expected_cost(cost, mu, sigma)
+        if state.predicted is not None and state.previous is not None:
+            predicted_gain = state.previous - state.predicted
+            actual_gain = state.previous - current
+            ratio = predicted_gain / (2.0 * max(1e-4, predicted_gain - actual_gain))
+            state.multiplier = float(
+                np.clip(state.multiplier * np.clip(ratio, 0.1, 10.0), 0.1, 10.0)
+            )
+        result = kl_constrained_step(dyn, cost, controller, epsilon * state.multiplier)
+        state.previous, state.predicted = current, result.predicted_cost
+        return result.controller
+
+    return step

@@ -1,0 +1,99 @@
+"""KL-constrained LQR and the dynamics fit, on a linear system with quadratic cost."""
+
+import numpy as np
+import pytest
+
+from pigps.dynamics import GaussianMixture, LinearDynamics, fit_dynamics, tuples
+from pigps.lingauss import LinearGaussianController
+from pigps.lqr import (
+    QuadraticCost,
+    backward,
+    expected_cost,
+    fit_quadratic_cost,
+    forward,
+    kl_constrained_step,
+)
+
+T, DX, DU = 30, 4, 2
+A = np.eye(DX)
+A[0, 2] = A[1, 3] = 0.1
+B = np.zeros((DX, DU))
+B[2, 0] = B[3, 1] = 0.1
+F_TRUE = np.hstack([A, B])
+X0 = np.array([1.0, -1.0, 0.0, 0.0])
+
+
+def simulate(ctrl, n, seed, noise_std=0.01):
+    rng = np.random.default_rng(seed)
+    X = np.zeros((n, T, DX))
+    U = np.zeros((n, T, DU))
+    x = X0 + 0.05 * rng.standard_normal((n, DX))
+    eps = rng.standard_normal((n, T, DU))
+    for t in range(T):
+        u = ctrl.act(t, x, eps[:, t])
+        X[:, t], U[:, t] = x, u
+        x = x @ A.T + u @ B.T + noise_std * rng.standard_normal((n, DX))
+    return X, U
+
+
+@pytest.fixture(scope="module")
+def problem():
+    Q = np.diag([1.0, 1.0, 0.1, 0.1])
+    R = 0.01 * np.eye(DU)
+    Cm = np.tile(2 * np.block([[Q, np.zeros((DX, DU))], [np.zeros((DU, DX)), R]]), (T, 1, 1))
+    cost = QuadraticCost(Cm, np.zeros((T, DX + DU)), np.zeros(T))
+    dyn = LinearDynamics(
+        np.tile(F_TRUE, (T - 1, 1, 1)), np.zeros((T - 1, DX)),
+        np.tile(1e-4 * np.eye(DX), (T - 1, 1, 1)), X0, 1e-4 * np.eye(DX),
+    )  # fmt: skip
+    old = LinearGaussianController.constant(T, DX, DU, 0.5)
+    return dyn, cost, old
+
+
+def test_step_approaches_the_lqr_optimum_as_the_bound_loosens(problem):
+    dyn, cost, old = problem
+    optimum = expected_cost(cost, *forward(dyn, backward(dyn, cost, old, 1e-9)))
+    costs = [kl_constrained_step(dyn, cost, old, eps).predicted_cost for eps in (0.1, 1, 10, 100)]
+    assert all(a > b for a, b in zip(costs, costs[1:], strict=False))
+    assert costs[0] < expected_cost(cost, *forward(dyn, old))
+    assert costs[-1] == pytest.approx(optimum, rel=1e-3)
+
+
+@pytest.mark.parametrize("epsilon", [0.01, 0.1, 1.0])
+def test_tight_bound_is_respected_and_nearly_met(problem, epsilon):
+    dyn, cost, old = problem
+    step = kl_constrained_step(dyn, cost, old, epsilon)
+    assert step.kl <= epsilon * (1 + 1e-6)
+    assert step.kl >= 0.95 * epsilon
+
+
+def test_dynamics_fit_recovers_known_linear_dynamics():
+    old = LinearGaussianController.constant(T, DX, DU, 0.5)
+    X, U = simulate(old, 20, seed=1)
+    prior = GaussianMixture(2, seed=0).fit(tuples(X, U))
+    dyn = fit_dynamics(X, U, prior)
+    assert np.abs(dyn.F - F_TRUE).max() < 0.05
+    assert np.abs(dyn.f).max() < 0.05
+
+
+def test_fit_with_fewer_samples_than_dimensions_stays_finite_and_positive_definite():
+    old = LinearGaussianController.constant(T, DX, DU, 0.5)
+    X, U = simulate(old, 40, seed=2)
+    prior = GaussianMixture(4, seed=0).fit(tuples(X, U))
+    few_X, few_U = X[:3], U[:3]  # 3 samples per step, 10-dimensional tuples
+    dyn = fit_dynamics(few_X, few_U, prior)
+    assert np.isfinite(dyn.F).all() and np.isfinite(dyn.f).all()
+    assert (np.linalg.eigvalsh(dyn.cov) > 0).all()
+    assert np.abs(dyn.F - F_TRUE).max() < 0.1
+    bare = fit_dynamics(few_X, few_U)  # no prior: still finite thanks to the ridge
+    assert np.isfinite(bare.F).all() and (np.linalg.eigvalsh(bare.cov) > 0).all()
+
+
+def test_quadratic_cost_fit_matches_a_quadratic_cost():
+    rng = np.random.default_rng(3)
+    X = rng.normal(size=(30, 5, DX))
+    U = rng.normal(size=(30, 5, DU))
+    costs = np.sum(X**2, axis=2) + 0.5 * np.sum(U**2, axis=2) + 2.0
+    model = fit_quadratic_cost(X, U, costs, ridge=1e-6)
+    np.testing.assert_allclose(np.diag(model.Cm[2]), [2, 2, 2, 2, 1, 1], rtol=0.05)
+    np.testing.assert_allclose(model.c0[2], 2.0, atol=0.1)
