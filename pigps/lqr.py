@@ -39,7 +39,7 @@ def fit_quadratic_cost(
     over the samples of steps t-window..t+window. The task's cost is a black box to us:
     this is the best quadratic model the samples support.
     """
-    N, T, dX = X.shape
+    _N, T, _dX = X.shape
     Z = np.concatenate([X, U], axis=2)
     dXU = Z.shape[2]
     Cm = np.zeros((T, dXU, dXU))
@@ -101,7 +101,7 @@ def expected_kl(
     sigma: np.ndarray,
 ) -> np.ndarray:  # fmt: skip
     """E_x[KL(new(u|x) || old(u|x))] per step under x ~ N(mu_x, Sigma_x): [T]."""
-    T, dU, dX = new.K.shape
+    _T, dU, dX = new.K.shape
     P = np.linalg.inv(old.C)
     D = new.K - old.K
     d = new.k - old.k

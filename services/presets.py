@@ -13,7 +13,7 @@ PRESETS: dict[str, dict] = {
             "iterations": 20,
             "after_init": "global",
             "instances_per_iteration": 4,
-            "epsilon": 1.0,
+            "epsilon": 2.0,
             "policy": {"steps": 200, "lr_global": 3e-3},
         },
     },

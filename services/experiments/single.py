@@ -182,7 +182,7 @@ def write_report(
         + ", ".join(
             f"{v:g}: {t:.0%} touched / {s:.0%} success"
             for v, (t, s) in ((float(k), tuple(x)) for k, x in c["rates"].items())
-        )  # fmt: skip
+        )
         + " |"
         for c in calibrations
     ]

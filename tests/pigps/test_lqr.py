@@ -1,5 +1,7 @@
 """KL-constrained LQR and the dynamics fit, on a linear system with quadratic cost."""
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -54,7 +56,7 @@ def test_step_approaches_the_lqr_optimum_as_the_bound_loosens(problem):
     dyn, cost, old = problem
     optimum = expected_cost(cost, *forward(dyn, backward(dyn, cost, old, 1e-9)))
     costs = [kl_constrained_step(dyn, cost, old, eps).predicted_cost for eps in (0.1, 1, 10, 100)]
-    assert all(a > b for a, b in zip(costs, costs[1:], strict=False))
+    assert all(a > b for a, b in itertools.pairwise(costs))
     assert costs[0] < expected_cost(cost, *forward(dyn, old))
     assert costs[-1] == pytest.approx(optimum, rel=1e-3)
 
