@@ -34,7 +34,7 @@ def test_pointmass_pigps_reaches_the_goal(seed):
         init_iterations=0,
         iterations=20,
         after_init="global_fixed",
-        epsilon=1.0,
+        epsilon=2.0,  # the KL bound of the reference point-mass example
         seed=seed,
         policy=PolicyConfig(steps=200, lr_global=3e-3),
     )
