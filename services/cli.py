@@ -102,6 +102,32 @@ def train(
 
 
 @app.command()
+def demos(
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    run_dir: Annotated[
+        Path, typer.Option(help="Run directory to write demos.safetensors into.")
+    ] = Path("runs/default"),
+) -> None:
+    """Record the scripted demonstrations of the run's task (its initial controllers)."""
+    from workers.demos import DEMOS_FILE, record_demos, save_demos
+
+    cfg = _load(config, set_)
+    _check_task(cfg)
+    try:
+        poses, controllers, success = record_demos(
+            cfg.task, dict(cfg.task_options), cfg.algorithm.initial_variance
+        )
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="task") from None
+    if not success.all():
+        failed = [list(p) for p, ok in zip(poses, success, strict=True) if not ok]
+        typer.echo(f"warning: demonstrations failed on poses {failed}", err=True)
+    save_demos(run_dir / DEMOS_FILE, poses, controllers)
+    typer.echo(f"recorded {len(poses)} demonstrations ({success.mean():.0%} succeed) in {run_dir}")
+
+
+@app.command()
 def learner(
     config: ConfigOpt = None,
     set_: SetOpt = None,

@@ -19,9 +19,11 @@ from pathlib import Path
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
+from pigps.tasks.registry import task_definition
 from proto.keys import Keys
 from proto.messages import Status
 from proto.settings import ZenohSettings
+from services.checkpoint import DEMOS
 from services.config import RunConfig, save_config
 from services.transport import open_session, query_status
 
@@ -91,6 +93,14 @@ def launch(
         out = (run_dir / log_name).open("ab")
         return subprocess.Popen([*_CLI, *args, *common], stdout=out, stderr=subprocess.STDOUT)
 
+    definition = task_definition(config.task, dict(config.task_options), 1.0)
+    if definition.initial_controllers is None and not (run_dir / DEMOS).exists():
+        console.print(f"recording the {config.task} demonstrations")
+        demos = subprocess.run([*_CLI, "demos", "--config", str(config_path), "--run-dir",
+                                str(run_dir)], capture_output=True, text=True)  # fmt: skip
+        if demos.returncode != 0:
+            console.print(f"[red]recording the demonstrations failed:\n{demos.stderr[-2000:]}")
+            return demos.returncode
     learner = start(["learner", "--run-dir", str(run_dir), "--no-log-file"], "learner.log")
     pool = [start(["worker", "--id", f"worker-{i}"], f"worker-{i}.log") for i in range(workers)]
     procs = [learner, *pool]

@@ -17,6 +17,39 @@ PRESETS: dict[str, dict] = {
             "policy": {"steps": 200, "lr_global": 3e-3},
         },
     },
+    # Paper V-C: 2 iterations of local sampling on the 5 demonstrated poses, then global
+    # policy sampling on 5 new random poses x 10 samples per iteration, lower learning rate.
+    "door": {
+        "task": "door",
+        "task_options": {"demos": 5},
+        "algorithm": {
+            "n_samples": 10,
+            "init_iterations": 2,
+            "iterations": 7,
+            "after_init": "global",
+            "instances_per_iteration": 5,
+            "epsilon": 1.0,
+            "initial_variance": 3.0,
+            "global_noise_scale": 1.0,
+            "policy": {"hidden": [64, 64], "lr_init": 5e-3, "lr_global": 1e-3, "steps": 400},
+        },
+    },
+    "bottle": {
+        "task": "bottle",
+        "task_options": {"demos": 5},
+        "algorithm": {
+            "n_samples": 10,
+            "init_iterations": 2,
+            "iterations": 22,
+            "after_init": "global",
+            "instances_per_iteration": 5,
+            "epsilon": 1.0,
+            "initial_variance": 5.0,
+            "continuation_iterations": 15,
+            "continuation_start": 0.3,
+            "policy": {"hidden": [64, 64], "lr_init": 5e-3, "lr_global": 1e-4, "steps": 400},
+        },
+    },
 }
 
 

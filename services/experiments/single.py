@@ -85,7 +85,7 @@ def calibrate(case_key: str) -> dict:
     if case.task == "pointmass":  # only the arm tasks report touches
         return {"case": case_key, "variance": case.variance, "rates": rates}
     for variance in VARIANCES:
-        noise = standard_noise(CALIBRATION_SEED, CALIBRATION_SAMPLES, task.T, task.spec.dU)
+        noise = standard_noise(CALIBRATION_SEED, CALIBRATION_SAMPLES, task.spec.T, task.spec.dU)
         batch = task.rollout(target, controller_actor(_with_variance(demo, variance)), noise)
         rates[variance] = (float(task.last_touched.mean()), float(batch.success.mean()))
     return {"case": case_key, "variance": case.variance, "rates": rates}
@@ -112,7 +112,9 @@ def run_one(run: Run) -> dict:
         raise ValueError(f"unknown optimiser {run.optimiser!r}")
 
     def sample(controller, iteration: int):
-        noise = standard_noise(derive_seed(run.seed, iteration), case.samples, task.T, task.spec.dU)
+        noise = standard_noise(
+            derive_seed(run.seed, iteration), case.samples, task.spec.T, task.spec.dU
+        )
         return task.rollout(target, controller_actor(controller), noise)
 
     _, history = optimise_local(_with_variance(demo, run.variance), sample, optimiser,
