@@ -20,7 +20,7 @@ from pigps.tasks.arm import DU, DX
 from pigps.tasks.spec import TaskSpec
 from pigps.types import Actor
 from workers.kinematics import min_jerk, solve_ik
-from workers.mjcf import ARM_JOINTS, SUBSTEPS
+from workers.mjcf import ARM_JOINTS, ARM_SENSOR_DIM, SUBSTEPS
 
 # Joint-space PD gains of the demonstration controllers (the fixed feedback K).
 KP = np.array([300.0, 300.0, 160.0, 160.0, 60.0, 30.0, 10.0, 30.0])
@@ -70,23 +70,14 @@ class ArmTask(ABC):
         mujoco.mj_forward(self.model, data)
 
     def state(self, data: mujoco.MjData) -> np.ndarray:
-        """x: [34] (see the module docstring)."""
-        points = np.concatenate([data.site_xpos[s] for s in self.point_sites])
-        vel = np.zeros(6)
-        velocities = []
-        for s in self.point_sites:
-            mujoco.mj_objectVelocity(self.model, data, mujoco.mjtObj.mjOBJ_SITE, s, vel, 0)
-            lin = vel[3:]
-            velocities.append(lin.copy())
-        return np.concatenate(
-            [
-                data.qpos[self.arm_qpos],
-                data.qvel[self.arm_dofs],
-                [data.qpos[self.finger_qpos], data.qvel[self.finger_dof]],
-                points,
-                np.concatenate(velocities),
-            ]
-        )
+        """x: [34] (see the module docstring); the hand points come from sensors."""
+        x = np.empty(DX)
+        x[:7] = data.qpos[self.arm_qpos]
+        x[7:14] = data.qvel[self.arm_dofs]
+        x[14] = data.qpos[self.finger_qpos]
+        x[15] = data.qvel[self.finger_dof]
+        x[16:] = data.sensordata[:ARM_SENSOR_DIM]
+        return x
 
     def observe(self, x: np.ndarray, params: np.ndarray) -> np.ndarray:
         return np.concatenate([x, params])
@@ -128,11 +119,14 @@ class ArmTask(ABC):
         touched = np.zeros(n, dtype=bool)
         for t in range(T):
             x = np.stack([self.state(d) for d in datas])
-            o = np.stack([self.observe(xi, params) for xi in x])
+            o = np.concatenate([x, np.broadcast_to(params, (n, 3))], axis=1)
             u = actor(t, x, o, noise[:, t])
             X[:, t], O[:, t], U[:, t] = x, o, u
+            applied = np.clip(u, self.ctrl_lo, self.ctrl_hi)
             for i, d in enumerate(datas):
-                self.step(d, u[i])
+                d.ctrl[:] = applied[i]
+                mujoco.mj_step(self.model, d, nstep=SUBSTEPS)
+                self.after_step(d)
                 costs[i, t] = self.step_cost(d, t, u[i], params)
                 touched[i] |= self.touched(d)
         success = np.array([self.success(d, params) for d in datas])

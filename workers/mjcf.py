@@ -94,6 +94,17 @@ def actuators_xml() -> str:
     return "\n".join(lines)
 
 
+# The hand points of the robot state, first in sensordata: positions, then velocities.
+ARM_SENSORS = "\n".join(
+    [f'<framepos name="{s}_pos" objtype="site" objname="{s}"/>' for s in ("ee_a", "ee_b", "ee_c")]
+    + [
+        f'<framelinvel name="{s}_vel" objtype="site" objname="{s}"/>'
+        for s in ("ee_a", "ee_b", "ee_c")
+    ]
+)
+ARM_SENSOR_DIM = 18
+
+
 def scene_xml(objects: str, sensors: str = "", equalities: str = "") -> str:
     """A full model: floor, light, cameras, the arm, `objects`, the gripper coupling."""
     return f"""
@@ -122,6 +133,7 @@ def scene_xml(objects: str, sensors: str = "", equalities: str = "") -> str:
     {actuators_xml()}
   </actuator>
   <sensor>
+    {ARM_SENSORS}
     {sensors}
   </sensor>
 </mujoco>
