@@ -197,9 +197,13 @@ class _LQRState:
 
 def lqr_optimiser(
     epsilon: float, spec: TaskSpec, prior_iterations: int = 3, components: int = 4,
-    seed: int = 0,
+    seed: int = 0, trace: list[dict] | None = None,
 ) -> LocalStep:  # fmt: skip
-    """A `LocalStep` for `pigps.local.optimise_local`: fit, then one KL-constrained LQR step."""
+    """A `LocalStep` for `pigps.local.optimise_local`: fit, then one KL-constrained LQR step.
+
+    `trace`, if given, receives per step the bound multiplier and the model's predicted
+    against the actual improvement of the last step (what the adaptation reacts to).
+    """
     state = _LQRState()
 
     def step(controller: LinearGaussianController, batch: SampleBatch) -> LinearGaussianController:

@@ -223,6 +223,66 @@ def status(
     )
 
 
+RunDirArg = Annotated[
+    Path, typer.Argument(exists=True, file_okay=False, help="A run directory of `pigps train`.")
+]
+
+
+@app.command("eval")
+def eval_(
+    run_dir: RunDirArg,
+    poses: Annotated[int, typer.Option(min=1, help="Random test poses from the full range.")] = 30,
+    seed: Annotated[
+        int, typer.Option(min=0, help="Evaluation seed (distinct from training's).")
+    ] = 2017,
+    iteration: Annotated[int | None, typer.Option(help="Checkpoint (default: the latest).")] = None,
+) -> None:
+    """Success rate of a run's noiseless global policy on random poses; writes eval.json."""
+    from services.evaluate import evaluate
+
+    try:
+        result = evaluate(run_dir, poses, seed, iteration)
+    except (FileNotFoundError, ValueError) as exc:
+        raise typer.BadParameter(str(exc), param_hint="RUN_DIR") from None
+    name = "eval.json" if iteration is None else f"eval_{iteration:04d}.json"
+    (run_dir / name).write_text(json.dumps(result, indent=2))
+    typer.echo(f"success {result['success_rate']:.1%} on {poses} poses (seed {seed}); "
+               f"mean cost {result['mean_cost']:.3f}; wrote {run_dir / name}")  # fmt: skip
+
+
+def _parse_pose(text: str | None):
+    if text is None:
+        return None
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise typer.BadParameter(f"pose must be x,y,yaw, got {text!r}") from None
+    if len(values) != 3:
+        raise typer.BadParameter(f"pose must be x,y,yaw, got {text!r}")
+    return values
+
+
+@app.command()
+def replay(
+    run_dir: RunDirArg,
+    pose: Annotated[str | None, typer.Option(help="x,y,yaw (default: the nominal pose).")] = None,
+    out: Annotated[
+        Path | None, typer.Option(help="GIF to write (default RUN_DIR/replay.gif).")
+    ] = None,
+    iteration: Annotated[int | None, typer.Option(help="Checkpoint (default: the latest).")] = None,
+    camera: Annotated[str, typer.Option(help="Camera: overview or shoulder.")] = "overview",
+) -> None:
+    """Render a run's policy on one pose to an animated GIF (offscreen, EGL)."""
+    from services.evaluate import replay as render
+
+    try:
+        path, success = render(run_dir, _parse_pose(pose), out or run_dir / "replay.gif",
+                               iteration, camera)  # fmt: skip
+    except (FileNotFoundError, ValueError) as exc:
+        raise typer.BadParameter(str(exc)) from None
+    typer.echo(f"wrote {path} ({'success' if success else 'failure'})")
+
+
 def parse_seeds(text: str) -> list[int]:
     try:
         seeds = [int(s) for s in text.split(",") if s.strip()]

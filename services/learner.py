@@ -67,6 +67,16 @@ class _Arrival:
     jid: str
     batch: SampleBatch
     env_steps: int
+    rollout_s: float
+
+
+@dataclass
+class _Timing:
+    """Where an iteration's wall-clock time went (seconds)."""
+
+    started: float
+    pi2_s: float = 0.0
+    rollout_s: float = 0.0  # summed over workers, as they report it
 
 
 class Learner:
@@ -130,6 +140,7 @@ class Learner:
 
     def _open_iteration(self) -> None:
         """Encode this iteration's policy and jobs once; reset the job board."""
+        self._timing = _Timing(started=self.clock())
         policy_msg = PolicyUpdate(
             run_id=self.config.run_id,
             policy_version=self.algo.policy_version,
@@ -255,7 +266,10 @@ class Learner:
             if outcome is not Outcome.ACCEPTED:
                 return ack("rejected", "unknown_job")
         self.last_accept_at = self.clock()
-        self._inbox.put(_Arrival(instance, msg.job_id, SampleBatch(**arrays), msg.env_steps))
+        arrival = _Arrival(
+            instance, msg.job_id, SampleBatch(**arrays), msg.env_steps, msg.rollout_s
+        )
+        self._inbox.put(arrival)
         return ack("accepted")
 
     def worker_joined(self, worker: str) -> None:
@@ -306,6 +320,7 @@ class Learner:
             arrival = self._inbox.get(timeout=timeout)
         except queue.Empty:
             return None
+        started = self.clock()
         try:
             self.algo.submit(arrival.instance, arrival.batch)
         except ValueError as exc:
@@ -315,13 +330,30 @@ class Learner:
                     self.board.reopen(arrival.jid)
             return None
         self.samples_total += arrival.batch.n
+        self._timing.pi2_s += self.clock() - started
+        self._timing.rollout_s += arrival.rollout_s
         if not self.algo.complete:
             return None
         with self._lock:
             self._training = True
+        fit_started = self.clock()
         report = self.algo.finish_iteration()
+        now = self.clock()
         self.reports.append(report)
-        append_metrics(self.run_dir, report, {"samples_per_s": self.status().samples_per_s})
+        timing = self._timing
+        wall = now - timing.started
+        append_metrics(
+            self.run_dir,
+            report,
+            {
+                "samples_per_s": report.samples / max(wall, 1e-9),
+                "wall_s": wall,
+                "rollout_s": timing.rollout_s,
+                "pi2_s": timing.pi2_s,
+                "fit_s": now - fit_started,
+                "learner_idle_s": wall - timing.pi2_s - (now - fit_started),
+            },
+        )
         save_checkpoint(self.run_dir, self.algo.state_arrays(), self.algo.iteration)
         log.info(
             "iteration %d (%s): cost %.3f success %.2f kl %.3f",

@@ -102,12 +102,13 @@ def run_one(run: Run) -> dict:
     torch.set_num_threads(1)
     case = CASES[run.case]
     task, target, demo = _setup(case)
+    trace: list[dict] = []
     if run.optimiser == "pi2":
         optimiser = pi2_optimiser(run.epsilon, 1e-4)
     elif run.optimiser == "lqr":
         from pigps.lqr import lqr_optimiser
 
-        optimiser = lqr_optimiser(run.epsilon, task.spec)
+        optimiser = lqr_optimiser(run.epsilon, task.spec, trace=trace)
     else:
         raise ValueError(f"unknown optimiser {run.optimiser!r}")
 
@@ -123,6 +124,7 @@ def run_one(run: Run) -> dict:
         "run": asdict(run),
         "success": [h.success_rate for h in history],
         "cost": [h.mean_cost for h in history],
+        "trace": trace,
     }
 
 
@@ -148,6 +150,23 @@ def run_all(
     return calibrations, results
 
 
+def _lqr_section(rows: list[str]) -> str:
+    if not rows:
+        return ""
+    return f"""
+## What the LQR optimiser's model predicted
+
+After each LQR step the next samples show whether the step's predicted improvement
+(under the fitted dynamics and quadratic cost) materialised. Median realised/predicted
+ratio over all steps and seeds, the number of steps that made things worse, and the KL
+bound multiplier at the end (the adaptation shrinks it towards 0.1 when predictions fail):
+
+| case | steps | realised / predicted (median) | steps that got worse | final multiplier |
+|---|---|---|---|---|
+{chr(10).join(rows)}
+"""
+
+
 def write_report(
     calibrations: list[dict], results: list[dict], out: Path, docs: Path, command: str,
     name: str = "single_instance",
@@ -161,7 +180,32 @@ def write_report(
     for r in results:
         run = r["run"]
         by_case.setdefault(run["case"], {}).setdefault(run["optimiser"], []).append(r["success"])
-    rows, figures = [], []
+    rows, figures, cost_rows = [], [], []
+    costs_by: dict[tuple[str, str], list] = {}
+    traces: dict[str, list] = {}
+    for r in results:
+        key = (r["run"]["case"], r["run"]["optimiser"])
+        costs_by.setdefault(key, []).append(r["cost"])
+        if r["trace"]:
+            traces.setdefault(r["run"]["case"], []).append(r["trace"])
+    for (case_key, opt), values in costs_by.items():
+        c = np.array(values)
+        cost_rows.append(
+            f"| {CASES[case_key].name} | {labels[opt]} | {c[:, 0].mean():.2f} | "
+            f"{c[:, -1].mean():.2f} ± {c[:, -1].std():.2f} | {c.min(axis=1).mean():.2f} |"
+        )
+    trace_rows = []
+    for case_key, runs in traces.items():
+        steps = [s for run in runs for s in run if s["predicted_gain"] is not None]
+        realised = [
+            s["actual_gain"] / s["predicted_gain"] for s in steps if s["predicted_gain"] > 0
+        ]
+        final_mult = [run[-1]["multiplier"] for run in runs]
+        trace_rows.append(
+            f"| {CASES[case_key].name} | {len(steps)} | "
+            f"{np.median(realised) if realised else float('nan'):.2f} | "
+            f"{sum(1 for s in steps if s['actual_gain'] < 0)} | {np.mean(final_mult):.2f} |"
+        )
     for case_key, per_opt in by_case.items():
         case = CASES[case_key]
         curves = {labels[o]: np.array(v) for o, v in per_opt.items()}
@@ -222,8 +266,14 @@ Mean over seeds of the fraction of each iteration's 10 samples that succeed.
 |---|---|---|---|---|
 {chr(10).join(rows)}
 
-{chr(10).join(figures)}
+Mean trajectory cost of each iteration's samples:
 
+| case | optimiser | first iteration | last iteration | best iteration (mean over seeds) |
+|---|---|---|---|---|
+{chr(10).join(cost_rows)}
+
+{chr(10).join(figures)}
+{_lqr_section(trace_rows)}
 Raw results: `{out / (name + ".json")}` (not committed; rerun the command).
 """
     report = docs / f"{name}.md"

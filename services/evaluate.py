@@ -1,0 +1,92 @@
+"""Evaluate and replay a run's global policy (needs the simulator: imports workers)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+from safetensors.numpy import load_file
+
+from pigps.mdgps import derive_seed
+from pigps.policy import GlobalPolicy
+from services.config import RunConfig, load_config
+
+EVAL_STREAM = 7  # seeds of evaluation poses: a stream training never draws from
+DEFAULT_EVAL_SEED = 2017
+
+
+def checkpoint_path(run_dir: Path, iteration: int | None = None) -> Path:
+    ckpts = run_dir / "checkpoints"
+    if iteration is None:
+        pointer = ckpts / "latest.json"
+        if not pointer.exists():
+            raise FileNotFoundError(f"{run_dir} has no checkpoint yet")
+        return ckpts / json.loads(pointer.read_text())["file"]
+    path = ckpts / f"iter_{iteration:04d}.safetensors"
+    if not path.exists():
+        raise FileNotFoundError(f"{path} does not exist")
+    return path
+
+
+def load_policy(run_dir: Path, iteration: int | None = None) -> tuple[RunConfig, GlobalPolicy]:
+    """The run's config and the global policy of a checkpoint (default: the latest)."""
+    config_file = run_dir / "config.json"
+    if not config_file.exists():
+        raise FileNotFoundError(f"{run_dir} is not a run directory (no config.json)")
+    config = load_config(config_file)
+    from pigps.tasks.registry import task_definition
+
+    spec = task_definition(config.task, dict(config.task_options), 1.0).spec
+    arrays = load_file(str(checkpoint_path(run_dir, iteration)))
+    policy = GlobalPolicy(spec.dO, spec.dU, config.algorithm.policy.hidden, 1.0, seed=0)
+    policy.load_arrays(
+        {k[len("policy/") :]: v for k, v in arrays.items() if k.startswith("policy/")}
+    )
+    return config, policy
+
+
+def evaluation_poses(space, n: int, seed: int = DEFAULT_EVAL_SEED) -> np.ndarray:
+    return space.sample(np.random.default_rng(derive_seed(EVAL_STREAM, seed)), n)
+
+
+def evaluate(run_dir: Path, poses: int, seed: int = DEFAULT_EVAL_SEED,
+             iteration: int | None = None) -> dict:  # fmt: skip
+    """The noiseless global policy on `poses` random poses of the full range."""
+    from pigps.driver import evaluate_policy
+    from workers.tasks import make_simulator
+
+    config, policy = load_policy(run_dir, iteration)
+    sim = make_simulator(config.task, dict(config.task_options))
+    test = evaluation_poses(sim.spec.instances, poses, seed)
+    success, cost = evaluate_policy(sim, policy, test)
+    return {
+        "run_dir": str(run_dir),
+        "iteration": iteration,
+        "poses": poses,
+        "seed": seed,
+        "success_rate": float(success.mean()),
+        "mean_cost": float(cost.mean()),
+        "success": success.tolist(),
+        "instances": test.tolist(),
+    }
+
+
+def replay(run_dir: Path, pose: np.ndarray | None, out: Path, iteration: int | None = None,
+           camera: str = "overview") -> tuple[Path, bool]:  # fmt: skip
+    """Render the noiseless policy on `pose` (default: the task's nominal pose) to a GIF."""
+    from pigps.actors import policy_actor
+    from workers.render import render_rollout
+    from workers.tasks import make_simulator
+
+    config, policy = load_policy(run_dir, iteration)
+    sim = make_simulator(config.task, dict(config.task_options))
+    if not hasattr(sim, "model"):
+        raise ValueError(f"task {config.task} has no MuJoCo scene to render")
+    pose = sim.nominal if pose is None else np.asarray(pose, dtype=np.float64)
+    if not sim.spec.instances.contains(pose):
+        space = sim.spec.instances
+        raise ValueError(
+            f"pose {pose.tolist()} is outside {space.low.tolist()}..{space.high.tolist()}"
+        )
+    return render_rollout(sim, pose, policy_actor(policy, 0.0), out, camera=camera)
