@@ -64,7 +64,12 @@ class AlgorithmConfig(_Strict):
         ),
     )
     global_noise_scale: float = Field(
-        1.0, gt=0, description="Multiplier of C_pi when sampling the global policy."
+        1.0,
+        gt=0,
+        description=(
+            "Multiplies C_pi once, when initialisation hands over to global sampling "
+            "(the paper raises the noise so random poses still get touched)."
+        ),
     )
     initial_variance: float = Field(1.0, gt=0, description="Initial global-policy variance.")
     continuation_iterations: int = Field(

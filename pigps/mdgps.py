@@ -171,7 +171,7 @@ class MDGPS:
                     mode=mode,
                     n_samples=self.config.n_samples,
                     seed=derive_seed(self.config.seed, _NOISE_STREAM, self.iteration, i),
-                    noise_scale=self.config.global_noise_scale if mode == "global" else 1.0,
+                    noise_scale=1.0,
                     policy_version=self.policy_version,
                     controller=self.local[i] if mode == "local" else None,
                 )
@@ -282,6 +282,9 @@ class MDGPS:
         )
         # Paper IV-B: C_pi = sum_{i,t} C_{p_i,t} / (N T), averaged over instances and time.
         self.policy.cov = np.mean([a.covariance.mean(axis=0) for a in accepted], axis=0)
+        if self.iteration + 1 == cfg.init_iterations and cfg.after_init != "local":
+            # Paper V-C: more exploration once new random instances are sampled.
+            self.policy.cov = self.policy.cov * cfg.global_noise_scale
         updates = [a.update for a in accepted]
         report = IterationReport(
             iteration=self.iteration,

@@ -340,5 +340,28 @@ def experiment_single(
     typer.echo(f"wrote {report}")
 
 
+@experiment.command("generalization")
+def experiment_generalization(
+    task: Annotated[str, typer.Argument(help="door or bottle.")],
+    seeds: Annotated[str, typer.Option(help="Comma-separated training seeds.")] = "0",
+    poses: Annotated[int, typer.Option(min=1, help="Test poses per evaluation.")] = 30,
+    eval_seed: Annotated[int, typer.Option(min=0, help="Seed of the test poses.")] = 2017,
+    workers: Annotated[int, typer.Option(min=1, help="Worker processes per run.")] = 2,
+    set_: SetOpt = None,
+    out: Annotated[Path, typer.Option(help="Where the runs go.")] = Path("runs/generalization"),
+    docs: Annotated[Path, typer.Option(help="Where the table and figures go.")] = Path("docs"),
+) -> None:
+    """Global vs local policy sampling on random poses (paper V-C), via the service."""
+    from services.experiments import generalization
+
+    if task not in ("door", "bottle"):
+        raise typer.BadParameter(f"task must be door or bottle, got {task!r}", param_hint="TASK")
+    result = generalization.run(task, parse_seeds(seeds), out, poses, eval_seed, workers,
+                                set_ or [])  # fmt: skip
+    (out / f"{task}.json").write_text(json.dumps(result))
+    report = generalization.write_report(result, docs, _command_line())
+    typer.echo(f"wrote {report}")
+
+
 if __name__ == "__main__":
     app()

@@ -1,0 +1,151 @@
+"""Paper V-C: global policy sampling vs local policy sampling on random poses.
+
+Both variants train through the distributed service (`pigps train TASK`, learner and
+workers as processes over Zenoh): the same initialisation from 5 demonstrations with
+local policy sampling, then either new random poses every iteration (global sampling)
+or more iterations on the 5 demonstrated poses (local sampling). Every iteration's
+checkpoint is then evaluated, noiselessly, on the same random test poses drawn from the
+full range with an evaluation seed that training never uses.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import multiprocessing
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+from rich.console import Console
+
+from services.config import load_config
+from services.launcher import launch
+from services.presets import preset
+
+VARIANTS = {"global": "global policy sampling", "local": "local policy sampling"}
+
+
+def _evaluate(args: tuple[str, int, int, int]) -> dict:
+    import torch
+
+    from services.evaluate import evaluate
+
+    torch.set_num_threads(1)
+    run_dir, iteration, poses, seed = args
+    return evaluate(Path(run_dir), poses, seed, iteration)
+
+
+def run(task: str, seeds: list[int], out: Path, poses: int, eval_seed: int, workers: int,
+        overrides: list[str]) -> dict:  # fmt: skip
+    console = Console(stderr=True)
+    runs: dict[str, list[dict]] = {v: [] for v in VARIANTS}
+    for seed in seeds:
+        for variant in VARIANTS:
+            run_dir = out / f"{task}-{variant}-seed{seed}"
+            config = load_config(
+                overrides=[f"run_id={task}-{variant}-{seed}", f"algorithm.seed={seed}",
+                           f"algorithm.after_init={variant}", *overrides],
+                base=preset(task),
+            )  # fmt: skip
+            done = (run_dir / "checkpoints" / "latest.json").exists() and json.loads(
+                (run_dir / "checkpoints" / "latest.json").read_text()
+            )["iteration"] == config.algorithm.iterations
+            if not done:
+                console.print(f"[bold]training {task}, {VARIANTS[variant]}, seed {seed}")
+                code = launch(config, run_dir, workers, log_level="WARNING", console=console)
+                if code != 0:
+                    raise RuntimeError(f"training {run_dir} failed with exit code {code}")
+            with (run_dir / "metrics.csv").open() as fh:
+                metrics = list(csv.DictReader(fh))
+            runs[variant].append({"run_dir": str(run_dir), "seed": seed, "metrics": metrics})
+    jobs = [
+        (r["run_dir"], it, poses, eval_seed)
+        for variant in VARIANTS
+        for r in runs[variant]
+        for it in range(1, len(r["metrics"]) + 1)
+    ]
+    console.print(f"evaluating {len(jobs)} checkpoints on {poses} test poses")
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+        evals = list(pool.map(_evaluate, jobs))
+    by_run: dict[str, list[float]] = {}
+    for job, result in zip(jobs, evals, strict=True):
+        by_run.setdefault(job[0], []).append(result["success_rate"])
+    for variant in VARIANTS:
+        for r in runs[variant]:
+            r["eval_success"] = by_run[r["run_dir"]]
+    return {"task": task, "poses": poses, "eval_seed": eval_seed, "runs": runs}
+
+
+def write_report(result: dict, docs: Path, command: str) -> Path:
+    from services.plots import plot_curves
+
+    task = result["task"]
+    runs = result["runs"]
+    train = {VARIANTS[v]: np.array([[float(m["success_rate"]) for m in r["metrics"]]
+                                    for r in runs[v]]) for v in VARIANTS}  # fmt: skip
+    evals = {VARIANTS[v]: np.array([r["eval_success"] for r in runs[v]]) for v in VARIANTS}
+    local_final = float(evals[VARIANTS["local"]][:, -1].mean())
+    fig_train = docs / "figures" / f"generalization_{task}_training.png"
+    fig_eval = docs / "figures" / f"generalization_{task}_eval.png"
+    plot_curves(fig_train, {VARIANTS["global"]: train[VARIANTS["global"]]},
+                title=f"{task}: success of the training samples", xlabel="iteration",
+                ylabel="success rate",
+                dashed={"local sampling, final (test poses)": local_final})  # fmt: skip
+    plot_curves(fig_eval, evals, title=f"{task}: noiseless policy on {result['poses']} test poses",
+                xlabel="iteration", ylabel="success rate")  # fmt: skip
+    rows = []
+    for v in VARIANTS:
+        e = evals[VARIANTS[v]]
+        times = [sum(float(m["wall_s"]) for m in r["metrics"]) for r in runs[v]]
+        samples = [sum(int(float(m["samples"])) for m in r["metrics"]) for r in runs[v]]
+        rows.append(
+            f"| {VARIANTS[v]} | {len(e)} | {e[:, 1].mean():.1%} | {e[:, -1].mean():.1%} "
+            f"± {e[:, -1].std():.1%} | {np.mean(samples):.0f} | {np.mean(times):.0f} s |"
+        )
+    split_rows = []
+    for v in VARIANTS:
+        m = [row for r in runs[v] for row in r["metrics"]]
+        total = sum(float(x["wall_s"]) for x in m)
+        parts = {k: sum(float(x[k]) for x in m) for k in ("pi2_s", "fit_s", "learner_idle_s")}
+        rollout = sum(float(x["rollout_s"]) for x in m)
+        split_rows.append(
+            f"| {VARIANTS[v]} | {total:.0f} s | {rollout:.0f} s | {parts['pi2_s']:.0f} s | "
+            f"{parts['fit_s']:.0f} s | {parts['learner_idle_s']:.0f} s |"
+        )
+    seeds = sorted({r["seed"] for v in VARIANTS for r in runs[v]})
+    text = f"""# Generalisation on random {task} poses (paper V-C)
+
+Produced by
+
+```
+{command}
+```
+
+Training seeds {seeds}; each run goes through the distributed service (learner and
+2 worker processes over Zenoh on loopback). The state-based global policy is
+initialised with 2 iterations of local policy sampling on the 5 demonstrated poses,
+then trained either with **global policy sampling** (5 new random poses x 10 samples
+per iteration) or with **local policy sampling** (the same 5 poses). Every
+iteration's checkpoint is evaluated without noise on the same {result["poses"]} random
+test poses of the full range (evaluation seed {result["eval_seed"]}, a stream
+training never draws from). The configuration of each run is its `config.json`
+(preset `{task}` of `services/presets.py`).
+
+| variant | seeds | test success after initialisation | final test success | samples | wall-clock |
+|---|---|---|---|---|---|
+{chr(10).join(rows)}
+
+Where the time went (summed over runs; rollout time is summed over the 2 workers):
+
+| variant | wall-clock | rollouts (worker time) | PI² steps | supervised fits | learner waiting |
+|---|---|---|---|---|---|
+{chr(10).join(split_rows)}
+
+![training samples](figures/{fig_train.name})
+![test poses](figures/{fig_eval.name})
+"""
+    report = docs / f"generalization_{task}.md"
+    report.write_text(text)
+    return report
