@@ -1,0 +1,114 @@
+"""A stranger's client sends garbage to every key the learner serves, during training.
+
+Everything is rejected with a counted reason, the learner stays up, and the run's
+result equals that of an undisturbed in-process run with the same seeds.
+"""
+
+import os
+import threading
+
+import msgpack
+import numpy as np
+
+from pigps.driver import train_in_process
+from pigps.mdgps import MDGPS
+from pigps.tasks.registry import task_definition
+from proto.arrays import WireArray
+from proto.codec import encode
+from proto.keys import Keys
+from proto.messages import JobRequest, StatusRequest, TrajectoryBatch
+from proto.settings import ZenohSettings
+from services.learner import Learner
+from services.transport import LearnerServer, open_session
+from tests.conftest import small_config
+from workers.tasks import make_simulator
+from workers.transport import ZenohLink
+from workers.worker import Worker
+
+
+def _batch(run_id: str, **override) -> bytes:
+    rng = np.random.default_rng(0)
+    fields = dict(
+        run_id=run_id, job_id="it0:inst0", worker_id="mallory", iteration=0, instance=0,
+        X=WireArray.of(rng.normal(size=(8, 100, 4))), U=WireArray.of(rng.normal(size=(8, 100, 2))),
+        O=WireArray.of(rng.normal(size=(8, 100, 6))), costs=WireArray.of(np.ones((8, 100))),
+        success=WireArray.of(np.zeros(8, dtype=bool)),
+    )  # fmt: skip
+    fields.update(override)
+    return encode(TrajectoryBatch(**fields))
+
+
+def _garbage(run_id: str) -> list[tuple[str, bytes]]:
+    valid = encode(JobRequest(run_id=run_id, worker_id="mallory"))
+    nan = np.full((8, 100), np.nan)
+    hostile = [
+        os.urandom(256),
+        valid[: len(valid) // 2],
+        b"\x00" * (2 * 1024 * 1024),  # over the learner's decode limit below
+        msgpack.packb({"kind": "batch", "protocol_version": 1, "run_id": run_id, "x": 1}),
+        msgpack.packb({"kind": "rce", "payload": "__import__('os')"}),
+        encode(JobRequest(run_id="another-run", worker_id="mallory")),
+        _batch(run_id, X=WireArray.of(np.zeros((8, 100, 5)))),
+        _batch(run_id, U=WireArray.of(np.zeros((8, 100, 2), dtype=np.int64))),
+        _batch(run_id, costs=WireArray.of(nan)),
+        _batch(run_id, iteration=99, job_id="it99:inst0"),
+        _batch(run_id, job_id="it0:inst77"),
+        _batch(run_id, policy_version=42),
+    ]
+    keys = ["hello", "policy", "jobs", "results", "status"]
+    return [(k, h) for h in hostile for k in keys]
+
+
+def test_hostile_client_is_rejected_and_changes_nothing(tmp_path, endpoint):
+    # Short leases: the flooder's leased jobs are never run and must time out quickly.
+    config = small_config("service.max_message_mb=1", "service.lease_s=2")
+    learner = Learner(config, tmp_path)
+    server = LearnerServer(learner, ZenohSettings(listen=[endpoint]))
+    keys = Keys(config.run_id)
+    stop = threading.Event()
+    links = [ZenohLink(ZenohSettings(connect=[endpoint]), config.run_id, f"w{i}") for i in range(2)]
+    workers = [Worker(link, config.run_id, f"w{i}") for i, link in enumerate(links)]
+    threads = [threading.Thread(target=w.run, args=(stop,)) for w in workers]
+    attacker = open_session(ZenohSettings(connect=[endpoint]))
+    replies = []
+
+    def attack() -> None:
+        for endpoint_name, payload in _garbage(config.run_id):
+            key = getattr(keys, endpoint_name)
+            replies.extend(attacker.get(key, payload=payload, timeout=10.0))
+        flood = encode(JobRequest(run_id=config.run_id, worker_id="flooder"))
+        for _ in range(300):  # leases a few jobs that it never runs: they must time out
+            replies.extend(attacker.get(keys.jobs, payload=flood, timeout=10.0))
+
+    hostile = threading.Thread(target=attack)
+    try:
+        for t in threads:
+            t.start()
+        hostile.start()
+        learner.run(stop)
+        hostile.join(timeout=60)
+        for t in threads:
+            t.join(timeout=30)
+        ask = encode(StatusRequest(run_id=config.run_id))
+        status_reply = list(attacker.get(keys.status, payload=ask, timeout=5))
+    finally:
+        stop.set()
+        attacker.close()
+        for link in links:
+            link.close()
+        server.close()
+
+    assert learner.algo.done
+    assert status_reply and status_reply[0].ok is not None, "the learner stopped answering"
+    assert all(r.ok is not None for r in replies), "every request got a reply, not an error"
+    for reason in ("malformed", "oversized", "unknown_kind", "run_id", "schema",
+                   "unexpected_kind", "bad_arrays", "future_iteration", "unknown_job",
+                   "policy_version"):  # fmt: skip
+        assert learner.rejected[reason] > 0, reason
+    # The stranger's noise changed nothing: same results as an undisturbed run.
+    alg = config.algorithm
+    task = task_definition(config.task, dict(config.task_options), alg.initial_variance)
+    reference = MDGPS(alg, task.spec, task.fixed_instances, task.initial_controllers)
+    expected = train_in_process(reference, make_simulator(config.task, {}))
+    assert [r.mean_cost for r in learner.reports] == [r.mean_cost for r in expected]
+    assert learner.samples_total == sum(r.samples for r in expected)
