@@ -117,6 +117,7 @@ class Learner:
         self.reports: list[IterationReport] = []
         self.samples_total = 0
         self.requeued_total = 0
+        self.duplicates = 0  # late or repeated submissions, acked but not counted
         self.first_lease_at: float | None = None
         self.last_accept_at: float | None = None
         self.done_event = threading.Event()
@@ -237,6 +238,8 @@ class Learner:
 
     def _accept(self, msg: TrajectoryBatch) -> Ack:
         def ack(status: str, reason: str = "") -> Ack:
+            if status == "duplicate":
+                self.duplicates += 1
             if status == "rejected":
                 self.rejected[reason.split(":")[0]] += 1
                 log.warning("rejected batch %s from %s: %s", msg.job_id, msg.worker_id, reason)

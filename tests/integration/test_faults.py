@@ -1,0 +1,132 @@
+"""Faults injected into real processes: a learner SIGKILLed and restarted, a worker frozen."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+from safetensors.numpy import load_file
+
+from pigps.driver import train_in_process
+from pigps.mdgps import MDGPS
+from pigps.tasks.registry import task_definition
+from proto.settings import ZenohSettings
+from services.config import save_config
+from services.learner import Learner
+from services.transport import LearnerServer
+from tests.conftest import small_config
+from workers.tasks import make_simulator
+
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+CLI = [sys.executable, "-m", "services.cli"]
+
+
+def _reference(config):
+    alg = config.algorithm
+    task = task_definition(config.task, dict(config.task_options), alg.initial_variance)
+    algo = MDGPS(alg, task.spec, task.fixed_instances, task.initial_controllers)
+    reports = train_in_process(algo, make_simulator(config.task, {}))
+    return algo, reports
+
+
+def _spawn(args, log):
+    return subprocess.Popen([*CLI, *args], cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+
+
+def _latest_iteration(run_dir) -> int:
+    pointer = run_dir / "checkpoints" / "latest.json"
+    return json.loads(pointer.read_text())["iteration"] if pointer.exists() else 0
+
+
+def test_learner_sigkilled_mid_iteration_resumes_and_matches_an_uninterrupted_run(
+    tmp_path, endpoint
+):
+    config = small_config(
+        "algorithm.iterations=4",
+        "task_options.step_delay_s=0.002",
+        f'learner_zenoh.listen=["{endpoint}"]',
+        f'worker_zenoh.connect=["{endpoint}"]',
+        "service.query_timeout_s=2",
+    )
+    run_dir = tmp_path / "run"
+    cfg = save_config(config, tmp_path / "cfg")
+    log = (tmp_path / "processes.log").open("wb")
+    learner_args = ["learner", "--config", str(cfg), "--run-dir", str(run_dir)]
+    learner = _spawn(learner_args, log)
+    workers = [_spawn(["worker", "--config", str(cfg), "--id", f"w{i}"], log) for i in range(2)]
+    try:
+        deadline = time.monotonic() + 120
+        while _latest_iteration(run_dir) < 2 and time.monotonic() < deadline:
+            time.sleep(0.02)
+        assert _latest_iteration(run_dir) == 2, "training did not reach iteration 2"
+        time.sleep(0.3)  # into iteration 2: some of its batches are in, none checkpointed
+        learner.send_signal(signal.SIGKILL)
+        learner.wait()
+        restarted = _spawn(learner_args, log)
+        assert restarted.wait(timeout=180) == 0
+        for w in workers:  # the same worker processes carried on and heard "done"
+            assert w.wait(timeout=60) == 0
+    finally:
+        for p in [learner, *workers]:
+            if p.poll() is None:
+                p.kill()
+    reference, _ = _reference(config)
+    final = load_file(str(run_dir / "checkpoints" / "iter_0004.safetensors"))
+    for name, value in reference.policy.to_arrays().items():
+        np.testing.assert_array_equal(final[f"policy/{name}"], value, err_msg=name)
+    rows = (run_dir / "metrics.csv").read_text().strip().splitlines()[1:]
+    assert len(rows) == 4  # each iteration reported once, none twice after the restart
+
+
+def test_frozen_worker_loses_its_lease_and_its_late_submit_is_a_duplicate(tmp_path, endpoint):
+    config = small_config(
+        "task_options.step_delay_s=0.004",
+        f'learner_zenoh.listen=["{endpoint}"]',
+        f'worker_zenoh.connect=["{endpoint}"]',
+        "service.lease_s=1.5",
+        "service.query_timeout_s=2",
+    )
+    cfg = save_config(config, tmp_path / "cfg")
+    learner = Learner(config, tmp_path)
+    server = LearnerServer(learner, ZenohSettings(listen=[endpoint]))
+    stop = threading.Event()
+    compute = threading.Thread(target=learner.run, args=(stop,))
+    log = (tmp_path / "workers.log").open("wb")
+    frozen = _spawn(["worker", "--config", str(cfg), "--id", "frozen"], log)
+    other = _spawn(["worker", "--config", str(cfg), "--id", "other"], log)
+    compute.start()
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline:
+            with learner._lock:
+                holds = learner.board is not None and any(
+                    lease.worker == "frozen" for lease in learner.board._leases.values()
+                )
+            if holds:
+                break
+            time.sleep(0.005)
+        else:
+            pytest.fail("the worker to freeze never held a job")
+        frozen.send_signal(signal.SIGSTOP)
+        time.sleep(4.0)  # its lease (1.5 s) expires; the other worker redoes the job
+        assert learner.requeued_total >= 1
+        frozen.send_signal(signal.SIGCONT)
+        compute.join(timeout=120)
+        assert not compute.is_alive()
+        assert other.wait(timeout=60) == 0
+        frozen.wait(timeout=60)
+    finally:
+        stop.set()
+        for p in (frozen, other):
+            if p.poll() is None:
+                p.kill()
+        server.close()
+    _, reports = _reference(config)
+    assert learner.samples_total == sum(r.samples for r in reports)
+    assert [r.mean_cost for r in learner.reports] == [r.mean_cost for r in reports]
+    assert learner.duplicates >= 1, "the late submission must be acked as a duplicate"
