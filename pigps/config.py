@@ -72,6 +72,14 @@ class AlgorithmConfig(_Strict):
         ),
     )
     initial_variance: float = Field(1.0, gt=0, description="Initial global-policy variance.")
+    replay_iterations: int = Field(
+        0,
+        ge=0,
+        description=(
+            "Also fit the global policy on the optimised controls of this many previous "
+            "iterations (experience replay, against forgetting earlier instances)."
+        ),
+    )
     continuation_iterations: int = Field(
         0,
         ge=0,

@@ -85,6 +85,20 @@ class _Accepted:
     total_cost: float
 
 
+def _replayed(O: np.ndarray, targets: np.ndarray, weights: np.ndarray,
+              covariance: np.ndarray) -> _Accepted:  # fmt: skip
+    """Training data of an earlier iteration, rebuilt from its checkpointed arrays."""
+    T = covariance.shape[0]
+    n = O.shape[0] // T
+    precision = np.broadcast_to(np.linalg.inv(covariance)[None], (n, *covariance.shape))
+    empty = np.zeros(T)
+    return _Accepted(
+        update=InstanceUpdate(-1, 0.0, 0.0, empty, empty, 0),
+        O=O, targets=targets, precision=precision.reshape(n * T, *covariance.shape[1:]),
+        weights=weights, covariance=covariance, total_cost=0.0,
+    )  # fmt: skip
+
+
 def derive_seed(*words: int) -> int:
     """A 63-bit seed from a tuple of integers, stable across runs and machines."""
     return int(np.random.SeedSequence(list(words)).generate_state(1, dtype=np.uint64)[0] >> 1)
@@ -127,6 +141,7 @@ class MDGPS:
         self.policy_trained = False
         self._plan: list[RolloutRequest] | None = None
         self._accepted: dict[int, _Accepted] = {}
+        self._replay: list[list[_Accepted]] = []  # earlier iterations' training data
 
     # -- schedule -------------------------------------------------------------------
     @property
@@ -269,11 +284,12 @@ class MDGPS:
         cfg = self.config
         accepted = [self._accepted[i] for i in sorted(self._accepted)]
         lr = cfg.policy.lr_init if self.phase() == "init" else cfg.policy.lr_global
+        data = [a for earlier in self._replay for a in earlier] + accepted
         fit = self.policy.fit(
-            np.concatenate([a.O for a in accepted]),
-            np.concatenate([a.targets for a in accepted]),
-            np.concatenate([a.precision for a in accepted]),
-            np.concatenate([a.weights for a in accepted]),
+            np.concatenate([a.O for a in data]),
+            np.concatenate([a.targets for a in data]),
+            np.concatenate([a.precision for a in data]),
+            np.concatenate([a.weights for a in data]),
             lr=lr,
             steps=cfg.policy.steps,
             batch_size=cfg.policy.batch_size,
@@ -297,6 +313,8 @@ class MDGPS:
             fit_initial_loss=fit.initial_loss,
             fit_final_loss=fit.final_loss,
         )
+        if cfg.replay_iterations > 0:
+            self._replay = [*self._replay, accepted][-cfg.replay_iterations :]
         self.iteration += 1
         self.policy_version += 1
         self.policy_trained = True
@@ -310,6 +328,10 @@ class MDGPS:
         arrays = {f"policy/{k}": v for k, v in self.policy.to_arrays().items()}
         for i, c in enumerate(self.local):
             arrays.update({f"local/{i}/{k}": v for k, v in c.to_arrays().items()})
+        for k, earlier in enumerate(self._replay):
+            for i, a in enumerate(earlier):
+                for name in ("O", "targets", "weights", "covariance"):
+                    arrays[f"replay/{k}/{i}/{name}"] = getattr(a, name)
         arrays["iteration"] = np.array(self.iteration)
         arrays["policy_version"] = np.array(self.policy_version)
         arrays["policy_trained"] = np.array(self.policy_trained)
@@ -328,6 +350,18 @@ class MDGPS:
             )
             for i in range(len(self.local))
         ]
+        self._replay = []
+        k = 0
+        while f"replay/{k}/0/O" in arrays:
+            earlier, i = [], 0
+            while f"replay/{k}/{i}/O" in arrays:
+                get = lambda name, k=k, i=i: arrays[f"replay/{k}/{i}/{name}"]  # noqa: E731
+                earlier.append(
+                    _replayed(get("O"), get("targets"), get("weights"), get("covariance"))
+                )
+                i += 1
+            self._replay.append(earlier)
+            k += 1
         self.iteration = int(arrays["iteration"])
         self.policy_version = int(arrays["policy_version"])
         self.policy_trained = bool(arrays["policy_trained"])

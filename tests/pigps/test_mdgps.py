@@ -146,3 +146,17 @@ def test_config_rejects_unknown_keys_and_bad_values():
         AlgorithmConfig(epsilon=-1.0)
     with pytest.raises(ValueError, match="init_iterations"):
         AlgorithmConfig(init_iterations=5, iterations=3)
+
+
+def test_replay_is_used_and_survives_a_checkpoint():
+    plain = _algo(iterations=4)
+    replayed = _algo(iterations=4, replay_iterations=2)
+    train_in_process_one(replayed)
+    train_in_process_one(replayed)
+    resumed = _algo(iterations=4, replay_iterations=2)
+    resumed.load_state_arrays(replayed.state_arrays())
+    a = train_in_process(replayed, SIM)
+    b = train_in_process(resumed, SIM)
+    assert [r.fit_final_loss for r in a] == [r.fit_final_loss for r in b]
+    c = train_in_process(plain, SIM)
+    assert [r.fit_final_loss for r in c][2:] != [r.fit_final_loss for r in a]
