@@ -30,8 +30,9 @@ PRESETS: dict[str, dict] = {
             "instances_per_iteration": 5,
             "epsilon": 1.0,
             "initial_variance": 3.0,
-            "global_noise_scale": 1.0,
-            "policy": {"hidden": [64, 64], "lr_init": 5e-3, "lr_global": 1e-3, "steps": 400},
+            # PI² shrinks C to ~0.1 Nm^2 during initialisation; random poses need more.
+            "global_noise_scale": 10.0,
+            "policy": {"hidden": [128, 128], "lr_init": 5e-3, "lr_global": 1e-3, "steps": 2000},
         },
     },
     "bottle": {
@@ -45,9 +46,10 @@ PRESETS: dict[str, dict] = {
             "instances_per_iteration": 5,
             "epsilon": 1.0,
             "initial_variance": 5.0,
+            "global_noise_scale": 10.0,
             "continuation_iterations": 15,
             "continuation_start": 0.3,
-            "policy": {"hidden": [64, 64], "lr_init": 5e-3, "lr_global": 1e-4, "steps": 400},
+            "policy": {"hidden": [128, 128], "lr_init": 5e-3, "lr_global": 1e-4, "steps": 2000},
         },
     },
 }

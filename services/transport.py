@@ -47,9 +47,13 @@ class LearnerServer:
         self._events: queue.Queue = queue.Queue()
         self._stop = threading.Event()
         self.session = open_session(settings)
+        # DROP, not BLOCK: a frozen worker must not stall the learner's publication
+        # (BLOCK waits on a full queue). Nothing depends on the push arriving: a worker
+        # checks each job's policy version and queries the policy when it differs.
         self._publisher = self.session.declare_publisher(
-            self.keys.policy, congestion_control=zenoh.CongestionControl.BLOCK
+            self.keys.policy, congestion_control=zenoh.CongestionControl.DROP
         )
+        self._outgoing: queue.Queue[bytes] = queue.Queue()
         self._queryables = [
             self.session.declare_queryable(
                 getattr(self.keys, endpoint), self._enqueue(endpoint), complete=True
@@ -62,7 +66,10 @@ class LearnerServer:
         self._threads = [
             threading.Thread(target=self._serve, name=f"pigps-serve-{i}", daemon=True)
             for i in range(threads)
-        ] + [threading.Thread(target=self._membership, name="pigps-members", daemon=True)]
+        ] + [
+            threading.Thread(target=self._membership, name="pigps-members", daemon=True),
+            threading.Thread(target=self._publish_loop, name="pigps-publish", daemon=True),
+        ]
         for t in self._threads:
             t.start()
         learner.on_policy = self.publish
@@ -103,7 +110,18 @@ class LearnerServer:
                 self.learner.worker_joined(worker)
 
     def publish(self, policy_bytes: bytes) -> None:
-        self._publisher.put(policy_bytes)
+        """Queue a policy publication; the compute thread never waits on the network."""
+        self._outgoing.put(policy_bytes)
+
+    def _publish_loop(self) -> None:
+        while not self._stop.is_set():
+            try:
+                payload = self._outgoing.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            while not self._outgoing.empty():  # only the newest version matters
+                payload = self._outgoing.get_nowait()
+            self._publisher.put(payload)
 
     def close(self) -> None:
         self._stop.set()

@@ -85,10 +85,10 @@ def test_learner_sigkilled_mid_iteration_resumes_and_matches_an_uninterrupted_ru
 
 def test_frozen_worker_loses_its_lease_and_its_late_submit_is_a_duplicate(tmp_path, endpoint):
     config = small_config(
-        "task_options.step_delay_s=0.004",
+        "task_options.step_delay_s=0.01",  # a job takes ~1 s
         f'learner_zenoh.listen=["{endpoint}"]',
         f'worker_zenoh.connect=["{endpoint}"]',
-        "service.lease_s=1.5",
+        "service.lease_s=2.5",
         "service.query_timeout_s=2",
     )
     cfg = save_config(config, tmp_path / "cfg")
@@ -112,8 +112,9 @@ def test_frozen_worker_loses_its_lease_and_its_late_submit_is_a_duplicate(tmp_pa
             time.sleep(0.005)
         else:
             pytest.fail("the worker to freeze never held a job")
+        time.sleep(0.2)  # well inside its ~1 s rollout: nothing submitted yet
         frozen.send_signal(signal.SIGSTOP)
-        time.sleep(4.0)  # its lease (1.5 s) expires; the other worker redoes the job
+        time.sleep(6.0)  # its lease (2.5 s) expires; the other worker redoes the job
         assert learner.requeued_total >= 1
         frozen.send_signal(signal.SIGCONT)
         compute.join(timeout=120)
