@@ -1,0 +1,67 @@
+"""A cut-down door run through the service: learner + two in-process workers over Zenoh."""
+
+import threading
+
+import numpy as np
+
+from pigps.driver import evaluate_policy
+from pigps.policy import GlobalPolicy
+from proto.settings import ZenohSettings
+from services.config import load_config
+from services.learner import Learner
+from services.presets import preset
+from services.transport import LearnerServer
+from workers.demos import DEMOS_FILE, record_demos, save_demos
+from workers.tasks import make_simulator
+from workers.transport import ZenohLink
+from workers.worker import Worker
+
+
+def test_door_training_over_zenoh_improves_on_the_initial_policy(tmp_path, endpoint):
+    config = load_config(
+        overrides=[
+            "task_options.demos=3",
+            "algorithm.init_iterations=2",
+            "algorithm.iterations=3",
+            "algorithm.instances_per_iteration=2",
+            "algorithm.n_samples=5",
+            "algorithm.policy.steps=1500",
+        ],
+        base=preset("door"),
+    )
+    poses, controllers, ok = record_demos("door", dict(config.task_options), 3.0)
+    assert ok.all()
+    save_demos(tmp_path / DEMOS_FILE, poses, controllers)
+    learner = Learner(config, tmp_path)
+    initial = GlobalPolicy(37, 8, config.algorithm.policy.hidden, 1.0, seed=0)
+    initial.load_arrays(learner.algo.policy.to_arrays())
+    server = LearnerServer(learner, ZenohSettings(listen=[endpoint]))
+    stop = threading.Event()
+    links = [ZenohLink(ZenohSettings(connect=[endpoint]), config.run_id, f"w{i}") for i in range(2)]
+    workers = [Worker(link, config.run_id, f"w{i}") for i, link in enumerate(links)]
+    threads = [threading.Thread(target=w.run, args=(stop,)) for w in workers]
+    try:
+        for t in threads:
+            t.start()
+        learner.run(stop)
+        for t in threads:
+            t.join(timeout=60)
+    finally:
+        stop.set()
+        for link in links:
+            link.close()
+        server.close()
+    assert learner.algo.done
+    sim = make_simulator("door", {})
+    # Test poses near the demonstrated ones, drawn from a seed training does not use.
+    test = poses[np.random.default_rng(99).integers(0, len(poses), 6)]
+    test = (
+        test
+        + np.random.default_rng(98).uniform(-0.2, 0.2, test.shape)
+        * (sim.spec.instances.high - sim.spec.instances.low)
+        * 0.1
+    )
+    before, _ = evaluate_policy(sim, initial, test)
+    after, _ = evaluate_policy(sim, learner.algo.policy, test)
+    assert before.mean() == 0.0
+    assert after.mean() > before.mean()
