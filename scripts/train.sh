@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
-# Set up (scripts/setup.sh) and run the main job: a local training run, learner + 2 workers,
+# Set up (scripts/setup.sh) and run the main job: the door training run, learner + 2 workers,
 # Zenoh peers on loopback. Extra arguments go to `pigps train`.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
-exec .venv/bin/pigps train "${TASK:-pointmass}" --workers "${WORKERS:-2}" "$@"
+exec .venv/bin/pigps train "${TASK:-door}" --workers "${WORKERS:-2}" "$@"

@@ -131,3 +131,48 @@ def test_frozen_worker_loses_its_lease_and_its_late_submit_is_a_duplicate(tmp_pa
     assert learner.samples_total == sum(r.samples for r in reports)
     assert [r.mean_cost for r in learner.reports] == [r.mean_cost for r in reports]
     assert learner.duplicates >= 1, "the late submission must be acked as a duplicate"
+
+
+def test_router_stopped_and_restarted_everyone_reconnects_nothing_double_counted(
+    tmp_path, endpoint
+):
+    """A partition: the router between learner and workers dies and comes back."""
+    config = small_config(
+        "task_options.step_delay_s=0.004",
+        f'learner_zenoh={{"mode": "client", "connect": ["{endpoint}"]}}',
+        f'worker_zenoh={{"mode": "client", "connect": ["{endpoint}"]}}',
+        "service.query_timeout_s=2",
+        "service.lease_s=5",
+    )
+    cfg = save_config(config, tmp_path / "cfg")
+    log = (tmp_path / "processes.log").open("wb")
+    router_args = ["router", "--listen", endpoint]
+    router = _spawn(router_args, log)
+    time.sleep(3.0)  # the router's import and bind
+    learner = Learner(config, tmp_path / "run")
+    server = LearnerServer(learner, config.learner_zenoh)
+    stop = threading.Event()
+    compute = threading.Thread(target=learner.run, args=(stop,))
+    workers = [_spawn(["worker", "--config", str(cfg), "--id", f"w{i}"], log) for i in range(2)]
+    compute.start()
+    try:
+        deadline = time.monotonic() + 60
+        while learner.algo.iteration < 1 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        router.send_signal(signal.SIGKILL)  # the partition
+        router.wait()
+        time.sleep(2.0)
+        router = _spawn(router_args, log)  # the network heals
+        compute.join(timeout=180)
+        assert not compute.is_alive(), "the run did not recover from the partition"
+        for w in workers:
+            assert w.wait(timeout=60) == 0
+    finally:
+        stop.set()
+        server.close()
+        for p in [router, *workers]:
+            if p.poll() is None:
+                p.kill()
+    _, reports = _reference(config)
+    assert learner.samples_total == sum(r.samples for r in reports)
+    assert [r.mean_cost for r in learner.reports] == [r.mean_cost for r in reports]
