@@ -1,0 +1,55 @@
+"""The whole state-based door run through the service: wall-clock and where it went.
+
+Run: python -m benchmarks.bench_door_run [--workers 2]
+
+`pigps train door --workers 2` in a fresh run directory: 2 initialisation + 5 global
+iterations of 5 poses x 10 samples (the paper's 350-rollout budget). Reported: the
+wall-clock of the training (from the learner's first iteration to its last checkpoint,
+which excludes process start-up and the demonstration recording, printed separately)
+and its split into rollouts (worker time / workers), PI² steps, supervised fits, and
+learner waiting. Target: <= 60 s on a 2-core machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--workers", type=int, default=2)
+    args = parser.parse_args()
+    run_dir = Path(tempfile.mkdtemp()) / "door"
+    start = time.perf_counter()
+    subprocess.run(
+        [sys.executable, "-m", "services.cli", "train", "door", "--workers", str(args.workers),
+         "--run-dir", str(run_dir), "--log-level", "WARNING"],
+        check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+    )  # fmt: skip
+    total = time.perf_counter() - start
+    with (run_dir / "metrics.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+
+    def col(name: str) -> float:
+        return sum(float(r[name]) for r in rows)
+
+    wall = col("wall_s")
+    rollouts = col("rollout_s") / args.workers
+    samples = sum(int(float(r["samples"])) for r in rows)
+    print(f"door run: {len(rows)} iterations, {samples} rollouts, {args.workers} workers")
+    print(f"training wall-clock: {wall:6.1f} s (target <= 60 s)")
+    print(f"  rollouts:          {rollouts:6.1f} s ({col('rollout_s'):.1f} s of worker time)")
+    print(f"  PI² steps:         {col('pi2_s'):6.1f} s")
+    print(f"  supervised fits:   {col('fit_s'):6.1f} s")
+    print(f"  learner waiting:   {col('learner_idle_s'):6.1f} s")
+    print(f"whole command (start-up, demonstrations, shutdown included): {total:.1f} s")
+
+
+if __name__ == "__main__":
+    main()
