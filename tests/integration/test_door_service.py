@@ -1,7 +1,5 @@
 """A cut-down door run through the service: learner + two in-process workers over Zenoh."""
 
-import threading
-
 import numpy as np
 
 from pigps.driver import evaluate_policy
@@ -10,11 +8,9 @@ from proto.settings import ZenohSettings
 from services.config import load_config
 from services.learner import Learner
 from services.presets import preset
-from services.transport import LearnerServer
+from tests.integration.conftest import train_over_zenoh
 from workers.demos import DEMOS_FILE, record_demos, save_demos
 from workers.tasks import make_simulator
-from workers.transport import ZenohLink
-from workers.worker import Worker
 
 
 def test_door_training_over_zenoh_improves_on_the_initial_policy(tmp_path, endpoint):
@@ -35,22 +31,7 @@ def test_door_training_over_zenoh_improves_on_the_initial_policy(tmp_path, endpo
     learner = Learner(config, tmp_path)
     initial = GlobalPolicy(37, 8, config.algorithm.policy.hidden, 1.0, seed=0)
     initial.load_arrays(learner.algo.policy.to_arrays())
-    server = LearnerServer(learner, ZenohSettings(listen=[endpoint]))
-    stop = threading.Event()
-    links = [ZenohLink(ZenohSettings(connect=[endpoint]), config.run_id, f"w{i}") for i in range(2)]
-    workers = [Worker(link, config.run_id, f"w{i}") for i, link in enumerate(links)]
-    threads = [threading.Thread(target=w.run, args=(stop,)) for w in workers]
-    try:
-        for t in threads:
-            t.start()
-        learner.run(stop)
-        for t in threads:
-            t.join(timeout=60)
-    finally:
-        stop.set()
-        for link in links:
-            link.close()
-        server.close()
+    train_over_zenoh(learner, ZenohSettings(listen=[endpoint]), ZenohSettings(connect=[endpoint]))
     assert learner.algo.done
     sim = make_simulator("door", {})
     # Test poses near the demonstrated ones, drawn from a seed training does not use.

@@ -5,7 +5,6 @@ result equals that of an undisturbed in-process run with the same seeds.
 """
 
 import os
-import threading
 
 import msgpack
 import numpy as np
@@ -19,11 +18,10 @@ from proto.keys import Keys
 from proto.messages import JobRequest, StatusRequest, TrajectoryBatch
 from proto.settings import ZenohSettings
 from services.learner import Learner
-from services.transport import LearnerServer, open_session
+from services.transport import open_session
 from tests.conftest import small_config
+from tests.integration.conftest import train_over_zenoh
 from workers.tasks import make_simulator
-from workers.transport import ZenohLink
-from workers.worker import Worker
 
 
 def _batch(run_id: str, **override) -> bytes:
@@ -61,46 +59,37 @@ def _garbage(run_id: str) -> list[tuple[str, bytes]]:
 
 def test_hostile_client_is_rejected_and_changes_nothing(tmp_path, endpoint):
     # Short leases: the flooder's leased jobs are never run and must time out quickly.
-    config = small_config("service.max_message_mb=1", "service.lease_s=2")
+    config = small_config(
+        "service.max_message_mb=1", "service.lease_s=2", "task_options.step_delay_s=0.003"
+    )
     learner = Learner(config, tmp_path)
-    server = LearnerServer(learner, ZenohSettings(listen=[endpoint]))
     keys = Keys(config.run_id)
-    stop = threading.Event()
-    links = [ZenohLink(ZenohSettings(connect=[endpoint]), config.run_id, f"w{i}") for i in range(2)]
-    workers = [Worker(link, config.run_id, f"w{i}") for i, link in enumerate(links)]
-    threads = [threading.Thread(target=w.run, args=(stop,)) for w in workers]
-    attacker = open_session(ZenohSettings(connect=[endpoint]))
-    replies = []
+    garbage = _garbage(config.run_id)
+    floods = 300
+    replies: list = []
+    status_reply: list = []
 
-    def attack() -> None:
-        for endpoint_name, payload in _garbage(config.run_id):
-            key = getattr(keys, endpoint_name)
-            replies.extend(attacker.get(key, payload=payload, timeout=10.0))
-        flood = encode(JobRequest(run_id=config.run_id, worker_id="flooder"))
-        for _ in range(300):  # leases a few jobs that it never runs: they must time out
-            replies.extend(attacker.get(keys.jobs, payload=flood, timeout=10.0))
+    def attack() -> None:  # runs once the learner serves
+        with open_session(ZenohSettings(connect=[endpoint])) as attacker:
+            for endpoint_name, payload in garbage:
+                key = getattr(keys, endpoint_name)
+                replies.extend(attacker.get(key, payload=payload, timeout=10.0))
+            flood = encode(JobRequest(run_id=config.run_id, worker_id="flooder"))
+            for _ in range(floods):  # leases jobs it never runs: they must time out
+                replies.extend(attacker.get(keys.jobs, payload=flood, timeout=10.0))
+            ask = encode(StatusRequest(run_id=config.run_id))
+            status_reply.extend(attacker.get(keys.status, payload=ask, timeout=5))
 
-    hostile = threading.Thread(target=attack)
-    try:
-        for t in threads:
-            t.start()
-        hostile.start()
-        learner.run(stop)
-        hostile.join(timeout=60)
-        for t in threads:
-            t.join(timeout=30)
-        ask = encode(StatusRequest(run_id=config.run_id))
-        status_reply = list(attacker.get(keys.status, payload=ask, timeout=5))
-    finally:
-        stop.set()
-        attacker.close()
-        for link in links:
-            link.close()
-        server.close()
+    train_over_zenoh(
+        learner, ZenohSettings(listen=[endpoint]), ZenohSettings(connect=[endpoint]),
+        during=attack,
+    )  # fmt: skip
 
     assert learner.algo.done
+    assert learner.requeued_total >= 1, "the flood overlapped training: its leases expired"
     assert status_reply and status_reply[0].ok is not None, "the learner stopped answering"
-    assert all(r.ok is not None for r in replies), "every request got a reply, not an error"
+    assert len(replies) == len(garbage) + floods, "every request got exactly one reply"
+    assert all(r.ok is not None for r in replies), "replies are answers, not transport errors"
     for reason in ("malformed", "oversized", "unknown_kind", "run_id", "schema",
                    "unexpected_kind", "bad_arrays", "future_iteration", "unknown_job",
                    "policy_version"):  # fmt: skip

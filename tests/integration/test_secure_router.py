@@ -6,7 +6,6 @@ Certificates are made by the test (deploy/make-certs.sh), never committed.
 import socket
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
@@ -15,10 +14,9 @@ import zenoh
 
 from proto.settings import ZenohSettings
 from services.learner import Learner
-from services.transport import LearnerServer, open_session
+from services.transport import open_session
 from tests.conftest import small_config
-from workers.transport import ZenohLink
-from workers.worker import Worker
+from tests.integration.conftest import train_over_zenoh
 
 ROOT = Path(__file__).resolve().parents[2]
 DEPLOY = ROOT / "deploy"
@@ -66,23 +64,11 @@ def secure(tmp_path, endpoint):
 def test_authorised_learner_and_workers_train_through_the_router(tmp_path, secure):
     config = small_config()
     learner = Learner(config, tmp_path / "run")
-    server = LearnerServer(learner, secure["client"]("learner.json5", "pw-learner"))
-    stop = threading.Event()
-    links = [ZenohLink(secure["client"]("worker.json5", "pw-worker"), config.run_id, f"w{i}")
-             for i in range(2)]  # fmt: skip
-    workers = [Worker(link, config.run_id, f"w{i}") for i, link in enumerate(links)]
-    threads = [threading.Thread(target=w.run, args=(stop,)) for w in workers]
-    try:
-        for t in threads:
-            t.start()
-        learner.run(stop)
-        for t in threads:
-            t.join(timeout=30)
-    finally:
-        stop.set()
-        for link in links:
-            link.close()
-        server.close()
+    train_over_zenoh(
+        learner,
+        secure["client"]("learner.json5", "pw-learner"),
+        secure["client"]("worker.json5", "pw-worker"),
+    )
     assert learner.algo.done and learner.samples_total == 8 * (2 + 3 + 3)
 
 

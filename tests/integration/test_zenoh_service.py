@@ -19,8 +19,7 @@ from services.config import save_config
 from services.learner import Learner
 from services.transport import LearnerServer, fetch_status
 from tests.conftest import small_config
-from workers.transport import ZenohLink
-from workers.worker import Worker
+from tests.integration.conftest import train_over_zenoh
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -32,23 +31,9 @@ def _serve(learner, endpoint):
 def test_training_over_zenoh_equals_the_in_process_driver(tmp_path, endpoint):
     config = small_config()
     learner = Learner(config, tmp_path)
-    server = _serve(learner, endpoint)
-    stop = threading.Event()
-    links = [ZenohLink(ZenohSettings(connect=[endpoint]), config.run_id, f"w{i}") for i in range(2)]
-    workers = [Worker(link, config.run_id, f"w{i}") for i, link in enumerate(links)]
-    stats = []
-    threads = [threading.Thread(target=lambda w=w: stats.append(w.run(stop))) for w in workers]
-    try:
-        for t in threads:
-            t.start()
-        learner.run(stop)
-        for t in threads:
-            t.join(timeout=30)
-    finally:
-        stop.set()
-        for link in links:
-            link.close()
-        server.close()
+    stats = train_over_zenoh(
+        learner, ZenohSettings(listen=[endpoint]), ZenohSettings(connect=[endpoint])
+    )
     assert learner.algo.done
     assert all(s.jobs > 0 for s in stats), "both workers must have served jobs"
     assert sum(s.jobs for s in stats) == 2 + 3 + 3
