@@ -5,6 +5,7 @@ result equals that of an undisturbed in-process run with the same seeds.
 """
 
 import os
+import time
 
 import msgpack
 import numpy as np
@@ -65,18 +66,21 @@ def test_hostile_client_is_rejected_and_changes_nothing(tmp_path, endpoint):
     learner = Learner(config, tmp_path)
     keys = Keys(config.run_id)
     garbage = _garbage(config.run_id)
-    floods = 300
+    floods = []
     replies: list = []
     status_reply: list = []
 
     def attack() -> None:  # runs once the learner serves
         with open_session(ZenohSettings(connect=[endpoint])) as attacker:
+            flood = encode(JobRequest(run_id=config.run_id, worker_id="flooder"))
+            while learner.algo.iteration < 2 and len(floods) < 5000:
+                # Grabs a job whenever one is free and never runs it: its lease must expire.
+                floods.extend(attacker.get(keys.jobs, payload=flood, timeout=10.0))
+                time.sleep(0.002)
+            replies.extend(floods)
             for endpoint_name, payload in garbage:
                 key = getattr(keys, endpoint_name)
                 replies.extend(attacker.get(key, payload=payload, timeout=10.0))
-            flood = encode(JobRequest(run_id=config.run_id, worker_id="flooder"))
-            for _ in range(floods):  # leases jobs it never runs: they must time out
-                replies.extend(attacker.get(keys.jobs, payload=flood, timeout=10.0))
             ask = encode(StatusRequest(run_id=config.run_id))
             status_reply.extend(attacker.get(keys.status, payload=ask, timeout=5))
 
@@ -88,7 +92,7 @@ def test_hostile_client_is_rejected_and_changes_nothing(tmp_path, endpoint):
     assert learner.algo.done
     assert learner.requeued_total >= 1, "the flood overlapped training: its leases expired"
     assert status_reply and status_reply[0].ok is not None, "the learner stopped answering"
-    assert len(replies) == len(garbage) + floods, "every request got exactly one reply"
+    assert len(replies) == len(garbage) + len(floods), "every request got exactly one reply"
     assert all(r.ok is not None for r in replies), "replies are answers, not transport errors"
     for reason in ("malformed", "oversized", "unknown_kind", "run_id", "schema",
                    "unexpected_kind", "bad_arrays", "future_iteration", "unknown_job",
