@@ -100,9 +100,13 @@ def write_report(result: dict, docs: Path, command: str) -> Path:
         e = evals[VARIANTS[v]]
         times = [sum(float(m["wall_s"]) for m in r["metrics"]) for r in runs[v]]
         samples = [sum(int(float(m["samples"])) for m in r["metrics"]) for r in runs[v]]
+        mean = e.mean(axis=0)
+        best = int(np.argmax(mean))
         rows.append(
             f"| {VARIANTS[v]} | {len(e)} | {e[:, 1].mean():.1%} | {e[:, -1].mean():.1%} "
-            f"± {e[:, -1].std():.1%} | {np.mean(samples):.0f} | {np.mean(times):.0f} s |"
+            f"± {e[:, -1].std():.1%} | {mean[best]:.1%} (iteration {best + 1}) | "
+            f"{' '.join(f'{x:.2f}' for x in mean)} | {np.mean(samples):.0f} | "
+            f"{np.mean(times):.0f} s |"
         )
     split_rows = []
     for v in VARIANTS:
@@ -115,6 +119,11 @@ def write_report(result: dict, docs: Path, command: str) -> Path:
             f"{parts['fit_s']:.0f} s | {parts['learner_idle_s']:.0f} s |"
         )
     seeds = sorted({r["seed"] for v in VARIANTS for r in runs[v]})
+    columns = [
+        "variant", "seeds", "test success after initialisation", "final test success",
+        "best mean", "mean per iteration", "samples", "wall-clock",
+    ]  # fmt: skip
+    header = "| " + " | ".join(columns) + " |\n" + "|---" * len(columns) + "|"
     text = f"""# Generalisation on random {task} poses (paper V-C)
 
 Produced by
@@ -133,11 +142,13 @@ test poses of the full range (evaluation seed {result["eval_seed"]}, a stream
 training never draws from). The configuration of each run is its `config.json`
 (preset `{task}` of `services/presets.py`).
 
-| variant | seeds | test success after initialisation | final test success | samples | wall-clock |
-|---|---|---|---|---|---|
+{header}
 {chr(10).join(rows)}
 
-Where the time went (summed over runs; rollout time is summed over the 2 workers):
+Wall-clock and the split below come from each run's `metrics.csv`; other work shared
+the 2 cores while these ran, so for timing see `python -m benchmarks.bench_door_run`
+in [benchmarks.md](benchmarks.md). Where the time went (summed over runs; rollout
+time is summed over the 2 workers):
 
 | variant | wall-clock | rollouts (worker time) | PI² steps | supervised fits | learner waiting |
 |---|---|---|---|---|---|
