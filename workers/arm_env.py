@@ -93,15 +93,24 @@ class ArmTask(ABC):
         """Task logic between control steps (the door's latch)."""
 
     @abstractmethod
+    def readings(self, data: mujoco.MjData) -> np.ndarray:
+        """What the cost needs of one sample after a step: [R] (copied, cheap)."""
+
+    @abstractmethod
+    def costs(self, readings: np.ndarray, t: int, U: np.ndarray, params: np.ndarray) -> np.ndarray:
+        """l(x_t, u_t) of N samples at once.  readings: [N, R], U: [N, dU] -> [N]."""
+
     def step_cost(self, data: mujoco.MjData, t: int, u: np.ndarray, params: np.ndarray) -> float:
-        """l(x_t, u_t) after the step taken at time t."""
+        """l(x_t, u_t) of one sample after the step taken at time t."""
+        return float(self.costs(self.readings(data)[None], t, u[None], params)[0])
 
     @abstractmethod
     def success(self, data: mujoco.MjData, params: np.ndarray) -> bool: ...
 
     @abstractmethod
-    def touched(self, data: mujoco.MjData) -> bool:
-        """Whether the object has been touched meaningfully (for calibrating the noise)."""
+    def touched(self, readings: np.ndarray) -> np.ndarray:
+        """readings: [N, R] -> [N] whether each sample has touched the object meaningfully
+        (for calibrating the exploration noise)."""
 
     def rollout(self, params: np.ndarray, actor: Actor, noise: np.ndarray) -> SampleBatch:
         """N rollouts in lockstep: one actor call (one batched policy forward) per step.
@@ -123,12 +132,15 @@ class ArmTask(ABC):
             u = actor(t, x, o, noise[:, t])
             X[:, t], O[:, t], U[:, t] = x, o, u
             applied = np.clip(u, self.ctrl_lo, self.ctrl_hi)
+            readings = []
             for i, d in enumerate(datas):
                 d.ctrl[:] = applied[i]
                 mujoco.mj_step(self.model, d, nstep=SUBSTEPS)
                 self.after_step(d)
-                costs[i, t] = self.step_cost(d, t, u[i], params)
-                touched[i] |= self.touched(d)
+                readings.append(self.readings(d))
+            R = np.stack(readings)
+            costs[:, t] = self.costs(R, t, u, params)
+            touched |= self.touched(R)
         success = np.array([self.success(d, params) for d in datas])
         self.last_touched = touched  # a side channel for noise calibration, not on the wire
         return SampleBatch(X=X, U=U, O=O, costs=costs, success=success)

@@ -84,13 +84,18 @@ class BottleTask(ArmTask):
         return float(np.arccos(np.clip(data.xmat[self.bottle].reshape(3, 3)[2, 2], -1.0, 1.0)))
 
     # -- cost -----------------------------------------------------------------------
-    def step_cost(self, data: mujoco.MjData, t: int, u: np.ndarray, params: np.ndarray) -> float:
+    def readings(self, data: mujoco.MjData) -> np.ndarray:
+        """[16]: qvel (7) and the bottle's three axis points (9)."""
+        return np.concatenate([data.qvel[self.arm_dofs], self.bottle_points(data).ravel()])
+
+    def costs(self, readings: np.ndarray, t: int, U: np.ndarray, params: np.ndarray) -> np.ndarray:
         w_final, w_vel, w_u = self.weights
-        qd = data.qvel[self.arm_dofs]
-        cost = w_vel * qd @ qd + w_u * np.sum((u / self.torque_scale) ** 2)
+        qd = readings[:, :7]
+        cost = w_vel * np.sum(qd**2, axis=1) + w_u * np.sum((U / self.torque_scale) ** 2, axis=1)
         if t == self.T - 1:
-            cost += w_final * np.sum((self.bottle_points(data) - self.goal_points) ** 2)
-        return float(cost)
+            points = readings[:, 7:].reshape(-1, 3, 3)
+            cost = cost + w_final * np.sum((points - self.goal_points) ** 2, axis=(1, 2))
+        return cost
 
     def success(self, data: mujoco.MjData, params: np.ndarray) -> bool:
         centre = data.xpos[self.bottle]
@@ -98,9 +103,9 @@ class BottleTask(ArmTask):
         on_table = abs(centre[2] - (TABLE_TOP + HALF[2])) < 0.01
         return bool(near and on_table and self.tilt(data) < SUCCESS_TILT)
 
-    def touched(self, data: mujoco.MjData) -> bool:
-        """Grasped or partly grasped: the bottle lifted off the table by 1 cm."""
-        return bool(data.xpos[self.bottle][2] > TABLE_TOP + HALF[2] + 0.01)
+    def touched(self, readings: np.ndarray) -> np.ndarray:
+        """Grasped or partly grasped: the bottle's middle lifted off the table by 1 cm."""
+        return readings[:, 7 + 5] > TABLE_TOP + HALF[2] + 0.01
 
     # -- demonstration ----------------------------------------------------------------
     def _hand(self, yaw: float) -> np.ndarray:

@@ -64,6 +64,16 @@ _SENSORS = """
 _EQUALITY = '<joint name="latch" joint1="door_hinge" polycoef="0 0 0 0 0"/>'
 
 
+def rotation_vector(quat: np.ndarray) -> np.ndarray:
+    """Unit quaternions [N, 4] (w, x, y, z) -> rotation vectors [N, 3], angle in (-pi, pi]."""
+    v = quat[:, 1:]
+    sin_half = np.linalg.norm(v, axis=1)
+    angle = 2.0 * np.arctan2(sin_half, quat[:, 0])
+    angle = np.where(angle > np.pi, angle - 2.0 * np.pi, angle)
+    scale = np.where(sin_half > 1e-12, angle / np.maximum(sin_half, 1e-12), 2.0)
+    return v * scale[:, None]
+
+
 def _yaw(angle: float) -> np.ndarray:
     c, s = np.cos(angle), np.sin(angle)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
@@ -110,28 +120,39 @@ class DoorTask(ArmTask):
         return float(data.qpos[self.handle_q])
 
     # -- cost -----------------------------------------------------------------------
-    def imu(self, data: mujoco.MjData) -> np.ndarray:
-        """[6]: the handle's orientation (rotation vector) and angular velocity, frame-relative."""
+    def readings(self, data: mujoco.MjData) -> np.ndarray:
+        """[16]: the IMU's frame-relative quaternion (4) and angular velocity (3), the arm's
+        joint velocities (7), the handle and door angles (2)."""
         qa, ga = self.imu_adr
-        quat = data.sensordata[qa : qa + 4]
-        rotvec = np.empty(3)
-        mujoco.mju_quat2Vel(rotvec, quat, 1.0)
-        return np.concatenate([rotvec, data.sensordata[ga : ga + 3]])
+        out = np.empty(16)
+        out[:4] = data.sensordata[qa : qa + 4]
+        out[4:7] = data.sensordata[ga : ga + 3]
+        out[7:14] = data.qvel[self.arm_dofs]
+        out[14] = data.qpos[self.handle_q]
+        out[15] = data.qpos[self.door_q]
+        return out
 
-    def step_cost(self, data: mujoco.MjData, t: int, u: np.ndarray, params: np.ndarray) -> float:
+    def imu(self, readings: np.ndarray) -> np.ndarray:
+        """[N, 16] readings -> [N, 6]: the handle's orientation as a rotation vector, and its
+        angular velocity, both relative to the door frame."""
+        return np.concatenate([rotation_vector(readings[:, :4]), readings[:, 4:7]], axis=1)
+
+    def costs(self, readings: np.ndarray, t: int, U: np.ndarray, params: np.ndarray) -> np.ndarray:
         w_imu, w_vel, w_u = self.weights
-        err = self.imu(data) - self.imu_target[t]
-        err[3:] *= 0.1  # angular velocity matters less than orientation
-        qd = data.qvel[self.arm_dofs]
-        return float(
-            w_imu * err @ err + w_vel * qd @ qd + w_u * np.sum((u / self.torque_scale) ** 2)
+        err = self.imu(readings) - self.imu_target[t]
+        err[:, 3:] *= 0.1  # angular velocity matters less than orientation
+        qd = readings[:, 7:14]
+        return (
+            w_imu * np.sum(err**2, axis=1)
+            + w_vel * np.sum(qd**2, axis=1)
+            + w_u * np.sum((U / self.torque_scale) ** 2, axis=1)
         )
 
     def success(self, data: mujoco.MjData, params: np.ndarray) -> bool:
         return self.door_angle(data) > OPEN_ANGLE
 
-    def touched(self, data: mujoco.MjData) -> bool:
-        return self.handle_angle(data) > 0.1 or self.door_angle(data) > 0.02
+    def touched(self, readings: np.ndarray) -> np.ndarray:
+        return (readings[:, 14] > 0.1) | (readings[:, 15] > 0.02)
 
     def _record_imu_target(self) -> np.ndarray:
         """The IMU readings of the demonstration on the nominal pose: [T, 6]."""
@@ -144,10 +165,10 @@ class DoorTask(ArmTask):
         for t in range(self.T):
             u = controller.act(t, self.state(data)[None], np.zeros((1, 8)))[0]
             self.step(data, u)
-            readings.append(self.imu(data))
+            readings.append(self.readings(data))
         if not self.success(data, params):
             raise RuntimeError("the nominal door demonstration does not open the door")
-        return np.array(readings)
+        return self.imu(np.array(readings))
 
     # -- demonstration ----------------------------------------------------------------
     def _world(self, params: np.ndarray, local: np.ndarray, door_angle: float = 0.0) -> np.ndarray:
