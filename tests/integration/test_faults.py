@@ -16,6 +16,7 @@ from pigps.driver import train_in_process
 from pigps.mdgps import MDGPS
 from pigps.tasks.registry import task_definition
 from proto.settings import ZenohSettings
+from services.checkpoint import read_metrics
 from services.config import save_config
 from services.learner import Learner
 from services.transport import LearnerServer
@@ -176,3 +177,40 @@ def test_router_stopped_and_restarted_everyone_reconnects_nothing_double_counted
     _, reports = _reference(config)
     assert learner.samples_total == sum(r.samples for r in reports)
     assert [r.mean_cost for r in learner.reports] == [r.mean_cost for r in reports]
+
+
+def test_slow_learner_never_gets_a_worker_link_closed(tmp_path, endpoint):
+    """A fit far longer than the link lease: the workers keep asking, nobody is dropped."""
+    lease_ms = 1000
+    config = small_config(
+        "algorithm.policy.steps=6000",  # several seconds per fit on this machine
+        f'learner_zenoh={{"listen": ["{endpoint}"], "lease_ms": {lease_ms}}}',
+        f'worker_zenoh={{"connect": ["{endpoint}"], "lease_ms": {lease_ms}}}',
+    )
+    cfg = save_config(config, tmp_path / "cfg")
+    learner = Learner(config, tmp_path / "run")
+    departures = []
+    left = learner.worker_left
+    learner.worker_left = lambda worker: (departures.append((worker, learner.algo.done)),
+                                          left(worker))  # fmt: skip
+    server = LearnerServer(learner, config.learner_zenoh)
+    log = (tmp_path / "workers.log").open("wb")
+    workers = [_spawn(["worker", "--config", str(cfg), "--id", f"w{i}"], log) for i in range(2)]
+    stop = threading.Event()
+    try:
+        started = time.monotonic()
+        learner.run(stop)
+        elapsed = time.monotonic() - started
+        for w in workers:
+            assert w.wait(timeout=60) == 0
+    finally:
+        stop.set()
+        server.close()
+        for p in workers:
+            if p.poll() is None:
+                p.kill()
+    fit_s = sum(float(row["fit_s"]) for row in read_metrics(tmp_path / "run"))
+    assert fit_s > 3 * lease_ms / 1000, f"fits took only {fit_s:.1f} s of {elapsed:.1f} s"
+    assert all(done for _, done in departures), f"a worker was dropped mid-run: {departures}"
+    _, reports = _reference(config)
+    assert learner.samples_total == sum(r.samples for r in reports)
