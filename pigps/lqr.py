@@ -213,14 +213,17 @@ def lqr_optimiser(
         cost = fit_quadratic_cost(batch.X, batch.U, batch.costs)
         mu, sigma = forward(dyn, controller)
         current = expected_cost(cost, mu, sigma)
+        predicted_gain = actual_gain = None
         if state.predicted is not None and state.previous is not None:
             predicted_gain = state.previous - state.predicted
             actual_gain = state.previous - current
             ratio = predicted_gain / (2.0 * max(1e-4, predicted_gain - actual_gain))
-            state.multiplier = float(
-                np.clip(state.multiplier * np.clip(ratio, 0.1, 10.0), 0.1, 10.0)
-            )
+            change = np.clip(ratio, 0.1, 10.0)
+            state.multiplier = float(np.clip(state.multiplier * change, 0.1, 10.0))
         result = kl_constrained_step(dyn, cost, controller, epsilon * state.multiplier)
+        if trace is not None:
+            trace.append({"multiplier": state.multiplier, "predicted_gain": predicted_gain,
+                          "actual_gain": actual_gain, "kl": result.kl})  # fmt: skip
         state.previous, state.predicted = current, result.predicted_cost
         return result.controller
 

@@ -99,3 +99,25 @@ def test_quadratic_cost_fit_matches_a_quadratic_cost():
     model = fit_quadratic_cost(X, U, costs, ridge=1e-6)
     np.testing.assert_allclose(np.diag(model.Cm[2]), [2, 2, 2, 2, 1, 1], rtol=0.05)
     np.testing.assert_allclose(model.c0[2], 2.0, atol=0.1)
+
+
+def test_lqr_optimiser_improves_a_linear_system_and_reports_its_predictions():
+    from pigps.local import optimise_local
+    from pigps.lqr import lqr_optimiser
+    from pigps.samples import SampleBatch
+    from pigps.tasks.spec import InstanceSpace, TaskSpec
+
+    spec = TaskSpec("linear", T, DX, DU, DX, InstanceSpace(("a",), [0.0], [1.0]))
+    Q = np.diag([1.0, 1.0, 0.1, 0.1])
+
+    def sample(ctrl, it):
+        X, U = simulate(ctrl, 10, seed=it)
+        costs = np.einsum("nti,ij,ntj->nt", X, Q, X) + 0.01 * np.sum(U**2, axis=2)
+        return SampleBatch(X=X, U=U, O=X, costs=costs, success=np.zeros(10, dtype=bool))
+
+    trace: list[dict] = []
+    start = LinearGaussianController.constant(T, DX, DU, 0.5)
+    _, history = optimise_local(start, sample, lqr_optimiser(1.0, spec, trace=trace), 5)
+    assert history[-1].mean_cost < 0.5 * history[0].mean_cost
+    assert len(trace) == 5 and trace[0]["predicted_gain"] is None
+    assert all(t["predicted_gain"] is not None for t in trace[1:])
