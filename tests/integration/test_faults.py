@@ -3,6 +3,7 @@
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -37,6 +38,17 @@ def _reference(config):
 
 def _spawn(args, log):
     return subprocess.Popen([*CLI, *args], cwd=ROOT, stdout=log, stderr=subprocess.STDOUT)
+
+
+def _wait_for_port(endpoint: str, timeout: float = 60.0) -> None:
+    host, port = endpoint.split("/", 1)[1].rsplit(":", 1)
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        with socket.socket() as probe:
+            if probe.connect_ex((host, int(port))) == 0:
+                return
+        time.sleep(0.1)
+    raise TimeoutError(f"nothing listens on {endpoint}")
 
 
 def _latest_iteration(run_dir) -> int:
@@ -115,8 +127,11 @@ def test_frozen_worker_loses_its_lease_and_its_late_submit_is_a_duplicate(tmp_pa
             pytest.fail("the worker to freeze never held a job")
         time.sleep(0.2)  # well inside its ~1 s rollout: nothing submitted yet
         frozen.send_signal(signal.SIGSTOP)
-        time.sleep(6.0)  # its lease (2.5 s) expires; the other worker redoes the job
+        deadline = time.monotonic() + 60  # its lease (2.5 s) expires; the job is redone
+        while learner.requeued_total < 1 and time.monotonic() < deadline:
+            time.sleep(0.05)
         assert learner.requeued_total >= 1
+        time.sleep(1.0)
         frozen.send_signal(signal.SIGCONT)
         compute.join(timeout=120)
         assert not compute.is_alive()
@@ -149,7 +164,7 @@ def test_router_stopped_and_restarted_everyone_reconnects_nothing_double_counted
     log = (tmp_path / "processes.log").open("wb")
     router_args = ["router", "--listen", endpoint]
     router = _spawn(router_args, log)
-    time.sleep(3.0)  # the router's import and bind
+    _wait_for_port(endpoint)
     learner = Learner(config, tmp_path / "run")
     server = LearnerServer(learner, config.learner_zenoh)
     stop = threading.Event()
@@ -164,6 +179,7 @@ def test_router_stopped_and_restarted_everyone_reconnects_nothing_double_counted
         router.wait()
         time.sleep(2.0)
         router = _spawn(router_args, log)  # the network heals
+        _wait_for_port(endpoint)
         compute.join(timeout=180)
         assert not compute.is_alive(), "the run did not recover from the partition"
         for w in workers:

@@ -72,18 +72,22 @@ def test_hostile_client_is_rejected_and_changes_nothing(tmp_path, endpoint):
 
     def attack() -> None:  # runs once the learner serves
         with open_session(ZenohSettings(connect=[endpoint])) as attacker:
+            # While paused, iteration 0 cannot finish: its job ids stay current, so a
+            # malformed batch is judged on its arrays, not waved off as stale.
+            for endpoint_name, payload in garbage:
+                key = getattr(keys, endpoint_name)
+                replies.extend(attacker.get(key, payload=payload, timeout=10.0))
+            learner.paused = False
             flood = encode(JobRequest(run_id=config.run_id, worker_id="flooder"))
             while learner.algo.iteration < 2 and len(floods) < 5000:
                 # Grabs a job whenever one is free and never runs it: its lease must expire.
                 floods.extend(attacker.get(keys.jobs, payload=flood, timeout=10.0))
                 time.sleep(0.002)
             replies.extend(floods)
-            for endpoint_name, payload in garbage:
-                key = getattr(keys, endpoint_name)
-                replies.extend(attacker.get(key, payload=payload, timeout=10.0))
             ask = encode(StatusRequest(run_id=config.run_id))
             status_reply.extend(attacker.get(keys.status, payload=ask, timeout=5))
 
+    learner.paused = True
     train_over_zenoh(
         learner, ZenohSettings(listen=[endpoint]), ZenohSettings(connect=[endpoint]),
         during=attack,
