@@ -126,7 +126,7 @@ def write_report(result: dict, docs: Path, command: str) -> Path:
     header = "| " + " | ".join(columns) + " |\n" + "|---" * len(columns) + "|"
     text = f"""# Generalisation on random {task} poses (paper V-C)
 
-Produced by
+Produced by `{command}`:
 
 ```
 {command}

@@ -163,7 +163,7 @@ def write_report(results: list[dict], out: Path, docs: Path, command: str) -> Pa
     header = "| " + " | ".join(columns) + " |\n" + "|---" * len(columns) + "|"
     text = f"""# Point mass: PI-GPS vs PI-GPS-W vs REPS (paper V-B, Simulation)
 
-Produced by
+Produced by `{command}`:
 
 ```
 {command}

@@ -235,7 +235,7 @@ def write_report(
     epsilon = results[0]["run"]["epsilon"]
     text = f"""# Single-instance adaptation (paper V-B)
 
-Produced by
+Produced by `{command}`:
 
 ```
 {command}
