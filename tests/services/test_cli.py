@@ -1,0 +1,51 @@
+"""The CLI as a user meets it: help everywhere, clear errors on bad arguments."""
+
+import re
+
+import pytest
+from typer.testing import CliRunner
+
+from services.cli import app
+
+runner = CliRunner()
+
+
+def _text(output: str) -> str:
+    """The message without rich's box drawing and line wrapping."""
+    return " ".join(re.sub(r"[│╭╮╰╯─]", " ", output).split())
+
+
+COMMANDS = ["train", "learner", "worker", "demos", "router", "status", "eval", "replay",
+            "experiment pointmass", "experiment single", "experiment generalization"]  # fmt: skip
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+def test_every_command_has_help(command):
+    result = runner.invoke(app, [*command.split(), "--help"])
+    assert result.exit_code == 0
+    assert "Usage" in result.output
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["train", "nope"], "no preset"),
+        (["train", "pointmass", "--set", "algorithm.epsilon=-1"], "greater"),
+        (["train", "pointmass", "--set", "algorithm.nope=1"], "Extra inputs"),
+        (["worker", "--id", "a/b"], "worker id"),
+        (["learner", "--set", "task=nope"], "unknown task"),
+        (["experiment", "single", "--cases", "nope"], "unknown cases"),
+        (["experiment", "pointmass", "--seeds", "1,x"], "comma-separated"),
+        (["experiment", "generalization", "pointmass"], "door or bottle"),
+    ],
+)
+def test_bad_arguments_fail_with_a_clear_message(args, message):
+    result = runner.invoke(app, args)
+    assert result.exit_code == 2
+    assert message in _text(result.output)
+
+
+def test_eval_refuses_a_directory_that_is_not_a_run(tmp_path):
+    result = runner.invoke(app, ["eval", str(tmp_path)])
+    assert result.exit_code == 2
+    assert "not a run directory" in _text(result.output)
