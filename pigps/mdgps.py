@@ -82,7 +82,6 @@ class _Accepted:
     precision: np.ndarray  # [M, dU, dU]
     weights: np.ndarray  # [M]
     covariance: np.ndarray  # [T, dU, dU]
-    total_cost: float
 
 
 def _replayed(O: np.ndarray, targets: np.ndarray, weights: np.ndarray,
@@ -95,7 +94,7 @@ def _replayed(O: np.ndarray, targets: np.ndarray, weights: np.ndarray,
     return _Accepted(
         update=InstanceUpdate(-1, 0.0, 0.0, empty, empty, 0),
         O=O, targets=targets, precision=precision.reshape(n * T, *covariance.shape[1:]),
-        weights=weights, covariance=covariance, total_cost=0.0,
+        weights=weights, covariance=covariance,
     )  # fmt: skip
 
 
@@ -271,7 +270,6 @@ class MDGPS:
             precision=precision.reshape(N * T, *C.shape[1:]),
             weights=sample_weights.reshape(N * T),
             covariance=C,
-            total_cost=float(batch.costs.sum()),
         )
 
     # -- global step ----------------------------------------------------------------

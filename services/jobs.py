@@ -102,8 +102,3 @@ class JobBoard:
         for jid in lost:
             self.release(jid)
         return lost
-
-    def renew(self, worker: str, now: float) -> None:
-        for lease in self._leases.values():
-            if lease.worker == worker:
-                lease.deadline = max(lease.deadline, now + self.lease_s)

@@ -45,7 +45,6 @@ class ArmTask(ABC):
         self.finger_qpos = m.jnt_qposadr[m.joint("finger_l").id]
         self.finger_dof = m.jnt_dofadr[m.joint("finger_l").id]
         self.ee_site = m.site("ee").id
-        self.point_sites = [m.site(n).id for n in ("ee_a", "ee_b", "ee_c")]
         self.ctrl_lo, self.ctrl_hi = m.actuator_ctrlrange[:, 0], m.actuator_ctrlrange[:, 1]
         self._scratch = mujoco.MjData(m)
 

@@ -17,7 +17,6 @@ import numpy as np
 from pigps.lingauss import LinearGaussianController
 from pigps.tasks.arm import DOOR
 from workers.arm_env import HOME, ArmTask
-from workers.kinematics import quat_from_matrix
 from workers.mjcf import TORQUE_LIMITS, scene_xml
 
 LATCH_RELEASE = 0.45  # rad of handle turn that frees the door
@@ -205,6 +204,3 @@ class DoorTask(ArmTask):
         return self.tracking_controller(
             q_des, qd_des, np.full(self.T, FINGER_GAP_CLOSURE), variance
         )
-
-    def frame_quat(self, params: np.ndarray) -> np.ndarray:
-        return quat_from_matrix(_yaw(params[2]))
