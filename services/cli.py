@@ -348,6 +348,9 @@ def experiment_generalization(
     eval_seed: Annotated[int, typer.Option(min=0, help="Seed of the test poses.")] = 2017,
     workers: Annotated[int, typer.Option(min=1, help="Worker processes per run.")] = 2,
     set_: SetOpt = None,
+    name: Annotated[
+        str | None, typer.Option(help="Report name (default generalization_TASK).")
+    ] = None,
     out: Annotated[Path, typer.Option(help="Where the runs go.")] = Path("runs/generalization"),
     docs: Annotated[Path, typer.Option(help="Where the table and figures go.")] = Path("docs"),
 ) -> None:
@@ -356,10 +359,12 @@ def experiment_generalization(
 
     if task not in ("door", "bottle"):
         raise typer.BadParameter(f"task must be door or bottle, got {task!r}", param_hint="TASK")
-    result = generalization.run(task, parse_seeds(seeds), out, poses, eval_seed, workers,
+    name = name or f"generalization_{task}"
+    runs_dir = out / name  # finished runs here are reused, so each report has its own
+    result = generalization.run(task, parse_seeds(seeds), runs_dir, poses, eval_seed, workers,
                                 set_ or [])  # fmt: skip
-    (out / f"{task}.json").write_text(json.dumps(result))
-    report = generalization.write_report(result, docs, _command_line())
+    (runs_dir / "result.json").write_text(json.dumps(result))
+    report = generalization.write_report(result, docs, _command_line(), name)
     typer.echo(f"wrote {report}")
 
 

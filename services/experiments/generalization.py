@@ -38,6 +38,7 @@ def _evaluate(args: tuple[str, int, int, int]) -> dict:
 
 def run(task: str, seeds: list[int], out: Path, poses: int, eval_seed: int, workers: int,
         overrides: list[str]) -> dict:  # fmt: skip
+    """Train (or reuse the finished runs in `out`) and evaluate every checkpoint."""
     console = Console(stderr=True)
     runs: dict[str, list[dict]] = {v: [] for v in VARIANTS}
     for seed in seeds:
@@ -75,20 +76,27 @@ def run(task: str, seeds: list[int], out: Path, poses: int, eval_seed: int, work
     for variant in VARIANTS:
         for r in runs[variant]:
             r["eval_success"] = by_run[r["run_dir"]]
-    return {"task": task, "poses": poses, "eval_seed": eval_seed, "runs": runs}
+    return {"task": task, "poses": poses, "eval_seed": eval_seed, "runs": runs,
+            "overrides": overrides}  # fmt: skip
 
 
-def write_report(result: dict, docs: Path, command: str) -> Path:
+def _overrides(result: dict) -> str:
+    extra = result.get("overrides") or []
+    return ", with " + ", ".join(f"`{o}`" for o in extra) if extra else ""
+
+
+def write_report(result: dict, docs: Path, command: str, name: str | None = None) -> Path:
     from services.plots import plot_curves
 
     task = result["task"]
     runs = result["runs"]
+    name = name or f"generalization_{task}"
     train = {VARIANTS[v]: np.array([[float(m["success_rate"]) for m in r["metrics"]]
                                     for r in runs[v]]) for v in VARIANTS}  # fmt: skip
     evals = {VARIANTS[v]: np.array([r["eval_success"] for r in runs[v]]) for v in VARIANTS}
     local_final = float(evals[VARIANTS["local"]][:, -1].mean())
-    fig_train = docs / "figures" / f"generalization_{task}_training.png"
-    fig_eval = docs / "figures" / f"generalization_{task}_eval.png"
+    fig_train = docs / "figures" / f"{name}_training.png"
+    fig_eval = docs / "figures" / f"{name}_eval.png"
     plot_curves(fig_train, {VARIANTS["global"]: train[VARIANTS["global"]]},
                 title=f"{task}: success of the training samples", xlabel="iteration",
                 ylabel="success rate",
@@ -140,7 +148,7 @@ per iteration) or with **local policy sampling** (the same 5 poses). Every
 iteration's checkpoint is evaluated without noise on the same {result["poses"]} random
 test poses of the full range (evaluation seed {result["eval_seed"]}, a stream
 training never draws from). The configuration of each run is its `config.json`
-(preset `{task}` of `services/presets.py`).
+(preset `{task}` of `services/presets.py`{_overrides(result)}).
 
 {header}
 {chr(10).join(rows)}
@@ -157,6 +165,6 @@ time is summed over the 2 workers):
 ![training samples](figures/{fig_train.name})
 ![test poses](figures/{fig_eval.name})
 """
-    report = docs / f"generalization_{task}.md"
+    report = docs / f"{name}.md"
     report.write_text(text)
     return report
