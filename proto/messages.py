@@ -165,6 +165,14 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
     Status,
     ErrorReply,
 )
+# What each of the learner's queryables accepts (the key names of proto.keys.Keys).
+ENDPOINTS: dict[str, tuple[type[Message], ...]] = {
+    "hello": (WorkerHello,),
+    "policy": (PolicyRequest,),
+    "jobs": (JobRequest,),
+    "results": (TrajectoryBatch,),
+    "status": (StatusRequest,),
+}
 KINDS: dict[str, type[Message]] = {m.model_fields["kind"].default: m for m in ALL_MESSAGES}
 
 

@@ -24,17 +24,16 @@ from pigps.tasks.registry import task_definition
 from proto.arrays import WireArray, pack_arrays
 from proto.codec import DecodeError, Limits, decode, encode
 from proto.messages import (
+    ENDPOINTS,
     Ack,
     ErrorReply,
     JobRequest,
-    Message,
     NoJob,
     PolicyRequest,
     PolicyUpdate,
     RolloutJob,
     RunInfo,
     Status,
-    StatusRequest,
     TrajectoryBatch,
     WorkerHello,
     batch_arrays,
@@ -51,14 +50,6 @@ from services.config import RunConfig, save_config
 from services.jobs import JobBoard, Outcome, job_id
 
 log = logging.getLogger("pigps.learner")
-
-ENDPOINTS: dict[str, tuple[type[Message], ...]] = {
-    "hello": (WorkerHello,),
-    "policy": (PolicyRequest,),
-    "jobs": (JobRequest,),
-    "results": (TrajectoryBatch,),
-    "status": (StatusRequest,),
-}
 
 
 @dataclass

@@ -11,14 +11,17 @@ import logging
 import queue
 import threading
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import zenoh
 
 from proto.codec import decode, encode
 from proto.keys import Keys
-from proto.messages import Status, StatusRequest
+from proto.messages import ENDPOINTS, Status, StatusRequest
 from proto.settings import ZenohSettings
-from services.learner import ENDPOINTS, Learner
+
+if TYPE_CHECKING:  # the router and `pigps status` need no learner (nor torch)
+    from services.learner import Learner
 
 log = logging.getLogger("pigps.transport")
 

@@ -109,16 +109,13 @@ class Worker:
     def _ensure_policy(self, version: int, stop: threading.Event) -> bool:
         if self.policy_version == version:
             return True
-        candidates = []
-        pushed = self.link.latest_policy()
+        pushed = self.link.latest_policy()  # the newest publication, if one arrived
         if pushed is not None:
-            candidates.append(pushed)
-        for raw in candidates:
             try:
-                update = decode(raw, (PolicyUpdate,), self.run_id)
+                update = decode(pushed, (PolicyUpdate,), self.run_id)
             except DecodeError:
-                continue
-            if update.policy_version == version:
+                update = None
+            if update is not None and update.policy_version == version:
                 self._load_policy(update)
                 return True
         reply = self._call("policy", PolicyRequest(run_id=self.run_id, worker_id=self.worker_id),

@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 
 from pigps.actors import controller_actor
+from tests.workers.conftest import demo_success_rate
 from workers.bottle import BottleTask
 
 
@@ -11,16 +12,7 @@ def task():
 
 
 def test_demonstrations_place_the_bottle_across_the_whole_range(task):
-    rng = np.random.default_rng(99)
-    space = task.instances
-    poses = np.vstack([space.sample(rng, 20), space.low, space.high])
-    successes = [
-        task.rollout(
-            p, controller_actor(task.demonstration(p, 1e-6)), np.zeros((1, 200, 8))
-        ).success[0]
-        for p in poses
-    ]
-    assert np.mean(successes) >= 0.9
+    assert demo_success_rate(task, seed=99) >= 0.9
 
 
 def test_randomisation_covers_exactly_the_stated_ranges(task):

@@ -3,6 +3,7 @@ import pytest
 
 from pigps.actors import controller_actor
 from pigps.tasks.arm import DOOR
+from tests.workers.conftest import demo_success_rate
 from workers.door import LATCH_RELEASE, DoorTask
 
 
@@ -18,16 +19,7 @@ def test_model_compiles_with_the_stated_dimensions(task):
 
 
 def test_demonstrations_open_the_door_across_the_whole_range(task):
-    rng = np.random.default_rng(2024)
-    space = task.instances
-    poses = np.vstack([space.sample(rng, 20), space.low, space.high])
-    successes = [
-        task.rollout(
-            p, controller_actor(task.demonstration(p, 1e-6)), np.zeros((1, 100, 8))
-        ).success[0]
-        for p in poses
-    ]
-    assert np.mean(successes) >= 0.9
+    assert demo_success_rate(task, seed=2024) >= 0.9
 
 
 def test_latch_holds_the_door_when_the_handle_is_not_turned(task):
