@@ -56,8 +56,10 @@ class JobBoard:
         return len(self._done) == len(self._ids)
 
     def lease(self, worker: str, now: float) -> str | None:
-        """The next job for `worker`, leased until now + lease_s; None when none is queued."""
-        self.expire(now)
+        """The next job for `worker`, leased until now + lease_s; None when none is queued.
+
+        Expired leases are not re-queued here: the owner calls `expire` (and counts it).
+        """
         if not self._queue:
             return None
         jid = self._queue.pop(0)

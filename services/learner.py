@@ -219,6 +219,8 @@ class Learner:
             if self.board is None:
                 return NoJob(run_id=self.config.run_id, reason="done")
             busy = self._training or self.paused
+            if not busy:
+                self._expire_leases()
             jid = None if busy else self.board.lease(worker, self.clock())
             if jid is None:
                 return NoJob(run_id=self.config.run_id, reason="wait", retry_after_s=0.05)
@@ -266,6 +268,14 @@ class Learner:
         self._inbox.put(arrival)
         return ack("accepted")
 
+    def _expire_leases(self) -> None:
+        """Re-queue jobs whose lease ran out (call with the lock held)."""
+        if self.board is None:
+            return
+        for jid in self.board.expire(self.clock()):
+            self.requeued_total += 1
+            log.warning("lease of %s expired; re-queued", jid)
+
     def worker_joined(self, worker: str) -> None:
         with self._lock:
             self.live_workers.add(worker)
@@ -306,10 +316,7 @@ class Learner:
     def step(self, timeout: float = 0.1) -> IterationReport | None:
         """Take one arrived batch (PI² step); train when the iteration is complete."""
         with self._lock:
-            if self.board is not None:
-                for jid in self.board.expire(self.clock()):
-                    self.requeued_total += 1
-                    log.warning("lease of %s expired; re-queued", jid)
+            self._expire_leases()
         try:
             arrival = self._inbox.get(timeout=timeout)
         except queue.Empty:

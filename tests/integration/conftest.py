@@ -13,10 +13,12 @@ def train_over_zenoh(
     worker_settings: ZenohSettings,
     workers: int = 2,
     during=None,
+    workers_start: threading.Event | None = None,
 ) -> list[WorkerStats]:
     """Serve `learner` over Zenoh with in-process workers until training is done.
 
-    `during`, if given, runs in its own thread while training (e.g. an attacker).
+    `during`, if given, runs in its own thread while training (e.g. an attacker); the
+    workers wait for `workers_start`, if given, before they ask for work.
     """
     server = LearnerServer(learner, learner_settings)
     stop = threading.Event()
@@ -24,7 +26,13 @@ def train_over_zenoh(
     links = [ZenohLink(worker_settings, run_id, f"w{i}") for i in range(workers)]
     pool = [Worker(link, run_id, f"w{i}") for i, link in enumerate(links)]
     stats: list[WorkerStats] = []
-    threads = [threading.Thread(target=lambda w=w: stats.append(w.run(stop))) for w in pool]
+
+    def serve(worker: Worker) -> None:
+        if workers_start is not None:
+            workers_start.wait(timeout=60)
+        stats.append(worker.run(stop))
+
+    threads = [threading.Thread(target=serve, args=(w,)) for w in pool]
     side = threading.Thread(target=during) if during else None
     try:
         for t in threads:

@@ -130,7 +130,9 @@ def test_frozen_worker_loses_its_lease_and_its_late_submit_is_a_duplicate(tmp_pa
         deadline = time.monotonic() + 60  # its lease (2.5 s) expires; the job is redone
         while learner.requeued_total < 1 and time.monotonic() < deadline:
             time.sleep(0.05)
-        assert learner.requeued_total >= 1
+        with learner._lock:
+            leases = learner.board and {k: v.worker for k, v in learner.board._leases.items()}
+        assert learner.requeued_total >= 1, f"iteration {learner.algo.iteration}, {leases}"
         time.sleep(1.0)
         frozen.send_signal(signal.SIGCONT)
         compute.join(timeout=120)

@@ -5,6 +5,7 @@ result equals that of an undisturbed in-process run with the same seeds.
 """
 
 import os
+import threading
 import time
 
 import msgpack
@@ -79,6 +80,9 @@ def test_hostile_client_is_rejected_and_changes_nothing(tmp_path, endpoint):
                 replies.extend(attacker.get(key, payload=payload, timeout=10.0))
             learner.paused = False
             flood = encode(JobRequest(run_id=config.run_id, worker_id="flooder"))
+            # The flooder grabs a job before the workers start, so its lease must expire.
+            floods.extend(attacker.get(keys.jobs, payload=flood, timeout=10.0))
+            workers_start.set()
             while learner.algo.iteration < 2 and len(floods) < 5000:
                 # Grabs a job whenever one is free and never runs it: its lease must expire.
                 floods.extend(attacker.get(keys.jobs, payload=flood, timeout=10.0))
@@ -88,9 +92,10 @@ def test_hostile_client_is_rejected_and_changes_nothing(tmp_path, endpoint):
             status_reply.extend(attacker.get(keys.status, payload=ask, timeout=5))
 
     learner.paused = True
+    workers_start = threading.Event()
     train_over_zenoh(
         learner, ZenohSettings(listen=[endpoint]), ZenohSettings(connect=[endpoint]),
-        during=attack,
+        during=attack, workers_start=workers_start,
     )  # fmt: skip
 
     assert learner.algo.done
