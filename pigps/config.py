@@ -55,6 +55,24 @@ class AlgorithmConfig(_Strict):
     cov_floor: float = Field(
         1e-6, gt=0, description="Minimum eigenvalue of every optimised covariance."
     )
+    noise_smoothing: float = Field(
+        0.0,
+        ge=0,
+        le=50,
+        description=(
+            "Standard deviation, in time steps, of the Gaussian filter applied to the "
+            "exploration noise over time (0: white noise)."
+        ),
+    )
+    covariance_damping: float = Field(
+        0.0,
+        ge=0,
+        description=(
+            "PI² covariance update: the old covariance scaled by the damped "
+            "maximum-likelihood factor, its power 1/damping (reference implementation: 2); "
+            "0 takes the weighted sample covariance itself, floored at cov_floor."
+        ),
+    )
     kl_penalty: float = Field(
         0.0,
         ge=0,

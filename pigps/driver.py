@@ -38,7 +38,9 @@ def request_actor(request: RolloutRequest, policy: GlobalPolicy) -> Actor:
 def execute(sim: Simulator, request: RolloutRequest, policy: GlobalPolicy) -> SampleBatch:
     """Run one request: its explicit noise comes from its seed, so this is reproducible."""
     spec = sim.spec
-    noise = standard_noise(request.seed, request.n_samples, spec.T, spec.dU)
+    noise = standard_noise(
+        request.seed, request.n_samples, spec.T, spec.dU, request.noise_smoothing
+    )
     return sim.rollout(request.params, request_actor(request, policy), noise)
 
 

@@ -35,7 +35,8 @@ class RolloutRequest:
 
     params: [dP] instance parameters; mode: which policy to sample (the local
     `controller`, or the global policy of `policy_version` with its covariance scaled
-    by `noise_scale`); seed: the seed of the explicit noise and of the simulator.
+    by `noise_scale`); seed: the seed of the explicit noise and of the simulator;
+    noise_smoothing: its temporal smoothing (`pigps.samples.standard_noise`).
     """
 
     iteration: int
@@ -47,6 +48,7 @@ class RolloutRequest:
     noise_scale: float
     policy_version: int
     controller: LinearGaussianController | None = None
+    noise_smoothing: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -188,6 +190,7 @@ class MDGPS:
                     noise_scale=1.0,
                     policy_version=self.policy_version,
                     controller=self.local[i] if mode == "local" else None,
+                    noise_smoothing=self.config.noise_smoothing,
                 )
                 for i, params in enumerate(self._instances(phase))
             ]
@@ -221,6 +224,10 @@ class MDGPS:
         prec = np.linalg.inv(self.policy.cov)
         return self.config.kl_penalty * 0.5 * np.einsum("ntu,uv,ntv->nt", err, prec, err)
 
+    def _sampling_cov(self, request: RolloutRequest, T: int) -> np.ndarray:
+        """The covariance the global policy's samples were drawn with: [T, dU, dU]."""
+        return np.broadcast_to(request.noise_scale * self.policy.cov, (T, *self.policy.cov.shape))
+
     def _pi2(self, request: RolloutRequest, batch: SampleBatch) -> _Accepted:
         cfg = self.config
         N, T = batch.costs.shape
@@ -241,7 +248,10 @@ class MDGPS:
             eta, kl, clamped = temps.eta.repeat(T), temps.kl.repeat(T), temps.clamped.repeat(T)
             targets = batch.U
         else:
-            result = pi2_step(kbar, costs, cfg.epsilon, cfg.cov_floor)
+            C_old = controller.C if request.mode == "local" else self._sampling_cov(request, T)
+            result = pi2_step(
+                kbar, costs, cfg.epsilon, cfg.cov_floor, C_old, cfg.covariance_damping
+            )
             weights, C = result.temperatures.weights, result.C
             eta, kl = result.temperatures.eta, result.temperatures.kl
             clamped = result.temperatures.clamped

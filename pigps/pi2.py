@@ -156,12 +156,41 @@ def weighted_moments(
     return k, floor_covariance(C, cov_floor)
 
 
-def pi2_step(kbar: np.ndarray, costs: np.ndarray, epsilon: float, cov_floor: float) -> PI2Result:
+def damp_covariance(C_ml: np.ndarray, C_old: np.ndarray, damping: float) -> np.ndarray:
+    """Keep the old covariance's shape and shrink (or grow) it by a damped scalar.
+
+    C_new_t = m_t^(1/damping) C_old_t with m_t = tr(C_old_t^-1 C_ml_t) / dU, the
+    maximum-likelihood scale of C_old_t for the weighted samples. A weighted covariance
+    of N samples concentrated on a few of them is rank-deficient when those few are
+    fewer than dU: taken as it is, it stops exploring in the missing directions and
+    its inverse (the supervised fit's precision) is meaningless there. The damped
+    scale keeps every direction explored and shrinks the noise gradually (damping > 1
+    slows the shrinking; the reference implementation uses 2).
+    C_ml, C_old: [T, dU, dU] -> [T, dU, dU].
+    """
+    if not damping > 0:
+        raise ValueError(f"damping must be positive, got {damping}")
+    dU = C_old.shape[-1]
+    m = np.einsum("tuv,tvu->t", np.linalg.inv(C_old), C_ml) / dU
+    return np.maximum(m, 1e-300)[:, None, None] ** (1.0 / damping) * C_old
+
+
+def pi2_step(
+    kbar: np.ndarray,
+    costs: np.ndarray,
+    epsilon: float,
+    cov_floor: float,
+    C_old: np.ndarray | None = None,
+    damping: float = 0.0,
+) -> PI2Result:
     """One KL-constrained PI² update of the feedforward terms and covariances.
 
     kbar: [N, T, dU] sampled feedforward controls (u - K x for a local controller,
         u - mean of the global policy when the old policy is the global one).
     costs: [N, T] per-step costs l_it (already augmented by any KL penalty).
+    C_old: [T, dU, dU] the sampling covariances; with damping > 0 the new covariance
+        is C_old scaled (`damp_covariance`), with damping 0 the weighted
+        maximum-likelihood estimate, floored at cov_floor.
     """
     kbar = np.asarray(kbar, dtype=np.float64)
     costs = np.asarray(costs, dtype=np.float64)
@@ -171,4 +200,8 @@ def pi2_step(kbar: np.ndarray, costs: np.ndarray, epsilon: float, cov_floor: flo
         raise ValueError("sampled controls must be finite")
     temps = solve_temperatures(cost_to_go(costs), epsilon)
     k, C = weighted_moments(kbar, temps.weights, cov_floor)
+    if damping > 0:
+        if C_old is None or C_old.shape != C.shape:
+            raise ValueError(f"covariance damping needs C_old of shape {C.shape}")
+        C = floor_covariance(damp_covariance(C, C_old, damping), cov_floor)
     return PI2Result(k=k, C=C, temperatures=temps)

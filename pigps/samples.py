@@ -5,13 +5,30 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.ndimage import convolve1d
 
 from pigps.tasks.spec import TaskSpec
 
 
-def standard_noise(seed: int, n: int, T: int, dU: int) -> np.ndarray:
-    """The explicit exploration noise of a job: [n, T, dU] standard normal from `seed`."""
-    return np.random.default_rng(seed).standard_normal((n, T, dU))
+def standard_noise(seed: int, n: int, T: int, dU: int, smoothing: float = 0.0) -> np.ndarray:
+    """The explicit exploration noise of a job: [n, T, dU] from `seed`, unit variance.
+
+    smoothing: the standard deviation, in time steps, of a Gaussian kernel the white
+    noise is filtered with (0: white). Each value stays standard normal, neighbours
+    become correlated: at 20 Hz, white torque noise mostly cancels out before the arm
+    moves, while smoothed noise of the same variance moves the hand coherently.
+    """
+    if smoothing < 0:
+        raise ValueError(f"noise smoothing must be >= 0, got {smoothing}")
+    rng = np.random.default_rng(seed)
+    if smoothing == 0:
+        return rng.standard_normal((n, T, dU))
+    pad = int(np.ceil(4 * smoothing))
+    kernel = np.exp(-0.5 * (np.arange(-pad, pad + 1) / smoothing) ** 2)
+    kernel /= np.sqrt(np.sum(kernel**2))  # unit variance after filtering
+    # Filter a longer sequence and keep the middle, so the ends are as smooth as the rest.
+    white = rng.standard_normal((n, T + 2 * pad, dU))
+    return convolve1d(white, kernel, axis=1, mode="constant")[:, pad : pad + T]
 
 
 @dataclass(frozen=True)

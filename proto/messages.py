@@ -72,7 +72,8 @@ class RolloutJob(Message):
     """Roll out `n_samples` of one instance with the policy of `policy_version`.
 
     mode local: act with `controller` (K, k, C); mode global: the global policy with its
-    covariance scaled by `noise_scale`. The explicit noise comes from `seed`.
+    covariance scaled by `noise_scale`. The explicit noise comes from `seed`, filtered
+    over time with a Gaussian of `noise_smoothing` steps (0: white).
     """
 
     kind: Literal["job"] = "job"
@@ -84,6 +85,7 @@ class RolloutJob(Message):
     n_samples: Annotated[int, Field(ge=1, le=10_000)]
     seed: Count
     noise_scale: Annotated[float, Field(ge=0)]
+    noise_smoothing: Annotated[float, Field(ge=0, le=50)] = 0.0
     lease_s: Annotated[float, Field(gt=0)]
     controller: ArrayMap | None = None
 

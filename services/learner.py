@@ -166,6 +166,7 @@ class Learner:
             n_samples=r.n_samples,
             seed=r.seed,
             noise_scale=r.noise_scale,
+            noise_smoothing=r.noise_smoothing,
             lease_s=self.config.service.lease_s,
             controller=pack_arrays(r.controller.to_arrays()) if r.controller else None,
         )

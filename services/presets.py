@@ -30,8 +30,11 @@ PRESETS: dict[str, dict] = {
             "instances_per_iteration": 5,
             "epsilon": 1.0,
             "initial_variance": 3.0,
-            # PI² shrinks C to ~0.1 Nm^2 during initialisation; random poses need more.
-            "global_noise_scale": 10.0,
+            # Smoothed noise moves the hand coherently (white torque noise at 20 Hz mostly
+            # cancels out); damped covariances keep all 8 torque directions explored.
+            # docs/generalization_door_ablation.md measures both.
+            "noise_smoothing": 2.0,
+            "covariance_damping": 2.0,
             "policy": {"hidden": [128, 128], "lr_init": 5e-3, "lr_global": 1e-3, "steps": 2000},
         },
     },

@@ -238,6 +238,7 @@ def request_from_job(job: RolloutJob) -> RolloutRequest:
         n_samples=job.n_samples,
         seed=job.seed,
         noise_scale=job.noise_scale,
+        noise_smoothing=job.noise_smoothing,
         policy_version=job.policy_version,
         controller=controller,
     )

@@ -40,12 +40,15 @@ SPECS = {"door": DOOR, "bottle": BOTTLE}
 def demo_poses(spec: TaskSpec, n: int = 5) -> np.ndarray:
     """The n demonstrated poses: the centre, then corners of the box at 60% of its range.
 
-    -> [n, 3]
+    The first four corners are a regular tetrahedron (x * y * yaw > 0), so five demos
+    vary every pose parameter independently: with corners like (1, 1, 1), (-1, -1, -1),
+    (1, -1, -1), (-1, 1, 1), y and yaw would move together and the global policy would
+    never see a door whose yaw and offset disagree. -> [n, 3]
     """
     space = spec.instances
     half = 0.3 * (space.high - space.low)
-    corners = np.array([[1, 1, 1], [-1, -1, -1], [1, -1, -1], [-1, 1, 1], [1, 1, -1],
-                        [-1, -1, 1], [1, -1, 1], [-1, 1, -1]])  # fmt: skip
+    corners = np.array([[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1],
+                        [-1, -1, -1], [-1, 1, 1], [1, -1, 1], [1, 1, -1]])  # fmt: skip
     poses = [space.center] + [space.center + c * half for c in corners]
     if not 1 <= n <= len(poses):
         raise ValueError(f"between 1 and {len(poses)} demonstrated poses, got {n}")

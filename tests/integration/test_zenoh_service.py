@@ -29,7 +29,8 @@ def _serve(learner, endpoint):
 
 
 def test_training_over_zenoh_equals_the_in_process_driver(tmp_path, endpoint):
-    config = small_config()
+    # Smoothed noise and damped covariances: both must reach the workers over the wire.
+    config = small_config("algorithm.noise_smoothing=1.5", "algorithm.covariance_damping=2")
     learner = Learner(config, tmp_path)
     stats = train_over_zenoh(
         learner, ZenohSettings(listen=[endpoint]), ZenohSettings(connect=[endpoint])

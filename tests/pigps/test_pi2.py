@@ -8,7 +8,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from pigps.pi2 import PI2Warning, cost_to_go, floor_covariance, pi2_step, solve_temperatures
+from pigps.pi2 import (
+    PI2Warning,
+    cost_to_go,
+    damp_covariance,
+    floor_covariance,
+    pi2_step,
+    solve_temperatures,
+)
 
 N_T = st.tuples(st.integers(2, 30), st.integers(1, 40))
 
@@ -128,3 +135,40 @@ def test_floor_covariance_only_raises_small_eigenvalues():
     C = np.diag([1e-9, 0.5, 2.0])[None]
     floored = floor_covariance(C, 1e-3)
     np.testing.assert_allclose(np.linalg.eigvalsh(floored)[0], [1e-3, 0.5, 2.0])
+
+
+def test_damped_covariance_keeps_the_old_shape_and_full_rank():
+    rng = np.random.default_rng(3)
+    du, t = 8, 5
+    A = rng.normal(size=(t, du, du))
+    C_old = A @ np.swapaxes(A, 1, 2) + du * np.eye(du)
+    # Weights on 3 of 10 samples: the weighted covariance has rank 2 in 8 dimensions.
+    kbar = rng.normal(size=(10, t, du))
+    costs = np.zeros((10, t))
+    costs[3:] = 5.0
+    plain = pi2_step(kbar, costs, 1.0, 1e-9)
+    damped = pi2_step(kbar, costs, 1.0, 1e-9, C_old=C_old, damping=2.0)
+
+    def conditioning(C):
+        w = np.linalg.eigvalsh(C)
+        return w[:, 0] / w[:, -1]
+
+    assert (conditioning(plain.C) < 0.05 * conditioning(C_old)).all(), "needs a collapse"
+    np.testing.assert_allclose(conditioning(damped.C), conditioning(C_old), rtol=1e-9)
+    np.testing.assert_allclose(plain.k, damped.k)
+    ratio = damped.C / C_old
+    np.testing.assert_allclose(ratio, ratio[:, :1, :1] * np.ones((1, du, du)), rtol=1e-9)
+    m = np.einsum("tuv,tvu->t", np.linalg.inv(C_old), plain.C) / du
+    np.testing.assert_allclose(ratio[:, 0, 0], np.sqrt(m), rtol=1e-6)
+    assert (ratio[:, 0, 0] < 1).all(), "concentrated weights shrink the noise"
+
+
+def test_damping_one_is_the_maximum_likelihood_scale_and_a_match_is_a_fixed_point():
+    C_old = np.tile(np.diag([1.0, 4.0]), (3, 1, 1))
+    np.testing.assert_allclose(damp_covariance(C_old, C_old, 2.0), C_old)
+    np.testing.assert_allclose(damp_covariance(0.25 * C_old, C_old, 1.0), 0.25 * C_old)
+    np.testing.assert_allclose(damp_covariance(0.25 * C_old, C_old, 2.0), 0.5 * C_old)
+    with pytest.raises(ValueError, match="damping"):
+        damp_covariance(C_old, C_old, 0.0)
+    with pytest.raises(ValueError, match="C_old"):
+        pi2_step(np.zeros((4, 3, 2)), np.ones((4, 3)), 1.0, 1e-6, damping=2.0)
