@@ -160,3 +160,19 @@ def test_replay_is_used_and_survives_a_checkpoint():
     assert [r.fit_final_loss for r in a] == [r.fit_final_loss for r in b]
     c = train_in_process(plain, SIM)
     assert [r.fit_final_loss for r in c][2:] != [r.fit_final_loss for r in a]
+
+
+def test_smoothing_reaches_the_requests_and_damping_keeps_the_sampling_shape():
+    algo = _algo(noise_smoothing=1.5, covariance_damping=2.0, init_iterations=1)
+    assert all(r.noise_smoothing == 1.5 for r in algo.plan())
+    for request in algo.plan():  # local phase: shaped like the controller's covariance
+        algo.submit(request.instance, execute(SIM, request, algo.policy))
+    algo.finish_iteration()
+    cov = algo.policy.cov
+    for request in algo.plan():  # global phase: a scalar multiple of C_pi at every step
+        assert request.mode == "global"
+        algo.submit(request.instance, execute(SIM, request, algo.policy))
+        C = algo._accepted[request.instance].covariance
+        scale = C[:, 0, 0] / cov[0, 0]
+        np.testing.assert_allclose(C, scale[:, None, None] * cov[None], rtol=1e-8, atol=1e-12)
+        assert (scale > 0).all()
