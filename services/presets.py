@@ -48,12 +48,14 @@ PRESETS: dict[str, dict] = {
             "after_init": "global",
             "instances_per_iteration": 5,
             "epsilon": 1.0,
-            "initial_variance": 5.0,
+            "initial_variance": 1.0,
             "noise_smoothing": 2.0,
             "covariance_damping": 2.0,
             "continuation_iterations": 15,
             "continuation_start": 0.3,
-            "policy": {"hidden": [128, 128], "lr_init": 5e-3, "lr_global": 1e-4, "steps": 2000},
+            # 200 steps with grasp and release: the network needs more capacity and a
+            # longer fit than the door's to imitate the local controllers at all.
+            "policy": {"hidden": [256, 256], "lr_init": 5e-3, "lr_global": 1e-4, "steps": 6000},
         },
     },
 }
