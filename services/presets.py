@@ -32,9 +32,12 @@ PRESETS: dict[str, dict] = {
             "initial_variance": 3.0,
             # Smoothed noise moves the hand coherently (white torque noise at 20 Hz mostly
             # cancels out); damped covariances keep all 8 torque directions explored.
-            # docs/generalization_door_ablation.md measures both.
+            # docs/generalization_door_white.md measures the run without both.
             "noise_smoothing": 2.0,
             "covariance_damping": 2.0,
+            # Paper IV-C: the local steps' cost includes a KL penalty against the global
+            # policy, so the local controllers stay imitable.
+            "kl_penalty": 0.1,
             "policy": {"hidden": [128, 128], "lr_init": 5e-3, "lr_global": 1e-3, "steps": 2000},
         },
     },
