@@ -236,17 +236,22 @@ def eval_(
         int, typer.Option(min=0, help="Evaluation seed (distinct from training's).")
     ] = 2017,
     iteration: Annotated[int | None, typer.Option(help="Checkpoint (default: the latest).")] = None,
+    demonstrated: Annotated[
+        bool, typer.Option(help="Evaluate on the run's demonstrated poses instead.")
+    ] = False,
 ) -> None:
     """Success rate of a run's noiseless global policy on random poses; writes eval.json."""
     from services.evaluate import evaluate
 
     try:
-        result = evaluate(run_dir, poses, seed, iteration)
+        result = evaluate(run_dir, poses, seed, iteration, demonstrated)
     except (FileNotFoundError, ValueError) as exc:
         raise typer.BadParameter(str(exc), param_hint="RUN_DIR") from None
-    name = "eval.json" if iteration is None else f"eval_{iteration:04d}.json"
+    stem = "eval_demonstrated" if demonstrated else "eval"
+    name = f"{stem}.json" if iteration is None else f"{stem}_{iteration:04d}.json"
     (run_dir / name).write_text(json.dumps(result, indent=2))
-    typer.echo(f"success {result['success_rate']:.1%} on {poses} poses (seed {seed}); "
+    where = "demonstrated poses" if demonstrated else f"poses (seed {seed})"
+    typer.echo(f"success {result['success_rate']:.1%} on {result['poses']} {where}; "
                f"mean cost {result['mean_cost']:.3f}; wrote {run_dir / name}")  # fmt: skip
 
 

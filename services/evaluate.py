@@ -50,21 +50,31 @@ def evaluation_poses(space, n: int, seed: int = DEFAULT_EVAL_SEED) -> np.ndarray
     return space.sample(np.random.default_rng(derive_seed(EVAL_STREAM, seed)), n)
 
 
+def demonstrated_poses(run_dir: Path, iteration: int | None = None) -> np.ndarray:
+    """The run's fixed (demonstrated) instances, as its checkpoint records them: [I, dP]."""
+    return np.atleast_2d(load_file(str(checkpoint_path(run_dir, iteration)))["fixed_instances"])
+
+
 def evaluate(run_dir: Path, poses: int, seed: int = DEFAULT_EVAL_SEED,
-             iteration: int | None = None) -> dict:  # fmt: skip
-    """The noiseless global policy on `poses` random poses of the full range."""
+             iteration: int | None = None, demonstrated: bool = False) -> dict:  # fmt: skip
+    """The noiseless global policy on `poses` random poses of the full range, or on the
+    run's demonstrated poses (does the policy reproduce what it was initialised from?)."""
     from pigps.driver import evaluate_policy
     from workers.tasks import make_simulator
 
     config, policy = load_policy(run_dir, iteration)
     sim = make_simulator(config.task, dict(config.task_options))
-    test = evaluation_poses(sim.spec.instances, poses, seed)
+    if demonstrated:
+        test = demonstrated_poses(run_dir, iteration)
+    else:
+        test = evaluation_poses(sim.spec.instances, poses, seed)
     success, cost = evaluate_policy(sim, policy, test)
     return {
         "run_dir": str(run_dir),
         "iteration": iteration,
-        "poses": poses,
-        "seed": seed,
+        "poses": len(test),
+        "demonstrated": demonstrated,
+        "seed": None if demonstrated else seed,
         "success_rate": float(success.mean()),
         "mean_cost": float(cost.mean()),
         "success": success.tolist(),

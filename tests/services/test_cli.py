@@ -49,3 +49,24 @@ def test_eval_refuses_a_directory_that_is_not_a_run(tmp_path):
     result = runner.invoke(app, ["eval", str(tmp_path)])
     assert result.exit_code == 2
     assert "not a run directory" in _text(result.output)
+
+
+def test_eval_on_random_and_on_demonstrated_poses(tmp_path):
+    import json
+
+    import numpy as np
+
+    from services.inprocess import train_local
+    from tests.conftest import small_config
+
+    learner, _ = train_local(small_config(), tmp_path, workers=1)
+    result = runner.invoke(app, ["eval", str(tmp_path), "--poses", "3"])
+    assert result.exit_code == 0, result.output
+    random = json.loads((tmp_path / "eval.json").read_text())
+    assert random["poses"] == 3 and len(random["success"]) == 3
+    result = runner.invoke(app, ["eval", str(tmp_path), "--demonstrated", "--iteration", "1"])
+    assert result.exit_code == 0, result.output
+    assert "demonstrated poses" in result.output
+    demo = json.loads((tmp_path / "eval_demonstrated_0001.json").read_text())
+    np.testing.assert_allclose(demo["instances"], learner.algo.fixed_instances)
+    assert demo["iteration"] == 1 and demo["seed"] is None
