@@ -19,6 +19,7 @@ from proto.codec import encode
 from proto.keys import Keys
 from proto.messages import JobRequest, StatusRequest, TrajectoryBatch
 from proto.settings import ZenohSettings
+from proto.version import PROTOCOL_VERSION
 from services.learner import Learner
 from services.transport import open_session
 from tests.conftest import small_config
@@ -45,7 +46,9 @@ def _garbage(run_id: str) -> list[tuple[str, bytes]]:
         os.urandom(256),
         valid[: len(valid) // 2],
         b"\x00" * (2 * 1024 * 1024),  # over the learner's decode limit below
-        msgpack.packb({"kind": "batch", "protocol_version": 1, "run_id": run_id, "x": 1}),
+        msgpack.packb(
+            {"kind": "batch", "protocol_version": PROTOCOL_VERSION, "run_id": run_id, "x": 1}
+        ),
         msgpack.packb({"kind": "rce", "payload": "__import__('os')"}),
         encode(JobRequest(run_id="another-run", worker_id="mallory")),
         _batch(run_id, X=WireArray.of(np.zeros((8, 100, 5)))),
