@@ -240,7 +240,7 @@ def eval_(
         bool, typer.Option(help="Evaluate on the run's demonstrated poses instead.")
     ] = False,
 ) -> None:
-    """Success rate of a run's noiseless global policy on random poses; writes eval.json."""
+    """Success rate of a run's noiseless policy on random (or demonstrated) poses; writes JSON."""
     from services.evaluate import evaluate
 
     try:

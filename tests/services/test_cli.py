@@ -1,11 +1,15 @@
 """The CLI as a user meets it: help everywhere, clear errors on bad arguments."""
 
+import json
 import re
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
 from services.cli import app
+from services.inprocess import train_local
+from tests.conftest import small_config
 
 runner = CliRunner()
 
@@ -52,13 +56,6 @@ def test_eval_refuses_a_directory_that_is_not_a_run(tmp_path):
 
 
 def test_eval_on_random_and_on_demonstrated_poses(tmp_path):
-    import json
-
-    import numpy as np
-
-    from services.inprocess import train_local
-    from tests.conftest import small_config
-
     learner, _ = train_local(small_config(), tmp_path, workers=1)
     result = runner.invoke(app, ["eval", str(tmp_path), "--poses", "3"])
     assert result.exit_code == 0, result.output
