@@ -38,6 +38,9 @@ PRESETS: dict[str, dict] = {
             # Paper IV-C: the local steps' cost includes a KL penalty against the global
             # policy, so the local controllers stay imitable.
             "kl_penalty": 0.1,
+            # Fit on the last 4 iterations' optimised controls too: with only 5 new poses
+            # per iteration, each fit alone forgets the poses before.
+            "replay_iterations": 4,
             "policy": {"hidden": [128, 128], "lr_init": 5e-3, "lr_global": 1e-3, "steps": 2000},
         },
     },

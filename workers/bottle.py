@@ -137,14 +137,13 @@ class BottleTask(ArmTask):
         q = HOME
         waypoints = []
         pick_yaw = self._reachable_yaw(above, yaw)
-        # No long holds: a time-invariant global policy cannot tell from a resting state
-        # how long to keep resting, so every pause in the demonstration would become a
-        # fixed point it never leaves. The fingers close during the last of the descent
-        # and open as the bottle touches down.
+        # The fingers close as the hand reaches the grasp height and open as the bottle
+        # touches down. Closing earlier, their friction on the bottle stopped the descent
+        # and the arm rested on the bottle until the path rose again: a pause, and so a
+        # fixed point of the global policy (see `path`).
         for t, pos, hand_yaw in (
-            (30, above, pick_yaw), (50, grasp, pick_yaw), (56, grasp, pick_yaw),
-            (80, lifted, pick_yaw), (120, over_goal, None), (140, place, None),
-            (146, place, None), (175, retreat, None),
+            (30, above, pick_yaw), (50, grasp, pick_yaw), (80, lifted, pick_yaw),
+            (120, over_goal, None), (140, place, None), (175, retreat, None),
         ):  # fmt: skip
             if hand_yaw is None:  # after the grasp: keep the hand's yaw reachable
                 hand_yaw = self._reachable_yaw(over_goal, pick_yaw)
@@ -152,6 +151,6 @@ class BottleTask(ArmTask):
             waypoints.append((t, q))
         q_des, qd_des = self.path(waypoints)
         closed = np.zeros(self.T)
-        closed[44:141] = 0.046
+        closed[50:140] = self.model.jnt_range[self.model.joint("finger_l").id, 1]
         squeeze = np.where(closed > 0, 12.0, -3.0)
         return self.tracking_controller(q_des, qd_des, closed, variance, finger_force=squeeze)
