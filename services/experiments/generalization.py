@@ -13,13 +13,15 @@ from __future__ import annotations
 import csv
 import json
 import multiprocessing
+import shutil
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
 from rich.console import Console
 
-from services.config import load_config
+from services.checkpoint import load_demos
+from services.config import RunConfig, load_config
 from services.launcher import launch
 from services.presets import preset
 
@@ -36,9 +38,46 @@ def _evaluate(args: tuple[str, int, int, int]) -> dict:
     return evaluate(Path(run_dir), poses, seed, iteration)
 
 
+def _finished(run_dir: Path, config: RunConfig) -> bool:
+    latest = run_dir / "checkpoints" / "latest.json"
+    return latest.exists() and json.loads(latest.read_text())["iteration"] == (
+        config.algorithm.iterations
+    )
+
+
+def _stale(run_dir: Path, config: RunConfig) -> str | None:
+    """Why an earlier run in run_dir is not this configuration's, or None if it is."""
+    from workers.demos import record_demos
+
+    saved_file = run_dir / "config.json"
+    if not saved_file.exists():
+        return None
+    saved = RunConfig.model_validate_json(saved_file.read_text())
+    # The Zenoh endpoints differ run to run (a free port each); the rest must agree.
+    fields = ("task", "task_options", "algorithm")
+    if any(getattr(saved, f) != getattr(config, f) for f in fields):
+        return "its configuration differs"
+    demos = load_demos(run_dir)
+    if demos is not None:
+        poses, controllers, _ = record_demos(
+            config.task, dict(config.task_options), config.algorithm.initial_variance
+        )
+        same = np.allclose(demos[0], poses) and all(
+            np.allclose(a.k, b.k) and np.allclose(a.K, b.K)
+            for a, b in zip(demos[1], controllers, strict=True)
+        )
+        if not same:
+            return "the demonstrations have changed since"
+    return None
+
+
 def run(task: str, seeds: list[int], out: Path, poses: int, eval_seed: int, workers: int,
         overrides: list[str]) -> dict:  # fmt: skip
-    """Train (or reuse the finished runs in `out`) and evaluate every checkpoint."""
+    """Train (or reuse the finished runs in `out`) and evaluate every checkpoint.
+
+    A run in `out` is reused only if it was trained with this configuration and these
+    demonstrations; a stale one is deleted and trained again.
+    """
     console = Console(stderr=True)
     runs: dict[str, list[dict]] = {v: [] for v in VARIANTS}
     for seed in seeds:
@@ -49,10 +88,11 @@ def run(task: str, seeds: list[int], out: Path, poses: int, eval_seed: int, work
                            f"algorithm.after_init={variant}", *overrides],
                 base=preset(task),
             )  # fmt: skip
-            done = (run_dir / "checkpoints" / "latest.json").exists() and json.loads(
-                (run_dir / "checkpoints" / "latest.json").read_text()
-            )["iteration"] == config.algorithm.iterations
-            if not done:
+            reason = _stale(run_dir, config)
+            if reason is not None:
+                console.print(f"[yellow]retraining {run_dir}: {reason}")
+                shutil.rmtree(run_dir)
+            if not _finished(run_dir, config):
                 console.print(f"[bold]training {task}, {VARIANTS[variant]}, seed {seed}")
                 code = launch(config, run_dir, workers, log_level="WARNING", console=console)
                 if code != 0:
