@@ -20,7 +20,7 @@ from pigps.samples import SampleBatch
 from pigps.tasks.arm import DU, DX
 from pigps.tasks.spec import TaskSpec
 from pigps.types import Actor
-from workers.kinematics import solve_ik
+from workers.kinematics import min_jerk, solve_ik
 from workers.mjcf import ARM_JOINTS, ARM_SENSOR_DIM, SUBSTEPS
 
 # Joint-space PD gains of the demonstration controllers (the fixed feedback K).
@@ -36,8 +36,9 @@ class ArmTask(ABC):
     spec_template: TaskSpec  # dimensions, horizon and instance space (pigps.tasks.arm)
     nominal: np.ndarray  # the demonstrated pose of the single-instance experiments
 
-    def __init__(self, xml: str):
+    def __init__(self, xml: str, demo_pauses: bool = False):
         self.spec = self.spec_template
+        self.demo_pauses = demo_pauses
         self.name, self.T, self.instances = self.spec.name, self.spec.T, self.spec.instances
         self.model = mujoco.MjModel.from_xml_string(xml)
         m = self.model
@@ -195,18 +196,30 @@ class ArmTask(ABC):
         """A scripted demonstration for pose `params`, as the initial local controller."""
 
     def path(self, waypoints: list[tuple[int, np.ndarray]]) -> tuple[np.ndarray, np.ndarray]:
-        """A C2 cubic spline in joint space from HOME through (time step, q) waypoints,
-        at rest only at the start and after the last waypoint.
+        """A joint path from HOME through (time step, q) waypoints, held after the last.
 
-        The arm moves through the intermediate waypoints without stopping: a time-invariant
-        global policy cannot tell from a resting state how long to rest, so every pause in
-        a demonstration (min-jerk segments stop at each waypoint) became a fixed point the
-        policy stalled in. -> q_des, qd_des: [T, 7] (rates per second); q_des[t] is the
-        target one step after t.
+        A C2 cubic spline, at rest only at the start and after the last waypoint: a
+        time-invariant global policy cannot tell from a resting state how long to rest,
+        so every pause in a demonstration became a fixed point the policy stalled in.
+        With `demo_pauses`, min-jerk segments that stop at every waypoint instead (the
+        earlier demonstrations, for comparison). -> q_des, qd_des: [T, 7] (rates per
+        second); q_des[t] is the target one step after t.
         """
         dt = SUBSTEPS * self.model.opt.timestep
-        times = [0] + [t for t, _ in waypoints]
-        spline = CubicSpline(times, np.stack([HOME] + [q for _, q in waypoints]),
-                             bc_type="clamped")  # fmt: skip
-        s = np.minimum(np.arange(1, self.T + 1), times[-1])
-        return spline(s), spline(s, 1) / dt
+        if not self.demo_pauses:
+            times = [0] + [t for t, _ in waypoints]
+            spline = CubicSpline(times, np.stack([HOME] + [q for _, q in waypoints]),
+                                 bc_type="clamped")  # fmt: skip
+            s = np.minimum(np.arange(1, self.T + 1), times[-1])
+            return spline(s), spline(s, 1) / dt
+        q_des = np.empty((self.T, 7))
+        qd_des = np.zeros((self.T, 7))
+        t_prev, q_prev = 0, HOME
+        for t_next, q_next in waypoints:
+            n = t_next - t_prev
+            q_seg, rate = min_jerk(q_prev, q_next, n)
+            q_des[t_prev:t_next] = q_seg
+            qd_des[t_prev:t_next] = rate / (n * dt)
+            t_prev, q_prev = t_next, q_next
+        q_des[t_prev:] = q_prev
+        return q_des, qd_des

@@ -54,8 +54,8 @@ class BottleTask(ArmTask):
     nominal = BOTTLE.instances.center
 
     def __init__(self, final_weight: float = 100.0, velocity_weight: float = 1e-3,
-                 control_weight: float = 1e-3):  # fmt: skip
-        super().__init__(scene_xml(_OBJECTS))
+                 control_weight: float = 1e-3, demo_pauses: bool = False):  # fmt: skip
+        super().__init__(scene_xml(_OBJECTS), demo_pauses)
         m = self.model
         self.bottle = m.body("bottle").id
         self.bottle_q = m.jnt_qposadr[m.joint("bottle").id]
@@ -140,7 +140,7 @@ class BottleTask(ArmTask):
         # The fingers close as the hand reaches the grasp height and open as the bottle
         # touches down. Closing earlier, their friction on the bottle stopped the descent
         # and the arm rested on the bottle until the path rose again: a pause, and so a
-        # fixed point of the global policy (see `path`).
+        # fixed point of the global policy (see `ArmTask.path`).
         for t, pos, hand_yaw in (
             (30, above, pick_yaw), (50, grasp, pick_yaw), (80, lifted, pick_yaw),
             (120, over_goal, None), (140, place, None), (175, retreat, None),

@@ -83,8 +83,8 @@ class DoorTask(ArmTask):
     nominal = DOOR.instances.center
 
     def __init__(self, imu_weight: float = 1.0, velocity_weight: float = 1e-3,
-                 control_weight: float = 1e-3):  # fmt: skip
-        super().__init__(scene_xml(_OBJECTS, _SENSORS, _EQUALITY))
+                 control_weight: float = 1e-3, demo_pauses: bool = False):  # fmt: skip
+        super().__init__(scene_xml(_OBJECTS, _SENSORS, _EQUALITY), demo_pauses)
         m = self.model
         self.frame = m.body("door_frame").id
         self.door_q = m.jnt_qposadr[m.joint("door_hinge").id]

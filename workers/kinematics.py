@@ -1,4 +1,4 @@
-"""Inverse kinematics of the arm's `ee` site (damped least squares)."""
+"""Inverse kinematics of the arm's `ee` site (damped least squares), and min-jerk paths."""
 
 from __future__ import annotations
 
@@ -68,3 +68,11 @@ def solve_ik(
         dq += rest_weight * null @ (q_rest - q)
         q = np.clip(q + dq, lo, hi)
     return q, err_norm
+
+
+def min_jerk(q0: np.ndarray, q1: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """n points from q0 to q1 (excluding q0) and their rates per unit segment time."""
+    s = np.arange(1, n + 1) / n
+    shape = 10 * s**3 - 15 * s**4 + 6 * s**5
+    dshape = 30 * s**2 - 60 * s**3 + 30 * s**4
+    return q0 + shape[:, None] * (q1 - q0), dshape[:, None] * (q1 - q0)

@@ -16,13 +16,13 @@ def _pointmass(options: dict) -> Simulator:
 def _door(options: dict) -> Simulator:
     from workers.door import DoorTask
 
-    return DoorTask()
+    return DoorTask(demo_pauses=bool(options.get("demo_pauses", False)))
 
 
 def _bottle(options: dict) -> Simulator:
     from workers.bottle import BottleTask
 
-    return BottleTask()
+    return BottleTask(demo_pauses=bool(options.get("demo_pauses", False)))
 
 
 SIMULATORS: dict[str, Callable[[dict], Simulator]] = {

@@ -47,7 +47,8 @@ def _pointmass(options: dict, initial_variance: float) -> TaskDefinition:
 
 def _arm(name: str) -> Callable[[dict, float], TaskDefinition]:
     def define(options: dict, initial_variance: float) -> TaskDefinition:
-        known = {"demos"}
+        # demo_pauses (bool): demonstrations that stop at every waypoint (workers/arm_env).
+        known = {"demos", "demo_pauses"}
         unknown = set(options) - known
         if unknown:
             raise ValueError(f"unknown {name} options {sorted(unknown)}; known: {sorted(known)}")
