@@ -14,10 +14,12 @@ from pigps.samples import SampleBatch
 
 def pi2_local_update(
     controller: LinearGaussianController, batch: SampleBatch, costs: np.ndarray,
-    epsilon: float, cov_floor: float,
+    epsilon: float, cov_floor: float, damping: float = 0.0,
 ) -> tuple[LinearGaussianController, PI2Result]:  # fmt: skip
-    """PI² on k and C with K fixed, KL-bounded against `controller` (which sampled batch)."""
-    result = pi2_step(controller.feedforward_samples(batch.X, batch.U), costs, epsilon, cov_floor)
+    """PI² on k and C with K fixed, KL-bounded against `controller` (which sampled batch);
+    damping > 0 damps the covariance update against controller.C (`damp_covariance`)."""
+    kbar = controller.feedforward_samples(batch.X, batch.U)
+    result = pi2_step(kbar, costs, epsilon, cov_floor, controller.C, damping)
     return controller.with_feedforward(result.k, result.C), result
 
 
@@ -32,9 +34,9 @@ class LocalIteration:
     mean_cost: float
 
 
-def pi2_optimiser(epsilon: float, cov_floor: float) -> LocalStep:
+def pi2_optimiser(epsilon: float, cov_floor: float, damping: float = 0.0) -> LocalStep:
     def step(controller: LinearGaussianController, batch: SampleBatch) -> LinearGaussianController:
-        return pi2_local_update(controller, batch, batch.costs, epsilon, cov_floor)[0]
+        return pi2_local_update(controller, batch, batch.costs, epsilon, cov_floor, damping)[0]
 
     return step
 

@@ -59,6 +59,7 @@ PRESETS: dict[str, dict] = {
             "covariance_damping": 2.0,
             "continuation_iterations": 15,
             "continuation_start": 0.3,
+            "replay_iterations": 4,
             # 200 steps with grasp and release: the network needs more capacity and a
             # longer fit than the door's to imitate the local controllers at all.
             "policy": {"hidden": [256, 256], "lr_init": 5e-3, "lr_global": 1e-4, "steps": 6000},

@@ -34,6 +34,10 @@ class Case:
     iterations: int
     variance: float  # initial torque-noise variance, Nm^2 on every joint
     samples: int = 10
+    # The exploration of the door and bottle presets: noise smoothed over time (steps)
+    # and damped PI² covariance updates (services/presets.py says why).
+    noise_smoothing: float = 2.0
+    covariance_damping: float = 2.0
 
 
 CASES = {
@@ -41,7 +45,15 @@ CASES = {
     "door-away": Case("door, +5 cm away from the robot", "door", (0.05, 0.0, 0.0), 10, 1.0),
     "bottle": Case("bottle, +5 cm and 30 deg", "bottle", (0.05, 0.0, 30.0), 15, 5.0),
     # Smooth dynamics and a smooth cost: where a model-based optimiser should shine.
-    "pointmass": Case("point mass (no demonstration)", "pointmass", (0.0, 0.0, 0.0), 10, 1.0),
+    "pointmass": Case(
+        "point mass (no demonstration)",
+        "pointmass",
+        (0.0, 0.0, 0.0),
+        10,
+        1.0,
+        noise_smoothing=0.0,
+        covariance_damping=0.0,
+    ),
 }
 
 
@@ -85,7 +97,8 @@ def calibrate(case_key: str) -> dict:
     if case.task == "pointmass":  # only the arm tasks report touches
         return {"case": case_key, "variance": case.variance, "rates": rates}
     for variance in VARIANCES:
-        noise = standard_noise(CALIBRATION_SEED, CALIBRATION_SAMPLES, task.spec.T, task.spec.dU)
+        noise = standard_noise(CALIBRATION_SEED, CALIBRATION_SAMPLES, task.spec.T, task.spec.dU,
+                               smoothing=case.noise_smoothing)  # fmt: skip
         batch = task.rollout(target, controller_actor(_with_variance(demo, variance)), noise)
         rates[variance] = (float(task.last_touched.mean()), float(batch.success.mean()))
     return {"case": case_key, "variance": case.variance, "rates": rates}
@@ -104,7 +117,7 @@ def run_one(run: Run) -> dict:
     task, target, demo = _setup(case)
     trace: list[dict] = []
     if run.optimiser == "pi2":
-        optimiser = pi2_optimiser(run.epsilon, 1e-4)
+        optimiser = pi2_optimiser(run.epsilon, 1e-4, case.covariance_damping)
     elif run.optimiser == "lqr":
         from pigps.lqr import lqr_optimiser
 
@@ -113,9 +126,8 @@ def run_one(run: Run) -> dict:
         raise ValueError(f"unknown optimiser {run.optimiser!r}")
 
     def sample(controller, iteration: int):
-        noise = standard_noise(
-            derive_seed(run.seed, iteration), case.samples, task.spec.T, task.spec.dU
-        )
+        noise = standard_noise(derive_seed(run.seed, iteration), case.samples, task.spec.T,
+                               task.spec.dU, smoothing=case.noise_smoothing)  # fmt: skip
         return task.rollout(target, controller_actor(controller), noise)
 
     _, history = optimise_local(_with_variance(demo, run.variance), sample, optimiser,
@@ -244,7 +256,10 @@ Produced by `{command}`:
 Seeds {seeds}; 10 samples per iteration; KL bound epsilon = {epsilon:g}; the feedback
 gains K of the demonstration stay fixed and the optimiser learns the feedforward
 torques and covariances. The demonstration is the scripted one of the nominal pose; the
-object is displaced before the first iteration.
+object is displaced before the first iteration. On the arm tasks the exploration is the
+door and bottle presets': noise smoothed over time (standard deviation 2 steps) and
+damped covariance updates (damping 2); the point mass samples white noise and takes
+the weighted covariance itself.
 
 ## Initial noise
 
