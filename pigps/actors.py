@@ -21,6 +21,6 @@ def policy_actor(policy: GlobalPolicy, noise_scale: float = 1.0) -> Actor:
     chol = np.sqrt(noise_scale) * policy.chol
 
     def act(t: int, x: np.ndarray, o: np.ndarray, noise: np.ndarray) -> np.ndarray:
-        return policy.mean_actions(o) + noise @ chol.T
+        return policy.mean_actions(o, t) + noise @ chol.T
 
     return act

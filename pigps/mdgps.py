@@ -136,6 +136,7 @@ class MDGPS:
             config.policy.hidden,
             config.initial_variance,
             seed=derive_seed(config.seed, _FIT_STREAM),
+            horizon=spec.T if config.policy.time_input else None,
         )
         self.iteration = 0
         self.policy_version = 0
@@ -220,7 +221,7 @@ class MDGPS:
 
     def _kl_penalty(self, batch: SampleBatch) -> np.ndarray:
         """nu * (-log pi(u|o)) up to a constant, per sample and step: [N, T]."""
-        err = batch.U - self.policy.mean_actions(batch.O)
+        err = batch.U - self.policy.batch_mean_actions(batch.O)
         prec = np.linalg.inv(self.policy.cov)
         return self.config.kl_penalty * 0.5 * np.einsum("ntu,uv,ntv->nt", err, prec, err)
 
@@ -238,7 +239,7 @@ class MDGPS:
             if cfg.kl_penalty > 0 and self.policy_trained:
                 costs = costs + self._kl_penalty(batch)
         else:
-            kbar = batch.U - self.policy.mean_actions(batch.O)
+            kbar = batch.U - self.policy.batch_mean_actions(batch.O)
 
         if cfg.method == "reps":
             # Episodic weights: one temperature for the whole trajectory, no local policy.
@@ -293,11 +294,13 @@ class MDGPS:
         accepted = [self._accepted[i] for i in sorted(self._accepted)]
         lr = cfg.policy.lr_init if self.phase() == "init" else cfg.policy.lr_global
         data = [a for earlier in self._replay for a in earlier] + accepted
+        T = self.spec.T  # every instance's rows are [N, T] flattened: step = row % T
         fit = self.policy.fit(
             np.concatenate([a.O for a in data]),
             np.concatenate([a.targets for a in data]),
             np.concatenate([a.precision for a in data]),
             np.concatenate([a.weights for a in data]),
+            t=np.concatenate([np.tile(np.arange(T), len(a.O) // T) for a in data]),
             lr=lr,
             steps=cfg.policy.steps,
             batch_size=cfg.policy.batch_size,

@@ -35,27 +35,50 @@ class FitReport:
 class GlobalPolicy:
     """MLP mean, frozen observation normalisation, a shared noise covariance.
 
-    The whole state is flat named float arrays (`to_arrays`), which is what checkpoints
-    and the wire carry; `from_arrays` rebuilds an identical policy.
+    With a `horizon` the network also sees the phase of the episode, 2 t / (horizon - 1)
+    - 1 in [-1, 1]: a time-invariant policy cannot tell how long to hold a resting state,
+    so where a demonstration rests while its target moves on (a grasp before the lift) it
+    stalls there. The whole state is flat named float arrays (`to_arrays`), which is
+    what checkpoints and the wire carry; `load_arrays` rebuilds an identical policy.
     """
 
-    def __init__(self, dO: int, dU: int, hidden: Sequence[int], variance: float, seed: int):
+    def __init__(self, dO: int, dU: int, hidden: Sequence[int], variance: float, seed: int,
+                 horizon: int | None = None):  # fmt: skip
+        if horizon is not None and horizon < 2:
+            raise ValueError(f"a policy's horizon must be at least 2 steps, got {horizon}")
         self.dO, self.dU, self.hidden = dO, dU, tuple(int(h) for h in hidden)
+        self.horizon = horizon
         with torch.random.fork_rng():
             torch.manual_seed(seed)
-            self.net = build_mlp(dO, dU, self.hidden).to(torch.float32)
+            d_in = dO + (horizon is not None)
+            self.net = build_mlp(d_in, dU, self.hidden).to(torch.float32)
         self.obs_mean = np.zeros(dO)
         self.obs_scale = np.ones(dO)
         self.normaliser_fitted = False
         self.cov = variance * np.eye(dU)
 
     # -- acting ---------------------------------------------------------------------
-    def mean_actions(self, O: np.ndarray) -> np.ndarray:
-        """O: [..., dO] -> [..., dU] (float64)."""
+    def _inputs(self, O: np.ndarray, t: np.ndarray | int | None) -> torch.Tensor:
+        """Normalised O: [..., dO] and, with a horizon, the phase of t (broadcast to
+        O.shape[:-1]) -> [..., dO (+1)] float32."""
         O = np.asarray(O, dtype=np.float64)
-        z = torch.from_numpy(((O - self.obs_mean) * self.obs_scale).astype(np.float32))
+        z = (O - self.obs_mean) * self.obs_scale
+        if self.horizon is not None:
+            if t is None:
+                raise ValueError("this policy sees the time step: pass t")
+            phase = 2.0 * np.broadcast_to(np.asarray(t), O.shape[:-1]) / (self.horizon - 1) - 1.0
+            z = np.concatenate([z, phase[..., None]], axis=-1)
+        return torch.from_numpy(z.astype(np.float32))
+
+    def mean_actions(self, O: np.ndarray, t: np.ndarray | int | None = None) -> np.ndarray:
+        """O: [..., dO], t: the time step(s), broadcastable to O.shape[:-1] (needed only
+        with a horizon) -> [..., dU] (float64)."""
         with torch.no_grad():
-            return self.net(z).numpy().astype(np.float64)
+            return self.net(self._inputs(O, t)).numpy().astype(np.float64)
+
+    def batch_mean_actions(self, O: np.ndarray) -> np.ndarray:
+        """O: [N, T, dO] a batch's observations, step t at index t -> [N, T, dU]."""
+        return self.mean_actions(O, np.arange(O.shape[1]))
 
     @property
     def chol(self) -> np.ndarray:
@@ -69,6 +92,7 @@ class GlobalPolicy:
         precision: np.ndarray,
         weights: np.ndarray,
         *,
+        t: np.ndarray | None = None,
         lr: float,
         steps: int,
         batch_size: int,
@@ -77,7 +101,8 @@ class GlobalPolicy:
     ) -> FitReport:
         """Minimise mean_m w_m (mu_m - f(o_m))^T Lambda_m (mu_m - f(o_m)) with Adam.
 
-        O: [M, dO], targets: [M, dU], precision: [M, dU, dU], weights: [M] (>= 0).
+        O: [M, dO], targets: [M, dU], precision: [M, dU, dU], weights: [M] (>= 0);
+        t: [M] the time step of each row (needed only with a horizon).
         The precisions are rescaled to unit mean trace per dimension so the learning
         rate means the same whatever the local covariances' magnitude. The observation
         normalisation is frozen at the first call.
@@ -99,7 +124,9 @@ class GlobalPolicy:
             self.normaliser_fitted = True
         scale = np.trace(precision, axis1=1, axis2=2).mean() / self.dU
         weights = weights / max(weights.mean(), 1e-300)
-        z = torch.from_numpy(((O - self.obs_mean) * self.obs_scale).astype(np.float32))
+        if t is not None and np.shape(t) != (M,):
+            raise ValueError(f"fit: t must be [M] = [{M}], got {np.shape(t)}")
+        z = self._inputs(O, t)
         y = torch.from_numpy(targets.astype(np.float32))
         lam = torch.from_numpy((precision / scale).astype(np.float32))
         w = torch.from_numpy(weights.astype(np.float32))
@@ -162,6 +189,6 @@ class GlobalPolicy:
         self.normaliser_fitted = bool(arrays["normaliser_fitted"])
 
     def copy(self) -> GlobalPolicy:
-        other = GlobalPolicy(self.dO, self.dU, self.hidden, 1.0, seed=0)
+        other = GlobalPolicy(self.dO, self.dU, self.hidden, 1.0, seed=0, horizon=self.horizon)
         other.load_arrays(self.to_arrays())
         return other

@@ -46,6 +46,7 @@ class RunInfo(Message):
     dU: Count
     dO: Count
     hidden: list[Count] = Field(max_length=16)
+    time_input: bool = False  # the policy also sees the time step (pigps.policy)
 
 
 class PolicyRequest(Message):

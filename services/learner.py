@@ -212,6 +212,7 @@ class Learner:
             dU=s.dU,
             dO=s.dO,
             hidden=list(self.config.algorithm.policy.hidden),
+            time_input=self.config.algorithm.policy.time_input,
         )
 
     def _next_job(self, worker: str) -> RolloutJob | NoJob:

@@ -61,8 +61,17 @@ PRESETS: dict[str, dict] = {
             "continuation_start": 0.3,
             "replay_iterations": 4,
             # 200 steps with grasp and release: the network needs more capacity and a
-            # longer fit than the door's to imitate the local controllers at all.
-            "policy": {"hidden": [256, 256], "lr_init": 5e-3, "lr_global": 1e-4, "steps": 6000},
+            # longer fit than the door's to imitate the local controllers at all, and the
+            # phase of the episode: at the grasp the hand rests while the fingers close
+            # and the lift's target moves on, so a time-invariant policy held the closed
+            # gripper there for good (2 of 5 demonstrated poses placed, 4 of 5 with it).
+            "policy": {
+                "hidden": [256, 256],
+                "lr_init": 5e-3,
+                "lr_global": 1e-4,
+                "steps": 6000,
+                "time_input": True,
+            },
         },
     },
 }

@@ -176,3 +176,17 @@ def test_smoothing_reaches_the_requests_and_damping_keeps_the_sampling_shape():
         scale = C[:, 0, 0] / cov[0, 0]
         np.testing.assert_allclose(C, scale[:, None, None] * cov[None], rtol=1e-8, atol=1e-12)
         assert (scale > 0).all()
+
+
+def test_time_input_trains_a_policy_of_the_horizon_and_resumes():
+    a = _algo(policy=PolicyConfig(steps=20, time_input=True))
+    assert a.policy.horizon == SIM.spec.T
+    train_in_process_one(a)
+    b = _algo(policy=PolicyConfig(steps=20, time_input=True))
+    b.load_state_arrays(a.state_arrays())
+    O = np.ones((2, 6))
+    np.testing.assert_array_equal(
+        a.policy.mean_actions(O, [0, 5]), b.policy.mean_actions(O, [0, 5])
+    )
+    assert not np.allclose(*a.policy.mean_actions(np.ones((2, 6)), [0, SIM.spec.T - 1]))
+    train_in_process(a, SIM)  # local and global phases both act and fit with the step

@@ -65,3 +65,37 @@ def test_same_seed_same_network():
     b = GlobalPolicy(3, 2, (10,), 1.0, seed=7)
     O = np.ones((2, 3))
     np.testing.assert_array_equal(a.mean_actions(O), b.mean_actions(O))
+
+
+def test_a_policy_with_a_horizon_tells_steps_of_the_same_observation_apart():
+    """A resting state whose target moves on with time: only the phase input fits it."""
+    T = 20
+    t = np.tile(np.arange(T), 10)
+    O = np.zeros((len(t), 2))  # the same observation at every step
+    targets = np.where(t < T // 2, 1.0, -1.0)[:, None]
+    fit = dict(lr=1e-2, steps=400, batch_size=64, seed=0)
+    timed = GlobalPolicy(2, 1, (16,), 1.0, seed=0, horizon=T)
+    timed.fit(O, targets, np.ones((len(t), 1, 1)), np.ones(len(t)), t=t, **fit)
+    blind = GlobalPolicy(2, 1, (16,), 1.0, seed=0)
+    blind.fit(O, targets, np.ones((len(t), 1, 1)), np.ones(len(t)), **fit)
+    early, late = timed.mean_actions(np.zeros((2, 2)), np.array([2, T - 3]))[:, 0]
+    assert early > 0.8 and late < -0.8
+    assert abs(blind.mean_actions(np.zeros((1, 2)))[0, 0]) < 0.2  # the average of both
+    batch = timed.batch_mean_actions(np.zeros((3, T, 2)))
+    np.testing.assert_allclose(batch[1], timed.mean_actions(np.zeros((T, 2)), np.arange(T)))
+
+
+def test_a_policy_with_a_horizon_needs_the_step_and_keeps_it_through_arrays():
+    policy = GlobalPolicy(3, 2, (8,), 1.0, seed=0, horizon=50)
+    with pytest.raises(ValueError, match="pass t"):
+        policy.mean_actions(np.zeros((1, 3)))
+    with pytest.raises(ValueError, match="t must be"):
+        policy.fit(np.zeros((4, 3)), np.zeros((4, 2)), np.ones((4, 2, 2)), np.ones(4),
+                   t=np.arange(3), lr=1e-3, steps=1, batch_size=4, seed=0)  # fmt: skip
+    copy = policy.copy()
+    O = np.random.default_rng(0).normal(size=(5, 3))
+    np.testing.assert_array_equal(copy.mean_actions(O, 7), policy.mean_actions(O, 7))
+    with pytest.raises(ValueError, match="shape"):  # a checkpoint of the other kind
+        GlobalPolicy(3, 2, (8,), 1.0, seed=0).load_arrays(policy.to_arrays())
+    with pytest.raises(ValueError, match="at least 2"):
+        GlobalPolicy(3, 2, (8,), 1.0, seed=0, horizon=1)

@@ -1,5 +1,7 @@
 """The learner's handlers, fed bytes directly: acks, idempotence, hostile input."""
 
+import threading
+
 import msgpack
 import numpy as np
 import pytest
@@ -21,11 +23,11 @@ from proto.messages import (
     TrajectoryBatch,
     WorkerHello,
 )
-from services.inprocess import train_local
+from services.inprocess import LocalLink, train_local
 from services.learner import Learner
 from tests.conftest import small_config
 from workers.tasks import make_simulator
-from workers.worker import request_from_job
+from workers.worker import Worker, request_from_job
 
 RUN = "default"
 
@@ -169,3 +171,14 @@ def test_local_wiring_trains_and_resumes_from_checkpoints(tmp_path):
         again.algo.policy.mean_actions(np.ones((1, 6))),
         learner.algo.policy.mean_actions(np.ones((1, 6))),
     )
+
+
+def test_a_time_input_policy_reaches_the_workers_and_trains(tmp_path):
+    config = small_config("algorithm.policy.time_input=true")
+    learner = Learner(config, tmp_path / "probe")
+    worker = Worker(LocalLink(learner), config.run_id, "probe")
+    info = worker.connect(threading.Event())
+    assert info is not None and info.time_input
+    assert worker.policy.horizon == learner.spec.T == learner.algo.policy.horizon
+    trained, _ = train_local(config, tmp_path / "run")
+    assert trained.algo.done and trained.algo.policy.horizon == trained.spec.T
