@@ -19,6 +19,8 @@ from pathlib import Path
 import numpy as np
 from rich.progress import Progress
 
+from services.presets import PRESETS
+
 VARIANCES = (1.0, 3.0, 5.0, 10.0)  # candidates shown in the calibration table
 CALIBRATION_SEED = 10_000
 CALIBRATION_SAMPLES = 60
@@ -34,10 +36,16 @@ class Case:
     iterations: int
     variance: float  # initial torque-noise variance, Nm^2 on every joint
     samples: int = 10
-    # The exploration of the door and bottle presets: noise smoothed over time (steps)
-    # and damped PI² covariance updates (services/presets.py says why).
-    noise_smoothing: float = 2.0
-    covariance_damping: float = 2.0
+
+    @property
+    def noise_smoothing(self) -> float:
+        """The task preset's (services/presets.py says why); 0 (white noise) without one."""
+        return float(PRESETS[self.task]["algorithm"].get("noise_smoothing", 0.0))
+
+    @property
+    def covariance_damping(self) -> float:
+        """The task preset's damping of PI² covariance updates; 0 without one."""
+        return float(PRESETS[self.task]["algorithm"].get("covariance_damping", 0.0))
 
 
 CASES = {
@@ -45,15 +53,7 @@ CASES = {
     "door-away": Case("door, +5 cm away from the robot", "door", (0.05, 0.0, 0.0), 10, 1.0),
     "bottle": Case("bottle, +5 cm and 30 deg", "bottle", (0.05, 0.0, 30.0), 15, 5.0),
     # Smooth dynamics and a smooth cost: where a model-based optimiser should shine.
-    "pointmass": Case(
-        "point mass (no demonstration)",
-        "pointmass",
-        (0.0, 0.0, 0.0),
-        10,
-        1.0,
-        noise_smoothing=0.0,
-        covariance_damping=0.0,
-    ),
+    "pointmass": Case("point mass (no demonstration)", "pointmass", (0.0, 0.0, 0.0), 10, 1.0),
 }
 
 
@@ -245,6 +245,13 @@ def write_report(
         for c in calibrations
     ]
     epsilon = results[0]["run"]["epsilon"]
+    exploration = "; ".join(
+        f"{task}: noise smoothed over {c.noise_smoothing:g} steps, covariance damping "
+        f"{c.covariance_damping:g}" if c.noise_smoothing or c.covariance_damping
+        else f"{task}: white noise, the weighted covariance itself"
+        for task, c in {CASES[r["run"]["case"]].task: CASES[r["run"]["case"]]
+                        for r in results}.items()
+    )  # fmt: skip
     text = f"""# Single-instance adaptation (paper V-B)
 
 Produced by `{command}`:
@@ -256,10 +263,8 @@ Produced by `{command}`:
 Seeds {seeds}; 10 samples per iteration; KL bound epsilon = {epsilon:g}; the feedback
 gains K of the demonstration stay fixed and the optimiser learns the feedforward
 torques and covariances. The demonstration is the scripted one of the nominal pose; the
-object is displaced before the first iteration. On the arm tasks the exploration is the
-door and bottle presets': noise smoothed over time (standard deviation 2 steps) and
-damped covariance updates (damping 2); the point mass samples white noise and takes
-the weighted covariance itself.
+object is displaced before the first iteration. The exploration is each task's preset
+(`services/presets.py`): {exploration}.
 
 ## Initial noise
 
