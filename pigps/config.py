@@ -113,6 +113,21 @@ class AlgorithmConfig(_Strict):
     continuation_start: float = Field(
         1.0, gt=0, le=1, description="Fraction of the instance range at the first global iteration."
     )
+    continuation_around: Literal["centre", "demonstrated"] = Field(
+        "centre",
+        description=(
+            "Where the continuation's area grows from: a box about the range's centre, or "
+            "boxes about the fixed (demonstrated) instances (paper V-C)."
+        ),
+    )
+    unbiased_covariance: bool = Field(
+        False,
+        description=(
+            "Divide PI²'s weighted covariance by 1 - sum_i w_it^2 (the reliability-weights "
+            "correction): uninformative weights then leave the noise as it was, instead of "
+            "shrinking it by the few samples' own spread every iteration."
+        ),
+    )
     seed: int = Field(0, ge=0, description="Seed of instances, noise and network initialisation.")
     policy: PolicyConfig = Field(default_factory=PolicyConfig)
 

@@ -171,7 +171,10 @@ class MDGPS:
             ramp = min(1.0, g / cfg.continuation_iterations)
             fraction = cfg.continuation_start + (1.0 - cfg.continuation_start) * ramp
         rng = np.random.default_rng(derive_seed(cfg.seed, _INSTANCE_STREAM, self.iteration))
-        return self.spec.instances.sample(rng, cfg.instances_per_iteration, fraction)
+        space, n = self.spec.instances, cfg.instances_per_iteration
+        if cfg.continuation_around == "demonstrated":
+            return space.sample_around(rng, self.fixed_instances, n, fraction)
+        return space.sample(rng, n, fraction)
 
     def plan(self) -> list[RolloutRequest]:
         """This iteration's rollout requests (the same list until the iteration ends)."""
@@ -250,9 +253,8 @@ class MDGPS:
             targets = batch.U
         else:
             C_old = controller.C if request.mode == "local" else self._sampling_cov(request, T)
-            result = pi2_step(
-                kbar, costs, cfg.epsilon, cfg.cov_floor, C_old, cfg.covariance_damping
-            )
+            result = pi2_step(kbar, costs, cfg.epsilon, cfg.cov_floor, C_old,
+                              cfg.covariance_damping, cfg.unbiased_covariance)  # fmt: skip
             weights, C = result.temperatures.weights, result.C
             eta, kl = result.temperatures.eta, result.temperatures.kl
             clamped = result.temperatures.clamped

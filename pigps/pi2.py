@@ -143,16 +143,26 @@ def floor_covariance(C: np.ndarray, floor: float) -> np.ndarray:
     return np.einsum("...ij,...j,...kj->...ik", V, w, V)
 
 
+# Largest factor the unbiased estimate may inflate a covariance by (weights near one-hot).
+_MAX_UNBIAS = 1e3
+
+
 def weighted_moments(
-    kbar: np.ndarray, weights: np.ndarray, cov_floor: float
+    kbar: np.ndarray, weights: np.ndarray, cov_floor: float, unbiased: bool = False
 ) -> tuple[np.ndarray, np.ndarray]:
     """Weighted mean and covariance of the sampled feedforward controls.
 
     kbar: [N, T, dU], weights: [N, T] (columns sum to one) -> k: [T, dU], C: [T, dU, dU].
+    unbiased: divide C by 1 - sum_i w_it^2. The plain weighted covariance of samples from
+    C_old has expectation (1 - sum w^2) C_old even when the weights carry no information
+    (N/(N-1) for uniform weights; ~0.7 for N = 10 at a KL bound of 1), so repeated
+    updates shrink the noise whatever the costs say.
     """
     k = np.einsum("nt,ntu->tu", weights, kbar)
     diff = kbar - k[None]
     C = np.einsum("nt,ntu,ntv->tuv", weights, diff, diff)
+    if unbiased:
+        C = C / np.maximum(1.0 - np.sum(weights**2, axis=0), 1.0 / _MAX_UNBIAS)[:, None, None]
     return k, floor_covariance(C, cov_floor)
 
 
@@ -182,6 +192,7 @@ def pi2_step(
     cov_floor: float,
     C_old: np.ndarray | None = None,
     damping: float = 0.0,
+    unbiased: bool = False,
 ) -> PI2Result:
     """One KL-constrained PI² update of the feedforward terms and covariances.
 
@@ -191,6 +202,8 @@ def pi2_step(
     C_old: [T, dU, dU] the sampling covariances; with damping > 0 the new covariance
         is C_old scaled (`damp_covariance`), with damping 0 the weighted
         maximum-likelihood estimate, floored at cov_floor.
+    unbiased: correct the weighted covariance for the weights' concentration
+        (`weighted_moments`) before damping.
     """
     kbar = np.asarray(kbar, dtype=np.float64)
     costs = np.asarray(costs, dtype=np.float64)
@@ -199,7 +212,7 @@ def pi2_step(
     if not np.isfinite(kbar).all():
         raise ValueError("sampled controls must be finite")
     temps = solve_temperatures(cost_to_go(costs), epsilon)
-    k, C = weighted_moments(kbar, temps.weights, cov_floor)
+    k, C = weighted_moments(kbar, temps.weights, cov_floor, unbiased)
     if damping > 0:
         if C_old is None or C_old.shape != C.shape:
             raise ValueError(f"covariance damping needs C_old of shape {C.shape}")

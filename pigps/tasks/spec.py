@@ -35,6 +35,19 @@ class InstanceSpace:
         half = 0.5 * fraction * (self.high - self.low)
         return self.center + rng.uniform(-1.0, 1.0, size=(n, len(self.names))) * half
 
+    def sample_around(self, rng: np.random.Generator, anchors: np.ndarray, n: int,
+                      fraction: float) -> np.ndarray:  # fmt: skip
+        """n instances grown from `anchors` [A, dP] toward the whole box -> [n, dP].
+
+        Each is a uniform sample of the box pulled toward a random anchor:
+        a + fraction (u - a). At fraction 0 they are the anchors, at 1 the box uniformly;
+        in between, boxes shrunk to `fraction` about each anchor (inside the box).
+        """
+        anchors = np.atleast_2d(np.asarray(anchors, dtype=np.float64))
+        a = anchors[rng.integers(0, len(anchors), size=n)]
+        u = self.low + rng.uniform(0.0, 1.0, size=(n, len(self.names))) * (self.high - self.low)
+        return a + fraction * (u - a)
+
     def contains(self, params: np.ndarray, tol: float = 1e-9) -> bool:
         params = np.asarray(params)
         return bool(((params >= self.low - tol) & (params <= self.high + tol)).all())

@@ -190,3 +190,21 @@ def test_time_input_trains_a_policy_of_the_horizon_and_resumes():
     )
     assert not np.allclose(*a.policy.mean_actions(np.ones((2, 6)), [0, SIM.spec.T - 1]))
     train_in_process(a, SIM)  # local and global phases both act and fit with the step
+
+
+def test_continuation_about_the_demonstrated_instances():
+    algo = _algo(
+        init_iterations=1, iterations=4, continuation_iterations=10, continuation_start=0.1,
+        continuation_around="demonstrated", instances_per_iteration=20,
+    )  # fmt: skip
+    train_in_process_one(algo)
+    space = SIM.spec.instances
+    params = np.stack([r.params for r in algo.plan()])
+    span = space.high - space.low
+    dist = np.abs(params[:, None] - algo.fixed_instances[None]) / span
+    assert (dist.max(axis=2).min(axis=1) <= 0.1 + 1e-12).all()
+    centred = _algo(init_iterations=1, iterations=4, continuation_iterations=10,
+                    continuation_start=0.1, instances_per_iteration=20)  # fmt: skip
+    train_in_process_one(centred)
+    around = np.stack([r.params for r in centred.plan()])
+    assert (np.abs(around - space.center) <= 0.05 * span + 1e-12).all()

@@ -172,3 +172,30 @@ def test_damping_one_is_the_maximum_likelihood_scale_and_a_match_is_a_fixed_poin
         damp_covariance(C_old, C_old, 0.0)
     with pytest.raises(ValueError, match="C_old"):
         pi2_step(np.zeros((4, 3, 2)), np.ones((4, 3)), 1.0, 1e-6, damping=2.0)
+
+
+def test_unbiased_covariance_matches_the_sample_covariance_for_uniform_weights():
+    rng = np.random.default_rng(5)
+    kbar = rng.normal(size=(6, 4, 3))
+    plain = pi2_step(kbar, np.zeros((6, 4)), 1.0, 1e-12)
+    unbiased = pi2_step(kbar, np.zeros((6, 4)), 1.0, 1e-12, unbiased=True)
+    for t in range(4):
+        np.testing.assert_allclose(unbiased.C[t], np.cov(kbar[:, t].T), rtol=1e-9)
+    np.testing.assert_allclose(unbiased.C, plain.C * 6 / 5, rtol=1e-9)
+    np.testing.assert_allclose(unbiased.k, plain.k)
+
+
+def test_uninformative_weights_shrink_the_plain_estimate_but_not_the_unbiased_one():
+    # Costs independent of the noise: the weights carry no information, so the noise's
+    # scale should stay where it was on average; the plain estimate shrinks it.
+    rng = np.random.default_rng(6)
+    n, t, du, runs = 10, 50, 2, 40
+    plain, unbiased = [], []
+    for _ in range(runs):
+        kbar = rng.normal(size=(n, t, du))
+        costs = rng.exponential(size=(n, t))
+        plain.append(pi2_step(kbar, costs, 1.0, 1e-12).C)
+        unbiased.append(pi2_step(kbar, costs, 1.0, 1e-12, unbiased=True).C)
+    scale = lambda Cs: float(np.mean(np.trace(np.stack(Cs), axis1=-2, axis2=-1)) / du)  # noqa: E731
+    assert scale(plain) < 0.8
+    assert abs(scale(unbiased) - 1.0) < 0.05
