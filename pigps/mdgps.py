@@ -130,13 +130,12 @@ class MDGPS:
         self.spec = spec
         self.fixed_instances = fixed_instances
         self.local = list(initial_controllers)
-        self.policy = GlobalPolicy(
-            spec.dO,
-            spec.dU,
+        self.policy = GlobalPolicy.for_task(
+            spec,
             config.policy.hidden,
+            config.policy.time_input,
             config.initial_variance,
             seed=derive_seed(config.seed, _FIT_STREAM),
-            horizon=spec.T if config.policy.time_input else None,
         )
         self.iteration = 0
         self.policy_version = 0

@@ -9,6 +9,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from pigps.tasks.spec import TaskSpec
+
 _NET_PREFIX = "net."
 _MIN_OBS_STD = 1e-3
 
@@ -56,6 +58,12 @@ class GlobalPolicy:
         self.obs_scale = np.ones(dO)
         self.normaliser_fitted = False
         self.cov = variance * np.eye(dU)
+
+    @classmethod
+    def for_task(cls, spec: TaskSpec, hidden: Sequence[int], time_input: bool,
+                 variance: float = 1.0, seed: int = 0) -> GlobalPolicy:  # fmt: skip
+        """The policy of a task's dimensions; with `time_input` it sees the phase of spec.T."""
+        return cls(spec.dO, spec.dU, hidden, variance, seed, spec.T if time_input else None)
 
     # -- acting ---------------------------------------------------------------------
     def _inputs(self, O: np.ndarray, t: np.ndarray | int | None) -> torch.Tensor:

@@ -40,8 +40,7 @@ def load_policy(run_dir: Path, iteration: int | None = None) -> tuple[RunConfig,
     spec = task_definition(config.task, dict(config.task_options), 1.0).spec
     arrays = load_file(str(checkpoint_path(run_dir, iteration)))
     pc = config.algorithm.policy
-    policy = GlobalPolicy(spec.dO, spec.dU, pc.hidden, 1.0, seed=0,
-                          horizon=spec.T if pc.time_input else None)  # fmt: skip
+    policy = GlobalPolicy.for_task(spec, pc.hidden, pc.time_input)
     policy.load_arrays(
         {k[len("policy/") :]: v for k, v in arrays.items() if k.startswith("policy/")}
     )

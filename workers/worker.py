@@ -144,8 +144,7 @@ class Worker:
                 f"task {info.task}: learner dims {(info.T, info.dX, info.dU, info.dO)} "
                 f"!= this worker's {(spec.T, spec.dX, spec.dU, spec.dO)}"
             )
-        self.policy = GlobalPolicy(spec.dO, spec.dU, info.hidden, 1.0, seed=0,
-                                   horizon=spec.T if info.time_input else None)  # fmt: skip
+        self.policy = GlobalPolicy.for_task(spec, info.hidden, info.time_input)
         log.info("%s serving run %s (task %s)", self.worker_id, self.run_id, info.task)
         return info
 
