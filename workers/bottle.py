@@ -24,6 +24,7 @@ HALF = np.array([0.03, 0.0225, 0.08])  # bottle half sizes: 6 x 4.5 x 16 cm
 GOAL = np.array([0.42, 0.32])
 AXIS_POINTS = np.array([[0.0, 0.0, -HALF[2]], [0.0, 0.0, 0.0], [0.0, 0.0, HALF[2]]])
 GRASP_HEIGHT = 0.03  # above the bottle's centre: slightly above its centre of mass
+GRASP_TURN = np.pi  # the hand's yaw relative to the bottle's (see BottleTask.grasp_yaw)
 SUCCESS_DISTANCE = 0.04
 SUCCESS_TILT = np.deg2rad(15.0)
 
@@ -113,42 +114,42 @@ class BottleTask(ArmTask):
         R_local = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])
         return _yaw(yaw) @ R_local
 
-    def _reachable_yaw(self, pos: np.ndarray, yaw: float) -> float:
-        """yaw or yaw + pi (the gripper is symmetric under a half turn), whichever IK reaches."""
-        for candidate in (yaw, yaw + np.pi, yaw - np.pi):
-            try:
-                self.ik(pos, self._hand(candidate), HOME)
-                return candidate
-            except ValueError:
-                continue
-        raise ValueError(f"bottle: no reachable grasp orientation at {pos} for yaw {yaw:.2f}")
+    def grasp_yaw(self, yaw: float) -> float:
+        """The hand's yaw grasping a bottle of `yaw`: always the bottle's yaw turned by
+        GRASP_TURN. The gripper is symmetric under a half turn, so yaw and yaw + pi grasp
+        alike, and yaw + pi is reachable over the whole range; choosing per pose whichever
+        IK reached first turned the hand by pi across the range (at yaw ~ -40 deg) and
+        the global policy, which interpolates between demonstrations, grasped crosswise
+        there (`tests/workers/test_bottle.py` checks the grasp is continuous)."""
+        return yaw + GRASP_TURN
 
-    def demonstration(self, params: np.ndarray, variance: float) -> LinearGaussianController:
-        """Reach above the bottle, descend, squeeze, lift, carry, lower, release, retreat."""
+    def demo_waypoints(self, params: np.ndarray) -> list[tuple[int, np.ndarray]]:
+        """The demonstration's (time step, joint angles [7]) waypoints for a bottle pose:
+        above the bottle, grasp, lifted, over the goal, placed, retreated."""
         x, y, yaw = params
-        centre_z = TABLE_TOP + HALF[2]
-        grasp_z = centre_z + GRASP_HEIGHT
-        above = np.array([x, y, grasp_z + 0.15])
-        grasp = np.array([x, y, grasp_z])
-        lifted = np.array([x, y, grasp_z + 0.12])
-        over_goal = np.array([GOAL[0], GOAL[1], grasp_z + 0.12])
-        place = np.array([GOAL[0], GOAL[1], grasp_z + 0.005])
-        retreat = np.array([GOAL[0], GOAL[1], grasp_z + 0.15])
+        grasp_z = TABLE_TOP + HALF[2] + GRASP_HEIGHT
+        targets = (
+            (30, [x, y, grasp_z + 0.15]), (50, [x, y, grasp_z]), (80, [x, y, grasp_z + 0.12]),
+            (120, [*GOAL, grasp_z + 0.12]), (140, [*GOAL, grasp_z + 0.005]),
+            (175, [*GOAL, grasp_z + 0.15]),
+        )  # fmt: skip
+        hand = self._hand(self.grasp_yaw(yaw))
         q = HOME
         waypoints = []
-        pick_yaw = self._reachable_yaw(above, yaw)
-        # The fingers close as the hand reaches the grasp height and open as the bottle
-        # touches down. Closing earlier, their friction on the bottle stopped the descent
-        # and the arm rested on the bottle until the path rose again: a pause, and so a
-        # fixed point of the global policy (see `ArmTask.path`).
-        for t, pos, hand_yaw in (
-            (30, above, pick_yaw), (50, grasp, pick_yaw), (80, lifted, pick_yaw),
-            (120, over_goal, None), (140, place, None), (175, retreat, None),
-        ):  # fmt: skip
-            if hand_yaw is None:  # after the grasp: keep the hand's yaw reachable
-                hand_yaw = self._reachable_yaw(over_goal, pick_yaw)
-            q = self.ik(pos, self._hand(hand_yaw), q)
+        for t, pos in targets:
+            q = self.ik(np.array(pos), hand, q)
             waypoints.append((t, q))
+        return waypoints
+
+    def demonstration(self, params: np.ndarray, variance: float) -> LinearGaussianController:
+        """Reach above the bottle, descend, squeeze, lift, carry, lower, release, retreat.
+
+        The fingers close as the hand reaches the grasp height and open as the bottle
+        touches down. Closing earlier, their friction on the bottle stopped the descent
+        and the arm rested on the bottle until the path rose again: a pause, and so a
+        fixed point of the global policy (see `ArmTask.path`).
+        """
+        waypoints = self.demo_waypoints(params)
         q_des, qd_des = self.path(waypoints)
         closed = np.zeros(self.T)
         closed[50:140] = self.model.jnt_range[self.model.joint("finger_l").id, 1]

@@ -28,3 +28,18 @@ def test_untouched_bottle_fails_and_costs_more_than_a_placed_one(task):
     )
     assert not idle.success[0] and demo.success[0]
     assert idle.costs.sum() > 10 * demo.costs.sum()
+
+
+def test_the_demonstrated_grasp_is_continuous_in_the_bottle_pose(task):
+    # The global policy interpolates between demonstrations: the grasp's joint path must
+    # not jump (e.g. by turning the hand a half turn) anywhere in the range.
+    space = task.instances
+    rng = np.random.default_rng(4)
+    for corner in (space.low, space.high, rng.uniform(space.low, space.high)):
+        paths = [
+            [q for _, q in task.demo_waypoints(np.array([corner[0], corner[1], yaw]))]
+            for yaw in np.linspace(space.low[2], space.high[2], 9)
+        ]
+        step = np.abs(np.diff(np.array(paths), axis=0)).max()
+        # 15 deg of bottle yaw turns the wrist by 0.26 rad; a half turn would be ~pi.
+        assert step < 0.5, f"grasp jumps by {step:.2f} rad between 15-deg yaw steps at {corner}"
