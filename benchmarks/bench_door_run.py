@@ -7,7 +7,9 @@ iterations of 5 poses x 10 samples (the paper's 350-rollout budget). Reported: t
 wall-clock of the training (from the learner's first iteration to its last checkpoint,
 which excludes process start-up and the demonstration recording, printed separately)
 and its split into rollouts (worker time / workers), PI² steps, supervised fits, and
-learner waiting. Target: <= 60 s on a 2-core machine.
+learner waiting. Target: <= 60 s on a 2-core machine. Absolute times depend on the
+host, so it also prints the host's raw `mj_step` speed on the door (the development
+machine's quiet reference: ~4,400 control steps/s), measured before the run.
 """
 
 from __future__ import annotations
@@ -21,10 +23,22 @@ import time
 from pathlib import Path
 
 
+def _host_speed() -> float:
+    """The door's raw mj_step rate on this host (benchmarks.bench_env), best of 3."""
+    from benchmarks.bench_env import env_steps_per_s, raw_steps_per_s
+    from workers.door import DoorTask
+
+    task = DoorTask()
+    task.apply_instance(task.nominal)
+    _, U = env_steps_per_s(task, 10)
+    return max(raw_steps_per_s(task, U) for _ in range(3))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args()
+    host = _host_speed()
     run_dir = Path(tempfile.mkdtemp()) / "door"
     start = time.perf_counter()
     subprocess.run(
@@ -48,6 +62,7 @@ def main() -> None:
     print(f"  PI² steps:         {col('pi2_s'):6.1f} s")
     print(f"  supervised fits:   {col('fit_s'):6.1f} s")
     print(f"  learner waiting:   {col('learner_idle_s'):6.1f} s")
+    print(f"host: raw mj_step on the door {host:.0f} control steps/s (one core)")
     print(f"whole command (start-up, demonstrations, shutdown included): {total:.1f} s")
 
 
