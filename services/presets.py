@@ -64,8 +64,8 @@ PRESETS: dict[str, dict] = {
             # longer fit than the door's to imitate the local controllers at all, and the
             # phase of the episode: at the grasp the hand rests while the fingers close
             # and the lift's target moves on, so a time-invariant policy held the closed
-            # gripper there for good (2 of 5 demonstrated poses placed after initialisation;
-            # with it 3 and 5 of 5, seeds 0 and 1: docs/generalization_bottle.md, README).
+            # gripper there for good (2 of 5 demonstrated poses placed after initialisation,
+            # 3 and 5 of 5 with it, seeds 0 and 1, before the grasp fix: README).
             "policy": {
                 "hidden": [256, 256],
                 "lr_init": 5e-3,
