@@ -77,7 +77,7 @@ def _stop_event() -> threading.Event:
 
 @app.command()
 def train(
-    task: Annotated[str, typer.Argument(help="Task to train: pointmass.")],
+    task: Annotated[str, typer.Argument(help="door, bottle or pointmass.")],
     workers: Annotated[int, typer.Option("--workers", "-w", min=1, max=256)] = 2,
     config: ConfigOpt = None,
     set_: SetOpt = None,
