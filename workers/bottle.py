@@ -118,7 +118,7 @@ class BottleTask(ArmTask):
         """The hand's yaw grasping a bottle of `yaw`: always the bottle's yaw turned by
         GRASP_TURN. The gripper is symmetric under a half turn, so yaw and yaw + pi grasp
         alike, and yaw + pi is reachable over the whole range; choosing per pose whichever
-        IK reached first turned the hand by pi across the range (at yaw ~ -40 deg) and
+        IK reached first turned the hand by pi between poses inside the range, and
         the global policy, which interpolates between demonstrations, grasped crosswise
         there (`tests/workers/test_bottle.py` checks the grasp is continuous)."""
         return yaw + GRASP_TURN
