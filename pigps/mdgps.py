@@ -21,6 +21,9 @@ from pigps.policy import GlobalPolicy
 from pigps.samples import SampleBatch
 from pigps.tasks.spec import TaskSpec
 
+# Checkpoint array names needed only to resume training, not to act (services.checkpoint).
+RESUME_ONLY = ("replay/",)
+
 Mode = Literal["local", "global"]
 Phase = Literal["init", "global", "global_fixed", "local"]
 
@@ -336,7 +339,8 @@ class MDGPS:
 
     # -- checkpoints: flat arrays only ---------------------------------------------
     def state_arrays(self) -> dict[str, np.ndarray]:
-        """The state between iterations as named arrays (a checkpoint's content)."""
+        """The state between iterations as named arrays (a checkpoint's content); names
+        starting with RESUME_ONLY (the replay buffer) matter only to resume training."""
         arrays = {f"policy/{k}": v for k, v in self.policy.to_arrays().items()}
         for i, c in enumerate(self.local):
             arrays.update({f"local/{i}/{k}": v for k, v in c.to_arrays().items()})

@@ -32,15 +32,33 @@ def _atomic_write(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
-def save_checkpoint(run_dir: Path, arrays: dict[str, np.ndarray], iteration: int) -> Path:
-    """Write checkpoints/iter_NNNN.safetensors, then point latest.json at it (atomically)."""
-    ckpt_dir = run_dir / "checkpoints"
-    ckpt_dir.mkdir(parents=True, exist_ok=True)
-    path = ckpt_dir / f"iter_{iteration:04d}.safetensors"
+def _save_arrays(path: Path, arrays: dict[str, np.ndarray]) -> None:
     tmp = path.with_suffix(".tmp")
     save_file({k: np.array(v, order="C") for k, v in arrays.items()}, str(tmp))
     os.replace(tmp, path)
-    _atomic_write(ckpt_dir / LATEST, json.dumps({"iteration": iteration, "file": path.name}))
+
+
+def save_checkpoint(run_dir: Path, arrays: dict[str, np.ndarray], iteration: int,
+                    resume_only: tuple[str, ...] = ()) -> Path:  # fmt: skip
+    """Write checkpoints/iter_NNNN.safetensors, then point latest.json at it (atomically).
+
+    Arrays whose names start with a `resume_only` prefix (the replay buffer) matter only
+    to resume from the latest checkpoint: once the new one is in place, the previous one
+    is rewritten without them, so a run keeps every iteration's policy without storing
+    its replay buffer once per iteration.
+    """
+    ckpt_dir = run_dir / "checkpoints"
+    ckpt_dir.mkdir(parents=True, exist_ok=True)
+    pointer = ckpt_dir / LATEST
+    previous = json.loads(pointer.read_text())["file"] if pointer.exists() else None
+    path = ckpt_dir / f"iter_{iteration:04d}.safetensors"
+    _save_arrays(path, arrays)
+    _atomic_write(pointer, json.dumps({"iteration": iteration, "file": path.name}))
+    if resume_only and previous is not None and previous != path.name:
+        old_path = ckpt_dir / previous
+        old = load_file(str(old_path))
+        if any(k.startswith(resume_only) for k in old):
+            _save_arrays(old_path, {k: v for k, v in old.items() if not k.startswith(resume_only)})
     return path
 
 

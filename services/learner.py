@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pigps.mdgps import MDGPS, IterationReport, RolloutRequest
+from pigps.mdgps import MDGPS, RESUME_ONLY, IterationReport, RolloutRequest
 from pigps.samples import SampleBatch
 from pigps.tasks.registry import task_definition
 from proto.arrays import WireArray, pack_arrays
@@ -357,7 +357,7 @@ class Learner:
                 "learner_idle_s": wall - timing.pi2_s - (now - fit_started),
             },
         )
-        save_checkpoint(self.run_dir, self.algo.state_arrays(), self.algo.iteration)
+        save_checkpoint(self.run_dir, self.algo.state_arrays(), self.algo.iteration, RESUME_ONLY)
         log.info(
             "iteration %d (%s): cost %.3f success %.2f kl %.3f",
             report.iteration, report.phase, report.mean_cost, report.success_rate,
