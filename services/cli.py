@@ -288,14 +288,18 @@ def replay(
     typer.echo(f"wrote {path} ({'success' if success else 'failure'})")
 
 
-def parse_seeds(text: str) -> list[int]:
+def parse_ints(text: str, what: str = "seeds", minimum: int = 0) -> list[int]:
     try:
-        seeds = [int(s) for s in text.split(",") if s.strip()]
+        values = [int(s) for s in text.split(",") if s.strip()]
     except ValueError:
-        raise typer.BadParameter(f"seeds must be comma-separated integers, got {text!r}") from None
-    if not seeds or any(s < 0 for s in seeds):
-        raise typer.BadParameter(f"need at least one non-negative seed, got {text!r}")
-    return seeds
+        raise typer.BadParameter(f"{what} must be comma-separated integers, got {text!r}") from None
+    if not values or any(v < minimum for v in values):
+        raise typer.BadParameter(f"{what}: need at least one, each >= {minimum}, got {text!r}")
+    return values
+
+
+def parse_seeds(text: str) -> list[int]:
+    return parse_ints(text)
 
 
 @experiment.command("pointmass")
@@ -370,6 +374,42 @@ def experiment_generalization(
                                 set_ or [])  # fmt: skip
     (runs_dir / "result.json").write_text(json.dumps(result))
     report = generalization.write_report(result, docs, _command_line(), name)
+    typer.echo(f"wrote {report}")
+
+
+@experiment.command("imitation")
+def experiment_imitation(
+    task: Annotated[str, typer.Argument(help="door or bottle.")],
+    train_poses: Annotated[
+        str, typer.Option(help="Comma-separated numbers of teacher-labelled training poses.")
+    ] = "5,25,50,150",
+    samples: Annotated[int, typer.Option(min=1, help="Teacher rollouts per training pose.")] = 2,
+    seeds: Annotated[str, typer.Option(help="Comma-separated seeds.")] = "0,1",
+    poses: Annotated[int, typer.Option(min=1, help="Test poses per evaluation.")] = 30,
+    eval_seed: Annotated[int, typer.Option(min=0, help="Seed of the test poses.")] = 2017,
+    fit_steps: Annotated[
+        int | None, typer.Option(min=1, help="Gradient steps of the fit (default: the preset's).")
+    ] = None,
+    workers: Annotated[int, typer.Option(min=1, help="Parallel processes.")] = 2,
+    name: Annotated[str | None, typer.Option(help="Report name (default imitation_TASK).")] = None,
+    out: Annotated[Path, typer.Option(help="Where raw results go.")] = Path("runs/imitation"),
+    docs: Annotated[Path, typer.Option(help="Where the table and figures go.")] = Path("docs"),
+) -> None:
+    """The imitation ceiling: the preset's network fit to the scripted teacher on P poses."""
+    from services.experiments import imitation
+
+    if task not in ("door", "bottle"):
+        raise typer.BadParameter(f"task must be door or bottle, got {task!r}", param_hint="TASK")
+    sizes = parse_ints(train_poses, "train poses", minimum=1)
+    specs = [
+        imitation.ImitationSpec(task, p, samples, s, poses, eval_seed, fit_steps)
+        for p in sizes
+        for s in parse_seeds(seeds)
+    ]
+    results = imitation.run_grid(specs, workers)
+    report = imitation.write_report(
+        results, out, docs, _command_line(), name or f"imitation_{task}"
+    )
     typer.echo(f"wrote {report}")
 
 

@@ -20,7 +20,8 @@ def _text(output: str) -> str:
 
 
 COMMANDS = ["train", "learner", "worker", "demos", "router", "status", "eval", "replay",
-            "experiment pointmass", "experiment single", "experiment generalization"]  # fmt: skip
+            "experiment pointmass", "experiment single", "experiment generalization",
+            "experiment imitation"]  # fmt: skip
 
 
 @pytest.mark.parametrize("command", COMMANDS)
@@ -41,6 +42,8 @@ def test_every_command_has_help(command):
         (["experiment", "single", "--cases", "nope"], "unknown cases"),
         (["experiment", "pointmass", "--seeds", "1,x"], "comma-separated"),
         (["experiment", "generalization", "pointmass"], "door or bottle"),
+        (["experiment", "imitation", "pointmass"], "door or bottle"),
+        (["experiment", "imitation", "door", "--train-poses", "0"], "each >= 1"),
     ],
 )
 def test_bad_arguments_fail_with_a_clear_message(args, message):
