@@ -387,10 +387,8 @@ def experiment_imitation(
     seeds: Annotated[str, typer.Option(help="Comma-separated seeds.")] = "0,1",
     poses: Annotated[int, typer.Option(min=1, help="Test poses per evaluation.")] = 30,
     eval_seed: Annotated[int, typer.Option(min=0, help="Seed of the test poses.")] = 2017,
-    fit_steps: Annotated[
-        int | None, typer.Option(min=1, help="Gradient steps of the fit (default: the preset's).")
-    ] = None,
     workers: Annotated[int, typer.Option(min=1, help="Parallel processes.")] = 2,
+    set_: SetOpt = None,
     name: Annotated[str | None, typer.Option(help="Report name (default imitation_TASK).")] = None,
     out: Annotated[Path, typer.Option(help="Where raw results go.")] = Path("runs/imitation"),
     docs: Annotated[Path, typer.Option(help="Where the table and figures go.")] = Path("docs"),
@@ -402,7 +400,7 @@ def experiment_imitation(
         raise typer.BadParameter(f"task must be door or bottle, got {task!r}", param_hint="TASK")
     sizes = parse_ints(train_poses, "train poses", minimum=1)
     specs = [
-        imitation.ImitationSpec(task, p, samples, s, poses, eval_seed, fit_steps)
+        imitation.ImitationSpec(task, p, samples, s, poses, eval_seed, tuple(set_ or []))
         for p in sizes
         for s in parse_seeds(seeds)
     ]

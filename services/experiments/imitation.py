@@ -37,7 +37,7 @@ class ImitationSpec:
     seed: int
     test_poses: int
     eval_seed: int
-    fit_steps: int | None = None  # None: the preset's steps per fit
+    overrides: tuple[str, ...] = ()  # KEY=VALUE onto the task's preset (its policy and fit)
 
 
 def teacher_data(sim, poses: np.ndarray, samples: int, variance: float, smoothing: float,
@@ -74,7 +74,7 @@ def run_one(spec: ImitationSpec) -> dict:
     from workers.tasks import make_simulator
 
     torch.set_num_threads(1)
-    config = load_config(base=preset(spec.task))
+    config = load_config(overrides=list(spec.overrides), base=preset(spec.task))
     alg, pc = config.algorithm, config.algorithm.policy
     sim = make_simulator(spec.task, dict(config.task_options))
     space = sim.spec.instances
@@ -86,7 +86,7 @@ def run_one(spec: ImitationSpec) -> dict:
     M, dU = targets.shape
     fit = policy.fit(
         O, targets, np.broadcast_to(np.eye(dU), (M, dU, dU)), np.ones(M), t=t,
-        lr=pc.lr_init, steps=pc.steps if spec.fit_steps is None else spec.fit_steps,
+        lr=pc.lr_init, steps=pc.steps,
         batch_size=pc.batch_size, seed=spec.seed, weight_decay=pc.weight_decay,
     )  # fmt: skip
     test = evaluation_poses(space, spec.test_poses, spec.eval_seed)
@@ -111,6 +111,11 @@ def run_grid(specs: list[ImitationSpec], workers: int) -> list[dict]:
             results.append(result)
             progress.advance(bar)
     return results
+
+
+def _overrides(spec: dict) -> str:
+    extra = spec.get("overrides") or []
+    return " Preset overrides: " + ", ".join(f"`{o}`" for o in extra) + "." if extra else ""
 
 
 def write_report(results: list[dict], out: Path, docs: Path, command: str,
@@ -151,8 +156,9 @@ The {task} preset's network and supervised fit (`services/presets.py`), fitted t
 scripted teacher on P random training poses: {first["samples"]} noisy rollout(s) of each
 pose's demonstration controller, labelled with the controller's mean action at every
 visited state. Evaluated without noise on the {first["test_poses"]} test poses of the
-generalisation experiment (evaluation seed {first["eval_seed"]}), and on the first
-training poses. Seeds {seeds}: each draws its own training poses, noise and network.
+generalisation experiment (evaluation seed {first["eval_seed"]}), and on the training
+poses (the first {first["test_poses"]} of them). Seeds {seeds}: each draws its own training poses, noise and
+network.{_overrides(first)}
 
 This is **not PI-GPS**: it needs a teacher on every pose, where PI-GPS has 5
 demonstrations. It tells how much of the gap to 100% the network and its fit leave

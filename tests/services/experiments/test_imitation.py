@@ -21,8 +21,8 @@ def test_teacher_data_labels_every_visited_state_with_the_teacher_action():
 
 
 def test_imitating_one_door_demonstration_opens_that_door_and_an_unfitted_net_does_not():
-    fitted = run_one(ImitationSpec("door", 1, 10, 0, 1, 2017, fit_steps=2000))
-    unfitted = run_one(ImitationSpec("door", 1, 10, 0, 1, 2017, fit_steps=0))
+    fitted = run_one(ImitationSpec("door", 1, 10, 0, 1, 2017, ("algorithm.policy.steps=2000",)))
+    unfitted = run_one(ImitationSpec("door", 1, 10, 0, 1, 2017, ("algorithm.policy.steps=0",)))
     assert fitted["train_success"] == 1.0
     assert unfitted["train_success"] == 0.0
     assert fitted["fit_final_loss"] < fitted["fit_initial_loss"]
@@ -31,7 +31,7 @@ def test_imitating_one_door_demonstration_opens_that_door_and_an_unfitted_net_do
 def test_the_report_has_one_row_per_pose_count_and_a_figure(tmp_path):
     results = [
         {"spec": {"task": "door", "train_poses": p, "samples": 2, "seed": s, "test_poses": 30,
-                  "eval_seed": 2017, "fit_steps": None},
+                  "eval_seed": 2017, "overrides": ["algorithm.policy.steps=9"]},
          "test_success": p / 10 + s / 100, "train_success": 1.0, "fit_initial_loss": 2.0,
          "fit_final_loss": 1.0, "rows": 100}
         for p in (1, 5) for s in (0, 1)
@@ -41,4 +41,5 @@ def test_the_report_has_one_row_per_pose_count_and_a_figure(tmp_path):
     assert "| 1 | 2 | 10.5% ± 0.5% | 100.0% | 1.00 |" in text
     assert "| 5 | 2 | 50.5% ± 0.5% |" in text
     assert (tmp_path / "docs" / "figures" / "imit.png").exists()
+    assert "`algorithm.policy.steps=9`" in text
     assert (tmp_path / "out" / "imit.json").exists()
