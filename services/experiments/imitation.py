@@ -157,8 +157,8 @@ scripted teacher on P random training poses: {first["samples"]} noisy rollout(s)
 pose's demonstration controller, labelled with the controller's mean action at every
 visited state. Evaluated without noise on the {first["test_poses"]} test poses of the
 generalisation experiment (evaluation seed {first["eval_seed"]}), and on the training
-poses (the first {first["test_poses"]} of them). Seeds {seeds}: each draws its own training poses, noise and
-network.{_overrides(first)}
+poses (the first {first["test_poses"]} of them). Seeds {seeds}: each draws its own
+training poses, noise and network.{_overrides(first)}
 
 This is **not PI-GPS**: it needs a teacher on every pose, where PI-GPS has 5
 demonstrations. It tells how much of the gap to 100% the network and its fit leave
