@@ -138,12 +138,15 @@ def learner(
     log_level: LogOpt = "INFO",
 ) -> None:
     """Serve a run: hand out rollout jobs, run PI² and the global fit, publish policies."""
+    import torch
+
     from services.logs import setup_logging
     from services.serve import serve_learner
 
     cfg = _load(config, set_)
     _check_task(cfg)
     setup_logging(log_level, run_dir / "learner.log" if log_file else None)
+    torch.set_num_threads(cfg.service.fit_threads)
     learner = serve_learner(cfg, run_dir, _stop_event())
     raise typer.Exit(0 if learner.algo.done else 1)
 

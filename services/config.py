@@ -28,6 +28,15 @@ class ServiceConfig(BaseModel):
         ge=0,
         description="How long the learner keeps answering 'done' after the last iteration.",
     )
+    fit_threads: int = Field(
+        1,
+        ge=1,
+        description=(
+            "Torch intra-op threads of the `pigps learner` process (its supervised fit). "
+            "The fit's operations are small: more threads mostly add synchronisation, and "
+            "contend with the workers on a shared host (docs/benchmarks.md)."
+        ),
+    )
 
 
 class RunConfig(BaseModel):
