@@ -8,7 +8,7 @@ The in-process driver and the learner service drive the same object.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Literal
 
@@ -17,7 +17,7 @@ import numpy as np
 from pigps.config import AlgorithmConfig
 from pigps.lingauss import LinearGaussianController
 from pigps.pi2 import pi2_step, solve_temperatures, weighted_moments
-from pigps.policy import GlobalPolicy
+from pigps.policy import FitInterrupted, FitReport, GlobalPolicy
 from pigps.samples import SampleBatch
 from pigps.tasks.spec import TaskSpec
 
@@ -288,8 +288,12 @@ class MDGPS:
         )
 
     # -- global step ----------------------------------------------------------------
-    def finish_iteration(self) -> IterationReport:
-        """Train the global policy on every instance's optimised controls; advance."""
+    def finish_iteration(self, should_stop: Callable[[], bool] | None = None) -> IterationReport:
+        """Train the global policy on every instance's optimised controls; advance.
+
+        `should_stop` goes to the fit: on FitInterrupted the policy is restored and the
+        iteration stays complete, so finishing it again gives the same result.
+        """
         if not self.complete:
             raise RuntimeError(
                 f"iteration {self.iteration} still waits for instances {self.pending}"
@@ -299,18 +303,12 @@ class MDGPS:
         lr = cfg.policy.lr_init if self.phase() == "init" else cfg.policy.lr_global
         data = [a for earlier in self._replay for a in earlier] + accepted
         T = self.spec.T  # every instance's rows are [N, T] flattened: step = row % T
-        fit = self.policy.fit(
-            np.concatenate([a.O for a in data]),
-            np.concatenate([a.targets for a in data]),
-            np.concatenate([a.precision for a in data]),
-            np.concatenate([a.weights for a in data]),
-            t=np.concatenate([np.tile(np.arange(T), len(a.O) // T) for a in data]),
-            lr=lr,
-            steps=cfg.policy.steps,
-            batch_size=cfg.policy.batch_size,
-            seed=derive_seed(cfg.seed, _FIT_STREAM, self.iteration),
-            weight_decay=cfg.policy.weight_decay,
-        )
+        before = self.policy.to_arrays()
+        try:
+            fit = self._fit(data, T, lr, should_stop)
+        except FitInterrupted:
+            self.policy.load_arrays(before)
+            raise
         # Paper IV-B: C_pi = sum_{i,t} C_{p_i,t} / (N T), averaged over instances and time.
         self.policy.cov = np.mean([a.covariance.mean(axis=0) for a in accepted], axis=0)
         if self.iteration + 1 == cfg.init_iterations and cfg.after_init != "local":
@@ -336,6 +334,23 @@ class MDGPS:
         self._plan = None
         self._accepted = {}
         return report
+
+    def _fit(self, data: list[_Accepted], T: int, lr: float,
+             should_stop: Callable[[], bool] | None) -> FitReport:  # fmt: skip
+        cfg = self.config
+        return self.policy.fit(
+            np.concatenate([a.O for a in data]),
+            np.concatenate([a.targets for a in data]),
+            np.concatenate([a.precision for a in data]),
+            np.concatenate([a.weights for a in data]),
+            t=np.concatenate([np.tile(np.arange(T), len(a.O) // T) for a in data]),
+            lr=lr,
+            steps=cfg.policy.steps,
+            batch_size=cfg.policy.batch_size,
+            seed=derive_seed(cfg.seed, _FIT_STREAM, self.iteration),
+            weight_decay=cfg.policy.weight_decay,
+            should_stop=should_stop,
+        )
 
     # -- checkpoints: flat arrays only ---------------------------------------------
     def state_arrays(self) -> dict[str, np.ndarray]:

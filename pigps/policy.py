@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -13,6 +13,11 @@ from pigps.tasks.spec import TaskSpec
 
 _NET_PREFIX = "net."
 _MIN_OBS_STD = 1e-3
+_STOP_CHECK_STEPS = 50  # how often a fit asks whether to stop
+
+
+class FitInterrupted(Exception):
+    """A fit stopped on request before its last step (the policy is then half-trained)."""
 
 
 def build_mlp(d_in: int, d_out: int, hidden: Sequence[int]) -> nn.Sequential:
@@ -106,6 +111,7 @@ class GlobalPolicy:
         batch_size: int,
         seed: int,
         weight_decay: float = 0.0,
+        should_stop: Callable[[], bool] | None = None,
     ) -> FitReport:
         """Minimise mean_m w_m (mu_m - f(o_m))^T Lambda_m (mu_m - f(o_m)) with Adam.
 
@@ -113,7 +119,8 @@ class GlobalPolicy:
         t: [M] the time step of each row (needed only with a horizon).
         The precisions are rescaled to unit mean trace per dimension so the learning
         rate means the same whatever the local covariances' magnitude. The observation
-        normalisation is frozen at the first call.
+        normalisation is frozen at the first call. `should_stop` is asked every
+        50 steps; when it says so the fit raises FitInterrupted.
         """
         M = O.shape[0]
         if targets.shape != (M, self.dU) or precision.shape != (M, self.dU, self.dU):
@@ -143,7 +150,9 @@ class GlobalPolicy:
         opt = torch.optim.Adam(self.net.parameters(), lr=lr, weight_decay=weight_decay)
         losses = []
         batch = min(batch_size, M)
-        for _ in range(steps):
+        for step in range(steps):
+            if should_stop is not None and step % _STOP_CHECK_STEPS == 0 and should_stop():
+                raise FitInterrupted(f"fit stopped after {step} of {steps} steps")
             idx = torch.randint(0, M, (batch,), generator=gen)
             err = y[idx] - self.net(z[idx])
             loss = (w[idx] * torch.einsum("bu,buv,bv->b", err, lam[idx], err)).mean()

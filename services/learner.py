@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from pigps.mdgps import MDGPS, RESUME_ONLY, IterationReport, RolloutRequest
+from pigps.policy import FitInterrupted
 from pigps.samples import SampleBatch
 from pigps.tasks.registry import task_definition
 from proto.arrays import WireArray, pack_arrays
@@ -118,6 +119,7 @@ class Learner:
         self._resume()
         save_config(config, run_dir)
         self._training = False
+        self._stop = threading.Event()  # set by run(); step() alone never stops a fit
         self._open_iteration()
 
     # -- lifecycle -------------------------------------------------------------------
@@ -340,7 +342,14 @@ class Learner:
         with self._lock:
             self._training = True
         fit_started = self.clock()
-        report = self.algo.finish_iteration()
+        try:
+            report = self.algo.finish_iteration(should_stop=self._stop.is_set)
+        except FitInterrupted:
+            log.info("stopped during the fit of iteration %d: it is redone on resume",
+                     self.algo.iteration)  # fmt: skip
+            with self._lock:
+                self._training = False
+            return None
         now = self.clock()
         self.reports.append(report)
         timing = self._timing
@@ -371,7 +380,9 @@ class Learner:
         return report
 
     def run(self, stop: threading.Event) -> None:
-        """Drive the compute loop until training is done or `stop` is set."""
+        """Drive the compute loop until training is done or `stop` is set (a fit under
+        way then stops within 50 steps; its iteration is redone on resume)."""
+        self._stop = stop
         if self.algo.done:
             self.done_event.set()
         while not stop.is_set() and not self.algo.done:

@@ -208,3 +208,29 @@ def test_continuation_about_the_demonstrated_instances():
     train_in_process_one(centred)
     around = np.stack([r.params for r in centred.plan()])
     assert (np.abs(around - space.center) <= 0.05 * span + 1e-12).all()
+
+
+def test_an_interrupted_fit_restores_the_policy_and_the_iteration_finishes_identically():
+    from pigps.policy import FitInterrupted
+
+    a, b = _algo(policy=PolicyConfig(steps=120)), _algo(policy=PolicyConfig(steps=120))
+    for algo in (a, b):
+        for request in algo.plan():
+            algo.submit(request.instance, execute(SIM, request, algo.policy))
+    before = b.policy.to_arrays()
+    asked = []
+
+    def stop_on_the_third_check() -> bool:
+        asked.append(1)
+        return len(asked) == 3
+
+    with pytest.raises(FitInterrupted, match="after 100 of 120 steps"):
+        b.finish_iteration(should_stop=stop_on_the_third_check)
+    for name, value in b.policy.to_arrays().items():
+        np.testing.assert_array_equal(value, before[name])
+    assert b.iteration == 0 and b.complete
+    ra, rb = a.finish_iteration(), b.finish_iteration()
+    assert ra == rb
+    np.testing.assert_array_equal(
+        a.policy.mean_actions(np.ones((1, 6))), b.policy.mean_actions(np.ones((1, 6)))
+    )

@@ -182,3 +182,19 @@ def test_a_time_input_policy_reaches_the_workers_and_trains(tmp_path):
     assert worker.policy.horizon == learner.spec.T == learner.algo.policy.horizon
     trained, _ = train_local(config, tmp_path / "run")
     assert trained.algo.done and trained.algo.policy.horizon == trained.spec.T
+
+
+def test_a_stop_during_the_fit_ends_it_without_a_checkpoint_or_metrics_row(tmp_path):
+    learner = Learner(small_config(), tmp_path, clock=Clock())
+    stop = threading.Event()
+    learner._stop = stop  # what run(stop) installs
+    for j in [lease(learner, f"w{i}") for i in range(2)]:
+        assert submit(learner, rollout(learner, j)).status == "accepted"
+    stop.set()
+    while learner._inbox.qsize():
+        assert learner.step(timeout=0.1) is None
+    assert learner.algo.iteration == 0 and learner.algo.complete
+    assert not (tmp_path / "metrics.csv").exists()
+    assert not list(tmp_path.glob("checkpoints/iter_*"))
+    learner.run(stop)  # returns at once: stopped
+    assert Learner(small_config(), tmp_path).algo.iteration == 0  # the iteration is redone
