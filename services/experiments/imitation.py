@@ -146,7 +146,7 @@ def write_report(results: list[dict], out: Path, docs: Path, command: str,
     header = "| " + " | ".join(columns) + " |\n" + "|---" * len(columns) + "|"
     text = f"""# Imitation ceiling on random {task} poses
 
-Produced by:
+Produced by `{command}`:
 
 ```
 {command}
