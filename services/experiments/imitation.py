@@ -19,11 +19,15 @@ import multiprocessing
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 from rich.progress import Progress
 
 from pigps.mdgps import derive_seed
+
+if TYPE_CHECKING:
+    from workers.arm_env import ArmTask
 
 _POSE_STREAM = 11  # training poses; the test poses come from services.evaluate's stream
 _NOISE_STREAM = 12
@@ -40,7 +44,7 @@ class ImitationSpec:
     overrides: tuple[str, ...] = ()  # KEY=VALUE onto the task's preset (its policy and fit)
 
 
-def teacher_data(sim, poses: np.ndarray, samples: int, variance: float, smoothing: float,
+def teacher_data(sim: ArmTask, poses: np.ndarray, samples: int, variance: float, smoothing: float,
                  seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
     """Rollouts of each pose's demonstration controller, labelled with its mean actions.
 
