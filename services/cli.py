@@ -398,10 +398,12 @@ def experiment_imitation(
 ) -> None:
     """The imitation ceiling: the preset's network fit to the scripted teacher on P poses."""
     from services.experiments import imitation
+    from services.presets import preset
 
     if task not in ("door", "bottle"):
         raise typer.BadParameter(f"task must be door or bottle, got {task!r}", param_hint="TASK")
     sizes = parse_ints(train_poses, "train poses", minimum=1)
+    _load(None, set_, preset(task))  # bad overrides fail here, not in a worker process
     specs = [
         imitation.ImitationSpec(task, p, samples, s, poses, eval_seed, tuple(set_ or []))
         for p in sizes

@@ -33,8 +33,8 @@ class ServiceConfig(BaseModel):
         ge=1,
         description=(
             "Torch intra-op threads of the `pigps learner` process (its supervised fit). "
-            "The fit's operations are small: more threads mostly add synchronisation, and "
-            "contend with the workers on a shared host (docs/benchmarks.md)."
+            "One, so that learners sharing a host do not oversubscribe it; on an idle host "
+            "a second thread changed the fit's speed by -8% to +11% (docs/benchmarks.md)."
         ),
     )
 

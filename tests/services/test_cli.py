@@ -44,6 +44,7 @@ def test_every_command_has_help(command):
         (["experiment", "generalization", "pointmass"], "door or bottle"),
         (["experiment", "imitation", "pointmass"], "door or bottle"),
         (["experiment", "imitation", "door", "--train-poses", "0"], "each >= 1"),
+        (["experiment", "imitation", "door", "--set", "algorithm.nope=1"], "Extra inputs"),
     ],
 )
 def test_bad_arguments_fail_with_a_clear_message(args, message):
