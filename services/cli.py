@@ -358,6 +358,10 @@ def experiment_generalization(
     seeds: Annotated[str, typer.Option(help="Comma-separated training seeds.")] = "0",
     poses: Annotated[int, typer.Option(min=1, help="Test poses per evaluation.")] = 30,
     eval_seed: Annotated[int, typer.Option(min=0, help="Seed of the test poses.")] = 2017,
+    final_poses: Annotated[
+        int, typer.Option(min=0, help="Other test poses for each final policy (0: none).")
+    ] = 100,
+    final_seed: Annotated[int, typer.Option(min=0, help="Seed of those poses.")] = 4242,
     workers: Annotated[int, typer.Option(min=1, help="Worker processes per run.")] = 2,
     set_: SetOpt = None,
     name: Annotated[
@@ -373,8 +377,10 @@ def experiment_generalization(
         raise typer.BadParameter(f"task must be door or bottle, got {task!r}", param_hint="TASK")
     name = name or f"generalization_{task}"
     runs_dir = out / name  # finished runs here are reused, so each report has its own
+    if final_poses and final_seed == eval_seed:
+        raise typer.BadParameter("must differ from --eval-seed", param_hint="--final-seed")
     result = generalization.run(task, parse_seeds(seeds), runs_dir, poses, eval_seed, workers,
-                                set_ or [])  # fmt: skip
+                                set_ or [], final_poses, final_seed)  # fmt: skip
     (runs_dir / "result.json").write_text(json.dumps(result))
     report = generalization.write_report(result, docs, _command_line(), name)
     typer.echo(f"wrote {report}")

@@ -28,7 +28,7 @@ from services.presets import preset
 VARIANTS = {"global": "global policy sampling", "local": "local policy sampling"}
 
 
-def _evaluate(args: tuple[str, int, int, int]) -> dict:
+def _evaluate(args: tuple[str, int | None, int, int]) -> dict:
     import torch
 
     from services.evaluate import evaluate
@@ -72,8 +72,10 @@ def _stale(run_dir: Path, config: RunConfig) -> str | None:
 
 
 def run(task: str, seeds: list[int], out: Path, poses: int, eval_seed: int, workers: int,
-        overrides: list[str]) -> dict:  # fmt: skip
-    """Train (or reuse the finished runs in `out`) and evaluate every checkpoint.
+        overrides: list[str], final_poses: int = 0, final_seed: int = 4242) -> dict:  # fmt: skip
+    """Train (or reuse the finished runs in `out`) and evaluate every checkpoint on
+    `poses` test poses; with `final_poses`, each final policy also on that many other
+    poses (seed `final_seed`): 30 poses resolve success rates only to about +-9 points.
 
     A run in `out` is reused only if it was trained with this configuration and these
     demonstrations; a stale one is deleted and trained again.
@@ -106,18 +108,29 @@ def run(task: str, seeds: list[int], out: Path, poses: int, eval_seed: int, work
         for r in runs[variant]
         for it in range(1, len(r["metrics"]) + 1)
     ]
-    console.print(f"evaluating {len(jobs)} checkpoints on {poses} test poses")
+    finals = [(r["run_dir"], None, final_poses, final_seed)
+              for variant in VARIANTS for r in runs[variant]] if final_poses else []  # fmt: skip
+    console.print(f"evaluating {len(jobs)} checkpoints on {poses} test poses"
+                  + (f", the final ones on {final_poses} more" if finals else ""))  # fmt: skip
     ctx = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
-        evals = list(pool.map(_evaluate, jobs))
+        evals = list(pool.map(_evaluate, jobs + finals))
     by_run: dict[str, list[float]] = {}
-    for job, result in zip(jobs, evals, strict=True):
-        by_run.setdefault(job[0], []).append(result["success_rate"])
+    for job, e in zip(jobs, evals[: len(jobs)], strict=True):
+        by_run.setdefault(job[0], []).append(e["success_rate"])
+    final_by_run = {
+        job[0]: e["success_rate"] for job, e in zip(finals, evals[len(jobs) :], strict=True)
+    }
     for variant in VARIANTS:
         for r in runs[variant]:
             r["eval_success"] = by_run[r["run_dir"]]
-    return {"task": task, "poses": poses, "eval_seed": eval_seed, "runs": runs,
-            "overrides": overrides}  # fmt: skip
+            if finals:
+                r["final_success"] = final_by_run[r["run_dir"]]
+    result = {"task": task, "poses": poses, "eval_seed": eval_seed, "runs": runs,
+              "overrides": overrides}  # fmt: skip
+    if finals:
+        result.update(final_poses=final_poses, final_seed=final_seed)
+    return result
 
 
 def _overrides(result: dict) -> str:
@@ -150,9 +163,13 @@ def write_report(result: dict, docs: Path, command: str, name: str | None = None
         samples = [sum(int(float(m["samples"])) for m in r["metrics"]) for r in runs[v]]
         mean = e.mean(axis=0)
         best = int(np.argmax(mean))
+        final = ""
+        if "final_poses" in result:
+            f = np.array([r["final_success"] for r in runs[v]])
+            final = f" {f.mean():.1%} ± {f.std():.1%} ({', '.join(f'{x:.0%}' for x in f)}) |"
         rows.append(
             f"| {VARIANTS[v]} | {len(e)} | {e[:, 1].mean():.1%} | {e[:, -1].mean():.1%} "
-            f"± {e[:, -1].std():.1%} | {mean[best]:.1%} (iteration {best + 1}) | "
+            f"± {e[:, -1].std():.1%} |{final} {mean[best]:.1%} (iteration {best + 1}) | "
             f"{' '.join(f'{x:.2f}' for x in mean)} | {np.mean(samples):.0f} | "
             f"{np.mean(times):.0f} s |"
         )
@@ -171,6 +188,14 @@ def write_report(result: dict, docs: Path, command: str, name: str | None = None
         "variant", "seeds", "test success after initialisation", "final test success",
         "best mean", "mean per iteration", "samples", "wall-clock",
     ]  # fmt: skip
+    final_note = ""
+    if "final_poses" in result:
+        columns.insert(4, f"final, on {result['final_poses']} other poses (per seed)")
+        final_note = (
+            f" The final policies are also evaluated on {result['final_poses']} other random"
+            f" poses (evaluation seed {result['final_seed']}): {result['poses']} poses"
+            " resolve a success rate only to about ±9 points."
+        )
     header = "| " + " | ".join(columns) + " |\n" + "|---" * len(columns) + "|"
     text = f"""# Generalisation on random {task} poses (paper V-C)
 
@@ -187,8 +212,8 @@ then trained either with **global policy sampling** (5 new random poses x 10 sam
 per iteration) or with **local policy sampling** (the same 5 poses). Every
 iteration's checkpoint is evaluated without noise on the same {result["poses"]} random
 test poses of the full range (evaluation seed {result["eval_seed"]}, a stream
-training never draws from). The configuration of each run is its `config.json`
-(preset `{task}` of `services/presets.py`{_overrides(result)}).
+training never draws from).{final_note} The configuration of each run is its
+`config.json` (preset `{task}` of `services/presets.py`{_overrides(result)}).
 
 {header}
 {chr(10).join(rows)}

@@ -42,6 +42,7 @@ def test_every_command_has_help(command):
         (["experiment", "single", "--cases", "nope"], "unknown cases"),
         (["experiment", "pointmass", "--seeds", "1,x"], "comma-separated"),
         (["experiment", "generalization", "pointmass"], "door or bottle"),
+        (["experiment", "generalization", "door", "--final-seed", "2017"], "must differ"),
         (["experiment", "imitation", "pointmass"], "door or bottle"),
         (["experiment", "imitation", "door", "--train-poses", "0"], "each >= 1"),
         (["experiment", "imitation", "door", "--set", "algorithm.nope=1"], "Extra inputs"),

@@ -35,3 +35,34 @@ def test_a_changed_configuration_or_demonstration_makes_a_run_stale(tmp_path):
     assert "configuration" in _stale(tmp_path / "a", _door("algorithm.replay_iterations=1"))
     _trained(tmp_path / "b", _door(), shift=np.float64(0.5))
     assert "demonstrations" in _stale(tmp_path / "b", _door())
+
+
+def _result(final: bool) -> dict:
+    row = {"success_rate": "0.5", "wall_s": "10", "samples": "50", "rollout_s": "8",
+           "pi2_s": "0.1", "fit_s": "1", "learner_idle_s": "0.5"}  # fmt: skip
+
+    def run(variant: str, seed: int, rate: float) -> dict:
+        return {"run_dir": f"runs/{variant}{seed}", "seed": seed, "metrics": [row] * 3,
+                "eval_success": [0.2, 0.3, rate + 0.1 * seed],
+                "final_success": rate + 0.02 * seed}  # fmt: skip
+
+    runs = {v: [run(v, s, rate) for s in (0, 1)] for v, rate in (("global", 0.9), ("local", 0.4))}
+    result = {"task": "door", "poses": 30, "eval_seed": 2017, "runs": runs, "overrides": []}
+    if final:
+        result.update(final_poses=100, final_seed=4242)
+    return result
+
+
+def test_the_report_shows_the_final_policies_on_more_poses_when_evaluated(tmp_path):
+    from services.experiments.generalization import write_report
+
+    text = write_report(_result(final=True), tmp_path, "pigps experiment generalization door",
+                        "g").read_text()  # fmt: skip
+    assert "final, on 100 other poses (per seed)" in text
+    assert "evaluation seed 4242" in text
+    global_row = next(line for line in text.splitlines() if line.startswith("| global"))
+    assert "| 91.0% ± 1.0% (90%, 92%) |" in global_row
+    assert "| 95.0% ± 5.0% |" in global_row  # the 30 test poses' final success
+    plain = write_report(_result(final=False), tmp_path, "cmd", "h").read_text()
+    assert "other poses" not in plain
+    assert (tmp_path / "figures" / "g_eval.png").exists()
