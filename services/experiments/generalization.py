@@ -19,6 +19,7 @@ from pathlib import Path
 
 import numpy as np
 from rich.console import Console
+from rich.progress import Progress
 
 from services.checkpoint import load_demos
 from services.config import RunConfig, load_config
@@ -110,11 +111,17 @@ def run(task: str, seeds: list[int], out: Path, poses: int, eval_seed: int, work
     ]
     finals = [(r["run_dir"], None, final_poses, final_seed)
               for variant in VARIANTS for r in runs[variant]] if final_poses else []  # fmt: skip
-    console.print(f"evaluating {len(jobs)} checkpoints on {poses} test poses"
-                  + (f", the final ones on {final_poses} more" if finals else ""))  # fmt: skip
+    what = f"{len(jobs)} checkpoints on {poses} test poses" + (
+        f", the final ones on {final_poses} more" if finals else ""
+    )
+    console.print(f"evaluating {what}")
     ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
-        evals = list(pool.map(_evaluate, jobs + finals))
+    with ProcessPoolExecutor(workers, mp_context=ctx) as pool, Progress(console=console) as bar:
+        task_bar = bar.add_task("evaluations", total=len(jobs) + len(finals))
+        evals = []
+        for e in pool.map(_evaluate, jobs + finals):
+            evals.append(e)
+            bar.advance(task_bar)
     by_run: dict[str, list[float]] = {}
     for job, e in zip(jobs, evals[: len(jobs)], strict=True):
         by_run.setdefault(job[0], []).append(e["success_rate"])
@@ -192,9 +199,9 @@ def write_report(result: dict, docs: Path, command: str, name: str | None = None
     if "final_poses" in result:
         columns.insert(4, f"final, on {result['final_poses']} other poses (per seed)")
         final_note = (
-            f" The final policies are also evaluated on {result['final_poses']} other random"
-            f" poses (evaluation seed {result['final_seed']}): {result['poses']} poses"
-            " resolve a success rate only to about ±9 points."
+            f"\nThe final policies are also evaluated on {result['final_poses']} other random"
+            f" poses\n(evaluation seed {result['final_seed']}): {result['poses']} poses resolve"
+            " a success rate only\nto about ±9 points."
         )
     header = "| " + " | ".join(columns) + " |\n" + "|---" * len(columns) + "|"
     text = f"""# Generalisation on random {task} poses (paper V-C)
