@@ -244,13 +244,19 @@ def eval_(
     ] = False,
 ) -> None:
     """Success rate of a run's noiseless policy on random (or demonstrated) poses; writes JSON."""
-    from services.evaluate import evaluate
+    from services.evaluate import DEFAULT_EVAL_SEED, evaluate
 
     try:
         result = evaluate(run_dir, poses, seed, iteration, demonstrated)
     except (FileNotFoundError, ValueError) as exc:
         raise typer.BadParameter(str(exc), param_hint="RUN_DIR") from None
-    stem = "eval_demonstrated" if demonstrated else "eval"
+    # One file per evaluation setting, so an evaluation on other poses keeps the default's.
+    if demonstrated:
+        stem = "eval_demonstrated"
+    elif (poses, seed) == (30, DEFAULT_EVAL_SEED):
+        stem = "eval"
+    else:
+        stem = f"eval_{poses}poses_seed{seed}"
     name = f"{stem}.json" if iteration is None else f"{stem}_{iteration:04d}.json"
     (run_dir / name).write_text(json.dumps(result, indent=2))
     where = "demonstrated poses" if demonstrated else f"poses (seed {seed})"

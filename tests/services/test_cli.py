@@ -64,8 +64,13 @@ def test_eval_on_random_and_on_demonstrated_poses(tmp_path):
     learner, _ = train_local(small_config(), tmp_path, workers=1)
     result = runner.invoke(app, ["eval", str(tmp_path), "--poses", "3"])
     assert result.exit_code == 0, result.output
-    random = json.loads((tmp_path / "eval.json").read_text())
+    random = json.loads((tmp_path / "eval_3poses_seed2017.json").read_text())
     assert random["poses"] == 3 and len(random["success"]) == 3
+    result = runner.invoke(app, ["eval", str(tmp_path), "--poses", "3", "--seed", "5"])
+    assert result.exit_code == 0, result.output
+    other = json.loads((tmp_path / "eval_3poses_seed5.json").read_text())
+    assert other["seed"] == 5 and other["instances"] != random["instances"]
+    assert json.loads((tmp_path / "eval_3poses_seed2017.json").read_text()) == random
     result = runner.invoke(app, ["eval", str(tmp_path), "--demonstrated", "--iteration", "1"])
     assert result.exit_code == 0, result.output
     assert "demonstrated poses" in result.output
