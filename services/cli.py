@@ -19,6 +19,7 @@ app = typer.Typer(
 )
 experiment = typer.Typer(help="Reproduce the paper's experiments.", no_args_is_help=True)
 app.add_typer(experiment, name="experiment")
+EVAL_POSES = 30  # the paper's number of test poses: `pigps eval`'s default
 
 ConfigOpt = Annotated[
     Path | None,
@@ -234,7 +235,9 @@ RunDirArg = Annotated[
 @app.command("eval")
 def eval_(
     run_dir: RunDirArg,
-    poses: Annotated[int, typer.Option(min=1, help="Random test poses from the full range.")] = 30,
+    poses: Annotated[
+        int, typer.Option(min=1, help="Random test poses from the full range.")
+    ] = EVAL_POSES,
     seed: Annotated[
         int, typer.Option(min=0, help="Evaluation seed (distinct from training's).")
     ] = 2017,
@@ -253,7 +256,7 @@ def eval_(
     # One file per evaluation setting, so an evaluation on other poses keeps the default's.
     if demonstrated:
         stem = "eval_demonstrated"
-    elif (poses, seed) == (30, DEFAULT_EVAL_SEED):
+    elif (poses, seed) == (EVAL_POSES, DEFAULT_EVAL_SEED):
         stem = "eval"
     else:
         stem = f"eval_{poses}poses_seed{seed}"
