@@ -76,7 +76,24 @@ def run(task: str, seeds: list[int], out: Path, poses: int, eval_seed: int, work
         overrides: list[str], final_poses: int = 0, final_seed: int = 4242) -> dict:  # fmt: skip
     """Train (or reuse the finished runs in `out`) and evaluate every checkpoint on
     `poses` test poses; with `final_poses`, each final policy also on that many other
-    poses (seed `final_seed`): 30 poses resolve success rates only to about +-9 points.
+    poses (seed `final_seed`, which must differ from `eval_seed`): 30 poses resolve
+    success rates only to about +-9 points. Raises ValueError on equal seeds.
+    """
+    if final_poses and final_seed == eval_seed:
+        raise ValueError(f"the final poses' seed must differ from the test poses' ({eval_seed})")
+    runs = train_runs(task, seeds, out, workers, overrides)
+    evaluate_runs(runs, poses, eval_seed, workers, final_poses, final_seed)
+    result = {"task": task, "poses": poses, "eval_seed": eval_seed, "runs": runs,
+              "overrides": overrides}  # fmt: skip
+    if final_poses:
+        result.update(final_poses=final_poses, final_seed=final_seed)
+    return result
+
+
+def train_runs(task: str, seeds: list[int], out: Path, workers: int,
+               overrides: list[str]) -> dict[str, list[dict]]:  # fmt: skip
+    """Each variant's run per seed, trained through the service unless finished in `out`
+    -> {variant: [{run_dir, seed, metrics}]}.
 
     A run in `out` is reused only if it was trained with this configuration and these
     demonstrations; a stale one is deleted and trained again.
@@ -103,14 +120,18 @@ def run(task: str, seeds: list[int], out: Path, poses: int, eval_seed: int, work
             with (run_dir / "metrics.csv").open() as fh:
                 metrics = list(csv.DictReader(fh))
             runs[variant].append({"run_dir": str(run_dir), "seed": seed, "metrics": metrics})
-    jobs = [
-        (r["run_dir"], it, poses, eval_seed)
-        for variant in VARIANTS
-        for r in runs[variant]
-        for it in range(1, len(r["metrics"]) + 1)
-    ]
-    finals = [(r["run_dir"], None, final_poses, final_seed)
-              for variant in VARIANTS for r in runs[variant]] if final_poses else []  # fmt: skip
+    return runs
+
+
+def evaluate_runs(runs: dict[str, list[dict]], poses: int, eval_seed: int, workers: int,
+                  final_poses: int, final_seed: int) -> None:  # fmt: skip
+    """Add to each run its checkpoints' success on `poses` test poses (`eval_success`, one
+    per iteration) and, with `final_poses`, its final policy's on those (`final_success`)."""
+    every = [r for variant in VARIANTS for r in runs[variant]]
+    jobs = [(r["run_dir"], it, poses, eval_seed)
+            for r in every for it in range(1, len(r["metrics"]) + 1)]  # fmt: skip
+    finals = [(r["run_dir"], None, final_poses, final_seed) for r in every] if final_poses else []
+    console = Console(stderr=True)
     what = f"{len(jobs)} checkpoints on {poses} test poses" + (
         f", the final ones on {final_poses} more" if finals else ""
     )
@@ -122,22 +143,16 @@ def run(task: str, seeds: list[int], out: Path, poses: int, eval_seed: int, work
         for e in pool.map(_evaluate, jobs + finals):
             evals.append(e)
             bar.advance(task_bar)
-    by_run: dict[str, list[float]] = {}
+    by_run: dict[str, list[float]] = {r["run_dir"]: [] for r in every}
     for job, e in zip(jobs, evals[: len(jobs)], strict=True):
-        by_run.setdefault(job[0], []).append(e["success_rate"])
+        by_run[job[0]].append(e["success_rate"])
     final_by_run = {
         job[0]: e["success_rate"] for job, e in zip(finals, evals[len(jobs) :], strict=True)
     }
-    for variant in VARIANTS:
-        for r in runs[variant]:
-            r["eval_success"] = by_run[r["run_dir"]]
-            if finals:
-                r["final_success"] = final_by_run[r["run_dir"]]
-    result = {"task": task, "poses": poses, "eval_seed": eval_seed, "runs": runs,
-              "overrides": overrides}  # fmt: skip
-    if finals:
-        result.update(final_poses=final_poses, final_seed=final_seed)
-    return result
+    for r in every:
+        r["eval_success"] = by_run[r["run_dir"]]
+        if finals:
+            r["final_success"] = final_by_run[r["run_dir"]]
 
 
 def _overrides(result: dict) -> str:

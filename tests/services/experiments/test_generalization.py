@@ -66,3 +66,47 @@ def test_the_report_shows_the_final_policies_on_more_poses_when_evaluated(tmp_pa
     plain = write_report(_result(final=False), tmp_path, "cmd", "h").read_text()
     assert "other poses" not in plain
     assert (tmp_path / "figures" / "g_eval.png").exists()
+
+
+def _pointmass_run(run_dir: Path, iterations: int) -> dict:
+    """A run directory with `iterations` checkpoints of an untrained point-mass policy."""
+    from pigps.mdgps import MDGPS
+    from pigps.tasks.registry import task_definition
+    from services.checkpoint import save_checkpoint
+    from tests.conftest import small_config
+
+    config = small_config()
+    save_config(config, run_dir)
+    task = task_definition(config.task, dict(config.task_options), 1.0)
+    algo = MDGPS(config.algorithm, task.spec, task.fixed_instances, task.initial_controllers)
+    for it in range(1, iterations + 1):
+        save_checkpoint(run_dir, algo.state_arrays(), it)
+    return {"run_dir": str(run_dir), "seed": 0, "metrics": [{}] * iterations}
+
+
+def test_every_checkpoint_and_the_final_policy_are_evaluated(tmp_path):
+    from services.experiments.generalization import evaluate_runs
+
+    runs = {
+        "global": [_pointmass_run(tmp_path / "g", 2)],
+        "local": [_pointmass_run(tmp_path / "l", 1)],
+    }
+    evaluate_runs(runs, poses=3, eval_seed=1, workers=1, final_poses=4, final_seed=2)
+    assert len(runs["global"][0]["eval_success"]) == 2
+    assert len(runs["local"][0]["eval_success"]) == 1
+    for r in (runs["global"][0], runs["local"][0]):
+        assert all(0.0 <= s <= 1.0 for s in r["eval_success"])
+        assert r["final_success"] in {i / 4 for i in range(5)}  # a rate on 4 poses
+    plain = {"global": [_pointmass_run(tmp_path / "p", 1)], "local": []}
+    evaluate_runs(plain, poses=3, eval_seed=1, workers=1, final_poses=0, final_seed=2)
+    assert "final_success" not in plain["global"][0]
+
+
+def test_the_final_poses_must_come_from_another_seed(tmp_path):
+    import pytest
+
+    from services.experiments.generalization import run
+
+    with pytest.raises(ValueError, match="must differ"):
+        run("door", [0], tmp_path, 30, 2017, 1, [], final_poses=10, final_seed=2017)
+    assert not any(tmp_path.iterdir())  # nothing trained
