@@ -19,7 +19,7 @@ app = typer.Typer(
 )
 experiment = typer.Typer(help="Reproduce the paper's experiments.", no_args_is_help=True)
 app.add_typer(experiment, name="experiment")
-EVAL_POSES = 30  # the paper's number of test poses: `pigps eval`'s default
+EVAL_POSES = 30  # the paper's number of test poses: the evaluations' default
 
 ConfigOpt = Annotated[
     Path | None,
@@ -365,7 +365,7 @@ def experiment_single(
 def experiment_generalization(
     task: Annotated[str, typer.Argument(help="door or bottle.")],
     seeds: Annotated[str, typer.Option(help="Comma-separated training seeds.")] = "0",
-    poses: Annotated[int, typer.Option(min=1, help="Test poses per evaluation.")] = 30,
+    poses: Annotated[int, typer.Option(min=1, help="Test poses per evaluation.")] = EVAL_POSES,
     eval_seed: Annotated[int, typer.Option(min=0, help="Seed of the test poses.")] = 2017,
     final_poses: Annotated[
         int, typer.Option(min=0, help="Other test poses for each final policy (0: none).")
@@ -386,8 +386,10 @@ def experiment_generalization(
         raise typer.BadParameter(f"task must be door or bottle, got {task!r}", param_hint="TASK")
     name = name or f"generalization_{task}"
     runs_dir = out / name  # finished runs here are reused, so each report has its own
-    if final_poses and final_seed == eval_seed:
-        raise typer.BadParameter("must differ from --eval-seed", param_hint="--final-seed")
+    try:
+        generalization.check_final_seed(final_poses, final_seed, eval_seed)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--final-seed") from None
     result = generalization.run(task, parse_seeds(seeds), runs_dir, poses, eval_seed, workers,
                                 set_ or [], final_poses, final_seed)  # fmt: skip
     (runs_dir / "result.json").write_text(json.dumps(result))
@@ -403,7 +405,7 @@ def experiment_imitation(
     ] = "5,25,50,150",
     samples: Annotated[int, typer.Option(min=1, help="Teacher rollouts per training pose.")] = 2,
     seeds: Annotated[str, typer.Option(help="Comma-separated seeds.")] = "0,1",
-    poses: Annotated[int, typer.Option(min=1, help="Test poses per evaluation.")] = 30,
+    poses: Annotated[int, typer.Option(min=1, help="Test poses per evaluation.")] = EVAL_POSES,
     eval_seed: Annotated[int, typer.Option(min=0, help="Seed of the test poses.")] = 2017,
     workers: Annotated[int, typer.Option(min=1, help="Parallel processes.")] = 2,
     set_: SetOpt = None,

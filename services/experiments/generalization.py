@@ -79,8 +79,7 @@ def run(task: str, seeds: list[int], out: Path, poses: int, eval_seed: int, work
     poses (seed `final_seed`, which must differ from `eval_seed`): 30 poses resolve
     success rates only to about +-9 points. Raises ValueError on equal seeds.
     """
-    if final_poses and final_seed == eval_seed:
-        raise ValueError(f"the final poses' seed must differ from the test poses' ({eval_seed})")
+    check_final_seed(final_poses, final_seed, eval_seed)
     runs = train_runs(task, seeds, out, workers, overrides)
     evaluate_runs(runs, poses, eval_seed, workers, final_poses, final_seed)
     result = {"task": task, "poses": poses, "eval_seed": eval_seed, "runs": runs,
@@ -88,6 +87,12 @@ def run(task: str, seeds: list[int], out: Path, poses: int, eval_seed: int, work
     if final_poses:
         result.update(final_poses=final_poses, final_seed=final_seed)
     return result
+
+
+def check_final_seed(final_poses: int, final_seed: int, eval_seed: int) -> None:
+    """The final policies' other poses must not be the test poses again: ValueError if so."""
+    if final_poses and final_seed == eval_seed:
+        raise ValueError(f"the final poses' seed must differ from the test poses' ({eval_seed})")
 
 
 def train_runs(task: str, seeds: list[int], out: Path, workers: int,
