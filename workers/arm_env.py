@@ -4,7 +4,9 @@ rollouts of N samples, and the PD-tracking controllers scripted demonstrations b
 State x (dX = 34): joint angles (7), joint velocities (7), finger closure and its rate
 (2), three points on the hand (9) and their velocities (9). Action u (dU = 8): torques
 of the seven joints and the finger force, clipped to the actuator limits. Observation
-o = x + the object's pose (x, y, yaw): what the state-based global policy sees.
+o = x + the object's pose (x, y, yaw): what the state-based global policy sees; with
+`relative_points`, also the hand's three points minus where they are when the hand takes
+hold of the object (`ArmTask.target_hand`).
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ from scipy.interpolate import CubicSpline
 
 from pigps.lingauss import LinearGaussianController
 from pigps.samples import SampleBatch
-from pigps.tasks.arm import DU, DX
+from pigps.tasks.arm import DU, DX, arm_spec
 from pigps.tasks.spec import TaskSpec
 from pigps.types import Actor
 from workers.kinematics import min_jerk, solve_ik
@@ -36,9 +38,10 @@ class ArmTask(ABC):
     spec_template: TaskSpec  # dimensions, horizon and instance space (pigps.tasks.arm)
     nominal: np.ndarray  # the demonstrated pose of the single-instance experiments
 
-    def __init__(self, xml: str, demo_pauses: bool = False):
-        self.spec = self.spec_template
+    def __init__(self, xml: str, demo_pauses: bool = False, relative_points: bool = False):
+        self.spec = arm_spec(self.spec_template.name, relative_points)
         self.demo_pauses = demo_pauses
+        self.relative_points = relative_points
         self.name, self.T, self.instances = self.spec.name, self.spec.T, self.spec.instances
         self.model = mujoco.MjModel.from_xml_string(xml)
         m = self.model
@@ -47,6 +50,9 @@ class ArmTask(ABC):
         self.finger_qpos = m.jnt_qposadr[m.joint("finger_l").id]
         self.finger_dof = m.jnt_dofadr[m.joint("finger_l").id]
         self.ee_site = m.site("ee").id
+        # The state's hand points, in the hand's frame relative to `ee`: [3, 3].
+        self.hand_offsets = np.array([m.site_pos[m.site(s).id] for s in ("ee_a", "ee_b", "ee_c")])
+        self.hand_offsets -= m.site_pos[self.ee_site]
         self.ctrl_lo, self.ctrl_hi = m.actuator_ctrlrange[:, 0], m.actuator_ctrlrange[:, 1]
         self._scratch = mujoco.MjData(m)
 
@@ -80,8 +86,28 @@ class ArmTask(ABC):
         x[16:] = data.sensordata[:ARM_SENSOR_DIM]
         return x
 
+    @abstractmethod
+    def target_hand(self, params: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Where the demonstration's hand takes hold of the object at pose `params`:
+        (`ee` position [3], hand orientation [3, 3])."""
+
+    def target_points(self, params: np.ndarray) -> np.ndarray:
+        """[9]: the state's three hand points (x[16:25]) with the hand at `target_hand`."""
+        pos, R = self.target_hand(params)
+        return (pos + self.hand_offsets @ R.T).ravel()
+
+    def observe_batch(self, X: np.ndarray, params: np.ndarray,
+                      target: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
+        """X: [N, dX] states on pose params: [3] -> O: [N, dO]; `target` is
+        target_points(params), passed in by callers that observe a pose many times."""
+        O = [X, np.broadcast_to(params, (X.shape[0], len(params)))]
+        if self.relative_points:
+            O.append(X[:, 16:25] - (self.target_points(params) if target is None else target))
+        return np.concatenate(O, axis=1)
+
     def observe(self, x: np.ndarray, params: np.ndarray) -> np.ndarray:
-        return np.concatenate([x, params])
+        """x: [dX] -> o: [dO]."""
+        return self.observe_batch(x[None], np.asarray(params, dtype=np.float64))[0]
 
     # -- stepping -------------------------------------------------------------------
     def step(self, data: mujoco.MjData, u: np.ndarray) -> None:
@@ -124,12 +150,13 @@ class ArmTask(ABC):
         datas = [self.new_data(params) for _ in range(n)]
         X = np.empty((n, T, DX))
         U = np.empty((n, T, DU))
-        O = np.empty((n, T, DX + 3))
+        O = np.empty((n, T, self.spec.dO))
         costs = np.empty((n, T))
         touched = np.zeros(n, dtype=bool)
+        target = self.target_points(params) if self.relative_points else None
         for t in range(T):
             x = np.stack([self.state(d) for d in datas])
-            o = np.concatenate([x, np.broadcast_to(params, (n, 3))], axis=1)
+            o = self.observe_batch(x, params, target)
             u = actor(t, x, o, noise[:, t])
             X[:, t], O[:, t], U[:, t] = x, o, u
             applied = np.clip(u, self.ctrl_lo, self.ctrl_hi)

@@ -55,8 +55,9 @@ class BottleTask(ArmTask):
     nominal = BOTTLE.instances.center
 
     def __init__(self, final_weight: float = 100.0, velocity_weight: float = 1e-3,
-                 control_weight: float = 1e-3, demo_pauses: bool = False):  # fmt: skip
-        super().__init__(scene_xml(_OBJECTS), demo_pauses)
+                 control_weight: float = 1e-3, demo_pauses: bool = False,
+                 relative_points: bool = False):  # fmt: skip
+        super().__init__(scene_xml(_OBJECTS), demo_pauses, relative_points)
         m = self.model
         self.bottle = m.body("bottle").id
         self.bottle_q = m.jnt_qposadr[m.joint("bottle").id]
@@ -123,17 +124,20 @@ class BottleTask(ArmTask):
         there (`tests/workers/test_bottle.py` checks the grasp is continuous)."""
         return yaw + GRASP_TURN
 
+    def target_hand(self, params: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The grasp: at GRASP_HEIGHT above the bottle's centre, turned by grasp_yaw."""
+        x, y, yaw = params
+        return np.array([x, y, TABLE_TOP + HALF[2] + GRASP_HEIGHT]), self._hand(self.grasp_yaw(yaw))
+
     def demo_waypoints(self, params: np.ndarray) -> list[tuple[int, np.ndarray]]:
         """The demonstration's (time step, joint angles [7]) waypoints for a bottle pose:
         above the bottle, grasp, lifted, over the goal, placed, retreated."""
-        x, y, yaw = params
-        grasp_z = TABLE_TOP + HALF[2] + GRASP_HEIGHT
+        (x, y, grasp_z), hand = self.target_hand(params)
         targets = (
             (30, [x, y, grasp_z + 0.15]), (50, [x, y, grasp_z]), (80, [x, y, grasp_z + 0.12]),
             (120, [*GOAL, grasp_z + 0.12]), (140, [*GOAL, grasp_z + 0.005]),
             (175, [*GOAL, grasp_z + 0.15]),
         )  # fmt: skip
-        hand = self._hand(self.grasp_yaw(yaw))
         q = HOME
         waypoints = []
         for t, pos in targets:

@@ -26,6 +26,8 @@ HANDLE_SPRING = 1.0  # Nm/rad
 DOOR_HALF_WIDTH = 0.25
 HANDLE_POS = np.array([-0.085, -0.19, 0.38])  # pivot, relative to the frame origin
 LEVER_HALF = 0.065
+_PRESS_AT = HANDLE_POS + np.array([0.0, LEVER_HALF * 1.2, 0.0])  # door-local, on the lever
+_TOUCH = _PRESS_AT + np.array([0.0, 0.0, 0.01 - 0.065])  # the hand's ee, straddling it
 FINGER_GAP_CLOSURE = 0.02  # finger closure while straddling the lever (gap 6 cm)
 
 _FRAME = 'rgba=".45 .3 .2 1" contype="0" conaffinity="0"'  # visual only: the hinge limits hold
@@ -83,8 +85,9 @@ class DoorTask(ArmTask):
     nominal = DOOR.instances.center
 
     def __init__(self, imu_weight: float = 1.0, velocity_weight: float = 1e-3,
-                 control_weight: float = 1e-3, demo_pauses: bool = False):  # fmt: skip
-        super().__init__(scene_xml(_OBJECTS, _SENSORS, _EQUALITY), demo_pauses)
+                 control_weight: float = 1e-3, demo_pauses: bool = False,
+                 relative_points: bool = False):  # fmt: skip
+        super().__init__(scene_xml(_OBJECTS, _SENSORS, _EQUALITY), demo_pauses, relative_points)
         m = self.model
         self.frame = m.body("door_frame").id
         self.door_q = m.jnt_qposadr[m.joint("door_hinge").id]
@@ -184,15 +187,17 @@ class DoorTask(ArmTask):
         R_local = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
         return _yaw(params[2] + door_angle) @ R_local
 
+    def target_hand(self, params: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Straddling the lever, about to press it (the demonstration's `touch`)."""
+        return self._world(params, _TOUCH), self._hand(params)
+
     def demonstration(self, params: np.ndarray, variance: float) -> LinearGaussianController:
         """Straddle the lever from above, press it down, push the door open along its arc."""
-        press_at = HANDLE_POS + np.array([0.0, LEVER_HALF * 1.2, 0.0])
-        above = press_at + np.array([0.0, 0.0, 0.12])
-        touch = press_at + np.array([0.0, 0.0, 0.01 - 0.065])
-        pressed = touch - np.array([0.0, 0.0, 0.06])
-        R0 = self._hand(params)
+        above = _PRESS_AT + np.array([0.0, 0.0, 0.12])
+        pressed = _TOUCH - np.array([0.0, 0.0, 0.06])
+        touch_at, R0 = self.target_hand(params)
         q_above = self.ik(self._world(params, above), R0, HOME)
-        q_touch = self.ik(self._world(params, touch), R0, q_above)
+        q_touch = self.ik(touch_at, R0, q_above)
         q_press = self.ik(self._world(params, pressed), R0, q_touch)
         waypoints = [(25, q_above), (38, q_touch), (48, q_press)]
         q = q_press

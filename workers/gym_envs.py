@@ -80,16 +80,16 @@ class ArmEnv(gym.Env):
             self._renderer = None
 
 
-def make_door(render_mode: str | None = None) -> ArmEnv:
+def make_door(render_mode: str | None = None, relative_points: bool = False) -> ArmEnv:
     from workers.door import DoorTask
 
-    return ArmEnv(DoorTask(), render_mode)
+    return ArmEnv(DoorTask(relative_points=relative_points), render_mode)
 
 
-def make_bottle(render_mode: str | None = None) -> ArmEnv:
+def make_bottle(render_mode: str | None = None, relative_points: bool = False) -> ArmEnv:
     from workers.bottle import BottleTask
 
-    return ArmEnv(BottleTask(), render_mode)
+    return ArmEnv(BottleTask(relative_points=relative_points), render_mode)
 
 
 def register() -> None:

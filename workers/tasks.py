@@ -6,6 +6,7 @@ from collections.abc import Callable
 
 from pigps.driver import Simulator
 from pigps.tasks.pointmass import PointMass, PointMassConfig
+from pigps.tasks.registry import arm_flags
 
 
 def _pointmass(options: dict) -> Simulator:
@@ -16,13 +17,13 @@ def _pointmass(options: dict) -> Simulator:
 def _door(options: dict) -> Simulator:
     from workers.door import DoorTask
 
-    return DoorTask(demo_pauses=bool(options.get("demo_pauses", False)))
+    return DoorTask(**arm_flags(options))
 
 
 def _bottle(options: dict) -> Simulator:
     from workers.bottle import BottleTask
 
-    return BottleTask(demo_pauses=bool(options.get("demo_pauses", False)))
+    return BottleTask(**arm_flags(options))
 
 
 SIMULATORS: dict[str, Callable[[dict], Simulator]] = {

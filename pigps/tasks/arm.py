@@ -3,16 +3,22 @@
 State x (dX = 34): joint angles (7) and velocities (7), finger closure and rate (2),
 three points on the hand (9) and their velocities (9). Action u (dU = 8): seven joint
 torques and the finger force. Observation o (dO = 37): x and the object's pose
-(x, y, yaw). The instance is that pose.
+(x, y, yaw). The instance is that pose. With the task option `relative_points` the
+observation also holds the hand's three points minus where they are when the hand takes
+hold of the object (dO = 46): GPS's end-effector points relative to the target, which
+make reaching a pose a function of the remaining error rather than of the pose.
 """
 
 from __future__ import annotations
+
+from dataclasses import replace
 
 import numpy as np
 
 from pigps.tasks.spec import InstanceSpace, TaskSpec
 
 DX, DU, DO = 34, 8, 37
+RELATIVE_POINTS_DIM = 9
 
 DOOR = TaskSpec(
     name="door",
@@ -35,6 +41,12 @@ BOTTLE = TaskSpec(
     ),
 )
 SPECS = {"door": DOOR, "bottle": BOTTLE}
+
+
+def arm_spec(name: str, relative_points: bool = False) -> TaskSpec:
+    """The spec of arm task `name`, its observation widened by the relative hand points."""
+    spec = SPECS[name]
+    return replace(spec, dO=spec.dO + RELATIVE_POINTS_DIM) if relative_points else spec
 
 
 def demo_poses(spec: TaskSpec, n: int = 5) -> np.ndarray:

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pigps.lingauss import LinearGaussianController
-from pigps.tasks.arm import SPECS, demo_poses
+from pigps.tasks.arm import arm_spec, demo_poses
 from pigps.tasks.pointmass import PointMass
 from pigps.tasks.spec import TaskSpec
 
@@ -45,14 +45,27 @@ def _pointmass(options: dict, initial_variance: float) -> TaskDefinition:
     return TaskDefinition(sim.spec, fixed, controllers)
 
 
+# The arm tasks' switches: demo_pauses, demonstrations that stop at every waypoint
+# (workers/arm_env); relative_points, the observation's hand points relative to the target.
+ARM_FLAGS = ("demo_pauses", "relative_points")
+
+
+def arm_flags(options: dict) -> dict[str, bool]:
+    """The arm tasks' switches in `options` (absent: False); ValueError if one is no bool."""
+    flags = {key: options.get(key, False) for key in ARM_FLAGS}
+    wrong = {key: value for key, value in flags.items() if not isinstance(value, bool)}
+    if wrong:
+        raise ValueError(f"arm task options {wrong} must be true or false")
+    return flags
+
+
 def _arm(name: str) -> Callable[[dict, float], TaskDefinition]:
     def define(options: dict, initial_variance: float) -> TaskDefinition:
-        # demo_pauses (bool): demonstrations that stop at every waypoint (workers/arm_env).
-        known = {"demos", "demo_pauses"}
+        known = {"demos", *ARM_FLAGS}
         unknown = set(options) - known
         if unknown:
             raise ValueError(f"unknown {name} options {sorted(unknown)}; known: {sorted(known)}")
-        spec = SPECS[name]
+        spec = arm_spec(name, arm_flags(options)["relative_points"])
         # The demonstrations are recorded in the simulator (`pigps demos`), not here.
         return TaskDefinition(spec, demo_poses(spec, int(options.get("demos", 5))), None)
 

@@ -28,3 +28,10 @@ def test_bad_pose_is_refused():
     env = gym.make("pigps/Door-v0").unwrapped
     with pytest.raises(ValueError, match="pose"):
         env.reset(options={"pose": [5.0, 0.0, 0.0]})
+
+
+def test_relative_points_widen_the_observation_space():
+    env = gym.make("pigps/Bottle-v0", relative_points=True).unwrapped
+    obs, info = env.reset(seed=0)
+    assert env.observation_space.shape == obs.shape == (46,)
+    np.testing.assert_allclose(obs[37:], obs[16:25] - env.task.target_points(info["pose"]))
