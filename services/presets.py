@@ -46,10 +46,7 @@ PRESETS: dict[str, dict] = {
     },
     "bottle": {
         "task": "bottle",
-        # The hand's points relative to the grasp in the observation: teacher imitation
-        # on 25 poses placed 83% and 82% of the test poses with them, 63% and 69% without
-        # (seeds 0 and 1's are 83% / 57% on the 30; README).
-        "task_options": {"demos": 5, "relative_points": True},
+        "task_options": {"demos": 5},
         "algorithm": {
             "n_samples": 10,
             "init_iterations": 2,
