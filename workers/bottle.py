@@ -23,7 +23,10 @@ TABLE_TOP = 0.12
 HALF = np.array([0.03, 0.0225, 0.08])  # bottle half sizes: 6 x 4.5 x 16 cm
 GOAL = np.array([0.42, 0.32])
 AXIS_POINTS = np.array([[0.0, 0.0, -HALF[2]], [0.0, 0.0, 0.0], [0.0, 0.0, HALF[2]]])
-GRASP_HEIGHT = 0.03  # above the bottle's centre: slightly above its centre of mass
+# The hand's ee above the bottle's centre at the grasp: slightly above its centre of mass.
+# The palm's underside (7 cm above ee) then reaches into the cap, so in the demonstrations
+# the palm comes to rest on the cap, 2 cm above this target, as the fingers close.
+GRASP_HEIGHT = 0.03
 GRASP_TURN = np.pi  # the hand's yaw relative to the bottle's (see BottleTask.grasp_yaw)
 SUCCESS_DISTANCE = 0.04
 SUCCESS_TILT = np.deg2rad(15.0)

@@ -46,19 +46,28 @@ def secure(tmp_path, endpoint):
          "--zenoh-config", str(localise("router.json5"))],
         cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
     )  # fmt: skip
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:  # wait until the router accepts connections
-        with socket.socket() as probe:
-            if probe.connect_ex(("127.0.0.1", int(port))) == 0:
-                break
-        time.sleep(0.1)
 
     def client(name: str, password: str) -> ZenohSettings:
         return ZenohSettings(mode="client", connect=[tls], config_file=localise(name, password))
 
-    yield {"tls": tls, "client": client}
-    router.terminate()
-    router.wait(timeout=10)
+    try:
+        deadline = time.monotonic() + 60
+        while True:  # wait until the router accepts connections
+            with socket.socket() as probe:
+                if probe.connect_ex(("127.0.0.1", int(port))) == 0:
+                    break
+            if router.poll() is not None or time.monotonic() > deadline:
+                pytest.fail(f"the router did not listen on {tls} (exit code {router.poll()})")
+            time.sleep(0.1)
+        yield {"tls": tls, "client": client}
+    finally:
+        # A loaded host can take longer than 10 s to stop it; never leave it running.
+        router.terminate()
+        try:
+            router.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            router.kill()
+            router.wait()
 
 
 def test_authorised_learner_and_workers_train_through_the_router(tmp_path, secure):
