@@ -2,6 +2,9 @@ import socket
 
 import pytest
 
+# Before any test module imports mujoco: the workers package picks its GL backend (EGL),
+# which mujoco reads once, at its first import (tests/workers/test_render.py needs it).
+import workers  # noqa: F401
 from services.config import RunConfig, load_config
 
 SMALL = [

@@ -19,8 +19,7 @@ from scipy.interpolate import CubicSpline
 
 from pigps.lingauss import LinearGaussianController
 from pigps.samples import SampleBatch
-from pigps.tasks.arm import DU, DX, arm_spec
-from pigps.tasks.spec import TaskSpec
+from pigps.tasks.arm import DU, DX, HAND_POINTS, arm_spec
 from pigps.types import Actor
 from workers.kinematics import min_jerk, solve_ik
 from workers.mjcf import ARM_JOINTS, ARM_SENSOR_DIM, SUBSTEPS
@@ -35,11 +34,11 @@ HOME = np.array([0.0, -0.1, 0.0, 1.62, 0.0, 1.62, 1.57])
 class ArmTask(ABC):
     """One MuJoCo model, N MjData stepped in lockstep; instance = the object's pose."""
 
-    spec_template: TaskSpec  # dimensions, horizon and instance space (pigps.tasks.arm)
+    task_name: str  # its spec (dimensions, horizon, instance space): pigps.tasks.arm.SPECS
     nominal: np.ndarray  # the demonstrated pose of the single-instance experiments
 
     def __init__(self, xml: str, demo_pauses: bool = False, relative_points: bool = False):
-        self.spec = arm_spec(self.spec_template.name, relative_points)
+        self.spec = arm_spec(self.task_name, relative_points)
         self.demo_pauses = demo_pauses
         self.relative_points = relative_points
         self.name, self.T, self.instances = self.spec.name, self.spec.T, self.spec.instances
@@ -92,7 +91,7 @@ class ArmTask(ABC):
         (`ee` position [3], hand orientation [3, 3])."""
 
     def target_points(self, params: np.ndarray) -> np.ndarray:
-        """[9]: the state's three hand points (x[16:25]) with the hand at `target_hand`."""
+        """[9]: the state's three hand points (x[HAND_POINTS]) with the hand at `target_hand`."""
         pos, R = self.target_hand(params)
         return (pos + self.hand_offsets @ R.T).ravel()
 
@@ -102,7 +101,7 @@ class ArmTask(ABC):
         target_points(params), passed in by callers that observe a pose many times."""
         O = [X, np.broadcast_to(params, (X.shape[0], len(params)))]
         if self.relative_points:
-            O.append(X[:, 16:25] - (self.target_points(params) if target is None else target))
+            O.append(X[:, HAND_POINTS] - (self.target_points(params) if target is None else target))
         return np.concatenate(O, axis=1)
 
     def observe(self, x: np.ndarray, params: np.ndarray) -> np.ndarray:

@@ -54,7 +54,7 @@ def _yaw(angle: float) -> np.ndarray:
 
 
 class BottleTask(ArmTask):
-    spec_template = BOTTLE
+    task_name = "bottle"
     nominal = BOTTLE.instances.center
 
     def __init__(self, final_weight: float = 100.0, velocity_weight: float = 1e-3,

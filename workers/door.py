@@ -81,7 +81,7 @@ def _yaw(angle: float) -> np.ndarray:
 
 
 class DoorTask(ArmTask):
-    spec_template = DOOR
+    task_name = "door"
     nominal = DOOR.instances.center
 
     def __init__(self, imu_weight: float = 1.0, velocity_weight: float = 1e-3,

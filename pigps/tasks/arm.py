@@ -18,6 +18,7 @@ import numpy as np
 from pigps.tasks.spec import InstanceSpace, TaskSpec
 
 DX, DU, DO = 34, 8, 37
+HAND_POINTS = slice(16, 25)  # the state's three hand points, [9]
 RELATIVE_POINTS_DIM = 9
 
 DOOR = TaskSpec(

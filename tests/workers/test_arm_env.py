@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from pigps.actors import controller_actor
-from pigps.tasks.arm import DO, DX
+from pigps.tasks.arm import DO, DX, HAND_POINTS
 from workers.arm_env import HOME
 from workers.bottle import BottleTask
 from workers.door import DoorTask
@@ -72,7 +72,9 @@ def test_relative_points_vanish_with_the_hand_at_its_target(relative_task):
     # At the start the hand is far from it: the features are the hand points' offsets.
     start = task.new_data(pose)
     x0 = task.state(start)
-    np.testing.assert_allclose(task.observe(x0, pose)[DO:], x0[16:25] - task.target_points(pose))
+    np.testing.assert_allclose(
+        task.observe(x0, pose)[DO:], x0[HAND_POINTS] - task.target_points(pose)
+    )
     assert np.abs(task.observe(x0, pose)[DO:]).max() > 0.1
 
 

@@ -4,6 +4,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import workers.gym_envs  # noqa: F401 - registers the ids
+from pigps.tasks.arm import HAND_POINTS
 
 
 @pytest.mark.parametrize("env_id", ["pigps/Door-v0", "pigps/Bottle-v0"])
@@ -34,4 +35,4 @@ def test_relative_points_widen_the_observation_space():
     env = gym.make("pigps/Bottle-v0", relative_points=True).unwrapped
     obs, info = env.reset(seed=0)
     assert env.observation_space.shape == obs.shape == (46,)
-    np.testing.assert_allclose(obs[37:], obs[16:25] - env.task.target_points(info["pose"]))
+    np.testing.assert_allclose(obs[37:], obs[HAND_POINTS] - env.task.target_points(info["pose"]))
