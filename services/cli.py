@@ -12,6 +12,8 @@ from typing import Annotated
 
 import typer
 
+from services.eval_defaults import EVAL_POSES, EVAL_SEED, FINAL_SEED
+
 app = typer.Typer(
     help="Path Integral Guided Policy Search as a distributed rollout service.",
     no_args_is_help=True,
@@ -19,7 +21,6 @@ app = typer.Typer(
 )
 experiment = typer.Typer(help="Reproduce the paper's experiments.", no_args_is_help=True)
 app.add_typer(experiment, name="experiment")
-EVAL_POSES = 30  # the paper's number of test poses: the evaluations' default
 
 ConfigOpt = Annotated[
     Path | None,
@@ -240,14 +241,14 @@ def eval_(
     ] = EVAL_POSES,
     seed: Annotated[
         int, typer.Option(min=0, help="Evaluation seed (distinct from training's).")
-    ] = 2017,
+    ] = EVAL_SEED,
     iteration: Annotated[int | None, typer.Option(help="Checkpoint (default: the latest).")] = None,
     demonstrated: Annotated[
         bool, typer.Option(help="Evaluate on the run's demonstrated poses instead.")
     ] = False,
 ) -> None:
     """Success rate of a run's noiseless policy on random (or demonstrated) poses; writes JSON."""
-    from services.evaluate import DEFAULT_EVAL_SEED, evaluate
+    from services.evaluate import evaluate
 
     try:
         result = evaluate(run_dir, poses, seed, iteration, demonstrated)
@@ -256,7 +257,7 @@ def eval_(
     # One file per evaluation setting, so an evaluation on other poses keeps the default's.
     if demonstrated:
         stem = "eval_demonstrated"
-    elif (poses, seed) == (EVAL_POSES, DEFAULT_EVAL_SEED):
+    elif (poses, seed) == (EVAL_POSES, EVAL_SEED):
         stem = "eval"
     else:
         stem = f"eval_{poses}poses_seed{seed}"
@@ -366,11 +367,11 @@ def experiment_generalization(
     task: Annotated[str, typer.Argument(help="door or bottle.")],
     seeds: Annotated[str, typer.Option(help="Comma-separated training seeds.")] = "0",
     poses: Annotated[int, typer.Option(min=1, help="Test poses per evaluation.")] = EVAL_POSES,
-    eval_seed: Annotated[int, typer.Option(min=0, help="Seed of the test poses.")] = 2017,
+    eval_seed: Annotated[int, typer.Option(min=0, help="Seed of the test poses.")] = EVAL_SEED,
     final_poses: Annotated[
         int, typer.Option(min=0, help="Other test poses for each final policy (0: none).")
     ] = 100,
-    final_seed: Annotated[int, typer.Option(min=0, help="Seed of those poses.")] = 4242,
+    final_seed: Annotated[int, typer.Option(min=0, help="Seed of those poses.")] = FINAL_SEED,
     workers: Annotated[int, typer.Option(min=1, help="Worker processes per run.")] = 2,
     set_: SetOpt = None,
     name: Annotated[
@@ -406,7 +407,7 @@ def experiment_imitation(
     samples: Annotated[int, typer.Option(min=1, help="Teacher rollouts per training pose.")] = 2,
     seeds: Annotated[str, typer.Option(help="Comma-separated seeds.")] = "0,1",
     poses: Annotated[int, typer.Option(min=1, help="Test poses per evaluation.")] = EVAL_POSES,
-    eval_seed: Annotated[int, typer.Option(min=0, help="Seed of the test poses.")] = 2017,
+    eval_seed: Annotated[int, typer.Option(min=0, help="Seed of the test poses.")] = EVAL_SEED,
     workers: Annotated[int, typer.Option(min=1, help="Parallel processes.")] = 2,
     set_: SetOpt = None,
     name: Annotated[str | None, typer.Option(help="Report name (default imitation_TASK).")] = None,

@@ -11,9 +11,9 @@ from safetensors.numpy import load_file
 from pigps.mdgps import derive_seed
 from pigps.policy import GlobalPolicy
 from services.config import RunConfig, load_config
+from services.eval_defaults import EVAL_SEED
 
 EVAL_STREAM = 7  # seeds of evaluation poses: a stream training never draws from
-DEFAULT_EVAL_SEED = 2017
 
 
 def checkpoint_path(run_dir: Path, iteration: int | None = None) -> Path:
@@ -47,7 +47,7 @@ def load_policy(run_dir: Path, iteration: int | None = None) -> tuple[RunConfig,
     return config, policy
 
 
-def evaluation_poses(space, n: int, seed: int = DEFAULT_EVAL_SEED) -> np.ndarray:
+def evaluation_poses(space, n: int, seed: int = EVAL_SEED) -> np.ndarray:
     return space.sample(np.random.default_rng(derive_seed(EVAL_STREAM, seed)), n)
 
 
@@ -56,7 +56,7 @@ def demonstrated_poses(run_dir: Path, iteration: int | None = None) -> np.ndarra
     return np.atleast_2d(load_file(str(checkpoint_path(run_dir, iteration)))["fixed_instances"])
 
 
-def evaluate(run_dir: Path, poses: int, seed: int = DEFAULT_EVAL_SEED,
+def evaluate(run_dir: Path, poses: int, seed: int = EVAL_SEED,
              iteration: int | None = None, demonstrated: bool = False) -> dict:  # fmt: skip
     """The noiseless global policy on `poses` random poses of the full range, or on the
     run's demonstrated poses (does the policy reproduce what it was initialised from?)."""

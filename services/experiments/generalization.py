@@ -23,6 +23,8 @@ from rich.progress import Progress
 
 from services.checkpoint import load_demos
 from services.config import RunConfig, load_config
+from services.eval_defaults import FINAL_SEED
+from services.experiments import code_list
 from services.launcher import launch
 from services.presets import preset
 
@@ -73,7 +75,8 @@ def _stale(run_dir: Path, config: RunConfig) -> str | None:
 
 
 def run(task: str, seeds: list[int], out: Path, poses: int, eval_seed: int, workers: int,
-        overrides: list[str], final_poses: int = 0, final_seed: int = 4242) -> dict:  # fmt: skip
+        overrides: list[str], final_poses: int = 0,
+        final_seed: int = FINAL_SEED) -> dict:  # fmt: skip
     """Train (or reuse the finished runs in `out`) and evaluate every checkpoint on
     `poses` test poses; with `final_poses`, each final policy also on that many other
     poses (seed `final_seed`, which must differ from `eval_seed`): 30 poses resolve
@@ -162,7 +165,7 @@ def evaluate_runs(runs: dict[str, list[dict]], poses: int, eval_seed: int, worke
 
 def _overrides(result: dict) -> str:
     extra = result.get("overrides") or []
-    return ", with " + ", ".join(f"`{o}`" for o in extra) if extra else ""
+    return ", with " + code_list(extra) if extra else ""
 
 
 def write_report(result: dict, docs: Path, command: str, name: str | None = None) -> Path:

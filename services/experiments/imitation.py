@@ -25,6 +25,7 @@ import numpy as np
 from rich.progress import Progress
 
 from pigps.mdgps import derive_seed
+from services.experiments import code_list
 
 if TYPE_CHECKING:
     from workers.arm_env import ArmTask
@@ -119,7 +120,7 @@ def run_grid(specs: list[ImitationSpec], workers: int) -> list[dict]:
 
 def _overrides(spec: dict) -> str:
     extra = spec.get("overrides") or []
-    return " Preset overrides: " + ", ".join(f"`{o}`" for o in extra) + "." if extra else ""
+    return f" Preset overrides: {code_list(extra)}." if extra else ""
 
 
 def write_report(results: list[dict], out: Path, docs: Path, command: str,
