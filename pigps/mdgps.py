@@ -210,6 +210,12 @@ class MDGPS:
     def complete(self) -> bool:
         return not self.done and not self.pending
 
+    @property
+    def updates(self) -> list[tuple[np.ndarray, InstanceUpdate]]:
+        """This iteration's PI² steps so far, by instance: (params [dP], outcome)."""
+        plan = self.plan()
+        return [(plan[i].params, self._accepted[i].update) for i in sorted(self._accepted)]
+
     # -- per-instance PI² step ------------------------------------------------------
     def submit(self, instance: int, batch: SampleBatch) -> InstanceUpdate:
         """Run one instance's PI² step on its samples. Raises ValueError on a bad batch."""

@@ -12,10 +12,12 @@ import numpy as np
 from safetensors.numpy import load_file, save_file
 
 from pigps.lingauss import LinearGaussianController, controllers_from_arrays
-from pigps.mdgps import IterationReport
+from pigps.mdgps import InstanceUpdate, IterationReport
 
 LATEST = "latest.json"
 DEMOS = "demos.safetensors"
+METRICS = "metrics.csv"
+INSTANCES = "instances.csv"
 
 
 def load_demos(run_dir: Path) -> tuple[np.ndarray, list[LinearGaussianController]] | None:
@@ -71,24 +73,69 @@ def load_latest(run_dir: Path) -> dict[str, np.ndarray] | None:
     return load_file(str(run_dir / "checkpoints" / meta["file"]))
 
 
-def append_metrics(run_dir: Path, report: IterationReport, extra: dict[str, float]) -> None:
-    """One CSV row per iteration in metrics.csv (header written once)."""
-    path = run_dir / "metrics.csv"
-    row = {**asdict(report), **extra}
+def _append_rows(path: Path, rows: list[dict]) -> None:
+    """Append rows to a CSV file (header written once, from the first row)."""
+    if not rows:
+        return
     new = not path.exists()
     with path.open("a", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=list(row))
+        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
         if new:
             writer.writeheader()
-        writer.writerow(row)
+        writer.writerows(rows)
 
 
-def read_metrics(run_dir: Path) -> list[dict[str, str]]:
-    path = run_dir / "metrics.csv"
+def _read_rows(path: Path) -> list[dict[str, str]]:
     if not path.exists():
         return []
     with path.open(newline="") as fh:
         return list(csv.DictReader(fh))
+
+
+def _truncate_rows(path: Path, iterations: int) -> list[dict[str, str]]:
+    """Keep the rows of the first `iterations` iterations (column `iteration`)."""
+    rows = [r for r in _read_rows(path) if int(float(r["iteration"])) < iterations]
+    if rows:
+        with path.open("w", newline="") as fh:
+            writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
+            writer.writeheader()
+            writer.writerows(rows)
+    elif path.exists():
+        path.unlink()
+    return rows
+
+
+def append_metrics(run_dir: Path, report: IterationReport, extra: dict[str, float]) -> None:
+    """One CSV row per iteration in metrics.csv."""
+    _append_rows(run_dir / METRICS, [{**asdict(report), **extra}])
+
+
+def append_instances(run_dir: Path, rows: list[dict]) -> None:
+    """One CSV row per instance and iteration in instances.csv (`instance_rows`)."""
+    _append_rows(run_dir / INSTANCES, rows)
+
+
+def instance_rows(iteration: int, names: tuple[str, ...],
+                  updates: list[tuple[np.ndarray, InstanceUpdate]]) -> list[dict]:  # fmt: skip
+    """instances.csv's rows of one iteration: each instance's parameters and PI² step."""
+    rows = []
+    for params, u in updates:
+        rows.append({
+            "iteration": iteration, "instance": u.instance,
+            **{name: float(v) for name, v in zip(names, params, strict=True)},
+            "success_rate": u.success_rate, "mean_cost": u.mean_cost,
+            "mean_kl": float(u.kl.mean()), "mean_eta": float(u.eta.mean()),
+            "clamped_steps": u.clamped_steps,
+        })  # fmt: skip
+    return rows
+
+
+def read_metrics(run_dir: Path) -> list[dict[str, str]]:
+    return _read_rows(run_dir / METRICS)
+
+
+def read_instances(run_dir: Path) -> list[dict[str, str]]:
+    return _read_rows(run_dir / INSTANCES)
 
 
 def report_from_row(row: dict[str, str]) -> IterationReport:
@@ -99,15 +146,9 @@ def report_from_row(row: dict[str, str]) -> IterationReport:
     return IterationReport(**values)
 
 
-def truncate_metrics(run_dir: Path, iterations: int) -> list[IterationReport]:
-    """Keep the rows of the first `iterations` iterations; return them as reports."""
-    rows = [r for r in read_metrics(run_dir) if int(float(r["iteration"])) < iterations]
-    path = run_dir / "metrics.csv"
-    if rows:
-        with path.open("w", newline="") as fh:
-            writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
-            writer.writeheader()
-            writer.writerows(rows)
-    elif path.exists():
-        path.unlink()
-    return [report_from_row(r) for r in rows]
+def truncate_logs(run_dir: Path, iterations: int) -> list[IterationReport]:
+    """Keep the metrics and instance rows of the first `iterations` iterations (those
+    written after the checkpoint belong to an iteration that will be redone); return
+    the metrics as reports."""
+    _truncate_rows(run_dir / INSTANCES, iterations)
+    return [report_from_row(r) for r in _truncate_rows(run_dir / METRICS, iterations)]

@@ -41,11 +41,13 @@ from proto.messages import (
 )
 from services.checkpoint import (
     DEMOS,
+    append_instances,
     append_metrics,
+    instance_rows,
     load_demos,
     load_latest,
     save_checkpoint,
-    truncate_metrics,
+    truncate_logs,
 )
 from services.config import RunConfig, save_config
 from services.jobs import JobBoard, Outcome, job_id
@@ -129,7 +131,7 @@ class Learner:
             return
         self.algo.load_state_arrays(arrays)
         # Rows written after the checkpoint belong to an iteration that will be redone.
-        self.reports = truncate_metrics(self.run_dir, self.algo.iteration)
+        self.reports = truncate_logs(self.run_dir, self.algo.iteration)
         log.info("resumed run %s at iteration %d", self.config.run_id, self.algo.iteration)
 
     def _open_iteration(self) -> None:
@@ -342,6 +344,8 @@ class Learner:
         with self._lock:
             self._training = True
         fit_started = self.clock()
+        names = self.spec.instances.names
+        instances = instance_rows(self.algo.iteration, names, self.algo.updates)
         try:
             report = self.algo.finish_iteration(should_stop=self._stop.is_set)
         except FitInterrupted:
@@ -366,6 +370,7 @@ class Learner:
                 "learner_idle_s": wall - timing.pi2_s - (now - fit_started),
             },
         )
+        append_instances(self.run_dir, instances)
         save_checkpoint(self.run_dir, self.algo.state_arrays(), self.algo.iteration, RESUME_ONLY)
         log.info(
             "iteration %d (%s): cost %.3f success %.2f kl %.3f",

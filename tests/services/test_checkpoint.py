@@ -3,7 +3,17 @@ import json
 import numpy as np
 from safetensors.numpy import load_file
 
-from services.checkpoint import load_latest, save_checkpoint
+from pigps.mdgps import InstanceUpdate, IterationReport
+from services.checkpoint import (
+    append_instances,
+    append_metrics,
+    instance_rows,
+    load_latest,
+    read_instances,
+    read_metrics,
+    save_checkpoint,
+    truncate_logs,
+)
 
 
 def _arrays(iteration: int) -> dict[str, np.ndarray]:
@@ -42,3 +52,20 @@ def test_rewriting_the_latest_iteration_keeps_its_arrays(tmp_path):
     save_checkpoint(tmp_path, _arrays(1), 1, resume_only=("replay/",))
     latest = load_latest(tmp_path)
     assert latest is not None and "replay/0/0/O" in latest
+
+
+def test_resuming_drops_the_log_rows_of_the_iteration_to_redo(tmp_path):
+    for it in range(3):
+        report = IterationReport(it, "global", 50, 1.0, 0.5, 0.9, 2.0, 3.0, 1.0)
+        append_metrics(tmp_path, report, {"wall_s": 1.0})
+        update = InstanceUpdate(0, 1.0, 0.5, np.ones(4), np.ones(4), 0)
+        append_instances(tmp_path, instance_rows(it, ("x", "y"), [(np.array([it, 1.0]), update)]))
+    reports = truncate_logs(tmp_path, 2)
+    assert [r.iteration for r in reports] == [0, 1]
+    rows = read_instances(tmp_path)
+    assert [(r["iteration"], r["x"], r["y"]) for r in rows] == [
+        ("0", "0.0", "1.0"),
+        ("1", "1.0", "1.0"),
+    ]
+    assert [r.iteration for r in truncate_logs(tmp_path, 0)] == []
+    assert not (tmp_path / "instances.csv").exists() and read_metrics(tmp_path) == []

@@ -23,6 +23,7 @@ from proto.messages import (
     TrajectoryBatch,
     WorkerHello,
 )
+from services.checkpoint import read_instances
 from services.inprocess import LocalLink, train_local
 from services.learner import Learner
 from tests.conftest import small_config
@@ -163,6 +164,19 @@ def test_local_wiring_trains_and_resumes_from_checkpoints(tmp_path):
     learner, stats = train_local(small_config(), tmp_path)
     assert learner.algo.done and learner.samples_total == 8 * (2 + 3 + 3)
     assert sum(s.jobs for s in stats) == 2 + 3 + 3
+    rows = read_instances(tmp_path)  # each instance's pose and PI² step, per iteration
+    assert [(int(r["iteration"]), int(r["instance"])) for r in rows] == [
+        (0, 0), (0, 1), (1, 0), (1, 1), (1, 2), (2, 0), (2, 1), (2, 2)]  # fmt: skip
+    space = learner.spec.instances
+    for report in learner.reports:
+        mine = [r for r in rows if int(r["iteration"]) == report.iteration]
+        poses = np.array([[float(r[n]) for n in space.names] for r in mine])
+        assert all(space.contains(p) for p in poses)
+        success = np.mean([float(r["success_rate"]) for r in mine])
+        assert success == pytest.approx(report.success_rate)
+    np.testing.assert_allclose(
+        [float(rows[1][n]) for n in space.names], learner.algo.fixed_instances[1]
+    )
     assert (tmp_path / "checkpoints" / "latest.json").exists()
     again = Learner(small_config(), tmp_path)
     assert again.algo.iteration == 3 and again.algo.done
