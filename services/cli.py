@@ -248,7 +248,7 @@ def eval_(
     ] = False,
 ) -> None:
     """Success rate of a run's noiseless policy on random (or demonstrated) poses; writes JSON."""
-    from services.evaluate import evaluate
+    from services.evaluate import evaluate, format_by_parameter
 
     try:
         result = evaluate(run_dir, poses, seed, iteration, demonstrated)
@@ -266,6 +266,9 @@ def eval_(
     where = "demonstrated poses" if demonstrated else f"poses (seed {seed})"
     typer.echo(f"success {result['success_rate']:.1%} on {result['poses']} {where}; "
                f"mean cost {result['mean_cost']:.3f}; wrote {run_dir / name}")  # fmt: skip
+    if not demonstrated:
+        typer.echo("success by pose parameter (equal thirds of its range, poses in brackets):")
+        typer.echo(format_by_parameter(result["by_parameter"]))
 
 
 def _parse_pose(text: str | None):

@@ -51,6 +51,47 @@ def evaluation_poses(space, n: int, seed: int = EVAL_SEED) -> np.ndarray:
     return space.sample(np.random.default_rng(derive_seed(EVAL_STREAM, seed)), n)
 
 
+def success_by_parameter(instances: np.ndarray, success: np.ndarray, space,
+                         bins: int = 3) -> dict[str, list[dict]]:  # fmt: skip
+    """Where the policy fails: the success rate over equal-width bins of each parameter.
+
+    instances: [P, dP] poses, success: [P] bool, space: their InstanceSpace (names and
+    bounds) -> {name: [{"low", "high", "poses", "success_rate" (None if no pose)}]}.
+    """
+    instances = np.atleast_2d(np.asarray(instances, dtype=np.float64))
+    success = np.asarray(success, dtype=bool)
+    if bins < 1 or instances.shape != (len(success), len(space.names)):
+        raise ValueError(f"{bins} bins of poses {instances.shape} with success {success.shape}")
+    table = {}
+    for j, name in enumerate(space.names):
+        edges = np.linspace(space.low[j], space.high[j], bins + 1)
+        which = np.clip(np.searchsorted(edges, instances[:, j], side="right") - 1, 0, bins - 1)
+        table[name] = [
+            {
+                "low": float(edges[b]),
+                "high": float(edges[b + 1]),
+                "poses": int(np.sum(which == b)),
+                "success_rate": float(success[which == b].mean()) if np.any(which == b) else None,
+            }
+            for b in range(bins)
+        ]
+    return table
+
+
+def format_by_parameter(table: dict[str, list[dict]]) -> str:
+    """One line per parameter: `yaw  -1.05..-0.35 42% (26)  ...` (no pose in a bin: -)."""
+    lines = []
+    for name, cells in table.items():
+        parts = [
+            f"{c['low']:.2f}..{c['high']:.2f} "
+            + ("-" if c["success_rate"] is None else f"{c['success_rate']:.0%}")
+            + f" ({c['poses']})"
+            for c in cells
+        ]
+        lines.append(f"  {name:<6} " + "   ".join(parts))
+    return "\n".join(lines)
+
+
 def demonstrated_poses(run_dir: Path, iteration: int | None = None) -> np.ndarray:
     """The run's fixed (demonstrated) instances, as its checkpoint records them: [I, dP]."""
     return np.atleast_2d(load_file(str(checkpoint_path(run_dir, iteration)))["fixed_instances"])
@@ -70,6 +111,7 @@ def evaluate(run_dir: Path, poses: int, seed: int = EVAL_SEED,
     else:
         test = evaluation_poses(sim.spec.instances, poses, seed)
     success, cost = evaluate_policy(sim, policy, test)
+    by_parameter = success_by_parameter(test, success, sim.spec.instances)
     return {
         "run_dir": str(run_dir),
         "iteration": iteration,
@@ -80,6 +122,7 @@ def evaluate(run_dir: Path, poses: int, seed: int = EVAL_SEED,
         "mean_cost": float(cost.mean()),
         "success": success.tolist(),
         "instances": test.tolist(),
+        "by_parameter": by_parameter,
     }
 
 

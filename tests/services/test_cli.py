@@ -66,6 +66,9 @@ def test_eval_on_random_and_on_demonstrated_poses(tmp_path):
     assert result.exit_code == 0, result.output
     random = json.loads((tmp_path / "eval_3poses_seed2017.json").read_text())
     assert random["poses"] == 3 and len(random["success"]) == 3
+    assert "success by pose parameter" in result.output
+    counts = [sum(c["poses"] for c in cells) for cells in random["by_parameter"].values()]
+    assert counts == [3] * len(learner.algo.spec.instances.names)
     result = runner.invoke(app, ["eval", str(tmp_path), "--poses", "3", "--seed", "5"])
     assert result.exit_code == 0, result.output
     other = json.loads((tmp_path / "eval_3poses_seed5.json").read_text())

@@ -1,0 +1,36 @@
+"""Where a policy fails: success rates over bins of the pose parameters."""
+
+import numpy as np
+import pytest
+
+from pigps.tasks.spec import InstanceSpace
+from services.evaluate import format_by_parameter, success_by_parameter
+
+SPACE = InstanceSpace(("x", "yaw"), low=[0.0, -1.0], high=[1.0, 1.0])
+
+
+def test_success_is_split_by_equal_thirds_of_each_parameter():
+    poses = np.array([[0.1, -0.9], [0.2, 0.0], [0.5, 0.1], [0.9, 0.9], [1.0, 0.95]])
+    success = np.array([False, False, True, True, False])
+    table = success_by_parameter(poses, success, SPACE)
+    x = table["x"]
+    assert [c["poses"] for c in x] == [2, 1, 2]  # the upper bound falls in the last bin
+    assert [c["success_rate"] for c in x] == [0.0, 1.0, 0.5]
+    assert x[0]["low"] == 0.0 and x[2]["high"] == 1.0
+    assert x[0]["high"] == pytest.approx(1 / 3)
+    yaw = table["yaw"]
+    assert [c["poses"] for c in yaw] == [1, 2, 2]
+    assert [c["success_rate"] for c in yaw] == [0.0, 0.5, 0.5]
+    text = format_by_parameter(table)
+    assert text.splitlines()[0].split() == ["x", "0.00..0.33", "0%", "(2)", "0.33..0.67", "100%",
+                                            "(1)", "0.67..1.00", "50%", "(2)"]  # fmt: skip
+
+
+def test_an_empty_bin_has_no_rate_and_bad_shapes_are_refused():
+    table = success_by_parameter(np.array([[0.1, 0.0]]), np.array([True]), SPACE, bins=2)
+    assert table["x"][1] == {"low": 0.5, "high": 1.0, "poses": 0, "success_rate": None}
+    assert "- (0)" in format_by_parameter(table)
+    with pytest.raises(ValueError, match="bins"):
+        success_by_parameter(np.zeros((2, 3)), np.zeros(2, bool), SPACE)
+    with pytest.raises(ValueError, match="bins"):
+        success_by_parameter(np.zeros((2, 2)), np.zeros(2, bool), SPACE, bins=0)
