@@ -7,6 +7,8 @@ turn, so this covers every grasp orientation). Cost: the squared distance of thr
 points on the bottle's axis (bottom, middle, top) from their goal positions at the end,
 plus small joint-velocity and control costs at every step. Success: at the end the
 bottle stands upright (tilt < 15 deg), within 4 cm of the goal, released on the table.
+The gripper's opening (`finger_gap`, default 10 cm between the fingers' centres) sets how
+far the hand may miss the bottle sideways and still straddle it.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ import mujoco
 import numpy as np
 
 from pigps.lingauss import LinearGaussianController
-from pigps.tasks.arm import BOTTLE
+from pigps.tasks.arm import BOTTLE, FINGER_GAP
 from workers.arm_env import HOME, ArmTask
 from workers.mjcf import TORQUE_LIMITS, scene_xml
 
@@ -59,8 +61,8 @@ class BottleTask(ArmTask):
 
     def __init__(self, final_weight: float = 100.0, velocity_weight: float = 1e-3,
                  control_weight: float = 1e-3, demo_pauses: bool = False,
-                 relative_points: bool = False):  # fmt: skip
-        super().__init__(scene_xml(_OBJECTS), demo_pauses, relative_points)
+                 relative_points: bool = False, finger_gap: float = FINGER_GAP):  # fmt: skip
+        super().__init__(scene_xml(_OBJECTS, finger_gap=finger_gap), demo_pauses, relative_points)
         m = self.model
         self.bottle = m.body("bottle").id
         self.bottle_q = m.jnt_qposadr[m.joint("bottle").id]

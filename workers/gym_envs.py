@@ -12,6 +12,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from pigps.tasks.arm import FINGER_GAP
 from workers.arm_env import ArmTask
 
 
@@ -86,10 +87,11 @@ def make_door(render_mode: str | None = None, relative_points: bool = False) -> 
     return ArmEnv(DoorTask(relative_points=relative_points), render_mode)
 
 
-def make_bottle(render_mode: str | None = None, relative_points: bool = False) -> ArmEnv:
+def make_bottle(render_mode: str | None = None, relative_points: bool = False,
+                finger_gap: float = FINGER_GAP) -> ArmEnv:  # fmt: skip
     from workers.bottle import BottleTask
 
-    return ArmEnv(BottleTask(relative_points=relative_points), render_mode)
+    return ArmEnv(BottleTask(relative_points=relative_points, finger_gap=finger_gap), render_mode)
 
 
 def register() -> None:

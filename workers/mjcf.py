@@ -10,6 +10,8 @@ integration, elliptic friction cones with impratio 10 (grasps hold).
 
 from __future__ import annotations
 
+from pigps.tasks.arm import FINGER_GAP
+
 ARM_JOINTS = tuple(f"j{i}" for i in range(1, 8))
 TORQUE_LIMITS = (176.0, 176.0, 100.0, 100.0, 100.0, 38.0, 38.0)
 FINGER_FORCE = 40.0
@@ -35,7 +37,7 @@ def _fmt(v) -> str:
     return " ".join(f"{x:g}" for x in v)
 
 
-def arm_xml(finger_gap: float = 0.10) -> str:
+def arm_xml(finger_gap: float = FINGER_GAP) -> str:
     """The arm as a body tree rooted at the world origin, with its actuators' names.
 
     Sites: `ee` at the fingertips' centre, `ee_a`/`ee_b`/`ee_c` three points rigidly on
@@ -105,8 +107,10 @@ ARM_SENSORS = "\n".join(
 ARM_SENSOR_DIM = 18
 
 
-def scene_xml(objects: str, sensors: str = "", equalities: str = "") -> str:
-    """A full model: floor, light, cameras, the arm, `objects`, the gripper coupling."""
+def scene_xml(objects: str, sensors: str = "", equalities: str = "",
+              finger_gap: float = FINGER_GAP) -> str:  # fmt: skip
+    """A full model: floor, light, cameras, the arm (its gripper opening `finger_gap` m),
+    `objects`, the gripper coupling."""
     return f"""
 <mujoco model="pigps">
   <compiler angle="radian" autolimits="true"/>
@@ -122,7 +126,7 @@ def scene_xml(objects: str, sensors: str = "", equalities: str = "") -> str:
     <geom name="floor" type="plane" size="3 3 0.1" material="grid" contype="1" conaffinity="1"/>
     <camera name="shoulder" pos="-0.45 -0.35 1.25" xyaxes="0.55 -0.83 0 0.45 0.3 0.84"/>
     <camera name="overview" pos="0.45 -1.6 1.2" xyaxes="1 0 0 0 0.5 0.87"/>
-    {arm_xml()}
+    {arm_xml(finger_gap)}
     {objects}
   </worldbody>
   <equality>

@@ -6,7 +6,7 @@ from collections.abc import Callable
 
 from pigps.driver import Simulator
 from pigps.tasks.pointmass import PointMass, PointMassConfig
-from pigps.tasks.registry import arm_flags
+from pigps.tasks.registry import arm_flags, finger_gap
 
 
 def _pointmass(options: dict) -> Simulator:
@@ -23,7 +23,7 @@ def _door(options: dict) -> Simulator:
 def _bottle(options: dict) -> Simulator:
     from workers.bottle import BottleTask
 
-    return BottleTask(**arm_flags(options))
+    return BottleTask(**arm_flags(options), finger_gap=finger_gap(options))
 
 
 SIMULATORS: dict[str, Callable[[dict], Simulator]] = {

@@ -19,6 +19,10 @@ from pigps.tasks.spec import InstanceSpace, TaskSpec
 
 DX, DU, DO = 34, 8, 37
 HAND_POINTS = slice(16, 25)  # the state's three hand points, [9]
+# The open gripper's distance between its fingers' centres, metres (workers/mjcf.arm_xml);
+# the bottle's task option `finger_gap` sets it within FINGER_GAP_RANGE.
+FINGER_GAP = 0.10
+FINGER_GAP_RANGE = (0.07, 0.20)
 RELATIVE_POINTS_DIM = 9
 
 DOOR = TaskSpec(

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pigps.lingauss import LinearGaussianController
-from pigps.tasks.arm import arm_spec, demo_poses
+from pigps.tasks.arm import FINGER_GAP, FINGER_GAP_RANGE, arm_spec, demo_poses
 from pigps.tasks.pointmass import PointMass
 from pigps.tasks.spec import TaskSpec
 
@@ -59,12 +59,23 @@ def arm_flags(options: dict) -> dict[str, bool]:
     return flags
 
 
-def _arm(name: str) -> Callable[[dict, float], TaskDefinition]:
+def finger_gap(options: dict) -> float:
+    """The bottle's option `finger_gap` (absent: FINGER_GAP); ValueError outside its range."""
+    gap = options.get("finger_gap", FINGER_GAP)
+    lo, hi = FINGER_GAP_RANGE
+    if isinstance(gap, bool) or not isinstance(gap, int | float) or not lo <= gap <= hi:
+        raise ValueError(f"finger_gap must be a number of metres in [{lo}, {hi}], got {gap!r}")
+    return float(gap)
+
+
+def _arm(name: str, extra: tuple[str, ...] = ()) -> Callable[[dict, float], TaskDefinition]:
     def define(options: dict, initial_variance: float) -> TaskDefinition:
-        known = {"demos", *ARM_FLAGS}
+        known = {"demos", *ARM_FLAGS, *extra}
         unknown = set(options) - known
         if unknown:
             raise ValueError(f"unknown {name} options {sorted(unknown)}; known: {sorted(known)}")
+        if "finger_gap" in extra:
+            finger_gap(options)
         spec = arm_spec(name, arm_flags(options)["relative_points"])
         # The demonstrations are recorded in the simulator (`pigps demos`), not here.
         return TaskDefinition(spec, demo_poses(spec, int(options.get("demos", 5))), None)
@@ -75,7 +86,7 @@ def _arm(name: str) -> Callable[[dict, float], TaskDefinition]:
 TASKS: dict[str, Callable[[dict, float], TaskDefinition]] = {
     "pointmass": _pointmass,
     "door": _arm("door"),
-    "bottle": _arm("bottle"),
+    "bottle": _arm("bottle", extra=("finger_gap",)),
 }
 
 

@@ -15,6 +15,10 @@ def test_demonstrations_place_the_bottle_across_the_whole_range(task):
     assert demo_success_rate(task, seed=99) >= 0.9
 
 
+def test_a_wider_gripper_still_places_the_bottle_across_the_range():
+    assert demo_success_rate(BottleTask(finger_gap=0.14), seed=99, n=6) >= 0.85
+
+
 def test_randomisation_covers_exactly_the_stated_ranges(task):
     space = task.instances
     np.testing.assert_allclose(space.high - space.low, [0.30, 0.40, np.deg2rad(120)])

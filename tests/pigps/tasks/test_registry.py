@@ -26,3 +26,18 @@ def test_a_switch_that_is_not_a_bool_is_refused_on_both_sides():
     for build in (lambda o: task_definition("door", o, 1.0), lambda o: make_simulator("door", o)):
         with pytest.raises(ValueError, match="true or false"):
             build({"relative_points": "no"})
+
+
+def test_the_bottle_gripper_opening_is_checked_on_both_sides_and_reaches_the_model():
+    sides = (lambda o: task_definition("bottle", o, 1.0), lambda o: make_simulator("bottle", o))
+    for build in sides:
+        for bad in ("0.14", True, 0.05, 0.3):
+            with pytest.raises(ValueError, match="finger_gap"):
+                build({"finger_gap": bad})
+    with pytest.raises(ValueError, match="unknown door options"):
+        task_definition("door", {"finger_gap": 0.14}, 1.0)
+    m = make_simulator("bottle", {"finger_gap": 0.14}).model
+    assert m.jnt_range[m.joint("finger_l").id, 1] == pytest.approx(0.07 - 0.004)
+    assert make_simulator("bottle", {}).model.jnt_range[m.joint("finger_l").id, 1] == (
+        pytest.approx(0.05 - 0.004)
+    )
