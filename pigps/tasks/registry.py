@@ -6,7 +6,7 @@ MuJoCo arm tasks) leave `initial_controllers` to the workers, which record them.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -68,14 +68,19 @@ def finger_gap(options: dict) -> float:
     return float(gap)
 
 
-def _arm(name: str, extra: tuple[str, ...] = ()) -> Callable[[dict, float], TaskDefinition]:
+def _arm(name: str, extra: Mapping[str, Callable[[dict], object]] | None = None,
+         ) -> Callable[[dict, float], TaskDefinition]:  # fmt: skip
+    """An arm task's definition; `extra`: its own options, each with the function that
+    reads (and so checks) it from the options."""
+    extra = extra or {}
+
     def define(options: dict, initial_variance: float) -> TaskDefinition:
         known = {"demos", *ARM_FLAGS, *extra}
         unknown = set(options) - known
         if unknown:
             raise ValueError(f"unknown {name} options {sorted(unknown)}; known: {sorted(known)}")
-        if "finger_gap" in extra:
-            finger_gap(options)
+        for read in extra.values():
+            read(options)
         spec = arm_spec(name, arm_flags(options)["relative_points"])
         # The demonstrations are recorded in the simulator (`pigps demos`), not here.
         return TaskDefinition(spec, demo_poses(spec, int(options.get("demos", 5))), None)
@@ -86,7 +91,7 @@ def _arm(name: str, extra: tuple[str, ...] = ()) -> Callable[[dict, float], Task
 TASKS: dict[str, Callable[[dict, float], TaskDefinition]] = {
     "pointmass": _pointmass,
     "door": _arm("door"),
-    "bottle": _arm("bottle", extra=("finger_gap",)),
+    "bottle": _arm("bottle", extra={"finger_gap": finger_gap}),
 }
 
 
