@@ -74,12 +74,27 @@ def load_latest(run_dir: Path) -> dict[str, np.ndarray] | None:
 
 
 def _append_rows(path: Path, rows: list[dict]) -> None:
-    """Append rows to a CSV file (header written once, from the first row)."""
+    """Append rows to a CSV file (header written once, from the first row). A run that
+    a newer version resumes may log more columns: the file is then rewritten with them
+    added to its header (empty in its earlier rows)."""
     if not rows:
         return
-    new = not path.exists()
+    header = list(rows[0])
+    if path.exists():
+        with path.open(newline="") as fh:
+            old_header = next(csv.reader(fh), [])
+        if old_header and set(header) - set(old_header):
+            earlier = _read_rows(path)
+            header = old_header + [c for c in header if c not in old_header]
+            with path.open("w", newline="") as fh:
+                writer = csv.DictWriter(fh, fieldnames=header, restval="")
+                writer.writeheader()
+                writer.writerows([*earlier, *rows])
+            return
+        header = old_header or header
+    new = not path.exists() or path.stat().st_size == 0
     with path.open("a", newline="") as fh:
-        writer = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        writer = csv.DictWriter(fh, fieldnames=header, restval="")
         if new:
             writer.writeheader()
         writer.writerows(rows)

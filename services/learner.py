@@ -368,14 +368,16 @@ class Learner:
                 "pi2_s": timing.pi2_s,
                 "fit_s": now - fit_started,
                 "learner_idle_s": wall - timing.pi2_s - (now - fit_started),
+                # PI²'s covariance steps shrink the exploration iteration by iteration.
+                "noise_std": self._noise_std(),
             },
         )
         append_instances(self.run_dir, instances)
         save_checkpoint(self.run_dir, self.algo.state_arrays(), self.algo.iteration, RESUME_ONLY)
         log.info(
-            "iteration %d (%s): cost %.3f success %.2f kl %.3f",
+            "iteration %d (%s): cost %.3f success %.2f kl %.3f noise std %.3f",
             report.iteration, report.phase, report.mean_cost, report.success_rate,
-            report.mean_kl,
+            report.mean_kl, self._noise_std(),
         )  # fmt: skip
         self._open_iteration()
         with self._lock:
@@ -383,6 +385,10 @@ class Learner:
         if self.algo.done:
             self.done_event.set()
         return report
+
+    def _noise_std(self) -> float:
+        """The global policy's exploration noise now: sqrt(mean_u C_pi[u, u])."""
+        return float(np.sqrt(np.mean(np.diag(self.algo.policy.cov))))
 
     def run(self, stop: threading.Event) -> None:
         """Drive the compute loop until training is done or `stop` is set (a fit under

@@ -1,4 +1,5 @@
 import json
+from dataclasses import replace
 
 import numpy as np
 from safetensors.numpy import load_file
@@ -69,3 +70,17 @@ def test_resuming_drops_the_log_rows_of_the_iteration_to_redo(tmp_path):
     ]
     assert [r.iteration for r in truncate_logs(tmp_path, 0)] == []
     assert not (tmp_path / "instances.csv").exists() and read_metrics(tmp_path) == []
+
+
+def test_a_resumed_run_that_logs_a_new_column_keeps_one_readable_table(tmp_path):
+    report = IterationReport(0, "global", 50, 1.0, 0.5, 0.9, 2.0, 3.0, 1.0)
+    append_metrics(tmp_path, report, {"wall_s": 1.0})  # written by an older version
+    append_metrics(tmp_path, replace(report, iteration=1), {"wall_s": 2.0, "noise_std": 0.3})
+    append_metrics(tmp_path, replace(report, iteration=2), {"wall_s": 3.0, "noise_std": 0.2})
+    rows = read_metrics(tmp_path)
+    assert [(r["iteration"], r["wall_s"], r["noise_std"]) for r in rows] == [
+        ("0", "1.0", ""),
+        ("1", "2.0", "0.3"),
+        ("2", "3.0", "0.2"),
+    ]
+    assert [r.iteration for r in truncate_logs(tmp_path, 2)] == [0, 1]

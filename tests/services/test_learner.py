@@ -23,7 +23,7 @@ from proto.messages import (
     TrajectoryBatch,
     WorkerHello,
 )
-from services.checkpoint import read_instances
+from services.checkpoint import read_instances, read_metrics
 from services.inprocess import LocalLink, train_local
 from services.learner import Learner
 from tests.conftest import small_config
@@ -177,6 +177,10 @@ def test_local_wiring_trains_and_resumes_from_checkpoints(tmp_path):
     np.testing.assert_allclose(
         [float(rows[1][n]) for n in space.names], learner.algo.fixed_instances[1]
     )
+    noise = [float(r["noise_std"]) for r in read_metrics(tmp_path)]
+    assert len(noise) == 3 and all(n > 0 for n in noise)
+    assert noise[-1] == pytest.approx(np.sqrt(np.mean(np.diag(learner.algo.policy.cov))))
+    assert noise[-1] != noise[0]  # PI²'s covariance steps move it
     assert (tmp_path / "checkpoints" / "latest.json").exists()
     again = Learner(small_config(), tmp_path)
     assert again.algo.iteration == 3 and again.algo.done
