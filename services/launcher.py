@@ -2,7 +2,8 @@
 
 The embedded default: Zenoh peers on loopback, the learner listening on a free port,
 the workers connecting to it, no router, no multicast. Progress comes from the
-learner's status queryable; Ctrl-C (or the end of training) stops every process.
+learner's status queryable; Ctrl-C, SIGTERM or SIGHUP to the launcher (or the end of
+training) stops every process.
 """
 
 from __future__ import annotations
@@ -10,10 +11,13 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 from rich.console import Console
@@ -66,6 +70,34 @@ def _stop(procs: list[subprocess.Popen], grace_s: float, natural_s: float = 0.0)
             p.wait()
 
 
+class _Terminated(Exception):
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+@contextlib.contextmanager
+def _termination_raises() -> Iterator[None]:
+    """Inside, the first SIGTERM or SIGHUP raises _Terminated (later ones are ignored):
+    by default they end the launcher at once and leave its learner and workers running."""
+    if threading.current_thread() is not threading.main_thread():
+        yield  # signal handlers can only be set from the main thread
+        return
+    watched = (signal.SIGTERM, signal.SIGHUP)
+
+    def terminate(signum: int, frame: object) -> None:
+        for s in watched:
+            signal.signal(s, signal.SIG_IGN)
+        raise _Terminated(signum)
+
+    previous = {s: signal.signal(s, terminate) for s in watched}
+    try:
+        yield
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, handler)
+
+
 def _describe(status: Status | None) -> str:
     if status is None:
         return "waiting for the learner"
@@ -93,53 +125,26 @@ def launch(
         out = (run_dir / log_name).open("ab")
         return subprocess.Popen([*_CLI, *args, *common], stdout=out, stderr=subprocess.STDOUT)
 
-    definition = task_definition(config.task, dict(config.task_options), 1.0)
-    if definition.initial_controllers is None and not (run_dir / DEMOS).exists():
-        console.print(f"recording the {config.task} demonstrations")
-        demos = subprocess.run([*_CLI, "demos", "--config", str(config_path), "--run-dir",
-                                str(run_dir)], capture_output=True, text=True)  # fmt: skip
-        if demos.returncode != 0:
-            console.print(f"[red]recording the demonstrations failed:\n{demos.stderr[-2000:]}")
-            return demos.returncode
-    learner = start(["learner", "--run-dir", str(run_dir), "--no-log-file"], "learner.log")
-    pool = [start(["worker", "--id", f"worker-{i}"], f"worker-{i}.log") for i in range(workers)]
-    procs = [learner, *pool]
-    (run_dir / "processes.json").write_text(
-        json.dumps({"learner": learner.pid, "workers": [p.pid for p in pool]})
-    )
-    keys = Keys(config.run_id)
-    watcher = ZenohSettings(connect=list(config.worker_zenoh.connect))
-    status: Status | None = None
-    try:
-        with (
-            open_session(watcher) as session,
-            Progress(
-                TextColumn("[bold]{task.fields[task_name]}"),
-                BarColumn(),
-                TextColumn("iteration {task.completed}/{task.total}"),
-                TextColumn("{task.description}"),
-                TimeElapsedColumn(),
-                console=console,
-                transient=False,
-            ) as progress,
-        ):
-            bar = progress.add_task(
-                "starting", total=config.algorithm.iterations, task_name=config.task
+    procs: list[subprocess.Popen] = []
+    with _termination_raises():
+        try:
+            code = _record_demos(config, config_path, run_dir, console)
+            if code != 0:
+                return code
+            learner = start(["learner", "--run-dir", str(run_dir), "--no-log-file"], "learner.log")
+            procs.append(learner)
+            pool = [start(["worker", "--id", f"worker-{i}"], f"worker-{i}.log")
+                    for i in range(workers)]  # fmt: skip
+            procs.extend(pool)
+            (run_dir / "processes.json").write_text(
+                json.dumps({"learner": learner.pid, "workers": [p.pid for p in pool]})
             )
-            while learner.poll() is None:
-                status = query_status(session, keys, timeout=1.0) or status
-                if status is not None:
-                    progress.update(bar, completed=status.iteration)
-                progress.update(bar, description=_describe(status))
-                if any(p.poll() is not None and p.returncode != 0 for p in pool):
-                    dead = [p.pid for p in pool if p.poll() is not None and p.returncode != 0]
-                    console.print(f"[yellow]worker process(es) {dead} exited with an error")
-                    pool = [p for p in pool if p.poll() is None]
-                time.sleep(0.5)
-    except KeyboardInterrupt:
-        console.print("[yellow]interrupted: stopping the learner and the workers")
-        _stop(procs, grace_s=10.0)
-        return 130
+            _watch(config, learner, pool, console)
+        except (KeyboardInterrupt, _Terminated) as stop:
+            why = "interrupted" if isinstance(stop, KeyboardInterrupt) else f"{stop} received"
+            console.print(f"[yellow]{why}: stopping the learner and the workers")
+            _stop(procs, grace_s=10.0)
+            return 128 + (stop.signum if isinstance(stop, _Terminated) else signal.SIGINT)
     # Training is over: workers hear 'done' and exit; stop any that do not.
     _stop([p for p in procs if p is not learner], grace_s=10.0, natural_s=10.0)
     code = learner.wait()
@@ -148,3 +153,49 @@ def launch(
     else:
         console.print(f"[red]learner exited with {code}: see {run_dir / 'learner.log'}")
     return code
+
+
+def _record_demos(config: RunConfig, config_path: Path, run_dir: Path, console: Console) -> int:
+    """Record the task's demonstrations into the run directory unless they are there."""
+    definition = task_definition(config.task, dict(config.task_options), 1.0)
+    if definition.initial_controllers is not None or (run_dir / DEMOS).exists():
+        return 0
+    console.print(f"recording the {config.task} demonstrations")
+    demos = subprocess.run([*_CLI, "demos", "--config", str(config_path), "--run-dir",
+                            str(run_dir)], capture_output=True, text=True)  # fmt: skip
+    if demos.returncode != 0:
+        console.print(f"[red]recording the demonstrations failed:\n{demos.stderr[-2000:]}")
+    return demos.returncode
+
+
+def _watch(config: RunConfig, learner: subprocess.Popen, pool: list[subprocess.Popen],
+           console: Console) -> None:  # fmt: skip
+    """A progress bar from the learner's status until the learner exits."""
+    keys = Keys(config.run_id)
+    watcher = ZenohSettings(connect=list(config.worker_zenoh.connect))
+    status: Status | None = None
+    with (
+        open_session(watcher) as session,
+        Progress(
+            TextColumn("[bold]{task.fields[task_name]}"),
+            BarColumn(),
+            TextColumn("iteration {task.completed}/{task.total}"),
+            TextColumn("{task.description}"),
+            TimeElapsedColumn(),
+            console=console,
+            transient=False,
+        ) as progress,
+    ):
+        bar = progress.add_task(
+            "starting", total=config.algorithm.iterations, task_name=config.task
+        )
+        while learner.poll() is None:
+            status = query_status(session, keys, timeout=1.0) or status
+            if status is not None:
+                progress.update(bar, completed=status.iteration)
+            progress.update(bar, description=_describe(status))
+            if any(p.poll() is not None and p.returncode != 0 for p in pool):
+                dead = [p.pid for p in pool if p.poll() is not None and p.returncode != 0]
+                console.print(f"[yellow]worker process(es) {dead} exited with an error")
+                pool[:] = [p for p in pool if p.poll() is None]
+            time.sleep(0.5)

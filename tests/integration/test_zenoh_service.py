@@ -1,5 +1,6 @@
 """Learner and workers over real Zenoh sessions on loopback (no multicast, no router)."""
 
+import contextlib
 import json
 import os
 import signal
@@ -135,3 +136,42 @@ def test_pigps_train_as_a_user_runs_it(tmp_path):
     rows = (run_dir / "metrics.csv").read_text().strip().splitlines()
     assert len(rows) == 1 + 3
     assert json.loads((run_dir / "checkpoints" / "latest.json").read_text())["iteration"] == 3
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+def test_sigterm_to_pigps_train_stops_the_learner_and_the_workers(tmp_path):
+    # `kill PID` of a training in the background (or a closed terminal's SIGHUP) used to
+    # end the launcher alone: its learner and workers kept running and holding the CPUs.
+    run_dir = tmp_path / "run"
+    children: list[int] = []
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "services.cli", "train", "pointmass", "--workers", "2",
+         "--run-dir", str(run_dir), "--set", "algorithm.iterations=500",
+         "--set", "algorithm.policy.steps=30", "--set", "algorithm.n_samples=8"],
+        cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+    try:
+        deadline = time.monotonic() + 120
+        while not (run_dir / "metrics.csv").exists():  # the learner is training
+            assert proc.poll() is None and time.monotonic() < deadline, "training never started"
+            time.sleep(0.2)
+        pids = json.loads((run_dir / "processes.json").read_text())
+        children = [pids["learner"], *pids["workers"]]
+        proc.send_signal(signal.SIGTERM)
+        _, stderr = proc.communicate(timeout=60)
+        survivors = [pid for pid in children if _alive(pid)]
+    finally:
+        proc.kill()
+        for pid in children:  # whatever outlived a failure
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+    assert proc.returncode == 128 + signal.SIGTERM
+    assert "SIGTERM received: stopping the learner and the workers" in stderr
+    assert survivors == []
