@@ -197,5 +197,5 @@ def _watch(config: RunConfig, learner: subprocess.Popen, pool: list[subprocess.P
             if any(p.poll() is not None and p.returncode != 0 for p in pool):
                 dead = [p.pid for p in pool if p.poll() is not None and p.returncode != 0]
                 console.print(f"[yellow]worker process(es) {dead} exited with an error")
-                pool[:] = [p for p in pool if p.poll() is None]
+                pool = [p for p in pool if p.poll() is None]
             time.sleep(0.5)
