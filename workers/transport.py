@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 
 import zenoh
 
@@ -42,6 +43,7 @@ class ZenohLink:
 
     def request(self, endpoint: str, payload: bytes, timeout: float) -> bytes:
         key = getattr(self.keys, endpoint)
+        started = time.monotonic()
         try:
             for reply in self.session.get(key, payload=payload, timeout=timeout):
                 if reply.ok is not None:
@@ -49,6 +51,10 @@ class ZenohLink:
                 log.warning("error reply on %s: %s", endpoint, reply.err)
         except zenoh.ZError as exc:
             raise LinkError(f"{endpoint}: {exc}") from exc
+        if time.monotonic() - started < timeout / 2:
+            # Zenoh ends a query at once when no queryable matches its key.
+            raise LinkError(f"nothing answers on {key} (learner not reachable yet, or not "
+                            "serving this run)")  # fmt: skip
         raise LinkError(f"no reply on {key} within {timeout:.1f}s")
 
     def close(self) -> None:

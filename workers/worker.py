@@ -61,6 +61,10 @@ class WorkerStats:
     retries: int = 0
 
 
+# While the learner stays unreachable, a worker retries every retry_s but warns this often.
+WARN_EVERY_S = 10.0
+
+
 class Worker:
     def __init__(
         self,
@@ -86,15 +90,29 @@ class Worker:
     def _call(self, endpoint: str, message, expect: tuple, stop: threading.Event):
         """Request until a decodable reply of an expected kind arrives (or stop is set)."""
         payload = encode(message)
+        failures, first_failure, warned = 0, 0.0, 0.0
         while not stop.is_set():
             try:
                 raw = self.link.request(endpoint, payload, self.timeout)
                 reply = decode(raw, (*expect, ErrorReply), self.run_id)
             except (LinkError, DecodeError) as exc:
                 self.stats.retries += 1
-                log.warning("%s: %s request failed (%s); retrying", self.worker_id, endpoint, exc)
+                now = time.monotonic()
+                if failures == 0:
+                    first_failure = warned = now
+                    log.warning("%s: %s request failed (%s); retrying every %.1f s",
+                                self.worker_id, endpoint, exc, self.retry_s)  # fmt: skip
+                elif now - warned >= WARN_EVERY_S:  # a learner down for long: no log flood
+                    warned = now
+                    log.warning("%s: %s still failing after %d tries over %.0f s (%s)",
+                                self.worker_id, endpoint, failures + 1, now - first_failure,
+                                exc)  # fmt: skip
+                failures += 1
                 stop.wait(self.retry_s)
                 continue
+            if failures:
+                log.info("%s: %s answered after %d failed tries over %.1f s", self.worker_id,
+                         endpoint, failures, time.monotonic() - first_failure)  # fmt: skip
             if isinstance(reply, ErrorReply):
                 # A refusal is not transient for a hello (wrong run, wrong version).
                 if endpoint == "hello":
