@@ -79,23 +79,20 @@ def _append_rows(path: Path, rows: list[dict]) -> None:
     added to its header (empty in its earlier rows)."""
     if not rows:
         return
-    header = list(rows[0])
+    old_header: list[str] = []
     if path.exists():
         with path.open(newline="") as fh:
             old_header = next(csv.reader(fh), [])
-        if old_header and set(header) - set(old_header):
-            earlier = _read_rows(path)
-            header = old_header + [c for c in header if c not in old_header]
-            with path.open("w", newline="") as fh:
-                writer = csv.DictWriter(fh, fieldnames=header, restval="")
-                writer.writeheader()
-                writer.writerows([*earlier, *rows])
-            return
-        header = old_header or header
-    new = not path.exists() or path.stat().st_size == 0
-    with path.open("a", newline="") as fh:
+    added = [c for c in rows[0] if c not in old_header]
+    if not old_header:  # a new (or empty) file
+        mode, header = "w", list(rows[0])
+    elif added:
+        mode, header, rows = "w", old_header + added, [*_read_rows(path), *rows]
+    else:
+        mode, header = "a", old_header
+    with path.open(mode, newline="") as fh:
         writer = csv.DictWriter(fh, fieldnames=header, restval="")
-        if new:
+        if mode == "w":
             writer.writeheader()
         writer.writerows(rows)
 

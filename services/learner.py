@@ -358,6 +358,7 @@ class Learner:
         self.reports.append(report)
         timing = self._timing
         wall = now - timing.started
+        noise_std = self._noise_std()
         append_metrics(
             self.run_dir,
             report,
@@ -369,7 +370,7 @@ class Learner:
                 "fit_s": now - fit_started,
                 "learner_idle_s": wall - timing.pi2_s - (now - fit_started),
                 # PI²'s covariance steps shrink the exploration iteration by iteration.
-                "noise_std": self._noise_std(),
+                "noise_std": noise_std,
             },
         )
         append_instances(self.run_dir, instances)
@@ -377,7 +378,7 @@ class Learner:
         log.info(
             "iteration %d (%s): cost %.3f success %.2f kl %.3f noise std %.3f",
             report.iteration, report.phase, report.mean_cost, report.success_rate,
-            report.mean_kl, self._noise_std(),
+            report.mean_kl, noise_std,
         )  # fmt: skip
         self._open_iteration()
         with self._lock:
