@@ -87,6 +87,7 @@ class _Accepted:
     precision: np.ndarray  # [M, dU, dU]
     weights: np.ndarray  # [M]
     covariance: np.ndarray  # [T, dU, dU]
+    feedforward: np.ndarray | None = None  # [T, dU]: a global-mode step's k
 
 
 def _replayed(O: np.ndarray, targets: np.ndarray, weights: np.ndarray,
@@ -146,6 +147,8 @@ class MDGPS:
         self._plan: list[RolloutRequest] | None = None
         self._accepted: dict[int, _Accepted] = {}
         self._replay: list[list[_Accepted]] = []  # earlier iterations' training data
+        # The last global-sampling iteration's PI² steps: poses [I, dP] and k [I, T, dU].
+        self.last_steps: tuple[np.ndarray, np.ndarray] | None = None
 
     # -- schedule -------------------------------------------------------------------
     @property
@@ -291,6 +294,7 @@ class MDGPS:
             precision=precision.reshape(N * T, *C.shape[1:]),
             weights=sample_weights.reshape(N * T),
             covariance=C,
+            feedforward=result.k if request.mode == "global" and cfg.method == "pigps" else None,
         )
 
     # -- global step ----------------------------------------------------------------
@@ -334,6 +338,13 @@ class MDGPS:
         )
         if cfg.replay_iterations > 0:
             self._replay = [*self._replay, accepted][-cfg.replay_iterations :]
+        self.last_steps = None
+        if all(a.feedforward is not None for a in accepted):
+            plan = self.plan()
+            self.last_steps = (
+                np.stack([plan[i].params for i in sorted(self._accepted)]),
+                np.stack([a.feedforward for a in accepted]),
+            )
         self.iteration += 1
         self.policy_version += 1
         self.policy_trained = True
@@ -361,7 +372,9 @@ class MDGPS:
     # -- checkpoints: flat arrays only ---------------------------------------------
     def state_arrays(self) -> dict[str, np.ndarray]:
         """The state between iterations as named arrays (a checkpoint's content); names
-        starting with RESUME_ONLY (the replay buffer) matter only to resume training."""
+        starting with RESUME_ONLY (the replay buffer) matter only to resume training;
+        steps/ holds the iteration's PI² steps if it sampled the global policy
+        (`services.diagnose`)."""
         arrays = {f"policy/{k}": v for k, v in self.policy.to_arrays().items()}
         for i, c in enumerate(self.local):
             arrays.update({f"local/{i}/{k}": v for k, v in c.to_arrays().items()})
@@ -369,6 +382,8 @@ class MDGPS:
             for i, a in enumerate(earlier):
                 for name in ("O", "targets", "weights", "covariance"):
                     arrays[f"replay/{k}/{i}/{name}"] = getattr(a, name)
+        if self.last_steps is not None:
+            arrays["steps/params"], arrays["steps/feedforward"] = self.last_steps
         arrays["iteration"] = np.array(self.iteration)
         arrays["policy_version"] = np.array(self.policy_version)
         arrays["policy_trained"] = np.array(self.policy_trained)
@@ -399,6 +414,9 @@ class MDGPS:
                 i += 1
             self._replay.append(earlier)
             k += 1
+        self.last_steps = None
+        if "steps/params" in arrays:
+            self.last_steps = (arrays["steps/params"], arrays["steps/feedforward"])
         self.iteration = int(arrays["iteration"])
         self.policy_version = int(arrays["policy_version"])
         self.policy_trained = bool(arrays["policy_trained"])

@@ -271,6 +271,27 @@ def eval_(
         typer.echo(format_by_parameter(result["by_parameter"]))
 
 
+@app.command()
+def steps(run_dir: RunDirArg) -> None:
+    """Where global sampling's gains go: on each global iteration's poses, the sampled
+    policy, the policy PI² stepped it to (the fit's targets) and the fitted policy, all
+    noiseless; writes RUN_DIR/steps.json."""
+    from rich.progress import Progress
+
+    from services.diagnose import format_outcomes, pose_count, step_outcomes
+
+    try:
+        total = pose_count(run_dir)
+        with Progress(transient=True) as progress:
+            bar = progress.add_task("rolling out", total=total)
+            result = step_outcomes(run_dir, on_pose=lambda: progress.advance(bar))
+    except (FileNotFoundError, ValueError) as exc:
+        raise typer.BadParameter(str(exc), param_hint="RUN_DIR") from None
+    (run_dir / "steps.json").write_text(json.dumps(result, indent=2))
+    typer.echo(format_outcomes(result))
+    typer.echo(f"wrote {run_dir / 'steps.json'}")
+
+
 def _parse_pose(text: str | None):
     if text is None:
         return None

@@ -234,3 +234,19 @@ def test_an_interrupted_fit_restores_the_policy_and_the_iteration_finishes_ident
     np.testing.assert_array_equal(
         a.policy.mean_actions(np.ones((1, 6))), b.policy.mean_actions(np.ones((1, 6)))
     )
+
+
+def test_a_global_iterations_pi2_steps_are_checkpointed_with_their_poses():
+    algo = _algo()
+    train_in_process_one(algo)  # initialisation: local steps, nothing to keep
+    assert algo.last_steps is None and "steps/params" not in algo.state_arrays()
+    plan = algo.plan()
+    train_in_process_one(algo)
+    arrays = algo.state_arrays()
+    np.testing.assert_array_equal(arrays["steps/params"], np.stack([r.params for r in plan]))
+    assert arrays["steps/feedforward"].shape == (3, SIM.spec.T, SIM.spec.dU)
+    again = _algo()
+    again.load_state_arrays(arrays)
+    np.testing.assert_array_equal(
+        again.state_arrays()["steps/feedforward"], arrays["steps/feedforward"]
+    )

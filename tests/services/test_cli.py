@@ -19,7 +19,7 @@ def _text(output: str) -> str:
     return " ".join(re.sub(r"[│╭╮╰╯─]", " ", output).split())
 
 
-COMMANDS = ["train", "learner", "worker", "demos", "router", "status", "eval", "replay",
+COMMANDS = ["train", "learner", "worker", "demos", "router", "status", "eval", "replay", "steps",
             "experiment pointmass", "experiment single", "experiment generalization",
             "experiment imitation"]  # fmt: skip
 

@@ -1,0 +1,111 @@
+"""Where a run's global-sampling improvements go: PI²'s steps against the fit.
+
+For every global-sampling iteration, on that iteration's training poses and without
+noise: the policy that was sampled (`sampled`), that policy shifted by each pose's PI²
+feedforward terms (`stepped`: what the fit was asked to imitate), and the policy the fit
+produced (`fitted`). A pose PI² could not improve shows in `stepped`; an improvement the
+fit did not take up shows as `stepped` succeeding where `fitted` fails.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+from safetensors import safe_open
+from safetensors.numpy import load_file
+
+from pigps.actors import policy_actor
+from pigps.policy import GlobalPolicy
+from pigps.types import Actor
+from services.evaluate import checkpoint_path, load_policy
+
+POLICIES = ("sampled", "stepped", "fitted")
+
+
+def shifted_actor(policy: GlobalPolicy, feedforward: np.ndarray) -> Actor:
+    """The noiseless policy plus PI²'s feedforward terms: u_t = f(o_t) + k_t.
+    feedforward: [T, dU]."""
+
+    def act(t: int, x: np.ndarray, o: np.ndarray, noise: np.ndarray) -> np.ndarray:
+        return policy.mean_actions(o, t) + feedforward[t]
+
+    return act
+
+
+def _global_iterations(run_dir: Path) -> dict[int, int]:
+    """{checkpoint j: its pose count} for the checkpoints that hold the PI² steps of
+    global iteration j - 1 and whose sampled policy (checkpoint j - 1) exists."""
+    found = {}
+    for path in sorted((run_dir / "checkpoints").glob("iter_*.safetensors")):
+        j = int(path.stem.split("_")[1])
+        with safe_open(str(path), "np") as f:
+            if "steps/params" not in f.keys():  # noqa: SIM118 - a safetensors handle
+                continue
+            count = f.get_slice("steps/params").get_shape()[0]
+        if path.with_name(f"iter_{j - 1:04d}.safetensors").exists():
+            found[j] = count
+    return found
+
+
+def step_outcomes(run_dir: Path, on_pose: Callable[[], None] | None = None) -> dict:
+    """Each global iteration's poses rolled out by its sampled, stepped and fitted
+    policies -> {"task", "iterations": [{iteration, poses, <policy>_success,
+    <policy>_cost}], "totals": {<policy>: success rate}}. `on_pose` is called after
+    each pose (progress)."""
+    from workers.tasks import make_simulator
+
+    config, _ = load_policy(run_dir)
+    sim = make_simulator(config.task, dict(config.task_options))
+    quiet = np.zeros((1, sim.spec.T, sim.spec.dU))
+    iterations = []
+    for j in _global_iterations(run_dir):
+        steps = load_file(str(checkpoint_path(run_dir, j)))
+        poses, feedforward = steps["steps/params"], steps["steps/feedforward"]
+        _, sampled = load_policy(run_dir, j - 1)
+        _, fitted = load_policy(run_dir, j)
+        row: dict = {"iteration": j - 1, "poses": poses.tolist()}
+        outcomes: dict[str, list] = {f"{p}_{m}": [] for p in POLICIES for m in ("success", "cost")}
+        for pose, k in zip(poses, feedforward, strict=True):
+            actors = {
+                "sampled": policy_actor(sampled, 0.0),
+                "stepped": shifted_actor(sampled, k),
+                "fitted": policy_actor(fitted, 0.0),
+            }
+            for name, actor in actors.items():
+                batch = sim.rollout(pose, actor, quiet)
+                outcomes[f"{name}_success"].append(bool(batch.success[0]))
+                outcomes[f"{name}_cost"].append(float(batch.costs.sum()))
+            if on_pose is not None:
+                on_pose()
+        iterations.append({**row, **outcomes})
+    if not iterations:
+        raise ValueError(
+            f"{run_dir} has no global-sampling iteration with its PI² steps checkpointed "
+            "(runs before this version did not keep them)"
+        )
+    totals = {
+        p: float(np.mean([s for it in iterations for s in it[f"{p}_success"]])) for p in POLICIES
+    }
+    return {"run_dir": str(run_dir), "task": config.task, "iterations": iterations,
+            "totals": totals}  # fmt: skip
+
+
+def format_outcomes(result: dict) -> str:
+    """One line per iteration: each pose as three marks (sampled, stepped, fitted)."""
+    lines = ["iteration  per pose: sampled stepped fitted (x success, . failure)"]
+    for it in result["iterations"]:
+        marks = [
+            "".join("x" if it[f"{p}_success"][i] else "." for p in POLICIES)
+            for i in range(len(it["poses"]))
+        ]
+        lines.append(f"{it['iteration']:>9}  {' '.join(marks)}")
+    totals = result["totals"]
+    lines.append("success over all: " + ", ".join(f"{p} {totals[p]:.0%}" for p in POLICIES))
+    return "\n".join(lines)
+
+
+def pose_count(run_dir: Path) -> int:
+    """How many poses `step_outcomes` rolls out (for a progress bar)."""
+    return sum(_global_iterations(run_dir).values())

@@ -1,0 +1,56 @@
+"""`pigps steps`: each global iteration's poses under the sampled, stepped and fitted policy."""
+
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from pigps.tasks.pointmass import PointMass
+from services.checkpoint import read_instances
+from services.cli import app
+from services.diagnose import step_outcomes
+from services.inprocess import train_local
+from tests.conftest import small_config
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("run")
+    train_local(small_config("algorithm.iterations=4", "algorithm.n_samples=16"), run_dir)
+    return run_dir
+
+
+def test_every_global_iteration_is_rolled_out_on_its_own_training_poses(run):
+    result = step_outcomes(run)
+    assert [it["iteration"] for it in result["iterations"]] == [1, 2, 3]  # 0 initialises
+    rows = read_instances(run)
+    names = PointMass().spec.instances.names
+    for it in result["iterations"]:
+        trained = [
+            [float(r[n]) for n in names] for r in rows if int(r["iteration"]) == it["iteration"]
+        ]
+        np.testing.assert_allclose(it["poses"], trained)
+        assert all(len(it[f"{p}_cost"]) == 3 for p in ("sampled", "stepped", "fitted"))
+    # PI²'s feedforward terms improve on the policy they were sampled from (by ~1.5% in
+    # this short point-mass run; subtracting them instead costs as much more).
+    sampled = np.mean([c for it in result["iterations"] for c in it["sampled_cost"]])
+    stepped = np.mean([c for it in result["iterations"] for c in it["stepped_cost"]])
+    assert stepped < sampled
+
+
+def test_a_run_without_global_sampling_has_nothing_to_diagnose(tmp_path):
+    train_local(small_config("algorithm.after_init=local"), tmp_path, workers=1)
+    with pytest.raises(ValueError, match="no global-sampling iteration"):
+        step_outcomes(tmp_path)
+
+
+def test_the_command_prints_one_line_per_iteration_and_writes_json(run):
+    result = CliRunner().invoke(app, ["steps", str(run)])
+    assert result.exit_code == 0, result.output
+    lines = [line.split() for line in result.output.splitlines() if line.strip()]
+    assert [words[0] for words in lines[1:4]] == ["1", "2", "3"]
+    assert all(len(mark) == 3 for words in lines[1:4] for mark in words[1:])
+    assert "success over all" in result.output
+    saved = json.loads((run / "steps.json").read_text())
+    assert set(saved["totals"]) == {"sampled", "stepped", "fitted"}
