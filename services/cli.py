@@ -274,8 +274,8 @@ def eval_(
 @app.command()
 def steps(run_dir: RunDirArg) -> None:
     """Where global sampling's gains go: on each global iteration's poses, the sampled
-    policy, the policy PI² stepped it to (the fit's targets) and the fitted policy, all
-    noiseless; writes RUN_DIR/steps.json."""
+    policy, the policy PI² stepped it to (the fit's targets), the fitted policy and the
+    final one, all noiseless; writes RUN_DIR/steps.json."""
     from rich.progress import Progress
 
     from services.diagnose import format_outcomes, pose_count, step_outcomes

@@ -1,10 +1,12 @@
 """Where a run's global-sampling improvements go: PI²'s steps against the fit.
 
 For every global-sampling iteration, on that iteration's training poses and without
-noise: the policy that was sampled (`sampled`), that policy shifted by each pose's PI²
-feedforward terms (`stepped`: what the fit was asked to imitate), and the policy the fit
-produced (`fitted`). A pose PI² could not improve shows in `stepped`; an improvement the
-fit did not take up shows as `stepped` succeeding where `fitted` fails.
+noise: the policy that was sampled (`sampled`: on poses it has not been trained on),
+that policy shifted by each pose's PI² feedforward terms (`stepped`: what the fit was
+asked to imitate), the policy the fit produced (`fitted`) and the run's last policy
+(`final`). A pose PI² could not improve shows in `stepped`; an improvement the fit did
+not take up as `stepped` succeeding where `fitted` fails; one forgotten later as
+`fitted` succeeding where `final` fails.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from pigps.policy import GlobalPolicy
 from pigps.types import Actor
 from services.evaluate import checkpoint_path, load_policy
 
-POLICIES = ("sampled", "stepped", "fitted")
+POLICIES = ("sampled", "stepped", "fitted", "final")
 
 
 def shifted_actor(policy: GlobalPolicy, feedforward: np.ndarray) -> Actor:
@@ -51,12 +53,12 @@ def _global_iterations(run_dir: Path) -> dict[int, int]:
 
 def step_outcomes(run_dir: Path, on_pose: Callable[[], None] | None = None) -> dict:
     """Each global iteration's poses rolled out by its sampled, stepped and fitted
-    policies -> {"task", "iterations": [{iteration, poses, <policy>_success,
+    policies and the final one -> {"task", "iterations": [{iteration, poses, <policy>_success,
     <policy>_cost}], "totals": {<policy>: success rate}}. `on_pose` is called after
     each pose (progress)."""
     from workers.tasks import make_simulator
 
-    config, _ = load_policy(run_dir)
+    config, final = load_policy(run_dir)
     sim = make_simulator(config.task, dict(config.task_options))
     quiet = np.zeros((1, sim.spec.T, sim.spec.dU))
     iterations = []
@@ -72,6 +74,7 @@ def step_outcomes(run_dir: Path, on_pose: Callable[[], None] | None = None) -> d
                 "sampled": policy_actor(sampled, 0.0),
                 "stepped": shifted_actor(sampled, k),
                 "fitted": policy_actor(fitted, 0.0),
+                "final": policy_actor(final, 0.0),
             }
             for name, actor in actors.items():
                 batch = sim.rollout(pose, actor, quiet)
@@ -93,8 +96,8 @@ def step_outcomes(run_dir: Path, on_pose: Callable[[], None] | None = None) -> d
 
 
 def format_outcomes(result: dict) -> str:
-    """One line per iteration: each pose as three marks (sampled, stepped, fitted)."""
-    lines = ["iteration  per pose: sampled stepped fitted (x success, . failure)"]
+    """One line per iteration: each pose as four marks (sampled, stepped, fitted, final)."""
+    lines = ["iteration  per pose: sampled stepped fitted final (x success, . failure)"]
     for it in result["iterations"]:
         marks = [
             "".join("x" if it[f"{p}_success"][i] else "." for p in POLICIES)

@@ -1,4 +1,5 @@
-"""`pigps steps`: each global iteration's poses under the sampled, stepped and fitted policy."""
+"""`pigps steps`: each global iteration's poses under its sampled, stepped and fitted
+policies and the final one."""
 
 import json
 
@@ -31,7 +32,9 @@ def test_every_global_iteration_is_rolled_out_on_its_own_training_poses(run):
             [float(r[n]) for n in names] for r in rows if int(r["iteration"]) == it["iteration"]
         ]
         np.testing.assert_allclose(it["poses"], trained)
-        assert all(len(it[f"{p}_cost"]) == 3 for p in ("sampled", "stepped", "fitted"))
+        assert all(len(it[f"{p}_cost"]) == 3 for p in ("sampled", "stepped", "fitted", "final"))
+    last = result["iterations"][-1]  # the fitted policy of the last iteration is the final one
+    assert last["fitted_cost"] == last["final_cost"]
     # PI²'s feedforward terms improve on the policy they were sampled from (by ~1.5% in
     # this short point-mass run; subtracting them instead costs as much more).
     sampled = np.mean([c for it in result["iterations"] for c in it["sampled_cost"]])
@@ -50,7 +53,7 @@ def test_the_command_prints_one_line_per_iteration_and_writes_json(run):
     assert result.exit_code == 0, result.output
     lines = [line.split() for line in result.output.splitlines() if line.strip()]
     assert [words[0] for words in lines[1:4]] == ["1", "2", "3"]
-    assert all(len(mark) == 3 for words in lines[1:4] for mark in words[1:])
+    assert all(len(mark) == 4 for words in lines[1:4] for mark in words[1:])
     assert "success over all" in result.output
     saved = json.loads((run / "steps.json").read_text())
-    assert set(saved["totals"]) == {"sampled", "stepped", "fitted"}
+    assert set(saved["totals"]) == {"sampled", "stepped", "fitted", "final"}
