@@ -46,7 +46,12 @@ PRESETS: dict[str, dict] = {
     },
     "bottle": {
         "task": "bottle",
-        "task_options": {"demos": 5},
+        # The demonstrated hand keeps one orientation at every bottle yaw (the closing
+        # fingers turn the bottle into line), as the paper's learned policy grasped, and
+        # the network sees the hand's points relative to the grasp (GPS's end-effector
+        # points): 37% -> 53% became 57% -> 73% on the 30 test poses
+        # (docs/generalization_bottle.md, docs/generalization_bottle_turning.md).
+        "task_options": {"demos": 5, "hand_yaw_follow": 0.0, "relative_points": True},
         "algorithm": {
             "n_samples": 10,
             "init_iterations": 2,

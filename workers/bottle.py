@@ -8,7 +8,10 @@ points on the bottle's axis (bottom, middle, top) from their goal positions at t
 plus small joint-velocity and control costs at every step. Success: at the end the
 bottle stands upright (tilt < 15 deg), within 4 cm of the goal, released on the table.
 The gripper's opening (`finger_gap`, default 10 cm between the fingers' centres) sets how
-far the hand may miss the bottle sideways and still straddle it.
+far the hand may miss the bottle sideways and still straddle it. `hand_yaw_follow` sets
+how far the demonstrated hand turns with the bottle's yaw (1: fingers across the
+bottle's narrow side at every yaw; 0: the same hand orientation at every pose, the
+closing fingers turning the bottle into line).
 """
 
 from __future__ import annotations
@@ -61,12 +64,14 @@ class BottleTask(ArmTask):
 
     def __init__(self, final_weight: float = 100.0, velocity_weight: float = 1e-3,
                  control_weight: float = 1e-3, demo_pauses: bool = False,
-                 relative_points: bool = False, finger_gap: float = FINGER_GAP):  # fmt: skip
+                 relative_points: bool = False, finger_gap: float = FINGER_GAP,
+                 hand_yaw_follow: float = 1.0):  # fmt: skip
         super().__init__(scene_xml(_OBJECTS, finger_gap=finger_gap), demo_pauses, relative_points)
         m = self.model
         self.bottle = m.body("bottle").id
         self.bottle_q = m.jnt_qposadr[m.joint("bottle").id]
         self.weights = final_weight, velocity_weight, control_weight
+        self.hand_yaw_follow = hand_yaw_follow
         self.torque_scale = np.append(TORQUE_LIMITS, 40.0)
         self.goal_points = np.array([GOAL[0], GOAL[1], TABLE_TOP + HALF[2]]) + AXIS_POINTS
 
@@ -121,13 +126,22 @@ class BottleTask(ArmTask):
         return _yaw(yaw) @ R_local
 
     def grasp_yaw(self, yaw: float) -> float:
-        """The hand's yaw grasping a bottle of `yaw`: always the bottle's yaw turned by
-        GRASP_TURN. The gripper is symmetric under a half turn, so yaw and yaw + pi grasp
-        alike, and yaw + pi is reachable over the whole range; choosing per pose whichever
+        """The hand's yaw grasping a bottle of `yaw`: hand_yaw_follow times the bottle's
+        yaw, turned by GRASP_TURN.
+
+        With hand_yaw_follow 1 the fingers close across the bottle's narrow side. With
+        0 the hand keeps one orientation: the box's diagonal (7.5 cm) fits the open
+        gripper, and the closing fingers turn the bottle into line with them. The paper
+        (V-C) saw its learned bottle policy do this, grasping with "only a slight change
+        of the orientation", and a network imitates a fixed hand across poses far
+        better (docs/imitation_bottle_fixed_hand.md).
+
+        The gripper is symmetric under a half turn, so yaw and yaw + pi grasp alike,
+        and yaw + pi is reachable over the whole range; choosing per pose whichever
         IK reached first turned the hand by pi between poses inside the range, and
         the global policy, which interpolates between demonstrations, grasped crosswise
         there (`tests/workers/test_bottle.py` checks the grasp is continuous)."""
-        return yaw + GRASP_TURN
+        return self.hand_yaw_follow * yaw + GRASP_TURN
 
     def target_hand(self, params: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The grasp: at GRASP_HEIGHT above the bottle's centre, turned by grasp_yaw."""

@@ -87,11 +87,19 @@ def make_door(render_mode: str | None = None, relative_points: bool = False) -> 
     return ArmEnv(DoorTask(relative_points=relative_points), render_mode)
 
 
-def make_bottle(render_mode: str | None = None, relative_points: bool = False,
-                finger_gap: float = FINGER_GAP) -> ArmEnv:  # fmt: skip
+def make_bottle(
+    render_mode: str | None = None,
+    relative_points: bool = False,
+    finger_gap: float = FINGER_GAP,
+    hand_yaw_follow: float = 1.0,
+) -> ArmEnv:
+    """hand_yaw_follow matters to the observation with relative_points: it sets the grasp
+    the relative points are measured from (`BottleTask.grasp_yaw`)."""
     from workers.bottle import BottleTask
 
-    return ArmEnv(BottleTask(relative_points=relative_points, finger_gap=finger_gap), render_mode)
+    task = BottleTask(relative_points=relative_points, finger_gap=finger_gap,
+                      hand_yaw_follow=hand_yaw_follow)  # fmt: skip
+    return ArmEnv(task, render_mode)
 
 
 def register() -> None:

@@ -6,7 +6,7 @@ from collections.abc import Callable
 
 from pigps.driver import Simulator
 from pigps.tasks.pointmass import PointMass, PointMassConfig
-from pigps.tasks.registry import arm_flags, finger_gap
+from pigps.tasks.registry import arm_flags, finger_gap, hand_yaw_follow
 
 
 def _pointmass(options: dict) -> Simulator:
@@ -23,7 +23,11 @@ def _door(options: dict) -> Simulator:
 def _bottle(options: dict) -> Simulator:
     from workers.bottle import BottleTask
 
-    return BottleTask(**arm_flags(options), finger_gap=finger_gap(options))
+    return BottleTask(
+        **arm_flags(options),
+        finger_gap=finger_gap(options),
+        hand_yaw_follow=hand_yaw_follow(options),
+    )
 
 
 SIMULATORS: dict[str, Callable[[dict], Simulator]] = {

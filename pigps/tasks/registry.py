@@ -68,6 +68,15 @@ def finger_gap(options: dict) -> float:
     return float(gap)
 
 
+def hand_yaw_follow(options: dict) -> float:
+    """The bottle's option `hand_yaw_follow` (absent: 1.0): how far the demonstrated hand
+    turns with the bottle's yaw, in [0, 1]; ValueError outside."""
+    follow = options.get("hand_yaw_follow", 1.0)
+    if isinstance(follow, bool) or not isinstance(follow, int | float) or not 0 <= follow <= 1:
+        raise ValueError(f"hand_yaw_follow must be a number in [0, 1], got {follow!r}")
+    return float(follow)
+
+
 def _arm(name: str, extra: Mapping[str, Callable[[dict], object]] | None = None,
          ) -> Callable[[dict, float], TaskDefinition]:  # fmt: skip
     """An arm task's definition; `extra`: its own options, each with the function that
@@ -91,7 +100,7 @@ def _arm(name: str, extra: Mapping[str, Callable[[dict], object]] | None = None,
 TASKS: dict[str, Callable[[dict, float], TaskDefinition]] = {
     "pointmass": _pointmass,
     "door": _arm("door"),
-    "bottle": _arm("bottle", extra={"finger_gap": finger_gap}),
+    "bottle": _arm("bottle", extra={"finger_gap": finger_gap, "hand_yaw_follow": hand_yaw_follow}),
 }
 
 

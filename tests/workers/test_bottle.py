@@ -19,6 +19,16 @@ def test_a_wider_gripper_still_places_the_bottle_across_the_range():
     assert demo_success_rate(BottleTask(finger_gap=0.14), seed=99, n=6) >= 0.85
 
 
+def test_a_hand_that_does_not_turn_with_the_bottle_still_places_it_across_the_range():
+    # The box's diagonal (7.5 cm) fits the open gripper (10 cm): the closing fingers turn
+    # the bottle into line with them, whatever its yaw.
+    task = BottleTask(hand_yaw_follow=0.0)
+    yaws = [np.arctan2(*task.target_hand(np.array([0.5, -0.1, yaw]))[1][1::-1, 0])
+            for yaw in (-1.0, 0.0, 1.0)]  # fmt: skip
+    np.testing.assert_allclose(np.unwrap(yaws), np.unwrap(yaws)[0])
+    assert demo_success_rate(task, seed=99) >= 0.9
+
+
 def test_randomisation_covers_exactly_the_stated_ranges(task):
     space = task.instances
     np.testing.assert_allclose(space.high - space.low, [0.30, 0.40, np.deg2rad(120)])

@@ -41,3 +41,15 @@ def test_the_bottle_gripper_opening_is_checked_on_both_sides_and_reaches_the_mod
     assert make_simulator("bottle", {}).model.jnt_range[m.joint("finger_l").id, 1] == (
         pytest.approx(0.05 - 0.004)
     )
+
+
+def test_the_hand_yaw_follow_is_checked_on_both_sides_and_reaches_the_demonstrations():
+    sides = (lambda o: task_definition("bottle", o, 1.0), lambda o: make_simulator("bottle", o))
+    for build in sides:
+        for bad in ("0", True, -0.1, 1.5):
+            with pytest.raises(ValueError, match="hand_yaw_follow"):
+                build({"hand_yaw_follow": bad})
+    with pytest.raises(ValueError, match="unknown door options"):
+        task_definition("door", {"hand_yaw_follow": 0.0}, 1.0)
+    assert make_simulator("bottle", {"hand_yaw_follow": 0}).hand_yaw_follow == 0.0
+    assert make_simulator("bottle", {}).hand_yaw_follow == 1.0
