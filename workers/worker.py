@@ -13,10 +13,13 @@ import time
 from dataclasses import dataclass
 from typing import Protocol
 
+import numpy as np
+
 from pigps.driver import execute
 from pigps.lingauss import LinearGaussianController
 from pigps.mdgps import RolloutRequest
 from pigps.policy import GlobalPolicy
+from pigps.tasks.spec import TaskSpec
 from proto.arrays import WireArray, unpack_arrays
 from proto.codec import DecodeError, decode, encode
 from proto.messages import (
@@ -59,6 +62,7 @@ class WorkerStats:
     duplicates: int = 0
     rejected: int = 0
     retries: int = 0
+    refused: int = 0  # jobs that did not fit the task (their lease runs out; re-queued)
 
 
 # While the learner stays unreachable, a worker retries every retry_s but warns this often.
@@ -203,7 +207,12 @@ class Worker:
             log.warning("%s: policy %d unavailable; skipping %s", self.worker_id,
                         job.policy_version, job.job_id)  # fmt: skip
             return
-        request = request_from_job(job)
+        try:
+            request = request_from_job(job, self.sim.spec)
+        except ValueError as exc:
+            log.error("%s: job %s refused: %s", self.worker_id, job.job_id, exc)
+            self.stats.refused += 1
+            return
         start = time.perf_counter()
         batch = execute(self.sim, request, self.policy)
         elapsed = time.perf_counter() - start
@@ -243,15 +252,29 @@ class Worker:
             log.warning("%s: %s rejected: %s", self.worker_id, message.job_id, ack.reason)
 
 
-def request_from_job(job: RolloutJob) -> RolloutRequest:
-    """The algorithm's view of a job received over the wire."""
+def request_from_job(job: RolloutJob, spec: TaskSpec) -> RolloutRequest:
+    """The algorithm's view of a job received over the wire; ValueError if it does not
+    fit the task `spec` (the pose's length, the controller's T, dU and dX) or a local
+    job has no controller. The controller checks its own finiteness and covariances."""
+    params = job.params.numpy(shape=(len(spec.instances.names),), dtype=("float64", "float32"))
     controller = None
     if job.controller:
-        controller = LinearGaussianController.from_arrays(unpack_arrays(job.controller))
+        arrays = unpack_arrays(job.controller)
+        missing = {"K", "k", "C"} - set(arrays)
+        if missing:
+            raise ValueError(f"the controller lacks arrays {sorted(missing)}")
+        controller = LinearGaussianController.from_arrays(arrays)
+        if controller.K.shape != (spec.T, spec.dU, spec.dX):
+            raise ValueError(
+                f"controller gains {controller.K.shape}, the task's are "
+                f"{(spec.T, spec.dU, spec.dX)} (T, dU, dX)"
+            )
+    elif job.mode == "local":
+        raise ValueError("a local job needs a controller")
     return RolloutRequest(
         iteration=job.iteration,
         instance=job.instance,
-        params=job.params.numpy(),
+        params=params.astype(np.float64),
         mode=job.mode,
         n_samples=job.n_samples,
         seed=job.seed,

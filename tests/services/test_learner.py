@@ -57,7 +57,9 @@ def lease(learner, worker="w0") -> RolloutJob:
 
 
 def rollout(learner, job: RolloutJob, **override) -> TrajectoryBatch:
-    batch = execute(make_simulator("pointmass", {}), request_from_job(job), learner.algo.policy)
+    batch = execute(
+        make_simulator("pointmass", {}), request_from_job(job, learner.spec), learner.algo.policy
+    )
     arrays = {k: WireArray.of(v) for k, v in batch.to_arrays().items()}
     fields = dict(
         run_id=RUN, policy_version=job.policy_version, job_id=job.job_id, worker_id="w0",

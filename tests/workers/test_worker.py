@@ -1,20 +1,25 @@
 """A worker whose learner is not there yet: it retries, warns once, and says when it got
-through; a Zenoh query nobody answers says so instead of blaming a timeout."""
+through; a Zenoh query nobody answers says so instead of blaming a timeout; a job that
+does not fit the task is refused, and the worker goes on serving."""
 
 import logging
 import threading
 
+import numpy as np
 import pytest
 
+from pigps.lingauss import LinearGaussianController
+from proto.arrays import WireArray, pack_arrays
 from proto.codec import encode
-from proto.messages import WorkerHello
+from proto.messages import RolloutJob, WorkerHello
 from proto.settings import ZenohSettings
-from services.inprocess import LocalLink
+from services.inprocess import LocalLink, train_local
 from services.learner import Learner
 from tests.conftest import small_config
 from workers import worker as worker_module
+from workers.tasks import make_simulator
 from workers.transport import ZenohLink
-from workers.worker import LinkError, Worker
+from workers.worker import LinkError, Worker, request_from_job
 
 
 class LateLearner(LocalLink):
@@ -63,3 +68,72 @@ def test_a_query_nobody_answers_says_so_over_real_zenoh(endpoint):
             link.request("hello", hello, timeout=20.0)
     finally:
         link.close()
+
+
+def _job(**fields) -> RolloutJob:
+    base = dict(run_id="r", job_id="bad:0", iteration=0, instance=0,
+                params=WireArray.of(np.array([0.1, 0.2])), mode="global", n_samples=4,
+                seed=1, noise_scale=1.0, lease_s=5.0)  # fmt: skip
+    return RolloutJob(**{**base, **fields})
+
+
+def _controller(T: int, dU: int, dX: int) -> dict:
+    c = LinearGaussianController(K=np.zeros((T, dU, dX)), k=np.zeros((T, dU)),
+                                 C=np.tile(np.eye(dU), (T, 1, 1)))  # fmt: skip
+    return pack_arrays(c.to_arrays())
+
+
+def test_a_job_that_does_not_fit_the_task_is_refused_with_the_reason():
+    spec = make_simulator("pointmass", {}).spec
+    T, dU, dX = spec.T, spec.dU, spec.dX
+    assert request_from_job(_job(), spec).params.tolist() == [0.1, 0.2]
+    local = request_from_job(_job(mode="local", controller=_controller(T, dU, dX)), spec)
+    assert local.controller is not None and local.controller.K.shape == (T, dU, dX)
+    for job, reason in (
+        (_job(params=WireArray.of(np.zeros(3))), "shape"),
+        (_job(mode="local"), "needs a controller"),
+        (_job(mode="local", controller=_controller(T + 1, dU, dX)), "controller gains"),
+        (_job(mode="local", controller=_controller(T, dU, dX + 1)), "controller gains"),
+        (_job(mode="local", controller={"K": WireArray.of(np.zeros((T, dU, dX)))}), "lacks"),
+    ):
+        with pytest.raises(ValueError, match=reason):
+            request_from_job(job, spec)
+
+
+class OneBadJobFirst(LocalLink):
+    """The learner's own handlers, but the first job handed out does not fit the task."""
+
+    def __init__(self, learner: Learner, bad: RolloutJob):
+        super().__init__(learner)
+        self.bad: RolloutJob | None = bad
+
+    def request(self, endpoint: str, payload: bytes, timeout: float) -> bytes:
+        if endpoint == "jobs" and self.bad is not None:
+            bad, self.bad = self.bad, None
+            return encode(bad)
+        return super().request(endpoint, payload, timeout)
+
+
+def test_a_worker_refuses_a_malformed_job_and_the_run_still_completes(tmp_path, caplog):
+    config = small_config()
+    learner = Learner(config, tmp_path)
+    bad = _job(run_id=config.run_id, params=WireArray.of(np.zeros(7)))
+    worker = Worker(OneBadJobFirst(learner, bad), config.run_id, "w0")
+    stop = threading.Event()
+    done: list = []
+    serving = threading.Thread(target=lambda: done.append(worker.run(stop)))
+    learning = threading.Thread(target=learner.run, args=(stop,))
+    with caplog.at_level(logging.ERROR, logger="pigps.worker"):
+        learning.start()
+        serving.start()
+        serving.join(timeout=120)  # the worker returns when the learner says done
+        stop.set()
+        learning.join()
+    assert learner.algo.done and done, "the worker stopped before the run was done"
+    assert done[0].refused == 1 and done[0].jobs > 0
+    assert any("job bad:0 refused" in r.getMessage() for r in caplog.records)
+    # The same run with well-formed jobs only ends in the same policy.
+    clean, _ = train_local(config, tmp_path / "clean", workers=1)
+    o = np.ones((1, learner.spec.dO))
+    np.testing.assert_array_equal(learner.algo.policy.mean_actions(o),
+                                  clean.algo.policy.mean_actions(o))  # fmt: skip
