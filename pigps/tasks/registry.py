@@ -59,22 +59,24 @@ def arm_flags(options: dict) -> dict[str, bool]:
     return flags
 
 
+def _number_in(options: dict, key: str, default: float, lo: float, hi: float,
+               what: str = "a number") -> float:  # fmt: skip
+    """options[key] (absent: default) as a float; ValueError unless a number in [lo, hi]."""
+    value = options.get(key, default)
+    if isinstance(value, bool) or not isinstance(value, int | float) or not lo <= value <= hi:
+        raise ValueError(f"{key} must be {what} in [{lo}, {hi}], got {value!r}")
+    return float(value)
+
+
 def finger_gap(options: dict) -> float:
     """The bottle's option `finger_gap` (absent: FINGER_GAP); ValueError outside its range."""
-    gap = options.get("finger_gap", FINGER_GAP)
-    lo, hi = FINGER_GAP_RANGE
-    if isinstance(gap, bool) or not isinstance(gap, int | float) or not lo <= gap <= hi:
-        raise ValueError(f"finger_gap must be a number of metres in [{lo}, {hi}], got {gap!r}")
-    return float(gap)
+    return _number_in(options, "finger_gap", FINGER_GAP, *FINGER_GAP_RANGE, "a number of metres")
 
 
 def hand_yaw_follow(options: dict) -> float:
     """The bottle's option `hand_yaw_follow` (absent: 1.0): how far the demonstrated hand
     turns with the bottle's yaw, in [0, 1]; ValueError outside."""
-    follow = options.get("hand_yaw_follow", 1.0)
-    if isinstance(follow, bool) or not isinstance(follow, int | float) or not 0 <= follow <= 1:
-        raise ValueError(f"hand_yaw_follow must be a number in [0, 1], got {follow!r}")
-    return float(follow)
+    return _number_in(options, "hand_yaw_follow", 1.0, 0, 1)
 
 
 def _arm(name: str, extra: Mapping[str, Callable[[dict], object]] | None = None,
