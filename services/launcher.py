@@ -17,7 +17,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 from rich.console import Console
@@ -76,23 +76,46 @@ class _Terminated(Exception):
         self.signum = signum
 
 
+def _stop_exception(signum: int) -> BaseException:
+    return KeyboardInterrupt() if signum == signal.SIGINT else _Terminated(signum)
+
+
 @contextlib.contextmanager
-def _termination_raises() -> Iterator[None]:
-    """Inside, the first SIGTERM or SIGHUP raises _Terminated (later ones are ignored):
-    by default they end the launcher at once and leave its learner and workers running."""
+def _termination_raises() -> Iterator[Callable[[], contextlib.AbstractContextManager]]:
+    """Inside, the first SIGINT, SIGTERM or SIGHUP raises KeyboardInterrupt or _Terminated
+    (later ones are ignored, so a second Ctrl-C cannot cut the stopping short): by
+    default SIGTERM and SIGHUP end the launcher at once and leave its learner and
+    workers running. Yields `deferred`: a signal during `with deferred():` is raised
+    when the block ends, so a child started there is on the stop list first."""
     if threading.current_thread() is not threading.main_thread():
-        yield  # signal handlers can only be set from the main thread
+        yield contextlib.nullcontext  # signal handlers can only be set from the main thread
         return
-    watched = (signal.SIGTERM, signal.SIGHUP)
+    watched = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
+    held: list[int] = []
+    deferring = False
 
     def terminate(signum: int, frame: object) -> None:
         for s in watched:
             signal.signal(s, signal.SIG_IGN)
-        raise _Terminated(signum)
+        if deferring:
+            held.append(signum)
+            return
+        raise _stop_exception(signum)
+
+    @contextlib.contextmanager
+    def deferred() -> Iterator[None]:
+        nonlocal deferring
+        deferring = True
+        try:
+            yield
+        finally:
+            deferring = False
+        if held:
+            raise _stop_exception(held[0])
 
     previous = {s: signal.signal(s, terminate) for s in watched}
     try:
-        yield
+        yield deferred
     finally:
         for s, handler in previous.items():
             signal.signal(s, handler)
@@ -121,21 +144,24 @@ def launch(
     config_path = save_config(config, run_dir)
     common = ["--config", str(config_path), "--log-level", log_level]
 
-    def start(args: list[str], log_name: str) -> subprocess.Popen:
-        out = (run_dir / log_name).open("ab")
-        return subprocess.Popen([*_CLI, *args, *common], stdout=out, stderr=subprocess.STDOUT)
-
     procs: list[subprocess.Popen] = []
-    with _termination_raises():
+    with _termination_raises() as deferred:
+
+        def start(args: list[str], log_name: str) -> subprocess.Popen:
+            out = (run_dir / log_name).open("ab")
+            with deferred():
+                proc = subprocess.Popen([*_CLI, *args, *common], stdout=out,
+                                        stderr=subprocess.STDOUT)  # fmt: skip
+                procs.append(proc)
+            return proc
+
         try:
             code = _record_demos(config, config_path, run_dir, console)
             if code != 0:
                 return code
             learner = start(["learner", "--run-dir", str(run_dir), "--no-log-file"], "learner.log")
-            procs.append(learner)
             pool = [start(["worker", "--id", f"worker-{i}"], f"worker-{i}.log")
                     for i in range(workers)]  # fmt: skip
-            procs.extend(pool)
             (run_dir / "processes.json").write_text(
                 json.dumps({"learner": learner.pid, "workers": [p.pid for p in pool]})
             )
@@ -145,6 +171,9 @@ def launch(
             console.print(f"[yellow]{why}: stopping the learner and the workers")
             _stop(procs, grace_s=10.0)
             return 128 + (stop.signum if isinstance(stop, _Terminated) else signal.SIGINT)
+        except BaseException:  # e.g. a worker that cannot start: stop those that did
+            _stop(procs, grace_s=10.0)
+            raise
     # Training is over: workers hear 'done' and exit; stop any that do not.
     _stop([p for p in procs if p is not learner], grace_s=10.0, natural_s=10.0)
     code = learner.wait()
