@@ -266,6 +266,9 @@ def eval_(
     where = "demonstrated poses" if demonstrated else f"poses (seed {seed})"
     typer.echo(f"success {result['success_rate']:.1%} on {result['poses']} {where}; "
                f"mean cost {result['mean_cost']:.3f}; wrote {run_dir / name}")  # fmt: skip
+    if result["failures"]:
+        counts = sorted(result["failures"].items(), key=lambda kv: (-kv[1], kv[0]))
+        typer.echo("failures by outcome: " + ", ".join(f"{o} {n}" for o, n in counts))
     if not demonstrated:
         typer.echo("success by pose parameter (equal thirds of its range, poses in brackets):")
         typer.echo(format_by_parameter(result["by_parameter"]))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -100,7 +101,9 @@ def demonstrated_poses(run_dir: Path, iteration: int | None = None) -> np.ndarra
 def evaluate(run_dir: Path, poses: int, seed: int = EVAL_SEED,
              iteration: int | None = None, demonstrated: bool = False) -> dict:  # fmt: skip
     """The noiseless global policy on `poses` random poses of the full range, or on the
-    run's demonstrated poses (does the policy reproduce what it was initialised from?)."""
+    run's demonstrated poses (does the policy reproduce what it was initialised from?).
+    For the arm tasks, also how each rollout ended (`outcomes`) and the failures counted
+    by outcome (`failures`, e.g. {"fell over": 3}); None for the point mass."""
     from pigps.driver import evaluate_policy
     from workers.tasks import make_simulator
 
@@ -110,8 +113,12 @@ def evaluate(run_dir: Path, poses: int, seed: int = EVAL_SEED,
         test = demonstrated_poses(run_dir, iteration)
     else:
         test = evaluation_poses(sim.spec.instances, poses, seed)
-    success, cost = evaluate_policy(sim, policy, test)
+    success, cost, outcomes = np.zeros(len(test), bool), np.zeros(len(test)), []
+    for i, pose in enumerate(test):
+        success[i], cost[i] = (a[0] for a in evaluate_policy(sim, policy, pose[None]))
+        outcomes.extend(getattr(sim, "last_outcomes", []))  # the arm tasks say how it ended
     by_parameter = success_by_parameter(test, success, sim.spec.instances)
+    failed = [o for o, ok in zip(outcomes, success, strict=False) if not ok]
     return {
         "run_dir": str(run_dir),
         "iteration": iteration,
@@ -123,6 +130,8 @@ def evaluate(run_dir: Path, poses: int, seed: int = EVAL_SEED,
         "success": success.tolist(),
         "instances": test.tolist(),
         "by_parameter": by_parameter,
+        "outcomes": outcomes or None,
+        "failures": dict(Counter(failed)) if outcomes else None,
     }
 
 

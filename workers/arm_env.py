@@ -138,6 +138,11 @@ class ArmTask(ABC):
         """readings: [N, R] -> [N] whether each sample has touched the object meaningfully
         (for calibrating the exploration noise)."""
 
+    @abstractmethod
+    def outcome(self, data: mujoco.MjData, params: np.ndarray, touched: bool) -> str:
+        """How one rollout ended, in words (`pigps eval` counts the failures' outcomes);
+        `touched`: whether it ever touched the object (`touched`)."""
+
     def rollout(self, params: np.ndarray, actor: Actor, noise: np.ndarray) -> SampleBatch:
         """N rollouts in lockstep: one actor call (one batched policy forward) per step.
 
@@ -169,7 +174,11 @@ class ArmTask(ABC):
             costs[:, t] = self.costs(R, t, u, params)
             touched |= self.touched(R)
         success = np.array([self.success(d, params) for d in datas])
-        self.last_touched = touched  # a side channel for noise calibration, not on the wire
+        # Side channels for noise calibration and evaluation, not on the wire.
+        self.last_touched = touched
+        self.last_outcomes = [
+            self.outcome(d, params, bool(c)) for d, c in zip(datas, touched, strict=True)
+        ]
         return SampleBatch(X=X, U=U, O=O, costs=costs, success=success)
 
     # -- demonstrations -------------------------------------------------------------

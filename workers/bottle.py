@@ -119,6 +119,17 @@ class BottleTask(ArmTask):
         """Grasped or partly grasped: the bottle's middle lifted off the table by 1 cm."""
         return readings[:, 7 + 5] > TABLE_TOP + HALF[2] + 0.01
 
+    def outcome(self, data: mujoco.MjData, params: np.ndarray, touched: bool) -> str:
+        if self.success(data, params):
+            return "placed"
+        if not touched:
+            return "never lifted"
+        if data.xpos[self.bottle][2] > TABLE_TOP + HALF[2] + 0.01:
+            return "still held"
+        if self.tilt(data) >= SUCCESS_TILT:
+            return "fell over"
+        return "placed off the goal"
+
     # -- demonstration ----------------------------------------------------------------
     def _hand(self, yaw: float) -> np.ndarray:
         """Hand pointing down, fingers across the bottle's narrow side (its local y)."""

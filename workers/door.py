@@ -156,6 +156,11 @@ class DoorTask(ArmTask):
     def touched(self, readings: np.ndarray) -> np.ndarray:
         return (readings[:, 14] > 0.1) | (readings[:, 15] > 0.02)
 
+    def outcome(self, data: mujoco.MjData, params: np.ndarray, touched: bool) -> str:
+        if self.success(data, params):
+            return "opened"
+        return "handle moved, door not opened" if touched else "handle not moved"
+
     def _record_imu_target(self) -> np.ndarray:
         """The IMU readings of the demonstration on the nominal pose: [T, 6]."""
         self.imu_target = np.zeros((self.T, 6))

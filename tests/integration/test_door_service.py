@@ -5,7 +5,8 @@ import numpy as np
 from pigps.driver import evaluate_policy
 from pigps.policy import GlobalPolicy
 from proto.settings import ZenohSettings
-from services.config import load_config
+from services.config import load_config, save_config
+from services.evaluate import evaluate
 from services.learner import Learner
 from services.presets import preset
 from tests.integration.conftest import train_over_zenoh
@@ -46,3 +47,12 @@ def test_door_training_over_zenoh_improves_on_the_initial_policy(tmp_path, endpo
     after, _ = evaluate_policy(sim, learner.algo.policy, test)
     assert before.mean() == 0.0
     assert after.mean() > before.mean()
+    # `pigps eval` on the run says how each rollout ended, the failures counted by outcome.
+    if not (tmp_path / "config.json").exists():
+        save_config(config, tmp_path)
+    result = evaluate(tmp_path, poses=4)
+    assert len(result["outcomes"]) == 4
+    ended = {"opened", "handle moved, door not opened", "handle not moved"}
+    assert set(result["outcomes"]) <= ended
+    assert [o == "opened" for o in result["outcomes"]] == result["success"]
+    assert sum(result["failures"].values()) == 4 - sum(result["success"])

@@ -57,3 +57,35 @@ def test_the_demonstrated_grasp_is_continuous_in_the_bottle_pose(task):
         step = np.abs(np.diff(np.array(paths), axis=0)).max()
         # 15 deg of bottle yaw turns the wrist by 0.26 rad; a half turn would be ~pi.
         assert step < 0.5, f"grasp jumps by {step:.2f} rad between 15-deg yaw steps at {corner}"
+
+
+def _demo_with_finger(task, pose, finger, steps):
+    """The demonstration with the finger force replaced by `finger` during `steps`."""
+    demo = controller_actor(task.demonstration(pose, 1e-6))
+
+    def act(t, x, o, e):
+        u = demo(t, x, o, e)
+        if t in steps:
+            u[:, 7] = finger
+        return u
+
+    return act
+
+
+def test_each_rollout_says_how_it_ended(task):
+    pose, still = task.nominal, np.zeros((1, 200, 8))
+    outcomes = {}
+    actors = {
+        "placed": controller_actor(task.demonstration(pose, 1e-6)),
+        "idle": lambda t, x, o, e: np.zeros((1, 8)),
+        "never releases": _demo_with_finger(task, pose, 13.0, range(140, 200)),
+        "drops it on the way": _demo_with_finger(task, pose, -3.0, range(95, 200)),
+    }
+    for name, actor in actors.items():
+        batch = task.rollout(pose, actor, still)
+        outcomes[name] = (bool(batch.success[0]), task.last_outcomes[0])
+    assert outcomes["placed"] == (True, "placed")
+    assert outcomes["idle"] == (False, "never lifted")
+    assert outcomes["never releases"] == (False, "still held")
+    assert outcomes["drops it on the way"][0] is False
+    assert outcomes["drops it on the way"][1] in ("fell over", "placed off the goal")

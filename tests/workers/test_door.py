@@ -71,3 +71,11 @@ def test_seeded_rollout_is_deterministic(task):
     np.testing.assert_array_equal(a.X, b.X)
     np.testing.assert_array_equal(a.costs, b.costs)
     assert not np.allclose(a.X[0], a.X[1])  # samples differ by their noise
+
+
+def test_each_rollout_says_how_it_ended(task):
+    pose, still = task.nominal, np.zeros((1, task.T, 8))
+    demo = task.rollout(pose, controller_actor(task.demonstration(pose, 1e-6)), still)
+    assert demo.success[0] and task.last_outcomes == ["opened"]
+    idle = task.rollout(pose, lambda t, x, o, e: np.zeros((1, 8)), still)
+    assert not idle.success[0] and task.last_outcomes == ["handle not moved"]
