@@ -16,19 +16,29 @@ import numpy as np
 import torch
 
 from pigps.policy import GlobalPolicy
+from pigps.tasks.registry import task_definition
+from services.presets import preset
 
-CASES = {  # name: (hidden, batch size, time input, rows)
-    "door preset (2 x 128, batch 64)": ((128, 128), 64, False, 50_000),
-    "bottle preset (2 x 256, batch 64)": ((256, 256), 64, True, 100_000),
-    "bottle, batch 256 (2 x 256)": ((256, 256), 256, True, 100_000),
+CASES = {  # name: (preset, hidden, batch size, time input, rows)
+    "door preset (2 x 128, batch 64)": ("door", (128, 128), 64, False, 50_000),
+    "bottle preset (2 x 256, batch 64)": ("bottle", (256, 256), 64, True, 100_000),
+    "bottle, batch 256 (2 x 256)": ("bottle", (256, 256), 256, True, 100_000),
 }
-DO, DU, T, STEPS, ROUNDS = 37, 8, 200, 400, 3
+DU, T, STEPS, ROUNDS = 8, 200, 400, 3
 
 
-def steps_per_s(hidden: tuple[int, ...], batch: int, time_input: bool, rows: int) -> float:
+def observation_size(task: str) -> int:
+    """dO of the task under its preset's options (the bottle's relative points: 46)."""
+    options = dict(preset(task)["task_options"])
+    return task_definition(task, options, 1.0).spec.dO
+
+
+def steps_per_s(task: str, hidden: tuple[int, ...], batch: int, time_input: bool,
+                rows: int) -> float:  # fmt: skip
     rng = np.random.default_rng(0)
-    policy = GlobalPolicy(DO, DU, hidden, 1.0, 0, T if time_input else None)
-    O, Y = rng.normal(size=(rows, DO)), rng.normal(size=(rows, DU))
+    dO = observation_size(task)
+    policy = GlobalPolicy(dO, DU, hidden, 1.0, 0, T if time_input else None)
+    O, Y = rng.normal(size=(rows, dO)), rng.normal(size=(rows, DU))
     precision = np.broadcast_to(np.eye(DU), (rows, DU, DU))
     t = np.tile(np.arange(T), rows // T)
     start = time.perf_counter()
