@@ -113,10 +113,13 @@ def evaluate(run_dir: Path, poses: int, seed: int = EVAL_SEED,
         test = demonstrated_poses(run_dir, iteration)
     else:
         test = evaluation_poses(sim.spec.instances, poses, seed)
-    success, cost, outcomes = np.zeros(len(test), bool), np.zeros(len(test)), []
-    for i, pose in enumerate(test):
-        success[i], cost[i] = (a[0] for a in evaluate_policy(sim, policy, pose[None]))
-        outcomes.extend(getattr(sim, "last_outcomes", []))  # the arm tasks say how it ended
+    # One pose at a time: after each rollout the arm tasks say how it ended.
+    results, outcomes = [], []
+    for pose in test:
+        results.append(evaluate_policy(sim, policy, pose[None]))
+        outcomes.extend(getattr(sim, "last_outcomes", []))
+    success = np.concatenate([r[0] for r in results])
+    cost = np.concatenate([r[1] for r in results])
     by_parameter = success_by_parameter(test, success, sim.spec.instances)
     failed = [o for o, ok in zip(outcomes, success, strict=False) if not ok]
     return {
