@@ -51,6 +51,7 @@ from services.checkpoint import (
 )
 from services.config import RunConfig, save_config
 from services.jobs import JobBoard, Outcome, job_id
+from services.provenance import record_environment
 
 log = logging.getLogger("pigps.learner")
 
@@ -120,6 +121,7 @@ class Learner:
         self._started = clock()
         self._resume()
         save_config(config, run_dir)
+        record_environment(run_dir)
         self._training = False
         self._stop = threading.Event()  # set by run(); step() alone never stops a fit
         self._open_iteration()
