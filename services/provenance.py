@@ -27,16 +27,21 @@ def _version(package: str) -> str | None:
         return None
 
 
-def _source_commit() -> str | None:
-    """The git commit of this source tree, if it is a checkout (an editable install)."""
+def _git(*args: str) -> str | None:
     try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).parent,
-                             capture_output=True, text=True, timeout=5)  # fmt: skip
+        out = subprocess.run(["git", *args], cwd=Path(__file__).parent, capture_output=True,
+                             text=True, timeout=5)  # fmt: skip
     except (OSError, subprocess.SubprocessError):
         return None
-    if out.returncode != 0:
+    return out.stdout.strip() if out.returncode == 0 else None
+
+
+def _source_commit() -> str | None:
+    """The git commit of this source tree, if it is a checkout that tracks this file (an
+    installed copy inside some other repository is not)."""
+    if _git("ls-files", "--error-unmatch", Path(__file__).name) is None:
         return None
-    return out.stdout.strip() or None
+    return _git("rev-parse", "HEAD") or None
 
 
 def environment() -> dict:

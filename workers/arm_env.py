@@ -139,9 +139,9 @@ class ArmTask(ABC):
         (for calibrating the exploration noise)."""
 
     @abstractmethod
-    def outcome(self, data: mujoco.MjData, params: np.ndarray, touched: bool) -> str:
+    def outcome(self, data: mujoco.MjData, touched: bool, succeeded: bool) -> str:
         """How one rollout ended, in words (`pigps eval` counts the failures' outcomes);
-        `touched`: whether it ever touched the object (`touched`)."""
+        `touched`: whether it ever touched the object (`touched`), `succeeded`: `success`."""
 
     def rollout(self, params: np.ndarray, actor: Actor, noise: np.ndarray) -> SampleBatch:
         """N rollouts in lockstep: one actor call (one batched policy forward) per step.
@@ -177,7 +177,8 @@ class ArmTask(ABC):
         # Side channels for noise calibration and evaluation, not on the wire.
         self.last_touched = touched
         self.last_outcomes = [
-            self.outcome(d, params, bool(c)) for d, c in zip(datas, touched, strict=True)
+            self.outcome(d, bool(c), bool(s))
+            for d, c, s in zip(datas, touched, success, strict=True)
         ]
         return SampleBatch(X=X, U=U, O=O, costs=costs, success=success)
 

@@ -119,8 +119,8 @@ class BottleTask(ArmTask):
         """Grasped or partly grasped: the bottle's middle lifted off the table by 1 cm."""
         return readings[:, 7 + 5] > TABLE_TOP + HALF[2] + 0.01
 
-    def outcome(self, data: mujoco.MjData, params: np.ndarray, touched: bool) -> str:
-        if self.success(data, params):
+    def outcome(self, data: mujoco.MjData, touched: bool, succeeded: bool) -> str:
+        if succeeded:
             return "placed"
         if not touched:
             return "never lifted"

@@ -156,8 +156,8 @@ class DoorTask(ArmTask):
     def touched(self, readings: np.ndarray) -> np.ndarray:
         return (readings[:, 14] > 0.1) | (readings[:, 15] > 0.02)
 
-    def outcome(self, data: mujoco.MjData, params: np.ndarray, touched: bool) -> str:
-        if self.success(data, params):
+    def outcome(self, data: mujoco.MjData, touched: bool, succeeded: bool) -> str:
+        if succeeded:
             return "opened"
         return "handle moved, door not opened" if touched else "handle not moved"
 
