@@ -27,31 +27,39 @@ def _version(package: str) -> str | None:
         return None
 
 
-def _git(*args: str) -> str | None:
+def _git(directory: Path, *args: str) -> str | None:
     try:
-        out = subprocess.run(["git", *args], cwd=Path(__file__).parent, capture_output=True,
-                             text=True, timeout=5)  # fmt: skip
+        out = subprocess.run(["git", *args], cwd=directory, capture_output=True, text=True,
+                             timeout=5)  # fmt: skip
     except (OSError, subprocess.SubprocessError):
         return None
     return out.stdout.strip() if out.returncode == 0 else None
 
 
-def _source_commit() -> str | None:
-    """The git commit of this source tree, if it is a checkout that tracks this file (an
-    installed copy inside some other repository is not)."""
-    if _git("ls-files", "--error-unmatch", Path(__file__).name) is None:
-        return None
-    return _git("rev-parse", "HEAD") or None
+def source_state(directory: Path, tracked: str) -> tuple[str | None, list[str] | None]:
+    """(commit, tracked files changed since it) of the git checkout holding `directory`,
+    if it tracks the file `tracked` there (an installed copy inside some other
+    repository does not); (None, None) otherwise. The changed paths are relative to the
+    checkout's root: a run made on uncommitted code says so."""
+    if _git(directory, "ls-files", "--error-unmatch", tracked) is None:
+        return None, None
+    commit = _git(directory, "rev-parse", "HEAD") or None
+    diff = _git(directory, "diff", "--name-only", "HEAD")
+    changes = None if diff is None else diff.splitlines()
+    return commit, changes
 
 
 def environment() -> dict:
-    """This process's Python, platform, torch CPU capability and package versions."""
+    """This process's Python, platform, torch CPU capability, source and package versions."""
+    here = Path(__file__)
+    commit, changes = source_state(here.parent, here.name)
     return {
         "recorded": datetime.now(UTC).isoformat(timespec="seconds"),
         "python": platform.python_version(),
         "platform": platform.platform(),
         "cpu": torch.backends.cpu.get_cpu_capability(),
-        "source_commit": _source_commit(),
+        "source_commit": commit,
+        "source_changes": changes,
         "packages": {p: _version(p) for p in PACKAGES},
     }
 

@@ -1,7 +1,8 @@
 import json
+import subprocess
 
 from services.learner import Learner
-from services.provenance import ENVIRONMENT, PACKAGES
+from services.provenance import ENVIRONMENT, PACKAGES, source_state
 from tests.conftest import small_config
 
 
@@ -15,3 +16,24 @@ def test_the_learner_records_its_environment_at_every_start(tmp_path):
     assert entry["packages"]["mujoco"] is not None and entry["cpu"]
     Learner(small_config(), tmp_path)  # a resume, which may be on another machine
     assert len(json.loads((tmp_path / ENVIRONMENT).read_text())) == 2
+
+
+def _git(cwd, *args):
+    subprocess.run(["git", *args], cwd=cwd, check=True, capture_output=True)
+
+
+def test_the_source_state_names_the_commit_and_any_uncommitted_change(tmp_path):
+    pkg = tmp_path / "services"
+    pkg.mkdir()
+    (pkg / "provenance.py").write_text("one\n")
+    (pkg / "other.py").write_text("two\n")
+    _git(tmp_path, "init", "-q")
+    _git(tmp_path, "add", ".")
+    _git(tmp_path, "-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "c")
+    commit, changes = source_state(pkg, "provenance.py")
+    assert commit is not None and len(commit) == 40 and changes == []
+    (pkg / "other.py").write_text("changed\n")
+    (pkg / "untracked.py").write_text("new\n")  # not part of the source that ran
+    assert source_state(pkg, "provenance.py") == (commit, ["services/other.py"])
+    # A copy that this checkout does not track records nothing of the checkout.
+    assert source_state(pkg, "untracked.py") == (None, None)
