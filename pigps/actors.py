@@ -24,3 +24,13 @@ def policy_actor(policy: GlobalPolicy, noise_scale: float = 1.0) -> Actor:
         return policy.mean_actions(o, t) + noise @ chol.T
 
     return act
+
+
+def residual_actor(policy: GlobalPolicy, residual: LinearGaussianController) -> Actor:
+    """u = f(o) + K_t x + k_t + chol(C_t) eps: the global policy plus a controller's action
+    (a later PI² round samples the last step's feedforward k and covariance C)."""
+
+    def act(t: int, x: np.ndarray, o: np.ndarray, noise: np.ndarray) -> np.ndarray:
+        return policy.mean_actions(o, t) + residual.act(t, x, noise)
+
+    return act

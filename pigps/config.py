@@ -128,6 +128,16 @@ class AlgorithmConfig(_Strict):
             "shrinking it by the few samples' own spread every iteration."
         ),
     )
+    pi2_rounds: int = Field(
+        1,
+        ge=1,
+        description=(
+            "PI² steps per instance between two global fits: each round after the first "
+            "samples the previous round's result (the local controller, or the global "
+            "policy plus the step's feedforward and covariance), so the fit's targets "
+            "carry several steps of improvement. The global noise follows the first round."
+        ),
+    )
     seed: int = Field(0, ge=0, description="Seed of instances, noise and network initialisation.")
     policy: PolicyConfig = Field(default_factory=PolicyConfig)
 
@@ -135,4 +145,6 @@ class AlgorithmConfig(_Strict):
     def _check(self) -> AlgorithmConfig:
         if self.init_iterations > self.iterations:
             raise ValueError("init_iterations cannot exceed iterations")
+        if self.pi2_rounds > 1 and self.method == "reps":
+            raise ValueError("pi2_rounds > 1 needs a PI² local step: method reps has none")
         return self

@@ -11,7 +11,7 @@ from typing import Protocol
 
 import numpy as np
 
-from pigps.actors import controller_actor, policy_actor
+from pigps.actors import controller_actor, policy_actor, residual_actor
 from pigps.mdgps import MDGPS, IterationReport, RolloutRequest
 from pigps.policy import GlobalPolicy
 from pigps.samples import SampleBatch, standard_noise
@@ -32,6 +32,8 @@ def request_actor(request: RolloutRequest, policy: GlobalPolicy) -> Actor:
         if request.controller is None:
             raise ValueError("a local-mode request needs a controller")
         return controller_actor(request.controller)
+    if request.controller is not None:
+        return residual_actor(policy, request.controller)
     return policy_actor(policy, request.noise_scale)
 
 
@@ -67,6 +69,9 @@ def train_in_process(
     while not algo.done:
         for request in algo.plan():
             algo.submit(request.instance, execute(sim, request, algo.policy))
+        if not algo.complete:
+            algo.next_round()
+            continue
         report = algo.finish_iteration()
         reports.append(report)
         if on_iteration is not None:

@@ -3,7 +3,8 @@
 No transport and no simulator: `plan()` says what to roll out this iteration,
 `submit()` takes one instance's samples whenever they arrive and runs its PI² step
 at once, `finish_iteration()` trains the global policy when every instance is in.
-The in-process driver and the learner service drive the same object.
+With `pi2_rounds` > 1, `next_round()` re-plans the same instances around their last
+step before the fit. The in-process driver and the learner service drive the same object.
 """
 
 from __future__ import annotations
@@ -34,12 +35,13 @@ _FIT_STREAM = 3
 
 @dataclass(frozen=True)
 class RolloutRequest:
-    """One instance's rollouts for one iteration.
+    """One instance's rollouts for one round of one iteration.
 
-    params: [dP] instance parameters; mode: which policy to sample (the local
-    `controller`, or the global policy of `policy_version` with its covariance scaled
-    by `noise_scale`); seed: the seed of the explicit noise and of the simulator;
-    noise_smoothing: its temporal smoothing (`pigps.samples.standard_noise`).
+    params: [dP] instance parameters; mode: which policy to sample: the local
+    `controller`, or the global policy of `policy_version`, with its covariance scaled
+    by `noise_scale`, or plus a residual `controller` (no gains: a later round's
+    feedforward and covariance) in its stead; seed: the seed of the explicit noise and
+    of the simulator; noise_smoothing: its temporal smoothing (`standard_noise`).
     """
 
     iteration: int
@@ -52,6 +54,7 @@ class RolloutRequest:
     policy_version: int
     controller: LinearGaussianController | None = None
     noise_smoothing: float = 0.0
+    round: int = 0
 
 
 @dataclass(frozen=True)
@@ -77,6 +80,8 @@ class IterationReport:
     mean_eta: float
     fit_initial_loss: float
     fit_final_loss: float
+    # The last PI² round's samples (with pi2_rounds 1 the same as success_rate).
+    refined_success_rate: float = float("nan")
 
 
 @dataclass
@@ -88,6 +93,7 @@ class _Accepted:
     weights: np.ndarray  # [M]
     covariance: np.ndarray  # [T, dU, dU]
     feedforward: np.ndarray | None = None  # [T, dU]: a global-mode step's k
+    residual: LinearGaussianController | None = None  # what a global-mode round samples next
 
 
 def _replayed(O: np.ndarray, targets: np.ndarray, weights: np.ndarray,
@@ -142,10 +148,13 @@ class MDGPS:
             seed=derive_seed(config.seed, _FIT_STREAM),
         )
         self.iteration = 0
+        self.round = 0
         self.policy_version = 0
         self.policy_trained = False
         self._plan: list[RolloutRequest] | None = None
         self._accepted: dict[int, _Accepted] = {}
+        self._params = self.fixed_instances  # this iteration's instances: [I, dP]
+        self._rounds: list[dict[int, _Accepted]] = []  # this iteration's earlier rounds
         self._replay: list[list[_Accepted]] = []  # earlier iterations' training data
         # The last global-sampling iteration's PI² steps: poses [I, dP] and k [I, T, dU].
         self.last_steps: tuple[np.ndarray, np.ndarray] | None = None
@@ -182,42 +191,67 @@ class MDGPS:
         return space.sample(rng, n, fraction)
 
     def plan(self) -> list[RolloutRequest]:
-        """This iteration's rollout requests (the same list until the iteration ends)."""
+        """This round's rollout requests (the same list until the round ends)."""
         if self.done:
             raise RuntimeError("training is finished: no iteration left to plan")
         if self._plan is None:
-            phase = self.phase()
-            mode = self._mode(phase)
-            self._plan = [
-                RolloutRequest(
-                    iteration=self.iteration,
-                    instance=i,
-                    params=params,
-                    mode=mode,
-                    n_samples=self.config.n_samples,
-                    seed=derive_seed(self.config.seed, _NOISE_STREAM, self.iteration, i),
-                    noise_scale=1.0,
-                    policy_version=self.policy_version,
-                    controller=self.local[i] if mode == "local" else None,
-                    noise_smoothing=self.config.noise_smoothing,
-                )
-                for i, params in enumerate(self._instances(phase))
-            ]
+            mode = self._mode(self.phase())
+            if self.round == 0:
+                self._params = self._instances(self.phase())
+            self._plan = [self._request(i, p, mode) for i, p in enumerate(self._params)]
         return self._plan
+
+    def _request(self, i: int, params: np.ndarray, mode: Mode) -> RolloutRequest:
+        words = (self.iteration, i) if self.round == 0 else (self.iteration, i, self.round)
+        if mode == "local":
+            controller = self.local[i]
+        else:
+            controller = self._rounds[-1][i].residual if self.round > 0 else None
+        return RolloutRequest(
+            iteration=self.iteration,
+            instance=i,
+            params=params,
+            mode=mode,
+            n_samples=self.config.n_samples,
+            seed=derive_seed(self.config.seed, _NOISE_STREAM, *words),
+            noise_scale=1.0,
+            policy_version=self.policy_version,
+            controller=controller,
+            noise_smoothing=self.config.noise_smoothing,
+            round=self.round,
+        )
 
     @property
     def pending(self) -> list[int]:
         return [r.instance for r in self.plan() if r.instance not in self._accepted]
 
     @property
-    def complete(self) -> bool:
+    def round_complete(self) -> bool:
+        """Every instance of this round is in (`next_round`, or the fit if it is the last)."""
         return not self.done and not self.pending
 
     @property
+    def complete(self) -> bool:
+        """Every round of this iteration is in: `finish_iteration` may fit."""
+        return self.round_complete and self.round == self.config.pi2_rounds - 1
+
+    @property
     def updates(self) -> list[tuple[np.ndarray, InstanceUpdate]]:
-        """This iteration's PI² steps so far, by instance: (params [dP], outcome)."""
+        """This round's PI² steps so far, by instance: (params [dP], outcome)."""
         plan = self.plan()
         return [(plan[i].params, self._accepted[i].update) for i in sorted(self._accepted)]
+
+    def next_round(self) -> None:
+        """Plan another PI² step on this iteration's instances, around their last one."""
+        if not self.round_complete or self.complete:
+            why = f"instances {self.pending} are pending" if self.pending else "it is the last"
+            raise RuntimeError(
+                f"round {self.round} of iteration {self.iteration} has no next round: {why}"
+            )
+        self._rounds.append(self._accepted)
+        self._accepted = {}
+        self._plan = None
+        self.round += 1
 
     # -- per-instance PI² step ------------------------------------------------------
     def submit(self, instance: int, batch: SampleBatch) -> InstanceUpdate:
@@ -263,7 +297,10 @@ class MDGPS:
             eta, kl, clamped = temps.eta.repeat(T), temps.kl.repeat(T), temps.clamped.repeat(T)
             targets = batch.U
         else:
-            C_old = controller.C if request.mode == "local" else self._sampling_cov(request, T)
+            if request.controller is not None:  # a local controller, or a later round's residual
+                C_old = request.controller.C
+            else:
+                C_old = self._sampling_cov(request, T)
             result = pi2_step(kbar, costs, cfg.epsilon, cfg.cov_floor, C_old,
                               cfg.covariance_damping, cfg.unbiased_covariance)  # fmt: skip
             weights, C = result.temperatures.weights, result.C
@@ -295,7 +332,14 @@ class MDGPS:
             weights=sample_weights.reshape(N * T),
             covariance=C,
             feedforward=result.k if request.mode == "global" and cfg.method == "pigps" else None,
+            residual=self._residual(result.k, C)
+            if request.mode == "global" and cfg.method != "reps"
+            else None,
         )
+
+    def _residual(self, k: np.ndarray, C: np.ndarray) -> LinearGaussianController:
+        """What a later round adds to the global policy: k [T, dU] and C [T, dU, dU]."""
+        return LinearGaussianController(K=np.zeros((*k.shape, self.spec.dX)), k=k, C=C)
 
     # -- global step ----------------------------------------------------------------
     def finish_iteration(self, should_stop: Callable[[], bool] | None = None) -> IterationReport:
@@ -305,11 +349,11 @@ class MDGPS:
         iteration stays complete, so finishing it again gives the same result.
         """
         if not self.complete:
-            raise RuntimeError(
-                f"iteration {self.iteration} still waits for instances {self.pending}"
-            )
+            waits = f"instances {self.pending}" if self.pending else "its next PI² round"
+            raise RuntimeError(f"iteration {self.iteration} still waits for {waits}")
         cfg = self.config
         accepted = [self._accepted[i] for i in sorted(self._accepted)]
+        first = [r[i] for r in self._rounds[:1] for i in sorted(r)] or accepted
         lr = cfg.policy.lr_init if self.phase() == "init" else cfg.policy.lr_global
         data = [a for earlier in self._replay for a in earlier] + accepted
         T = self.spec.T  # every instance's rows are [N, T] flattened: step = row % T
@@ -320,21 +364,23 @@ class MDGPS:
             self.policy.load_arrays(before)
             raise
         # Paper IV-B: C_pi = sum_{i,t} C_{p_i,t} / (N T), averaged over instances and time.
-        self.policy.cov = np.mean([a.covariance.mean(axis=0) for a in accepted], axis=0)
+        # From the first round's steps: later rounds refine the targets, not the noise.
+        self.policy.cov = np.mean([a.covariance.mean(axis=0) for a in first], axis=0)
         if self.iteration + 1 == cfg.init_iterations and cfg.after_init != "local":
             # Paper V-C: more exploration once new random instances are sampled.
             self.policy.cov = self.policy.cov * cfg.global_noise_scale
-        updates = [a.update for a in accepted]
+        updates = [a.update for a in first]  # what the sampled policy itself did
         report = IterationReport(
             iteration=self.iteration,
             phase=self.phase(),
-            samples=sum(r.n_samples for r in self.plan()),
+            samples=sum(r.n_samples for r in self.plan()) * cfg.pi2_rounds,
             mean_cost=float(np.mean([u.mean_cost for u in updates])),
             success_rate=float(np.mean([u.success_rate for u in updates])),
             mean_kl=float(np.mean([u.kl.mean() for u in updates])),
             mean_eta=float(np.mean([u.eta.mean() for u in updates])),
             fit_initial_loss=fit.initial_loss,
             fit_final_loss=fit.final_loss,
+            refined_success_rate=float(np.mean([a.update.success_rate for a in accepted])),
         )
         if cfg.replay_iterations > 0:
             self._replay = [*self._replay, accepted][-cfg.replay_iterations :]
@@ -346,10 +392,12 @@ class MDGPS:
                 np.stack([a.feedforward for a in accepted]),
             )
         self.iteration += 1
+        self.round = 0
         self.policy_version += 1
         self.policy_trained = True
         self._plan = None
         self._accepted = {}
+        self._rounds = []
         return report
 
     def _fit(self, data: list[_Accepted], T: int, lr: float,
@@ -420,5 +468,7 @@ class MDGPS:
         self.iteration = int(arrays["iteration"])
         self.policy_version = int(arrays["policy_version"])
         self.policy_trained = bool(arrays["policy_trained"])
+        self.round = 0
         self._plan = None
         self._accepted = {}
+        self._rounds = []

@@ -73,8 +73,9 @@ class RolloutJob(Message):
     """Roll out `n_samples` of one instance with the policy of `policy_version`.
 
     mode local: act with `controller` (K, k, C); mode global: the global policy with its
-    covariance scaled by `noise_scale`. The explicit noise comes from `seed`, filtered
-    over time with a Gaussian of `noise_smoothing` steps (0: white).
+    covariance scaled by `noise_scale`, or, given a `controller` (a later PI² round), the
+    global policy's mean plus the controller's action. The explicit noise comes from
+    `seed`, filtered over time with a Gaussian of `noise_smoothing` steps (0: white).
     """
 
     kind: Literal["job"] = "job"

@@ -5,7 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import os
-from dataclasses import asdict, fields
+from dataclasses import MISSING, asdict, fields
 from pathlib import Path
 
 import numpy as np
@@ -128,12 +128,14 @@ def append_instances(run_dir: Path, rows: list[dict]) -> None:
 
 
 def instance_rows(iteration: int, names: tuple[str, ...],
-                  updates: list[tuple[np.ndarray, InstanceUpdate]]) -> list[dict]:  # fmt: skip
-    """instances.csv's rows of one iteration: each instance's parameters and PI² step."""
+                  updates: list[tuple[np.ndarray, InstanceUpdate]],
+                  pi2_round: int = 0) -> list[dict]:  # fmt: skip
+    """instances.csv's rows of one PI² round of one iteration: each instance's parameters
+    and PI² step."""
     rows = []
     for params, u in updates:
         rows.append({
-            "iteration": iteration, "instance": u.instance,
+            "iteration": iteration, "instance": u.instance, "round": pi2_round,
             **{name: float(v) for name, v in zip(names, params, strict=True)},
             "success_rate": u.success_rate, "mean_cost": u.mean_cost,
             "mean_kl": float(u.kl.mean()), "mean_eta": float(u.eta.mean()),
@@ -153,6 +155,8 @@ def read_instances(run_dir: Path) -> list[dict[str, str]]:
 def report_from_row(row: dict[str, str]) -> IterationReport:
     values = {}
     for f in fields(IterationReport):
+        if f.name not in row and f.default is not MISSING:
+            continue  # a column added since the run was made
         kind = {"int": int, "float": float}.get(str(f.type), str)
         values[f.name] = kind(float(row[f.name])) if kind is int else kind(row[f.name])
     return IterationReport(**values)

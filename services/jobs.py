@@ -19,19 +19,23 @@ class _Lease:
     deadline: float
 
 
-def job_id(iteration: int, instance: int) -> str:
+def job_id(iteration: int, instance: int, round: int = 0) -> str:
     """Stable across retries: a re-queued job keeps its id, so a late submit is a duplicate."""
-    return f"it{iteration}:inst{instance}"
+    if round == 0:
+        return f"it{iteration}:inst{instance}"
+    return f"it{iteration}:r{round}:inst{instance}"
 
 
 class JobBoard:
-    """The jobs of the current iteration. Time is passed in (`now`), never read here."""
+    """The jobs of the current round of an iteration. Time is passed in (`now`), never
+    read here."""
 
-    def __init__(self, iteration: int, instances: Sequence[int], lease_s: float):
+    def __init__(self, iteration: int, instances: Sequence[int], lease_s: float, round: int = 0):
         self.iteration = iteration
+        self.round = round
         self.lease_s = lease_s
-        self._ids = {job_id(iteration, i): i for i in instances}
-        self._queue = [job_id(iteration, i) for i in instances]
+        self._ids = {job_id(iteration, i, round): i for i in instances}
+        self._queue = list(self._ids)
         self._leases: dict[str, _Lease] = {}
         self._done: set[str] = set()
         self.requeued = 0

@@ -124,6 +124,7 @@ class Learner:
         record_environment(run_dir)
         self._training = False
         self._stop = threading.Event()  # set by run(); step() alone never stops a fit
+        self._round_rows: list[dict] = []  # instances.csv rows of this iteration's done rounds
         self._open_iteration()
 
     # -- lifecycle -------------------------------------------------------------------
@@ -137,7 +138,7 @@ class Learner:
         log.info("resumed run %s at iteration %d", self.config.run_id, self.algo.iteration)
 
     def _open_iteration(self) -> None:
-        """Encode this iteration's policy and jobs once; reset the job board."""
+        """Encode this iteration's policy once; open its first round."""
         self._timing = _Timing(started=self.clock())
         policy_msg = PolicyUpdate(
             run_id=self.config.run_id,
@@ -148,23 +149,34 @@ class Learner:
         policy_bytes = encode(policy_msg)
         with self._lock:
             self._policy_bytes = policy_bytes
+            self._jobs: dict[str, RolloutJob] = {}
+            self._earlier_rounds: set[str] = set()  # job ids whose round is done
+        self._open_round()
+        if self.on_policy is not None:
+            self.on_policy(policy_bytes)
+
+    def _open_round(self) -> None:
+        """Encode this round's jobs once; reset the job board."""
+        with self._lock:
+            self._earlier_rounds.update(self._jobs)
             if self.algo.done:
                 self.board = None
                 self._jobs = {}
-            else:
-                plan = self.algo.plan()
-                self.board = JobBoard(
-                    self.algo.iteration, [r.instance for r in plan], self.config.service.lease_s
-                )
-                self._jobs = {job_id(r.iteration, r.instance): self._job(r) for r in plan}
-        if self.on_policy is not None:
-            self.on_policy(policy_bytes)
+                return
+            plan = self.algo.plan()
+            self.board = JobBoard(
+                self.algo.iteration,
+                [r.instance for r in plan],
+                self.config.service.lease_s,
+                self.algo.round,
+            )
+            self._jobs = {job_id(r.iteration, r.instance, r.round): self._job(r) for r in plan}
 
     def _job(self, r: RolloutRequest) -> RolloutJob:
         return RolloutJob(
             run_id=self.config.run_id,
             policy_version=r.policy_version,
-            job_id=job_id(r.iteration, r.instance),
+            job_id=job_id(r.iteration, r.instance, r.round),
             iteration=r.iteration,
             instance=r.instance,
             params=WireArray.of(r.params),
@@ -252,6 +264,8 @@ class Learner:
                 return ack("duplicate", "stale: iteration already trained")
             if msg.iteration > board.iteration:
                 return ack("rejected", "future_iteration")
+            if msg.job_id in self._earlier_rounds:
+                return ack("duplicate", "stale: PI² round already done")
             instance = board.instance_of(msg.job_id)
             job = self._jobs.get(msg.job_id)
             if instance is None or job is None or instance != msg.instance:
@@ -341,13 +355,22 @@ class Learner:
         self.samples_total += arrival.batch.n
         self._timing.pi2_s += self.clock() - started
         self._timing.rollout_s += arrival.rollout_s
+        names = self.spec.instances.names
+        if self.algo.round_complete and not self.algo.complete:
+            self._round_rows += instance_rows(
+                self.algo.iteration, names, self.algo.updates, self.algo.round
+            )
+            self.algo.next_round()
+            self._open_round()
+            return None
         if not self.algo.complete:
             return None
         with self._lock:
             self._training = True
         fit_started = self.clock()
-        names = self.spec.instances.names
-        instances = instance_rows(self.algo.iteration, names, self.algo.updates)
+        instances = self._round_rows + instance_rows(
+            self.algo.iteration, names, self.algo.updates, self.algo.round
+        )
         try:
             report = self.algo.finish_iteration(should_stop=self._stop.is_set)
         except FitInterrupted:
@@ -376,6 +399,7 @@ class Learner:
             },
         )
         append_instances(self.run_dir, instances)
+        self._round_rows = []
         save_checkpoint(self.run_dir, self.algo.state_arrays(), self.algo.iteration, RESUME_ONLY)
         log.info(
             "iteration %d (%s): cost %.3f success %.2f kl %.3f noise std %.3f",

@@ -29,16 +29,22 @@ def _serve(learner, endpoint):
     return LearnerServer(learner, ZenohSettings(listen=[endpoint]))
 
 
-def test_training_over_zenoh_equals_the_in_process_driver(tmp_path, endpoint):
-    # Smoothed noise and damped covariances: both must reach the workers over the wire.
-    config = small_config("algorithm.noise_smoothing=1.5", "algorithm.covariance_damping=2")
+@pytest.mark.parametrize("rounds", [1, 2])
+def test_training_over_zenoh_equals_the_in_process_driver(tmp_path, endpoint, rounds):
+    # Smoothed noise and damped covariances: both must reach the workers over the wire;
+    # with two PI² rounds, so must the second round's residual controllers.
+    config = small_config(
+        "algorithm.noise_smoothing=1.5",
+        "algorithm.covariance_damping=2",
+        f"algorithm.pi2_rounds={rounds}",
+    )
     learner = Learner(config, tmp_path)
     stats = train_over_zenoh(
         learner, ZenohSettings(listen=[endpoint]), ZenohSettings(connect=[endpoint])
     )
     assert learner.algo.done
     assert all(s.jobs > 0 for s in stats), "both workers must have served jobs"
-    assert sum(s.jobs for s in stats) == 2 + 3 + 3
+    assert sum(s.jobs for s in stats) == rounds * (2 + 3 + 3)
 
     alg = config.algorithm
     task = task_definition(config.task, dict(config.task_options), alg.initial_variance)

@@ -3,9 +3,10 @@
 import numpy as np
 import pytest
 
-from pigps.actors import policy_actor
+from pigps.actors import policy_actor, residual_actor
 from pigps.config import AlgorithmConfig, PolicyConfig
 from pigps.driver import execute, train_in_process
+from pigps.lingauss import LinearGaussianController
 from pigps.mdgps import MDGPS
 from pigps.tasks.pointmass import PointMass
 
@@ -250,3 +251,88 @@ def test_a_global_iterations_pi2_steps_are_checkpointed_with_their_poses():
     np.testing.assert_array_equal(
         again.state_arrays()["steps/feedforward"], arrays["steps/feedforward"]
     )
+
+
+def _submit_round(algo: MDGPS) -> list:
+    plan = algo.plan()
+    for r in plan:
+        algo.submit(r.instance, execute(SIM, r, algo.policy))
+    return plan
+
+
+def test_pi2_rounds_sample_around_the_last_step_before_one_fit():
+    algo = _algo(pi2_rounds=2, iterations=2)
+    init0 = _submit_round(algo)
+    assert algo.round_complete and not algo.complete
+    with pytest.raises(RuntimeError, match="next PI² round"):
+        algo.finish_iteration()
+    algo.next_round()
+    init1 = algo.plan()
+    # The local controllers after the first step are what the second round samples.
+    assert [r.controller for r in init1] == algo.local and algo.local[0].k is not None
+    assert not np.allclose(init1[0].controller.k, init0[0].controller.k)
+    _submit_round(algo)
+    assert algo.complete
+    with pytest.raises(RuntimeError, match="the last"):
+        algo.next_round()
+    algo.finish_iteration()
+
+    g0 = _submit_round(algo)
+    assert all(r.mode == "global" and r.controller is None for r in g0)
+    first = {i: algo._accepted[i] for i in algo._accepted}
+    algo.next_round()
+    g1 = algo.plan()
+    for r0, r1 in zip(g0, g1, strict=True):
+        assert (r1.mode, r1.round, r1.policy_version) == ("global", 1, r0.policy_version)
+        np.testing.assert_array_equal(r1.params, r0.params)
+        assert r1.seed != r0.seed
+        residual = r1.controller
+        assert not residual.K.any()  # the global policy's own feedback, plus an offset
+        np.testing.assert_array_equal(residual.k, first[r0.instance].feedforward)
+        np.testing.assert_allclose(residual.C, first[r0.instance].covariance, rtol=1e-12)
+    _submit_round(algo)
+    report = algo.finish_iteration()
+    assert report.samples == 2 * 3 * 10
+    # The exploration noise follows the first round's steps, as with one round.
+    expected = np.mean([a.covariance.mean(axis=0) for a in first.values()], axis=0)
+    np.testing.assert_allclose(algo.policy.cov, expected)
+    assert algo.done and algo.round == 0
+
+
+def test_a_residual_round_acts_as_the_policy_plus_the_steps_feedforward():
+    algo = _algo(pi2_rounds=2)
+    T, dU, dX = SIM.spec.T, SIM.spec.dU, SIM.spec.dX
+    residual = LinearGaussianController(
+        K=np.zeros((T, dU, dX)), k=np.full((T, dU), 0.3), C=np.tile(0.01 * np.eye(dU), (T, 1, 1))
+    )
+    act = residual_actor(algo.policy, residual)
+    o = np.ones((4, SIM.spec.dO))
+    x = np.zeros((4, dX))
+    np.testing.assert_allclose(
+        act(5, x, o, np.zeros((4, dU))), algo.policy.mean_actions(o, 5) + 0.3
+    )
+    noise = np.ones((4, dU))
+    np.testing.assert_allclose(
+        act(5, x, o, noise), algo.policy.mean_actions(o, 5) + 0.3 + noise @ residual.chol[5].T
+    )
+
+
+def test_a_second_pi2_round_improves_on_the_first_step():
+    """The round-1 samples are drawn around the first step's result, so on the point
+    mass they cost less than the global policy's own samples, pose by pose."""
+    algo = _algo(pi2_rounds=2, init_iterations=0, iterations=1, epsilon=2.0, n_samples=20,
+                 instances_per_iteration=6)  # fmt: skip
+    _submit_round(algo)
+    before = [u.mean_cost for _, u in algo.updates]
+    algo.next_round()
+    _submit_round(algo)
+    after = [u.mean_cost for _, u in algo.updates]
+    assert np.mean(after) < np.mean(before)
+    assert sum(a < b for a, b in zip(after, before, strict=True)) >= 5
+
+
+def test_pi2_rounds_need_a_pi2_step():
+    with pytest.raises(ValueError, match="reps"):
+        AlgorithmConfig(method="reps", pi2_rounds=2)
+    with pytest.raises(ValueError):
+        AlgorithmConfig(pi2_rounds=0)
