@@ -132,10 +132,11 @@ class AlgorithmConfig(_Strict):
         1,
         ge=1,
         description=(
-            "PI² steps per instance between two global fits: each round after the first "
-            "samples the previous round's result (the local controller, or the global "
-            "policy plus the step's feedforward and covariance), so the fit's targets "
-            "carry several steps of improvement. The global noise follows the first round."
+            "PI² steps per new instance between two global fits in global policy "
+            "sampling: each round after the first samples the global policy plus the last "
+            "step's feedforward and covariance, so the fit's targets carry several steps "
+            "of improvement; the global noise follows the first round. Local-sampling "
+            "iterations take one step: their controllers keep it for the next."
         ),
     )
     seed: int = Field(0, ge=0, description="Seed of instances, noise and network initialisation.")

@@ -203,10 +203,9 @@ class MDGPS:
 
     def _request(self, i: int, params: np.ndarray, mode: Mode) -> RolloutRequest:
         words = (self.iteration, i) if self.round == 0 else (self.iteration, i, self.round)
-        if mode == "local":
-            controller = self.local[i]
-        else:
-            controller = self._rounds[-1][i].residual if self.round > 0 else None
+        controller = self.local[i] if mode == "local" else None
+        if self.round > 0:
+            controller = self._rounds[-1][i].residual
         return RolloutRequest(
             iteration=self.iteration,
             instance=i,
@@ -231,9 +230,15 @@ class MDGPS:
         return not self.done and not self.pending
 
     @property
+    def rounds(self) -> int:
+        """PI² rounds of this iteration: `pi2_rounds` where it samples the global policy on
+        new instances; one where local controllers carry their steps over to the next."""
+        return self.config.pi2_rounds if self._mode(self.phase()) == "global" else 1
+
+    @property
     def complete(self) -> bool:
         """Every round of this iteration is in: `finish_iteration` may fit."""
-        return self.round_complete and self.round == self.config.pi2_rounds - 1
+        return self.round_complete and self.round == self.rounds - 1
 
     @property
     def updates(self) -> list[tuple[np.ndarray, InstanceUpdate]]:
@@ -373,7 +378,7 @@ class MDGPS:
         report = IterationReport(
             iteration=self.iteration,
             phase=self.phase(),
-            samples=sum(r.n_samples for r in self.plan()) * cfg.pi2_rounds,
+            samples=sum(r.n_samples for r in self.plan()) * self.rounds,
             mean_cost=float(np.mean([u.mean_cost for u in updates])),
             success_rate=float(np.mean([u.success_rate for u in updates])),
             mean_kl=float(np.mean([u.kl.mean() for u in updates])),

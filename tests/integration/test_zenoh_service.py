@@ -44,7 +44,7 @@ def test_training_over_zenoh_equals_the_in_process_driver(tmp_path, endpoint, ro
     )
     assert learner.algo.done
     assert all(s.jobs > 0 for s in stats), "both workers must have served jobs"
-    assert sum(s.jobs for s in stats) == rounds * (2 + 3 + 3)
+    assert sum(s.jobs for s in stats) == 2 + rounds * (3 + 3)  # initialisation: 1 round
 
     alg = config.algorithm
     task = task_definition(config.task, dict(config.task_options), alg.initial_variance)

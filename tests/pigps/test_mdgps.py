@@ -262,24 +262,19 @@ def _submit_round(algo: MDGPS) -> list:
 
 def test_pi2_rounds_sample_around_the_last_step_before_one_fit():
     algo = _algo(pi2_rounds=2, iterations=2)
-    init0 = _submit_round(algo)
-    assert algo.round_complete and not algo.complete
-    with pytest.raises(RuntimeError, match="next PI² round"):
-        algo.finish_iteration()
-    algo.next_round()
-    init1 = algo.plan()
-    # The local controllers after the first step are what the second round samples.
-    assert [r.controller for r in init1] == algo.local and algo.local[0].k is not None
-    assert not np.allclose(init1[0].controller.k, init0[0].controller.k)
-    _submit_round(algo)
-    assert algo.complete
+    _submit_round(algo)  # initialisation: its local controllers keep their step anyway
+    assert algo.rounds == 1 and algo.complete
     with pytest.raises(RuntimeError, match="the last"):
         algo.next_round()
     algo.finish_iteration()
 
+    assert algo.rounds == 2
     g0 = _submit_round(algo)
     assert all(r.mode == "global" and r.controller is None for r in g0)
     first = {i: algo._accepted[i] for i in algo._accepted}
+    assert algo.round_complete and not algo.complete
+    with pytest.raises(RuntimeError, match="next PI² round"):
+        algo.finish_iteration()
     algo.next_round()
     g1 = algo.plan()
     for r0, r1 in zip(g0, g1, strict=True):

@@ -222,39 +222,43 @@ def test_a_stop_during_the_fit_ends_it_without_a_checkpoint_or_metrics_row(tmp_p
 
 def test_pi2_rounds_lease_a_second_round_before_the_fit(tmp_path):
     learner = Learner(small_config("algorithm.pi2_rounds=2"), tmp_path, clock=Clock())
-    first = [lease(learner, f"w{i}") for i in range(2)]
-    assert [j.job_id for j in first] == ["it0:inst0", "it0:inst1"]
+    for job in [lease(learner, f"w{i}") for i in range(2)]:  # initialisation: one round
+        assert submit(learner, rollout(learner, job)).status == "accepted"
+    while learner.algo.iteration == 0:
+        learner.step(timeout=0.1)
+    first = [lease(learner, f"w{i}") for i in range(3)]
+    assert [j.job_id for j in first] == ["it1:inst0", "it1:inst1", "it1:inst2"]
     batches = [rollout(learner, j) for j in first]
     for b in batches:
         assert submit(learner, b).status == "accepted"
     while learner.algo.round == 0:
         learner.step(timeout=0.1)
-    second = [lease(learner, f"w{i}") for i in range(2)]
-    assert [j.job_id for j in second] == ["it0:r1:inst0", "it0:r1:inst1"]
-    assert learner.algo.iteration == 0 and second[0].policy_version == first[0].policy_version
-    assert second[0].seed != first[0].seed
+    second = [lease(learner, f"w{i}") for i in range(3)]
+    assert [j.job_id for j in second] == ["it1:r1:inst0", "it1:r1:inst1", "it1:r1:inst2"]
+    assert learner.algo.iteration == 1 and second[0].policy_version == first[0].policy_version
+    assert second[0].seed != first[0].seed and second[0].controller is not None
     late = submit(learner, batches[0])  # a redone first-round job arriving late
-    assert (late.status, learner.algo.iteration) == ("duplicate", 0)
+    assert (late.status, learner.algo.iteration) == ("duplicate", 1)
     for j in second:
         assert submit(learner, rollout(learner, j)).status == "accepted"
-    while learner.algo.iteration == 0:
+    while learner.algo.iteration == 1:
         learner.step(timeout=0.1)
-    assert learner.reports[0].samples == 2 * 2 * 8
+    assert [r.samples for r in learner.reports] == [2 * 8, 2 * 3 * 8]
 
 
 def test_pi2_rounds_train_locally_and_log_every_round(tmp_path):
     learner, stats = train_local(small_config("algorithm.pi2_rounds=2"), tmp_path)
-    assert learner.algo.done and learner.samples_total == 2 * 8 * (2 + 3 + 3)
-    assert sum(s.jobs for s in stats) == 2 * (2 + 3 + 3)
+    assert learner.algo.done and learner.samples_total == 8 * (2 + 2 * 3 + 2 * 3)
+    assert sum(s.jobs for s in stats) == 2 + 2 * 3 + 2 * 3
     rows = read_instances(tmp_path)
-    assert [(int(r["iteration"]), int(r["round"])) for r in rows[:4]] == [
-        (0, 0), (0, 0), (0, 1), (0, 1)]  # fmt: skip
-    for report in learner.reports:
+    assert [(int(r["iteration"]), int(r["round"])) for r in rows[:8]] == [
+        (0, 0), (0, 0), (1, 0), (1, 0), (1, 0), (1, 1), (1, 1), (1, 1)]  # fmt: skip
+    for report in learner.reports[1:]:
         mine = [r for r in rows if int(r["iteration"]) == report.iteration]
-        assert len(mine) == 2 * (2 if report.iteration == 0 else 3)
+        assert len(mine) == 2 * 3
         for rnd, rate in ((0, report.success_rate), (1, report.refined_success_rate)):
             rates = [float(r["success_rate"]) for r in mine if int(r["round"]) == rnd]
             assert np.mean(rates) == pytest.approx(rate)
         # Both rounds of one iteration sample the same poses.
         poses = {tuple(float(r[n]) for n in learner.spec.instances.names) for r in mine}
-        assert len(poses) == len(mine) // 2
+        assert len(poses) == 3
