@@ -8,4 +8,8 @@ if [ ! -x .venv/bin/python ]; then
 fi
 # torch is pinned to the CPU wheel (2.13.0); anything newer pulls a multi-GB CUDA build.
 .venv/bin/python -m pip install --quiet --disable-pip-version-check "torch==2.13.0"
-.venv/bin/python -m pip install --quiet --disable-pip-version-check -e ".[dev]"
+# constraints.txt: the library builds the docs' figures came from (set PIGPS_CONSTRAINTS=
+# to install the newest versions pyproject allows instead).
+CONSTRAINTS=${PIGPS_CONSTRAINTS-constraints.txt}
+.venv/bin/python -m pip install --quiet --disable-pip-version-check \
+  ${CONSTRAINTS:+-c "$CONSTRAINTS"} -e ".[dev]"
