@@ -295,6 +295,23 @@ def steps(run_dir: RunDirArg) -> None:
     typer.echo(f"wrote {run_dir / 'steps.json'}")
 
 
+@app.command()
+def rounds(run_dir: RunDirArg) -> None:
+    """What the later PI² rounds of an `algorithm.pi2_rounds` run changed, pose by pose:
+    how often their samples cost less, or succeed more or less often, than round 0's."""
+    from services.diagnose import round_gains
+
+    try:
+        gains = round_gains(run_dir)
+    except (FileNotFoundError, ValueError) as exc:
+        raise typer.BadParameter(str(exc), param_hint="RUN_DIR") from None
+    for later, g in sorted(gains.items()):
+        typer.echo(
+            f"round {later} against round 0 on {g['poses']} poses: cheaper on {g['cheaper']}, "
+            f"succeeds more often on {g['more_successful']}, less often on {g['less_successful']}"
+        )
+
+
 def _parse_pose(text: str | None):
     if text is None:
         return None

@@ -21,6 +21,7 @@ from safetensors.numpy import load_file
 from pigps.actors import policy_actor
 from pigps.policy import GlobalPolicy
 from pigps.types import Actor
+from services.checkpoint import read_instances
 from services.evaluate import checkpoint_path, load_policy
 
 POLICIES = ("sampled", "stepped", "fitted", "final")
@@ -112,3 +113,28 @@ def format_outcomes(result: dict) -> str:
 def pose_count(run_dir: Path) -> int:
     """How many poses `step_outcomes` rolls out (for a progress bar)."""
     return sum(_global_iterations(run_dir).values())
+
+
+def round_gains(run_dir: Path) -> dict[int, dict[str, int]]:
+    """What the later PI² rounds of an `algorithm.pi2_rounds` run changed, pose by pose,
+    from instances.csv: {round r >= 1: {poses, cheaper, more_successful, less_successful}},
+    round r's samples against round 0's (the global policy's own). ValueError if the run
+    has no later round."""
+    rows = read_instances(run_dir)
+    first = {(r["iteration"], r["instance"]): r for r in rows if int(r.get("round") or 0) == 0}
+    gains: dict[int, dict[str, int]] = {}
+    for r in rows:
+        later = int(r.get("round") or 0)
+        if later == 0:
+            continue
+        base = first[r["iteration"], r["instance"]]
+        cost, success = float(r["mean_cost"]), float(r["success_rate"])
+        g = gains.setdefault(later, dict.fromkeys(
+            ("poses", "cheaper", "more_successful", "less_successful"), 0))  # fmt: skip
+        g["poses"] += 1
+        g["cheaper"] += cost < float(base["mean_cost"])
+        g["more_successful"] += success > float(base["success_rate"])
+        g["less_successful"] += success < float(base["success_rate"])
+    if not gains:
+        raise ValueError(f"{run_dir} has no PI² round after the first (algorithm.pi2_rounds 1)")
+    return gains

@@ -10,7 +10,7 @@ from typer.testing import CliRunner
 from pigps.tasks.pointmass import PointMass
 from services.checkpoint import read_instances
 from services.cli import app
-from services.diagnose import step_outcomes
+from services.diagnose import round_gains, step_outcomes
 from services.inprocess import train_local
 from tests.conftest import small_config
 
@@ -57,3 +57,26 @@ def test_the_command_prints_one_line_per_iteration_and_writes_json(run):
     assert "success over all" in result.output
     saved = json.loads((run / "steps.json").read_text())
     assert set(saved["totals"]) == {"sampled", "stepped", "fitted", "final"}
+
+
+def test_pigps_rounds_compares_each_later_round_with_the_first_pose_by_pose(tmp_path, run):
+    rounds_run = tmp_path / "rounds"
+    train_local(small_config("algorithm.pi2_rounds=3"), rounds_run)
+    gains = round_gains(rounds_run)
+    rows = read_instances(rounds_run)
+    first = {(r["iteration"], r["instance"]): r for r in rows if r["round"] == "0"}
+    assert sorted(gains) == [1, 2]
+    for later, g in gains.items():
+        mine = [r for r in rows if int(r["round"]) == later]
+        assert g["poses"] == len(mine) == 2 * 3  # two global iterations of three poses
+        base = [first[r["iteration"], r["instance"]] for r in mine]
+        cheaper = sum(
+            float(r["mean_cost"]) < float(b["mean_cost"]) for r, b in zip(mine, base, strict=True)
+        )
+        assert g["cheaper"] == cheaper
+        assert g["more_successful"] + g["less_successful"] <= g["poses"]
+    out = CliRunner().invoke(app, ["rounds", str(rounds_run)])
+    assert out.exit_code == 0 and "round 2 against round 0 on 6 poses" in out.output
+    refused = CliRunner().invoke(app, ["rounds", str(run)])  # one round per pose
+    words = " ".join(refused.output.replace("│", " ").split())  # rich's box, rewrapped
+    assert refused.exit_code != 0 and "no PI² round after the first" in words
