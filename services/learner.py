@@ -357,9 +357,11 @@ class Learner:
         self._timing.rollout_s += arrival.rollout_s
         names = self.spec.instances.names
         if self.algo.round_complete and not self.algo.complete:
-            self._round_rows += instance_rows(
-                self.algo.iteration, names, self.algo.updates, self.algo.round
-            )
+            rows = instance_rows(self.algo.iteration, names, self.algo.updates, self.algo.round)
+            self._round_rows += rows
+            log.info("iteration %d, PI² round %d of %d: success %.2f", self.algo.iteration,
+                     self.algo.round + 1, self.algo.rounds,
+                     np.mean([r["success_rate"] for r in rows]))  # fmt: skip
             self.algo.next_round()
             self._open_round()
             return None
