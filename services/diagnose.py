@@ -16,13 +16,12 @@ from pathlib import Path
 
 import numpy as np
 from safetensors import safe_open
-from safetensors.numpy import load_file
 
 from pigps.actors import policy_actor
 from pigps.policy import GlobalPolicy
 from pigps.types import Actor
 from services.checkpoint import read_instances
-from services.evaluate import checkpoint_path, load_policy
+from services.evaluate import checkpoint_path, load_policy, read_arrays
 
 POLICIES = ("sampled", "stepped", "fitted", "final")
 
@@ -62,12 +61,19 @@ def step_outcomes(run_dir: Path, on_pose: Callable[[], None] | None = None) -> d
     config, final = load_policy(run_dir)
     sim = make_simulator(config.task, dict(config.task_options))
     quiet = np.zeros((1, sim.spec.T, sim.spec.dU))
+    policies: dict[int, GlobalPolicy] = {}  # one iteration's fitted is the next's sampled
+
+    def policy(j: int) -> GlobalPolicy:
+        if j not in policies:
+            policies.clear()
+            policies[j] = load_policy(run_dir, j)[1]
+        return policies[j]
+
     iterations = []
     for j in _global_iterations(run_dir):
-        steps = load_file(str(checkpoint_path(run_dir, j)))
-        poses, feedforward = steps["steps/params"], steps["steps/feedforward"]
-        _, sampled = load_policy(run_dir, j - 1)
-        _, fitted = load_policy(run_dir, j)
+        steps = read_arrays(checkpoint_path(run_dir, j), "steps/")
+        poses, feedforward = steps["params"], steps["feedforward"]
+        sampled, fitted = policy(j - 1), policy(j)
         row: dict = {"iteration": j - 1, "poses": poses.tolist()}
         outcomes: dict[str, list] = {f"{p}_{m}": [] for p in POLICIES for m in ("success", "cost")}
         for pose, k in zip(poses, feedforward, strict=True):

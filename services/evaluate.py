@@ -7,7 +7,7 @@ from collections import Counter
 from pathlib import Path
 
 import numpy as np
-from safetensors.numpy import load_file
+from safetensors import safe_open
 
 from pigps.mdgps import derive_seed
 from pigps.policy import GlobalPolicy
@@ -39,13 +39,18 @@ def load_policy(run_dir: Path, iteration: int | None = None) -> tuple[RunConfig,
     from pigps.tasks.registry import task_definition
 
     spec = task_definition(config.task, dict(config.task_options), 1.0).spec
-    arrays = load_file(str(checkpoint_path(run_dir, iteration)))
     pc = config.algorithm.policy
     policy = GlobalPolicy.for_task(spec, pc.hidden, pc.time_input)
-    policy.load_arrays(
-        {k[len("policy/") :]: v for k, v in arrays.items() if k.startswith("policy/")}
-    )
+    policy.load_arrays(read_arrays(checkpoint_path(run_dir, iteration), "policy/"))
     return config, policy
+
+
+def read_arrays(path: Path, prefix: str) -> dict[str, np.ndarray]:
+    """The arrays of a checkpoint named `prefix`..., without it (the rest, such as the
+    replay buffer, is not read)."""
+    with safe_open(str(path), "np") as f:
+        names = [k for k in f.keys() if k.startswith(prefix)]  # noqa: SIM118 - a safetensors handle
+        return {k[len(prefix) :]: f.get_tensor(k) for k in names}
 
 
 def evaluation_poses(space, n: int, seed: int = EVAL_SEED) -> np.ndarray:
@@ -95,7 +100,8 @@ def format_by_parameter(table: dict[str, list[dict]]) -> str:
 
 def demonstrated_poses(run_dir: Path, iteration: int | None = None) -> np.ndarray:
     """The run's fixed (demonstrated) instances, as its checkpoint records them: [I, dP]."""
-    return np.atleast_2d(load_file(str(checkpoint_path(run_dir, iteration)))["fixed_instances"])
+    arrays = read_arrays(checkpoint_path(run_dir, iteration), "fixed_instances")
+    return np.atleast_2d(arrays[""])
 
 
 def evaluate(run_dir: Path, poses: int, seed: int = EVAL_SEED,
