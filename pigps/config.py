@@ -132,8 +132,8 @@ class AlgorithmConfig(_Strict):
         1,
         ge=1,
         description=(
-            "PI² steps per new instance between two global fits in global policy "
-            "sampling: each round after the first samples the global policy plus the last "
+            "PI² steps per instance between two global fits where the global policy is "
+            "sampled: each round after the first samples the global policy plus the last "
             "step's feedforward and covariance, so the fit's targets carry several steps "
             "of improvement; the global noise follows the first round. Local-sampling "
             "iterations take one step: their controllers keep it for the next."

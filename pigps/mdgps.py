@@ -231,8 +231,8 @@ class MDGPS:
 
     @property
     def rounds(self) -> int:
-        """PI² rounds of this iteration: `pi2_rounds` where it samples the global policy on
-        new instances; one where local controllers carry their steps over to the next."""
+        """PI² rounds of this iteration: `pi2_rounds` where it samples the global policy;
+        one where local controllers carry their steps over to the next iteration."""
         return self.config.pi2_rounds if self._mode(self.phase()) == "global" else 1
 
     @property
