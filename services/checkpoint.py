@@ -9,6 +9,7 @@ from dataclasses import MISSING, asdict, fields
 from pathlib import Path
 
 import numpy as np
+from safetensors import safe_open
 from safetensors.numpy import load_file, save_file
 
 from pigps.lingauss import LinearGaussianController, controllers_from_arrays
@@ -168,3 +169,11 @@ def truncate_logs(run_dir: Path, iterations: int) -> list[IterationReport]:
     the metrics as reports."""
     _truncate_rows(run_dir / INSTANCES, iterations)
     return [report_from_row(r) for r in _truncate_rows(run_dir / METRICS, iterations)]
+
+
+def read_arrays(path: Path, prefix: str) -> dict[str, np.ndarray]:
+    """The arrays of a checkpoint named `prefix`..., without it (the rest, such as the
+    replay buffer, is not read)."""
+    with safe_open(str(path), "np") as f:
+        names = [k for k in f.keys() if k.startswith(prefix)]  # noqa: SIM118 - a safetensors handle
+        return {k[len(prefix) :]: f.get_tensor(k) for k in names}

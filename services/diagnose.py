@@ -20,8 +20,8 @@ from safetensors import safe_open
 from pigps.actors import policy_actor
 from pigps.policy import GlobalPolicy
 from pigps.types import Actor
-from services.checkpoint import read_instances
-from services.evaluate import checkpoint_path, load_policy, read_arrays
+from services.checkpoint import INSTANCES, read_arrays, read_instances
+from services.evaluate import checkpoint_path, load_policy
 
 POLICIES = ("sampled", "stepped", "fitted", "final")
 
@@ -126,6 +126,9 @@ def round_gains(run_dir: Path) -> dict[int, dict[str, int]]:
     from instances.csv: {round r >= 1: {poses, cheaper, more_successful, less_successful}},
     round r's samples against round 0's (the global policy's own). ValueError if the run
     has no later round."""
+    if not (run_dir / INSTANCES).exists():
+        raise FileNotFoundError(f"{run_dir} has no {INSTANCES}: not a run directory, or no "
+                                "iteration finished yet")  # fmt: skip
     rows = read_instances(run_dir)
     first = {(r["iteration"], r["instance"]): r for r in rows if int(r.get("round") or 0) == 0}
     gains: dict[int, dict[str, int]] = {}

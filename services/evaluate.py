@@ -7,10 +7,10 @@ from collections import Counter
 from pathlib import Path
 
 import numpy as np
-from safetensors import safe_open
 
 from pigps.mdgps import derive_seed
 from pigps.policy import GlobalPolicy
+from services.checkpoint import read_arrays
 from services.config import RunConfig, load_config
 from services.eval_defaults import EVAL_SEED
 
@@ -43,14 +43,6 @@ def load_policy(run_dir: Path, iteration: int | None = None) -> tuple[RunConfig,
     policy = GlobalPolicy.for_task(spec, pc.hidden, pc.time_input)
     policy.load_arrays(read_arrays(checkpoint_path(run_dir, iteration), "policy/"))
     return config, policy
-
-
-def read_arrays(path: Path, prefix: str) -> dict[str, np.ndarray]:
-    """The arrays of a checkpoint named `prefix`..., without it (the rest, such as the
-    replay buffer, is not read)."""
-    with safe_open(str(path), "np") as f:
-        names = [k for k in f.keys() if k.startswith(prefix)]  # noqa: SIM118 - a safetensors handle
-        return {k[len(prefix) :]: f.get_tensor(k) for k in names}
 
 
 def evaluation_poses(space, n: int, seed: int = EVAL_SEED) -> np.ndarray:

@@ -80,3 +80,6 @@ def test_pigps_rounds_compares_each_later_round_with_the_first_pose_by_pose(tmp_
     refused = CliRunner().invoke(app, ["rounds", str(run)])  # one round per pose
     words = " ".join(refused.output.replace("│", " ").split())  # rich's box, rewrapped
     assert refused.exit_code != 0 and "no PI² round after the first" in words
+    empty = CliRunner().invoke(app, ["rounds", str(tmp_path / "rounds" / "checkpoints")])
+    words = " ".join(empty.output.replace("│", " ").split())
+    assert empty.exit_code != 0 and "not a run directory" in words
