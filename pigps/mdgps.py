@@ -337,8 +337,9 @@ class MDGPS:
             weights=sample_weights.reshape(N * T),
             covariance=C,
             feedforward=result.k if request.mode == "global" and cfg.method == "pigps" else None,
+            # Only a later round needs it (and replay would keep its [T, dU, dX] zeros).
             residual=self._residual(result.k, C)
-            if request.mode == "global" and cfg.method != "reps"
+            if request.mode == "global" and cfg.method != "reps" and self.rounds > 1
             else None,
         )
 
