@@ -58,7 +58,10 @@ PRESETS: dict[str, dict] = {
             "iterations": 22,
             "after_init": "global",
             "instances_per_iteration": 5,
-            "epsilon": 1.0,
+            # A more cautious PI² step keeps the exploration noise up (std 0.28 against
+            # 0.08 after 22 iterations with epsilon 1): 58.3% -> 69.2% on the 30 test
+            # poses and 71.5% -> 79.5% on 100 others, seeds 0-3 (docs/bottle_variants.md).
+            "epsilon": 0.5,
             "initial_variance": 1.0,
             "noise_smoothing": 2.0,
             "covariance_damping": 2.0,
