@@ -49,8 +49,9 @@ PRESETS: dict[str, dict] = {
         # The demonstrated hand keeps one orientation at every bottle yaw (the closing
         # fingers turn the bottle into line), as the paper's learned policy grasped, and
         # the network sees the hand's points relative to the grasp (GPS's end-effector
-        # points): 37% -> 53% on the 30 test poses (2 seeds) became 58% -> 77% (3 seeds;
-        # docs/generalization_bottle_turning.md, docs/generalization_bottle.md).
+        # points): 37% -> 53% on the 30 test poses (2 seeds) became 58% -> 77% (3 seeds, an
+        # earlier session's builds; docs/generalization_bottle_turning.md,
+        # docs/generalization_bottle_eps1.md).
         "task_options": {"demos": 5, "hand_yaw_follow": 0.0, "relative_points": True},
         "algorithm": {
             "n_samples": 10,
