@@ -40,6 +40,14 @@ class AlgorithmConfig(_Strict):
         ),
     )
     epsilon: float = Field(1.0, gt=0, description="KL bound of each PI² step, per time step.")
+    local_epsilon: float | None = Field(
+        None,
+        gt=0,
+        description=(
+            "KL bound of the PI² steps on local-controller samples (initialisation, local "
+            "policy sampling); None: epsilon."
+        ),
+    )
     n_samples: int = Field(10, ge=2, description="Rollouts per instance per iteration.")
     init_iterations: int = Field(
         2, ge=0, description="Iterations of local policy sampling on the fixed instances."

@@ -306,7 +306,10 @@ class MDGPS:
                 C_old = request.controller.C
             else:
                 C_old = self._sampling_cov(request, T)
-            result = pi2_step(kbar, costs, cfg.epsilon, cfg.cov_floor, C_old,
+            epsilon = cfg.epsilon
+            if request.mode == "local" and cfg.local_epsilon is not None:
+                epsilon = cfg.local_epsilon
+            result = pi2_step(kbar, costs, epsilon, cfg.cov_floor, C_old,
                               cfg.covariance_damping, cfg.unbiased_covariance)  # fmt: skip
             weights, C = result.temperatures.weights, result.C
             eta, kl = result.temperatures.eta, result.temperatures.kl

@@ -95,6 +95,18 @@ def test_local_step_respects_the_kl_bound_against_the_previous_controller():
     assert not np.allclose(algo.local[0].k, r.controller.k)
 
 
+def test_local_epsilon_bounds_the_local_steps_and_epsilon_the_global_ones():
+    algo = _algo(epsilon=1.5, local_epsilon=0.1)
+    local = [algo.submit(r.instance, execute(SIM, r, algo.policy)) for r in algo.plan()]
+    assert all((u.kl <= 0.1 + 1e-6).all() for u in local)
+    algo.finish_iteration()
+    requests = algo.plan()
+    assert all(r.mode == "global" for r in requests)
+    steps = [algo.submit(r.instance, execute(SIM, r, algo.policy)) for r in requests]
+    kl = np.concatenate([u.kl for u in steps])
+    assert (kl <= 1.5 + 1e-6).all() and kl.max() > 0.5
+
+
 def test_checkpoint_arrays_resume_identically():
     a = _algo()
     train_in_process_one(a)
