@@ -233,6 +233,11 @@ RunDirArg = Annotated[
 ]
 
 
+def _counts_text(counts: dict[str, int]) -> str:
+    """{"fell over": 1, "never lifted": 3} -> "never lifted 3, fell over 1"."""
+    return ", ".join(f"{k} {n}" for k, n in sorted(counts.items(), key=lambda kv: (-kv[1], kv[0])))
+
+
 @app.command("eval")
 def eval_(
     run_dir: RunDirArg,
@@ -267,8 +272,7 @@ def eval_(
     typer.echo(f"success {result['success_rate']:.1%} on {result['poses']} {where}; "
                f"mean cost {result['mean_cost']:.3f}; wrote {run_dir / name}")  # fmt: skip
     if result["failures"]:
-        counts = sorted(result["failures"].items(), key=lambda kv: (-kv[1], kv[0]))
-        typer.echo("failures by outcome: " + ", ".join(f"{o} {n}" for o, n in counts))
+        typer.echo("failures by outcome: " + _counts_text(result["failures"]))
     if not demonstrated:
         typer.echo("success by pose parameter (equal thirds of its range, poses in brackets):")
         typer.echo(format_by_parameter(result["by_parameter"]))
@@ -310,6 +314,53 @@ def rounds(run_dir: RunDirArg) -> None:
             f"round {later} against round 0 on {g['poses']} poses: cheaper on {g['cheaper']}, "
             f"succeeds more often on {g['more_successful']}, less often on {g['less_successful']}"
         )
+
+
+@app.command()
+def poses(
+    run_dirs: Annotated[
+        list[Path],
+        typer.Argument(exists=True, file_okay=False, help="Run directories evaluated alike."),
+    ],
+    file: Annotated[
+        str, typer.Option(help="The evaluation in each run (a `pigps eval` JSON file).")
+    ] = "eval.json",
+    show: Annotated[int, typer.Option(min=1, help="How many poses to list.")] = 10,
+    teacher: Annotated[
+        bool, typer.Option(help="Also roll out the scripted demonstration on each pose listed.")
+    ] = False,
+) -> None:
+    """The test poses several runs fail most, from each run's `pigps eval` result: how
+    many runs succeed on each, how the others ended, and (--teacher) whether the
+    scripted demonstration places it."""
+    from services.diagnose import hardest_poses, teacher_success
+
+    evaluations = []
+    for run_dir in run_dirs:
+        path = run_dir / file
+        if not path.exists():
+            raise typer.BadParameter(f"{path} does not exist: run `pigps eval` first",
+                                     param_hint="RUN_DIRS")  # fmt: skip
+        try:
+            evaluations.append(json.loads(path.read_text()))
+        except json.JSONDecodeError as exc:
+            raise typer.BadParameter(f"{path}: {exc}", param_hint="--file") from None
+    try:
+        rows = hardest_poses(evaluations)[:show]
+        taught = teacher_success(run_dirs[0], [r["pose"] for r in rows]) if teacher else None
+    except (KeyError, TypeError) as exc:
+        raise typer.BadParameter(f"not a `pigps eval` result: {exc}", param_hint="--file") from None
+    except (FileNotFoundError, ValueError) as exc:
+        raise typer.BadParameter(str(exc), param_hint="RUN_DIRS") from None
+    for i, row in enumerate(rows):
+        pose = ", ".join(f"{v:.3f}" for v in row["pose"])
+        ended = _counts_text(row["failures"])
+        line = f"({pose})  succeeds in {row['successes']} of {row['runs']} runs"
+        if ended:
+            line += f"; failed: {ended}"
+        if taught is not None:
+            line += f"; teacher {'succeeds' if taught[i] else 'fails'}"
+        typer.echo(line)
 
 
 def _parse_pose(text: str | None):

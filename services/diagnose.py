@@ -1,4 +1,5 @@
-"""Where a run's global-sampling improvements go: PI²'s steps against the fit.
+"""Where a run's global-sampling improvements go: PI²'s steps against the fit; and
+which test poses several runs fail.
 
 For every global-sampling iteration, on that iteration's training poses and without
 noise: the policy that was sampled (`sampled`: on poses it has not been trained on),
@@ -11,17 +12,18 @@ not take up as `stepped` succeeding where `fitted` fails; one forgotten later as
 
 from __future__ import annotations
 
+from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 from safetensors import safe_open
 
-from pigps.actors import policy_actor
+from pigps.actors import controller_actor, policy_actor
 from pigps.policy import GlobalPolicy
 from pigps.types import Actor
 from services.checkpoint import INSTANCES, read_arrays, read_instances
-from services.evaluate import checkpoint_path, load_policy
+from services.evaluate import checkpoint_path, load_policy, run_config
 
 POLICIES = ("sampled", "stepped", "fitted", "final")
 
@@ -147,3 +149,49 @@ def round_gains(run_dir: Path) -> dict[int, dict[str, int]]:
     if not gains:
         raise ValueError(f"{run_dir} has no PI² round after the first (algorithm.pi2_rounds 1)")
     return gains
+
+
+def hardest_poses(evaluations: list[dict]) -> list[dict]:
+    """The test poses of several runs' `pigps eval` results (the same poses in each),
+    hardest first -> [{pose, successes, runs, failures: {outcome: count}}]; ties keep the
+    evaluation's order; `failures` counts how the failed runs ended (arm tasks). ValueError
+    if the evaluations are not on the same poses."""
+    if not evaluations:
+        raise ValueError("no evaluation given")
+    poses = np.asarray(evaluations[0]["instances"], dtype=float)
+    for e in evaluations[1:]:
+        other = np.asarray(e["instances"], dtype=float)
+        if other.shape != poses.shape or not np.allclose(other, poses):
+            raise ValueError(f"{e.get('run_dir')} was evaluated on other poses than "
+                             f"{evaluations[0].get('run_dir')}")  # fmt: skip
+    success = np.array([e["success"] for e in evaluations], dtype=bool)  # [runs, poses]
+    rows = []
+    for i, pose in enumerate(poses):
+        ended = [e["outcomes"][i] for e, ok in zip(evaluations, success[:, i], strict=True)
+                 if e.get("outcomes") and not ok]  # fmt: skip
+        rows.append({"pose": pose.tolist(), "successes": int(success[:, i].sum()),
+                     "runs": len(evaluations), "failures": dict(Counter(ended))})  # fmt: skip
+    order = sorted(range(len(rows)), key=lambda i: rows[i]["successes"])
+    return [rows[i] for i in order]
+
+
+def teacher_success(run_dir: Path, poses: np.ndarray) -> list[bool]:
+    """The task's noiseless scripted demonstration, with the run's task options, on each
+    pose: can the task be done there at all? A pose its inverse kinematics cannot reach
+    fails. poses: [M, dP]. ValueError for a task without a scripted teacher."""
+    from workers.tasks import make_simulator
+
+    config = run_config(run_dir)
+    sim = make_simulator(config.task, dict(config.task_options))
+    if not hasattr(sim, "demonstration"):
+        raise ValueError(f"task {config.task!r} has no scripted teacher")
+    quiet = np.zeros((1, sim.spec.T, sim.spec.dU))
+    placed = []
+    for pose in np.atleast_2d(poses):
+        try:
+            demo = sim.demonstration(pose, 1e-6)
+        except ValueError:  # its inverse kinematics cannot reach the pose
+            placed.append(False)
+            continue
+        placed.append(bool(sim.rollout(pose, controller_actor(demo), quiet).success[0]))
+    return placed

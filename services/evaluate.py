@@ -30,12 +30,16 @@ def checkpoint_path(run_dir: Path, iteration: int | None = None) -> Path:
     return path
 
 
-def load_policy(run_dir: Path, iteration: int | None = None) -> tuple[RunConfig, GlobalPolicy]:
-    """The run's config and the global policy of a checkpoint (default: the latest)."""
+def run_config(run_dir: Path) -> RunConfig:
     config_file = run_dir / "config.json"
     if not config_file.exists():
         raise FileNotFoundError(f"{run_dir} is not a run directory (no config.json)")
-    config = load_config(config_file)
+    return load_config(config_file)
+
+
+def load_policy(run_dir: Path, iteration: int | None = None) -> tuple[RunConfig, GlobalPolicy]:
+    """The run's config and the global policy of a checkpoint (default: the latest)."""
+    config = run_config(run_dir)
     from pigps.tasks.registry import task_definition
 
     spec = task_definition(config.task, dict(config.task_options), 1.0).spec

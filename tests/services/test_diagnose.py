@@ -1,5 +1,5 @@
 """`pigps steps`: each global iteration's poses under its sampled, stepped and fitted
-policies and the final one."""
+policies and the final one; `pigps rounds`; `pigps poses`: the test poses runs fail."""
 
 import json
 
@@ -10,8 +10,10 @@ from typer.testing import CliRunner
 from pigps.tasks.pointmass import PointMass
 from services.checkpoint import read_instances
 from services.cli import app
-from services.diagnose import round_gains, step_outcomes
+from services.config import load_config, save_config
+from services.diagnose import hardest_poses, round_gains, step_outcomes, teacher_success
 from services.inprocess import train_local
+from services.presets import preset
 from tests.conftest import small_config
 
 
@@ -83,3 +85,52 @@ def test_pigps_rounds_compares_each_later_round_with_the_first_pose_by_pose(tmp_
     empty = CliRunner().invoke(app, ["rounds", str(tmp_path / "rounds" / "checkpoints")])
     words = " ".join(empty.output.replace("│", " ").split())
     assert empty.exit_code != 0 and "not a run directory" in words
+
+
+def _evaluation(run_dir: str, success: list[bool], outcomes: list[str]) -> dict:
+    poses = [[0.4, 0.0, 0.0], [0.5, 0.1, 0.2], [0.6, -0.1, -0.2]]
+    return {"run_dir": run_dir, "instances": poses, "success": success, "outcomes": outcomes}
+
+
+def test_hardest_poses_come_first_with_how_the_failed_runs_ended():
+    a = _evaluation("a", [True, False, False], ["placed", "never lifted", "fell over"])
+    b = _evaluation("b", [True, True, False], ["placed", "placed", "never lifted"])
+    rows = hardest_poses([a, b])
+    assert [r["pose"] for r in rows] == [[0.6, -0.1, -0.2], [0.5, 0.1, 0.2], [0.4, 0.0, 0.0]]
+    assert [r["successes"] for r in rows] == [0, 1, 2] and rows[0]["runs"] == 2
+    assert rows[0]["failures"] == {"fell over": 1, "never lifted": 1}
+    assert rows[1]["failures"] == {"never lifted": 1} and rows[2]["failures"] == {}
+    moved = _evaluation("c", [True] * 3, ["placed"] * 3)
+    moved["instances"][1] = [0.5, 0.1, 0.3]
+    with pytest.raises(ValueError, match="c was evaluated on other poses than a"):
+        hardest_poses([a, moved])
+
+
+def test_the_bottle_teacher_succeeds_in_range_and_fails_out_of_reach(tmp_path):
+    save_config(load_config(base=preset("bottle")), tmp_path)
+    assert teacher_success(tmp_path, np.array([[0.5, -0.1, 0.0], [1.5, -0.1, 0.0]])) == [
+        True,
+        False,
+    ]
+
+
+def test_pigps_poses_lists_the_poses_of_several_evaluated_runs(tmp_path, run):
+    assert CliRunner().invoke(app, ["eval", str(run), "--poses", "5"]).exit_code == 0
+    other = tmp_path / "other"
+    train_local(small_config("algorithm.iterations=2"), other)
+    assert CliRunner().invoke(app, ["eval", str(other), "--poses", "5"]).exit_code == 0
+    out = CliRunner().invoke(app, ["poses", str(run), str(other), "--file",
+                                   "eval_5poses_seed2017.json", "--show", "3"])  # fmt: skip
+    assert out.exit_code == 0, out.output
+    lines = out.output.splitlines()
+    counts = [int(line.split("succeeds in ")[1].split()[0]) for line in lines]
+    assert len(lines) == 3 and counts == sorted(counts)
+    saved = [json.loads((d / "eval_5poses_seed2017.json").read_text()) for d in (run, other)]
+    assert sum(counts) <= sum(sum(e["success"]) for e in saved)
+    missing = CliRunner().invoke(app, ["poses", str(run), str(other)])  # no eval.json there
+    words = " ".join(missing.output.replace("│", " ").split())
+    assert missing.exit_code != 0 and "run `pigps eval` first" in words
+    no_teacher = CliRunner().invoke(app, ["poses", str(run), "--file",
+                                          "eval_5poses_seed2017.json", "--teacher"])  # fmt: skip
+    words = " ".join(no_teacher.output.replace("│", " ").split())
+    assert no_teacher.exit_code != 0 and "has no scripted teacher" in words
