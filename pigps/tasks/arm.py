@@ -54,16 +54,22 @@ def arm_spec(name: str, relative_points: bool = False) -> TaskSpec:
     return replace(spec, dO=spec.dO + RELATIVE_POINTS_DIM) if relative_points else spec
 
 
-def demo_poses(spec: TaskSpec, n: int = 5) -> np.ndarray:
-    """The n demonstrated poses: the centre, then corners of the box at 60% of its range.
+DEMO_SPREAD = 0.6
+
+
+def demo_poses(spec: TaskSpec, n: int = 5, spread: float = DEMO_SPREAD) -> np.ndarray:
+    """The n demonstrated poses: the centre, then corners of the box that spans `spread`
+    (default 60%) of every pose parameter's range about the centre.
 
     The first four corners are a regular tetrahedron (x * y * yaw > 0), so five demos
     vary every pose parameter independently: with corners like (1, 1, 1), (-1, -1, -1),
     (1, -1, -1), (-1, 1, 1), y and yaw would move together and the global policy would
     never see a door whose yaw and offset disagree. -> [n, 3]
     """
+    if not 0 < spread <= 1:
+        raise ValueError(f"the demonstrations' spread must be in (0, 1], got {spread}")
     space = spec.instances
-    half = 0.3 * (space.high - space.low)
+    half = 0.5 * spread * (space.high - space.low)
     corners = np.array([[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1],
                         [-1, -1, -1], [-1, 1, 1], [1, -1, 1], [1, 1, -1]])  # fmt: skip
     poses = [space.center] + [space.center + c * half for c in corners]

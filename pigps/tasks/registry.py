@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from pigps.lingauss import LinearGaussianController
-from pigps.tasks.arm import FINGER_GAP, FINGER_GAP_RANGE, arm_spec, demo_poses
+from pigps.tasks.arm import DEMO_SPREAD, FINGER_GAP, FINGER_GAP_RANGE, arm_spec, demo_poses
 from pigps.tasks.pointmass import PointMass
 from pigps.tasks.spec import TaskSpec
 
@@ -73,6 +73,12 @@ def finger_gap(options: dict) -> float:
     return _number_in(options, "finger_gap", FINGER_GAP, *FINGER_GAP_RANGE, "a number of metres")
 
 
+def demo_spread(options: dict) -> float:
+    """The arm tasks' option `demo_spread` (absent: DEMO_SPREAD): the fraction of each pose
+    parameter's range the demonstrated poses span; ValueError outside (0.05, 1]."""
+    return _number_in(options, "demo_spread", DEMO_SPREAD, 0.05, 1)
+
+
 def hand_yaw_follow(options: dict) -> float:
     """The bottle's option `hand_yaw_follow` (absent: 1.0): how far the demonstrated hand
     turns with the bottle's yaw, in [0, 1]; ValueError outside."""
@@ -86,7 +92,7 @@ def _arm(name: str, extra: Mapping[str, Callable[[dict], object]] | None = None,
     extra = extra or {}
 
     def define(options: dict, initial_variance: float) -> TaskDefinition:
-        known = {"demos", *ARM_FLAGS, *extra}
+        known = {"demos", "demo_spread", *ARM_FLAGS, *extra}
         unknown = set(options) - known
         if unknown:
             raise ValueError(f"unknown {name} options {sorted(unknown)}; known: {sorted(known)}")
@@ -94,7 +100,8 @@ def _arm(name: str, extra: Mapping[str, Callable[[dict], object]] | None = None,
             read(options)
         spec = arm_spec(name, arm_flags(options)["relative_points"])
         # The demonstrations are recorded in the simulator (`pigps demos`), not here.
-        return TaskDefinition(spec, demo_poses(spec, int(options.get("demos", 5))), None)
+        poses = demo_poses(spec, int(options.get("demos", 5)), demo_spread(options))
+        return TaskDefinition(spec, poses, None)
 
     return define
 

@@ -20,8 +20,8 @@ def _text(output: str) -> str:
 
 
 COMMANDS = ["train", "learner", "worker", "demos", "router", "status", "eval", "replay", "steps",
-            "experiment pointmass", "experiment single", "experiment generalization",
-            "experiment imitation"]  # fmt: skip
+            "rounds", "poses", "experiment pointmass", "experiment single",
+            "experiment generalization", "experiment imitation"]  # fmt: skip
 
 
 @pytest.mark.parametrize("command", COMMANDS)

@@ -1,5 +1,6 @@
 """Task definitions by name: the learner's spec agrees with the worker's simulator."""
 
+import numpy as np
 import pytest
 
 from pigps.tasks.arm import DO
@@ -53,3 +54,20 @@ def test_the_hand_yaw_follow_is_checked_on_both_sides_and_reaches_the_demonstrat
         task_definition("door", {"hand_yaw_follow": 0.0}, 1.0)
     assert make_simulator("bottle", {"hand_yaw_follow": 0}).hand_yaw_follow == 0.0
     assert make_simulator("bottle", {}).hand_yaw_follow == 1.0
+
+
+@pytest.mark.parametrize("task", ["door", "bottle"])
+def test_demo_spread_moves_the_demonstrated_corners_towards_the_range_edges(task):
+    default = task_definition(task, {}, 1.0)
+    wide = task_definition(task, {"demo_spread": 0.9}, 1.0)
+    space = default.spec.instances
+    np.testing.assert_allclose(default.fixed_instances[0], space.center)
+    np.testing.assert_allclose(wide.fixed_instances[0], space.center)
+    offset = np.abs(wide.fixed_instances[1:] - space.center)
+    width = space.high - space.low
+    np.testing.assert_allclose(offset, np.broadcast_to(0.45 * width, offset.shape))
+    np.testing.assert_allclose(wide.fixed_instances[1:] - space.center,
+                               1.5 * (default.fixed_instances[1:] - space.center))  # fmt: skip
+    for bad in (0.0, 1.2, "0.9", True):
+        with pytest.raises(ValueError, match="demo_spread"):
+            task_definition(task, {"demo_spread": bad}, 1.0)
