@@ -52,7 +52,15 @@ PRESETS: dict[str, dict] = {
         # points): 37% -> 53% on the 30 test poses (2 seeds) became 58% -> 77% (3 seeds, an
         # earlier session's builds; docs/generalization_bottle_turning.md,
         # docs/generalization_bottle_eps1.md).
-        "task_options": {"demos": 5, "hand_yaw_follow": 0.0, "relative_points": True},
+        # The demonstrations span 75% of each pose parameter's range, not 60%: every run
+        # failed the poses nearest the robot, beyond the demonstrations (docs/bottle.md);
+        # 67.8% -> 82.2% on the 30 test poses, 77.7% -> 79.7% on 100 others (3 seeds).
+        "task_options": {
+            "demos": 5,
+            "demo_spread": 0.75,
+            "hand_yaw_follow": 0.0,
+            "relative_points": True,
+        },
         "algorithm": {
             "n_samples": 10,
             "init_iterations": 2,
