@@ -31,6 +31,7 @@ def checkpoint_path(run_dir: Path, iteration: int | None = None) -> Path:
 
 
 def run_config(run_dir: Path) -> RunConfig:
+    """The run's config.json; FileNotFoundError if run_dir is not a run directory."""
     config_file = run_dir / "config.json"
     if not config_file.exists():
         raise FileNotFoundError(f"{run_dir} is not a run directory (no config.json)")

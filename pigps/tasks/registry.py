@@ -75,7 +75,7 @@ def finger_gap(options: dict) -> float:
 
 def demo_spread(options: dict) -> float:
     """The arm tasks' option `demo_spread` (absent: DEMO_SPREAD): the fraction of each pose
-    parameter's range the demonstrated poses span; ValueError outside (0.05, 1]."""
+    parameter's range the demonstrated poses span; ValueError outside [0.05, 1]."""
     return _number_in(options, "demo_spread", DEMO_SPREAD, 0.05, 1)
 
 
