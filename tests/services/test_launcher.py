@@ -26,12 +26,14 @@ def test_a_signal_inside_deferred_is_raised_when_the_block_ends():
 
 
 def test_sigint_raises_keyboard_interrupt_once():
+    # What it was: a shell's background job starts with SIGINT ignored, not the default.
+    before = signal.getsignal(signal.SIGINT)
     with launcher._termination_raises():
         with pytest.raises(KeyboardInterrupt):
             os.kill(os.getpid(), signal.SIGINT)
             raise AssertionError("SIGINT did not interrupt")
         os.kill(os.getpid(), signal.SIGINT)
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGINT) is before
 
 
 def test_a_worker_that_cannot_start_stops_the_learner_already_started(tmp_path, monkeypatch):
