@@ -347,7 +347,14 @@ def poses(
             raise typer.BadParameter(f"{path}: {exc}", param_hint="--file") from None
     try:
         rows = hardest_poses(evaluations)[:show]
-        taught = teacher_success(run_dirs[0], [r["pose"] for r in rows]) if teacher else None
+        taught = None
+        if teacher:
+            from rich.progress import Progress
+
+            with Progress(transient=True) as progress:
+                bar = progress.add_task("teacher", total=len(rows))
+                taught = teacher_success(run_dirs[0], [r["pose"] for r in rows],
+                                         on_pose=lambda: progress.advance(bar))  # fmt: skip
     except (KeyError, TypeError) as exc:
         raise typer.BadParameter(f"not a `pigps eval` result: {exc}", param_hint="--file") from None
     except (FileNotFoundError, ValueError) as exc:

@@ -175,10 +175,12 @@ def hardest_poses(evaluations: list[dict]) -> list[dict]:
     return [rows[i] for i in order]
 
 
-def teacher_success(run_dir: Path, poses: np.ndarray) -> list[bool]:
+def teacher_success(run_dir: Path, poses: np.ndarray,
+                    on_pose: Callable[[], None] | None = None) -> list[bool]:  # fmt: skip
     """The task's noiseless scripted demonstration, with the run's task options, on each
     pose: can the task be done there at all? A pose its inverse kinematics cannot reach
-    fails. poses: [M, dP]. ValueError for a task without a scripted teacher."""
+    fails. poses: [M, dP]; `on_pose` is called after each (progress). ValueError for a
+    task without a scripted teacher."""
     from workers.tasks import make_simulator
 
     config = run_config(run_dir)
@@ -192,6 +194,8 @@ def teacher_success(run_dir: Path, poses: np.ndarray) -> list[bool]:
             demo = sim.demonstration(pose, 1e-6)
         except ValueError:  # its inverse kinematics cannot reach the pose
             placed.append(False)
-            continue
-        placed.append(bool(sim.rollout(pose, controller_actor(demo), quiet).success[0]))
+        else:
+            placed.append(bool(sim.rollout(pose, controller_actor(demo), quiet).success[0]))
+        if on_pose is not None:
+            on_pose()
     return placed
