@@ -50,6 +50,11 @@ class Keys:
         return f"{self.root}/results"
 
     @property
+    def release(self) -> str:
+        """Queryable: a worker gives back a leased job it cannot run and gets an ack."""
+        return f"{self.root}/release"
+
+    @property
     def status(self) -> str:
         """Queryable: iteration, jobs in flight, workers, success, throughput."""
         return f"{self.root}/status"

@@ -117,6 +117,17 @@ class TrajectoryBatch(Message):
     env_steps: Count = 0
 
 
+class JobRelease(Message):
+    """A worker gives a leased job back unrun (it cannot serve it now), so the job is
+    re-queued at once instead of when its lease runs out. The reply is an `Ack`."""
+
+    kind: Literal["job_release"] = "job_release"
+    job_id: JobId
+    worker_id: Name
+    iteration: Count
+    reason: Text = ""
+
+
 class Ack(Message):
     kind: Literal["ack"] = "ack"
     job_id: JobId
@@ -164,6 +175,7 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
     RolloutJob,
     NoJob,
     TrajectoryBatch,
+    JobRelease,
     Ack,
     StatusRequest,
     Status,
@@ -175,6 +187,7 @@ ENDPOINTS: dict[str, tuple[type[Message], ...]] = {
     "policy": (PolicyRequest,),
     "jobs": (JobRequest,),
     "results": (TrajectoryBatch,),
+    "release": (JobRelease,),
     "status": (StatusRequest,),
 }
 KINDS: dict[str, type[Message]] = {m.model_fields["kind"].default: m for m in ALL_MESSAGES}

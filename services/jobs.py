@@ -89,6 +89,17 @@ class JobBoard:
             self._queue.insert(0, jid)
             self.requeued += 1
 
+    def give_back(self, jid: str, worker: str) -> Outcome:
+        """Re-queue a job its holder could not run: ACCEPTED if `worker` held its lease;
+        DUPLICATE if it is done, queued or leased to another worker; UNKNOWN otherwise."""
+        if jid not in self._ids:
+            return Outcome.UNKNOWN
+        lease = self._leases.get(jid)
+        if lease is None or lease.worker != worker:
+            return Outcome.DUPLICATE
+        self.release(jid)
+        return Outcome.ACCEPTED
+
     def reopen(self, jid: str) -> None:
         """Undo an accepted submission that could not be used; the job is done again."""
         if jid in self._done:

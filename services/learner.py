@@ -28,6 +28,7 @@ from proto.messages import (
     ENDPOINTS,
     Ack,
     ErrorReply,
+    JobRelease,
     JobRequest,
     NoJob,
     PolicyRequest,
@@ -112,6 +113,7 @@ class Learner:
         self.reports: list[IterationReport] = []
         self.samples_total = 0
         self.requeued_total = 0
+        self.given_back = 0  # jobs workers returned unrun (JobRelease), re-queued at once
         self.duplicates = 0  # late or repeated submissions, acked but not counted
         self.first_lease_at: float | None = None
         self.last_accept_at: float | None = None
@@ -208,6 +210,8 @@ class Learner:
                 return encode(self._next_job(msg.worker_id))
             if isinstance(msg, TrajectoryBatch):
                 return encode(self._accept(msg))
+            if isinstance(msg, JobRelease):
+                return encode(self._give_back(msg))
             return encode(self.status())
         except Exception as exc:  # a bug must not take the service down
             log.exception("handler %s failed", endpoint)
@@ -288,6 +292,33 @@ class Learner:
             instance, msg.job_id, SampleBatch(**arrays), msg.env_steps, msg.rollout_s
         )
         self._inbox.put(arrival)
+        return ack("accepted")
+
+    def _give_back(self, msg: JobRelease) -> Ack:
+        """Re-queue a job its holder returns unrun: `accepted` if it held the lease,
+        `duplicate` if the job is done, stale or not leased to it."""
+
+        def ack(status: str, reason: str = "") -> Ack:
+            return Ack(run_id=self.config.run_id, job_id=msg.job_id, status=status, reason=reason)
+
+        with self._lock:
+            board = self.board
+            stale = board is None or msg.iteration < board.iteration
+            if stale or msg.job_id in self._earlier_rounds:
+                return ack("duplicate", "stale: iteration or PI² round already done")
+            assert board is not None
+            if msg.iteration > board.iteration:
+                return ack("rejected", "future_iteration")
+            outcome = board.give_back(msg.job_id, msg.worker_id)
+            if outcome is Outcome.UNKNOWN:
+                self.rejected["unknown_job"] += 1
+                return ack("rejected", "unknown_job")
+            if outcome is Outcome.DUPLICATE:
+                return ack("duplicate", "not leased to this worker")
+            self.given_back += 1
+            self.requeued_total += 1
+        log.warning("worker %s gave back %s unrun; re-queued: %s", msg.worker_id, msg.job_id,
+                    msg.reason)  # fmt: skip
         return ack("accepted")
 
     def _expire_leases(self) -> None:

@@ -25,6 +25,7 @@ from proto.codec import DecodeError, decode, encode
 from proto.messages import (
     Ack,
     ErrorReply,
+    JobRelease,
     JobRequest,
     NoJob,
     PolicyRequest,
@@ -62,7 +63,8 @@ class WorkerStats:
     duplicates: int = 0
     rejected: int = 0
     retries: int = 0
-    refused: int = 0  # jobs that did not fit the task (their lease runs out; re-queued)
+    refused: int = 0  # jobs that did not fit the task
+    given_back: int = 0  # jobs returned to the learner unrun (refused, policy unavailable)
 
 
 # While the learner stays unreachable, a worker retries every retry_s but warns this often.
@@ -204,14 +206,16 @@ class Worker:
 
     def _serve(self, job: RolloutJob, stop: threading.Event) -> None:
         if not self._ensure_policy(job.policy_version, stop):
-            log.warning("%s: policy %d unavailable; skipping %s", self.worker_id,
+            log.warning("%s: policy %d unavailable; giving %s back", self.worker_id,
                         job.policy_version, job.job_id)  # fmt: skip
+            self._give_back(job, f"policy {job.policy_version} unavailable", stop)
             return
         try:
             request = request_from_job(job, self.sim.spec)
         except ValueError as exc:
             log.error("%s: job %s refused: %s", self.worker_id, job.job_id, exc)
             self.stats.refused += 1
+            self._give_back(job, f"refused: {exc}", stop)
             return
         start = time.perf_counter()
         batch = execute(self.sim, request, self.policy)
@@ -229,6 +233,16 @@ class Worker:
             **{k: WireArray.of(v) for k, v in batch.to_arrays().items()},
         )
         self._outbox.put(message)  # blocks while `pipeline` submits are still in flight
+
+    def _give_back(self, job: RolloutJob, reason: str, stop: threading.Event) -> None:
+        """Return a job unrun, so that it is re-queued now rather than at its lease's end;
+        then pause a retry interval, so that another worker may take it first."""
+        message = JobRelease(run_id=self.run_id, worker_id=self.worker_id, job_id=job.job_id,
+                             iteration=job.iteration, reason=reason[:512])  # fmt: skip
+        ack = self._call("release", message, (Ack,), stop)
+        if isinstance(ack, Ack) and ack.status == "accepted":
+            self.stats.given_back += 1
+        stop.wait(self.retry_s)
 
     def _submitter(self, stop: threading.Event) -> None:
         """Submit finished batches, each until acked, while the next rollout runs."""

@@ -17,7 +17,7 @@ from pigps.tasks.registry import task_definition
 from proto.arrays import WireArray
 from proto.codec import encode
 from proto.keys import Keys
-from proto.messages import JobRequest, StatusRequest, TrajectoryBatch
+from proto.messages import ENDPOINTS, JobRelease, JobRequest, StatusRequest, TrajectoryBatch
 from proto.settings import ZenohSettings
 from proto.version import PROTOCOL_VERSION
 from services.learner import Learner
@@ -57,8 +57,9 @@ def _garbage(run_id: str) -> list[tuple[str, bytes]]:
         _batch(run_id, iteration=99, job_id="it99:inst0"),
         _batch(run_id, job_id="it0:inst77"),
         _batch(run_id, policy_version=42),
+        encode(JobRelease(run_id=run_id, worker_id="mallory", job_id="it0:inst77", iteration=0)),
     ]
-    keys = ["hello", "policy", "jobs", "results", "status"]
+    keys = list(ENDPOINTS)
     return [(k, h) for h in hostile for k in keys]
 
 

@@ -12,11 +12,14 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from proto.codec import decode, encode
+from proto.messages import Ack, JobRelease, JobRequest, RolloutJob
 from proto.settings import ZenohSettings
 from services.learner import Learner
-from services.transport import open_session
+from services.transport import LearnerServer, open_session
 from tests.conftest import small_config
 from tests.integration.conftest import train_over_zenoh
+from workers.transport import ZenohLink
 
 ROOT = Path(__file__).resolve().parents[2]
 DEPLOY = ROOT / "deploy"
@@ -107,3 +110,20 @@ def test_worker_cannot_publish_a_policy(secure):
         observer.close()
     payloads = [s.payload.to_bytes() for s in received]
     assert payloads == [b"the learner's policy"]
+
+
+def test_a_worker_may_give_a_leased_job_back_through_the_router(tmp_path, secure):
+    config = small_config()
+    learner = Learner(config, tmp_path / "run")
+    server = LearnerServer(learner, secure["client"]("learner.json5", "pw-learner"))
+    link = ZenohLink(secure["client"]("worker.json5", "pw-worker"), config.run_id, "w0")
+    try:
+        request = JobRequest(run_id=config.run_id, worker_id="w0")
+        job = decode(link.request("jobs", encode(request), 10.0), (RolloutJob,), config.run_id)
+        release = JobRelease(run_id=config.run_id, worker_id="w0", job_id=job.job_id,
+                             iteration=job.iteration, reason="test")  # fmt: skip
+        ack = decode(link.request("release", encode(release), 10.0), (Ack,), config.run_id)
+    finally:
+        link.close()
+        server.close()
+    assert ack.status == "accepted" and learner.given_back == 1

@@ -45,3 +45,15 @@ def test_reopen_redoes_an_unusable_submission():
     board.complete_job(jid)
     board.reopen(jid)
     assert not board.complete and board.lease("w", 0.0) == jid
+
+
+def test_only_the_holder_gives_a_job_back_and_it_is_queued_first():
+    board = JobBoard(0, [0, 1], lease_s=100.0)
+    a = board.lease("w1", 0.0)
+    assert board.give_back(a, "w2") is Outcome.DUPLICATE
+    assert board.give_back("it0:inst9", "w1") is Outcome.UNKNOWN
+    assert board.give_back(a, "w1") is Outcome.ACCEPTED
+    assert board.give_back(a, "w1") is Outcome.DUPLICATE  # queued, no longer leased
+    assert board.lease("w2", 1.0) == a and board.requeued == 1
+    board.complete_job(a)
+    assert board.give_back(a, "w2") is Outcome.DUPLICATE

@@ -12,6 +12,7 @@ from proto.codec import decode, encode
 from proto.messages import (
     Ack,
     ErrorReply,
+    JobRelease,
     JobRequest,
     NoJob,
     PolicyRequest,
@@ -102,6 +103,31 @@ def test_expired_lease_is_redone_and_the_late_submit_is_a_duplicate(learner):
     assert submit(learner, rollout(learner, first)).status == "duplicate"
 
 
+def give_back(learner, job: RolloutJob, worker="w0", **override) -> Ack:
+    fields = dict(run_id=RUN, job_id=job.job_id, worker_id=worker, iteration=job.iteration,
+                  reason="policy unavailable")  # fmt: skip
+    fields.update(override)
+    return ask(learner, "release", JobRelease(**fields), (Ack,))
+
+
+def test_a_job_given_back_is_leased_again_at_once_and_only_by_its_holder(learner):
+    first = lease(learner, "w0")
+    second = lease(learner, "w1")
+    assert give_back(learner, first, "w1").status == "duplicate"  # not w1's lease
+    no_job = ask(learner, "jobs", JobRequest(run_id=RUN, worker_id="w2"), (RolloutJob, NoJob))
+    assert isinstance(no_job, NoJob)  # both jobs still leased
+    assert give_back(learner, first, "w0").status == "accepted"
+    assert give_back(learner, first, "w0").status == "duplicate"  # queued again, not leased
+    again = lease(learner, "w2")  # long before the lease would have run out
+    assert again.job_id == first.job_id
+    assert learner.given_back == 1 and learner.requeued_total == 1
+    assert submit(learner, rollout(learner, second)).status == "accepted"
+    assert give_back(learner, second, "w1").status == "duplicate"  # done
+    assert give_back(learner, first, "w2", iteration=3).reason == "future_iteration"
+    assert give_back(learner, first, "w2", job_id="it0:inst99").reason == "unknown_job"
+    assert learner.rejected["unknown_job"] == 1
+
+
 def test_flood_of_job_requests_gets_wait_once_all_are_leased(learner):
     replies = [
         ask(learner, "jobs", JobRequest(run_id=RUN, worker_id=f"w{i}"), (RolloutJob, NoJob))
@@ -138,7 +164,7 @@ def test_bad_batches_are_rejected_with_counted_reasons(learner, override, reason
     "payload",
     [b"", b"\x00\xff" * 50, msgpack.packb({"kind": "batch"}), msgpack.packb([1, 2])],
 )
-@pytest.mark.parametrize("endpoint", ["hello", "policy", "jobs", "results", "status"])
+@pytest.mark.parametrize("endpoint", ["hello", "policy", "jobs", "results", "release", "status"])
 def test_garbage_gets_an_error_reply_not_a_crash(learner, endpoint, payload):
     reply = decode(learner.handle(endpoint, payload), (ErrorReply,), RUN)
     assert reply.reason

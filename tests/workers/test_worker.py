@@ -1,6 +1,6 @@
 """A worker whose learner is not there yet: it retries, warns once, and says when it got
 through; a Zenoh query nobody answers says so instead of blaming a timeout; a job that
-does not fit the task is refused, and the worker goes on serving."""
+does not fit the task is refused and given back, and the worker goes on serving."""
 
 import logging
 import threading
@@ -10,8 +10,8 @@ import pytest
 
 from pigps.lingauss import LinearGaussianController
 from proto.arrays import WireArray, pack_arrays
-from proto.codec import encode
-from proto.messages import RolloutJob, WorkerHello
+from proto.codec import decode, encode
+from proto.messages import NoJob, RolloutJob, WorkerHello
 from proto.settings import ZenohSettings
 from services.inprocess import LocalLink, train_local
 from services.learner import Learner
@@ -133,6 +133,47 @@ def test_a_worker_refuses_a_malformed_job_and_the_run_still_completes(tmp_path, 
     assert done[0].refused == 1 and done[0].jobs > 0
     assert any("job bad:0 refused" in r.getMessage() for r in caplog.records)
     # The same run with well-formed jobs only ends in the same policy.
+    clean, _ = train_local(config, tmp_path / "clean", workers=1)
+    o = np.ones((1, learner.spec.dO))
+    np.testing.assert_array_equal(learner.algo.policy.mean_actions(o),
+                                  clean.algo.policy.mean_actions(o))  # fmt: skip
+
+
+class FirstLeaseGarbled(LocalLink):
+    """The learner's own handlers, but the first job leased arrives with a pose that does
+    not fit the task (its id and lease are the learner's own)."""
+
+    def __init__(self, learner: Learner):
+        super().__init__(learner)
+        self.garbled = False
+
+    def request(self, endpoint: str, payload: bytes, timeout: float) -> bytes:
+        reply = super().request(endpoint, payload, timeout)
+        if endpoint == "jobs" and not self.garbled:
+            job = decode(reply, (RolloutJob, NoJob), self.learner.config.run_id)
+            if isinstance(job, RolloutJob):
+                self.garbled = True
+                return encode(job.model_copy(update={"params": WireArray.of(np.zeros(7))}))
+        return reply
+
+
+def test_a_refused_job_is_given_back_and_redone_long_before_its_lease_ends(tmp_path):
+    # A lease of an hour: had the job not been given back, the run would wait for it.
+    config = small_config("service.lease_s=3600")
+    learner = Learner(config, tmp_path)
+    worker = Worker(FirstLeaseGarbled(learner), config.run_id, "w0", retry_s=0.01)
+    stop = threading.Event()
+    done: list = []
+    serving = threading.Thread(target=lambda: done.append(worker.run(stop)))
+    learning = threading.Thread(target=learner.run, args=(stop,))
+    learning.start()
+    serving.start()
+    serving.join(timeout=120)
+    stop.set()
+    learning.join()
+    assert learner.algo.done and done, "the given-back job was not redone"
+    assert done[0].refused == 1 and done[0].given_back == 1
+    assert learner.given_back == 1 and learner.requeued_total == 1
     clean, _ = train_local(config, tmp_path / "clean", workers=1)
     o = np.ones((1, learner.spec.dO))
     np.testing.assert_array_equal(learner.algo.policy.mean_actions(o),
