@@ -75,7 +75,12 @@ PRESETS: dict[str, dict] = {
             "noise_smoothing": 2.0,
             "covariance_damping": 2.0,
             "continuation_iterations": 15,
-            "continuation_start": 0.3,
+            # The sampled area starts at the demonstrated span (75% of the range) and
+            # grows to the full range, as in the paper: started at 30% about the centre,
+            # inside the demonstrations, the poses beyond them came only in the last few
+            # iterations. 82.5% -> 87.5% on the 30 test poses and 80.8% -> 85.0% on 100
+            # others, seeds 0-3 (docs/bottle_variants.md).
+            "continuation_start": 0.75,
             "replay_iterations": 4,
             # 200 steps with grasp and release: the network needs more capacity and a
             # longer fit than the door's to imitate the local controllers at all, and the
