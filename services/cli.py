@@ -206,10 +206,14 @@ def status(
     timeout: Annotated[float, typer.Option(min=0.1)] = 5.0,
 ) -> None:
     """Ask a running learner for iteration, phase, jobs, workers, success and throughput."""
-    from services.transport import fetch_status
+    from services.transport import StatusRefused, fetch_status
 
     cfg = _load(config, set_)
-    st = fetch_status(cfg.worker_zenoh, cfg.run_id, timeout)
+    try:
+        st = fetch_status(cfg.worker_zenoh, cfg.run_id, timeout)
+    except StatusRefused as exc:
+        typer.echo(f"the learner of run {cfg.run_id!r} refused the status request: {exc}", err=True)
+        raise typer.Exit(1) from None
     if st is None:
         typer.echo(
             f"no learner of run {cfg.run_id!r} answered at {cfg.worker_zenoh.connect}", err=True

@@ -29,7 +29,7 @@ from proto.messages import Status
 from proto.settings import ZenohSettings
 from services.checkpoint import DEMOS
 from services.config import RunConfig, save_config
-from services.transport import open_session, query_status
+from services.transport import StatusRefused, open_session, query_status
 
 log = logging.getLogger("pigps.launcher")
 _CLI = [sys.executable, "-m", "services.cli"]
@@ -218,8 +218,15 @@ def _watch(config: RunConfig, learner: subprocess.Popen, pool: list[subprocess.P
         bar = progress.add_task(
             "starting", total=config.algorithm.iterations, task_name=config.task
         )
+        refused = False
         while learner.poll() is None:
-            status = query_status(session, keys, timeout=1.0) or status
+            if not refused:
+                try:
+                    status = query_status(session, keys, timeout=1.0) or status
+                except StatusRefused as exc:  # e.g. the learner runs other pigps code
+                    refused = True
+                    console.print(f"[red]the learner refused the status request ({exc}); "
+                                  "training goes on without progress")  # fmt: skip
             if status is not None:
                 progress.update(bar, completed=status.iteration)
             progress.update(bar, description=_describe(status))

@@ -17,7 +17,7 @@ import zenoh
 
 from proto.codec import decode, encode
 from proto.keys import Keys
-from proto.messages import ENDPOINTS, Status, StatusRequest
+from proto.messages import ENDPOINTS, ErrorReply, Status, StatusRequest
 from proto.settings import ZenohSettings
 
 if TYPE_CHECKING:  # the router and `pigps status` need no learner (nor torch)
@@ -137,8 +137,14 @@ class LearnerServer:
         self.session.close()
 
 
+class StatusRefused(RuntimeError):
+    """The learner answered the status request with an error (another protocol version,
+    another run): its reason."""
+
+
 def fetch_status(settings: ZenohSettings, run_id: str, timeout: float = 5.0) -> Status | None:
-    """Ask a running learner for its status; None if no learner answered in time."""
+    """Ask a running learner for its status; None if no learner answered in time;
+    StatusRefused if it answered with an error."""
     keys = Keys(run_id)
     with open_session(settings) as session:
         return query_status(session, keys, timeout)
@@ -148,7 +154,9 @@ def query_status(session: zenoh.Session, keys: Keys, timeout: float) -> Status |
     payload = encode(StatusRequest(run_id=keys.run_id))
     for reply in session.get(keys.status, payload=payload, timeout=timeout):
         if reply.ok is not None:
-            msg = decode(reply.ok.payload.to_bytes(), (Status,), keys.run_id)
+            msg = decode(reply.ok.payload.to_bytes(), (Status, ErrorReply), keys.run_id)
+            if isinstance(msg, ErrorReply):
+                raise StatusRefused(msg.reason)
             assert isinstance(msg, Status)
             return msg
     return None

@@ -11,14 +11,19 @@ import time
 
 import numpy as np
 import pytest
+from typer.testing import CliRunner
 
 from pigps.driver import train_in_process
 from pigps.mdgps import MDGPS
 from pigps.tasks.registry import task_definition
+from proto.codec import encode
+from proto.keys import Keys
+from proto.messages import ErrorReply
 from proto.settings import ZenohSettings
+from services.cli import app
 from services.config import save_config
 from services.learner import Learner
-from services.transport import LearnerServer, fetch_status
+from services.transport import LearnerServer, StatusRefused, fetch_status, open_session
 from tests.conftest import small_config
 from tests.integration.conftest import train_over_zenoh
 
@@ -181,3 +186,17 @@ def test_sigterm_to_pigps_train_stops_the_learner_and_the_workers(tmp_path):
     assert proc.returncode == 128 + signal.SIGTERM
     assert "SIGTERM received: stopping the learner and the workers" in stderr
     assert survivors == []
+
+
+def test_a_learner_that_refuses_the_status_request_says_why(endpoint):
+    # What a learner of another protocol version answers: an error, not a Status.
+    keys = Keys("default")
+    refusal = encode(ErrorReply(run_id="default", reason="protocol_version: 3 != 4"))
+    with open_session(ZenohSettings(listen=[endpoint])) as other:
+        other.declare_queryable(keys.status, lambda query: query.reply(keys.status, refusal))
+        with pytest.raises(StatusRefused, match="protocol_version"):
+            fetch_status(ZenohSettings(connect=[endpoint]), "default", timeout=5.0)
+        connect = f'worker_zenoh.connect=["{endpoint}"]'
+        result = CliRunner().invoke(app, ["status", "--set", connect])
+    assert result.exit_code == 1
+    assert "refused the status request: protocol_version: 3 != 4" in result.output
