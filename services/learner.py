@@ -299,6 +299,8 @@ class Learner:
         `duplicate` if the job is done, stale or not leased to it."""
 
         def ack(status: str, reason: str = "") -> Ack:
+            if status == "rejected":
+                self.rejected[reason] += 1
             return Ack(run_id=self.config.run_id, job_id=msg.job_id, status=status, reason=reason)
 
         with self._lock:
@@ -311,7 +313,6 @@ class Learner:
                 return ack("rejected", "future_iteration")
             outcome = board.give_back(msg.job_id, msg.worker_id)
             if outcome is Outcome.UNKNOWN:
-                self.rejected["unknown_job"] += 1
                 return ack("rejected", "unknown_job")
             if outcome is Outcome.DUPLICATE:
                 return ack("duplicate", "not leased to this worker")

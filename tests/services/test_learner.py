@@ -125,7 +125,7 @@ def test_a_job_given_back_is_leased_again_at_once_and_only_by_its_holder(learner
     assert give_back(learner, second, "w1").status == "duplicate"  # done
     assert give_back(learner, first, "w2", iteration=3).reason == "future_iteration"
     assert give_back(learner, first, "w2", job_id="it0:inst99").reason == "unknown_job"
-    assert learner.rejected["unknown_job"] == 1
+    assert learner.rejected["unknown_job"] == 1 and learner.rejected["future_iteration"] == 1
 
 
 def test_flood_of_job_requests_gets_wait_once_all_are_leased(learner):
