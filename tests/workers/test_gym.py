@@ -1,3 +1,5 @@
+import warnings
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -6,12 +8,21 @@ from gymnasium.utils.env_checker import check_env
 import workers.gym_envs  # noqa: F401 - registers the ids
 from pigps.tasks.arm import HAND_POINTS
 
+# The checker's advice that does not apply: the actions are torques in newton-metres, not
+# a normalised range, and the observed velocities have no bound.
+ADVISORIES = ("symmetric and normalized space", "minimum value is -infinity",
+              "maximum value is infinity")  # fmt: skip
+
 
 @pytest.mark.parametrize("env_id", ["pigps/Door-v0", "pigps/Bottle-v0"])
 def test_check_env_passes(env_id):
     env = gym.make(env_id)
-    check_env(env.unwrapped, skip_render_check=True)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(env.unwrapped, skip_render_check=True)
     env.close()
+    other = [str(w.message) for w in caught if not any(a in str(w.message) for a in ADVISORIES)]
+    assert other == []
 
 
 def test_episode_is_truncated_at_the_horizon_and_reports_success():
