@@ -24,12 +24,17 @@ class TaskDefinition:
     initial_controllers: list[LinearGaussianController] | None
 
 
-def _pointmass(options: dict, initial_variance: float) -> TaskDefinition:
+def _pointmass_options(options: dict) -> dict:
     known = {"fixed_instances", "step_delay_s"}
     unknown = set(options) - known
     if unknown:
         raise ValueError(f"unknown point-mass options {sorted(unknown)}; known: {sorted(known)}")
-    n = int(options.get("fixed_instances", 1))
+    return {"fixed_instances": int(options.get("fixed_instances", 1)),
+            "step_delay_s": float(options.get("step_delay_s", 0.0))}  # fmt: skip
+
+
+def _pointmass(options: dict, initial_variance: float) -> TaskDefinition:
+    n = _pointmass_options(options)["fixed_instances"]
     if n < 1:
         raise ValueError("fixed_instances must be >= 1")
     sim = PointMass()
@@ -85,32 +90,53 @@ def hand_yaw_follow(options: dict) -> float:
     return _number_in(options, "hand_yaw_follow", 1.0, 0, 1)
 
 
-def _arm(name: str, extra: Mapping[str, Callable[[dict], object]] | None = None,
-         ) -> Callable[[dict, float], TaskDefinition]:  # fmt: skip
-    """An arm task's definition; `extra`: its own options, each with the function that
-    reads (and so checks) it from the options."""
-    extra = extra or {}
+def _arm_options(name: str, extra: Mapping[str, Callable[[dict], object]],
+                 ) -> Callable[[dict], dict]:  # fmt: skip
+    """An arm task's options with their defaults; `extra`: its own options, each with the
+    function that reads (and so checks) it from the options."""
 
-    def define(options: dict, initial_variance: float) -> TaskDefinition:
+    def effective(options: dict) -> dict:
         known = {"demos", "demo_spread", *ARM_FLAGS, *extra}
         unknown = set(options) - known
         if unknown:
             raise ValueError(f"unknown {name} options {sorted(unknown)}; known: {sorted(known)}")
-        for read in extra.values():
-            read(options)
-        spec = arm_spec(name, arm_flags(options)["relative_points"])
+        own = {key: read(options) for key, read in extra.items()}
+        return {"demos": int(options.get("demos", 5)), "demo_spread": demo_spread(options),
+                **arm_flags(options), **own}  # fmt: skip
+
+    return effective
+
+
+def _arm(name: str) -> Callable[[dict, float], TaskDefinition]:
+    def define(options: dict, initial_variance: float) -> TaskDefinition:
+        effective = OPTIONS[name](options)
+        spec = arm_spec(name, effective["relative_points"])
         # The demonstrations are recorded in the simulator (`pigps demos`), not here.
-        poses = demo_poses(spec, int(options.get("demos", 5)), demo_spread(options))
+        poses = demo_poses(spec, effective["demos"], effective["demo_spread"])
         return TaskDefinition(spec, poses, None)
 
     return define
 
 
+BOTTLE_OPTIONS = {"finger_gap": finger_gap, "hand_yaw_follow": hand_yaw_follow}
+OPTIONS: dict[str, Callable[[dict], dict]] = {
+    "pointmass": _pointmass_options,
+    "door": _arm_options("door", {}),
+    "bottle": _arm_options("bottle", BOTTLE_OPTIONS),
+}
 TASKS: dict[str, Callable[[dict, float], TaskDefinition]] = {
     "pointmass": _pointmass,
     "door": _arm("door"),
-    "bottle": _arm("bottle", extra={"finger_gap": finger_gap, "hand_yaw_follow": hand_yaw_follow}),
+    "bottle": _arm("bottle"),
 }
+
+
+def effective_options(name: str, options: dict) -> dict:
+    """Task `name`'s options with every one left out at its default: two option sets that
+    set up the same task compare equal. ValueError on an unknown task or a bad option."""
+    if name not in OPTIONS:
+        raise ValueError(f"unknown task {name!r}; known: {sorted(TASKS)}")
+    return OPTIONS[name](options)
 
 
 def task_definition(name: str, options: dict, initial_variance: float) -> TaskDefinition:

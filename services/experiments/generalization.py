@@ -21,6 +21,7 @@ import numpy as np
 from rich.console import Console
 from rich.progress import Progress
 
+from pigps.tasks.registry import effective_options
 from services.checkpoint import load_demos
 from services.config import RunConfig, load_config
 from services.eval_defaults import FINAL_SEED
@@ -48,6 +49,10 @@ def _finished(run_dir: Path, config: RunConfig) -> bool:
     )
 
 
+def _options(config: RunConfig) -> dict:
+    return effective_options(config.task, dict(config.task_options))
+
+
 def _stale(run_dir: Path, config: RunConfig) -> str | None:
     """Why an earlier run in run_dir is not this configuration's, or None if it is."""
     from workers.demos import record_demos
@@ -56,10 +61,15 @@ def _stale(run_dir: Path, config: RunConfig) -> str | None:
     if not saved_file.exists():
         return None
     saved = RunConfig.model_validate_json(saved_file.read_text())
-    # The Zenoh endpoints differ run to run (a free port each); the rest must agree.
-    fields = ("task", "task_options", "algorithm")
-    if any(getattr(saved, f) != getattr(config, f) for f in fields):
+    # The Zenoh endpoints differ run to run (a free port each); the rest must agree, the
+    # task options with their defaults (a run from before an option existed left it out).
+    if saved.task != config.task or saved.algorithm != config.algorithm:
         return "its configuration differs"
+    try:
+        if _options(saved) != _options(config):
+            return "its configuration differs"
+    except ValueError as exc:  # an option this version no longer has
+        return f"its task options are not this version's ({exc})"
     demos = load_demos(run_dir)
     if demos is not None:
         poses, controllers, _ = record_demos(

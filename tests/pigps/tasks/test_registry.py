@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from pigps.tasks.arm import DO
-from pigps.tasks.registry import task_definition
+from pigps.tasks.registry import effective_options, task_definition
 from workers.tasks import make_simulator
 
 
@@ -71,3 +71,19 @@ def test_demo_spread_moves_the_demonstrated_corners_towards_the_range_edges(task
     for bad in (0.0, 1.2, "0.9", True):
         with pytest.raises(ValueError, match="demo_spread"):
             task_definition(task, {"demo_spread": bad}, 1.0)
+
+
+def test_effective_options_fill_in_every_default_and_check_the_rest():
+    bottle = effective_options("bottle", {"demos": 5, "hand_yaw_follow": 0})
+    assert bottle == {
+        "demos": 5, "demo_spread": 0.6, "demo_pauses": False, "relative_points": False,
+        "finger_gap": 0.10, "hand_yaw_follow": 0.0,
+    }  # fmt: skip
+    assert effective_options("door", {}) == effective_options("door", {"demo_spread": 0.6})
+    assert effective_options("pointmass", {}) == {"fixed_instances": 1, "step_delay_s": 0.0}
+    with pytest.raises(ValueError, match="unknown task 'cart'"):
+        effective_options("cart", {})
+    with pytest.raises(ValueError, match="finger_gap"):
+        effective_options("bottle", {"finger_gap": 1.0})
+    with pytest.raises(ValueError, match="unknown door options"):
+        effective_options("door", {"finger_gap": 0.1})

@@ -4,6 +4,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pigps.tasks.arm import DEMO_SPREAD
 from services.config import load_config, save_config
 from services.experiments.generalization import _stale
 from services.presets import preset
@@ -35,6 +36,17 @@ def test_a_changed_configuration_or_demonstration_makes_a_run_stale(tmp_path):
     assert "configuration" in _stale(tmp_path / "a", _door("algorithm.replay_iterations=1"))
     _trained(tmp_path / "b", _door(), shift=np.float64(0.5))
     assert "demonstrations" in _stale(tmp_path / "b", _door())
+
+
+def test_task_options_left_at_their_defaults_are_the_same_configuration(tmp_path):
+    # A run saved before demo_spread existed, against a config that sets its default.
+    _trained(tmp_path, _door())
+    assert _stale(tmp_path, _door(f"task_options.demo_spread={DEMO_SPREAD}")) is None
+    assert _stale(tmp_path, _door("task_options.relative_points=false")) is None
+    assert "configuration" in _stale(tmp_path, _door("task_options.demo_spread=0.9"))
+    saved = (tmp_path / "config.json").read_text()
+    (tmp_path / "config.json").write_text(saved.replace('"demos": 2', '"demos": 2, "gone": 1'))
+    assert "not this version's" in _stale(tmp_path, _door())
 
 
 def _result(final: bool) -> dict:
