@@ -2,15 +2,23 @@
 
 from __future__ import annotations
 
+import io
 import os
 import signal
 import subprocess
 import sys
 
 import pytest
+from rich.console import Console
 
+from proto.codec import encode
+from proto.keys import Keys
+from proto.messages import ErrorReply
+from proto.settings import ZenohSettings
 from services import launcher
 from services.config import RunConfig
+from services.transport import open_session
+from tests.conftest import small_config
 
 
 def test_a_signal_inside_deferred_is_raised_when_the_block_ends():
@@ -53,3 +61,29 @@ def test_a_worker_that_cannot_start_stops_the_learner_already_started(tmp_path, 
         launcher.launch(RunConfig(), tmp_path / "run", workers=2)
     assert len(started) == 1
     assert started[0].poll() is not None  # stopped, not left running
+
+
+class _FinishesAfter:
+    """A stand-in for the learner's process: running for `polls` polls, then exited 0."""
+
+    def __init__(self, polls: int):
+        self.polls, self.returncode = polls, None
+
+    def poll(self) -> int | None:
+        self.polls -= 1
+        if self.polls < 0:
+            self.returncode = 0
+        return self.returncode
+
+
+def test_a_refused_status_request_is_said_once_and_training_is_watched_on(endpoint):
+    # The learner answers with an error, as one of another protocol version does.
+    keys = Keys("default")
+    refusal = encode(ErrorReply(run_id="default", reason="protocol_version: 3 != 4"))
+    config = small_config(f'worker_zenoh.connect=["{endpoint}"]')
+    out = io.StringIO()
+    with open_session(ZenohSettings(listen=[endpoint])) as learner_side:
+        learner_side.declare_queryable(keys.status, lambda query: query.reply(keys.status, refusal))
+        launcher._watch(config, _FinishesAfter(4), [], Console(file=out, width=200))
+    assert out.getvalue().count("the learner refused the status request") == 1
+    assert "protocol_version: 3 != 4" in out.getvalue()
