@@ -6,12 +6,14 @@ from collections.abc import Callable
 
 from pigps.driver import Simulator
 from pigps.tasks.pointmass import PointMass, PointMassConfig
-from pigps.tasks.registry import arm_flags, finger_gap, hand_yaw_follow
+from pigps.tasks.registry import arm_flags, effective_options, finger_gap, hand_yaw_follow
 
 
 def _pointmass(options: dict) -> Simulator:
     # fixed_instances is the learner's; the worker only needs the simulation options.
-    return PointMass(PointMassConfig(step_delay_s=float(options.get("step_delay_s", 0.0))))
+    return PointMass(
+        PointMassConfig(step_delay_s=effective_options("pointmass", options)["step_delay_s"])
+    )
 
 
 def _door(options: dict) -> Simulator:

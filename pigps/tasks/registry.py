@@ -107,9 +107,11 @@ def _arm_options(name: str, extra: Mapping[str, Callable[[dict], object]],
     return effective
 
 
-def _arm(name: str) -> Callable[[dict, float], TaskDefinition]:
+def _arm(
+    name: str, read_options: Callable[[dict], dict]
+) -> Callable[[dict, float], TaskDefinition]:
     def define(options: dict, initial_variance: float) -> TaskDefinition:
-        effective = OPTIONS[name](options)
+        effective = read_options(options)
         spec = arm_spec(name, effective["relative_points"])
         # The demonstrations are recorded in the simulator (`pigps demos`), not here.
         poses = demo_poses(spec, effective["demos"], effective["demo_spread"])
@@ -126,8 +128,8 @@ OPTIONS: dict[str, Callable[[dict], dict]] = {
 }
 TASKS: dict[str, Callable[[dict, float], TaskDefinition]] = {
     "pointmass": _pointmass,
-    "door": _arm("door"),
-    "bottle": _arm("bottle"),
+    "door": _arm("door", OPTIONS["door"]),
+    "bottle": _arm("bottle", OPTIONS["bottle"]),
 }
 
 
