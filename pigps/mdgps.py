@@ -431,7 +431,7 @@ class MDGPS:
         """The state between iterations as named arrays (a checkpoint's content); names
         starting with RESUME_ONLY (the replay buffer) matter only to resume training;
         steps/ holds the iteration's PI² steps if it sampled the global policy
-        (`services.diagnose`)."""
+        (`lab.diagnose`)."""
         arrays = {f"policy/{k}": v for k, v in self.policy.to_arrays().items()}
         for i, c in enumerate(self.local):
             arrays.update({f"local/{i}/{k}": v for k, v in c.to_arrays().items()})

@@ -4,9 +4,9 @@ from pathlib import Path
 
 import numpy as np
 
+from lab.experiments.generalization import _stale
 from pigps.tasks.arm import DEMO_SPREAD
 from services.config import load_config, save_config
-from services.experiments.generalization import _stale
 from services.presets import preset
 from workers.demos import DEMOS_FILE, record_demos, save_demos
 
@@ -66,7 +66,7 @@ def _result(final: bool) -> dict:
 
 
 def test_the_report_shows_the_final_policies_on_more_poses_when_evaluated(tmp_path):
-    from services.experiments.generalization import write_report
+    from lab.experiments.generalization import write_report
 
     text = write_report(_result(final=True), tmp_path, "pigps experiment generalization door",
                         "g").read_text()  # fmt: skip
@@ -97,7 +97,7 @@ def _pointmass_run(run_dir: Path, iterations: int) -> dict:
 
 
 def test_every_checkpoint_and_the_final_policy_are_evaluated(tmp_path):
-    from services.experiments.generalization import evaluate_runs
+    from lab.experiments.generalization import evaluate_runs
 
     runs = {
         "global": [_pointmass_run(tmp_path / "g", 2)],
@@ -117,7 +117,7 @@ def test_every_checkpoint_and_the_final_policy_are_evaluated(tmp_path):
 def test_the_final_poses_must_come_from_another_seed(tmp_path):
     import pytest
 
-    from services.experiments.generalization import run
+    from lab.experiments.generalization import run
 
     with pytest.raises(ValueError, match="must differ"):
         run("door", [0], tmp_path, 30, 2017, 1, [], final_poses=10, final_seed=2017)

@@ -7,14 +7,17 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
+from lab.cli import register
+from lab.diagnose import hardest_poses, round_gains, step_outcomes, teacher_success
 from pigps.tasks.pointmass import PointMass
 from services.checkpoint import read_instances
 from services.cli import app
 from services.config import load_config, save_config
-from services.diagnose import hardest_poses, round_gains, step_outcomes, teacher_success
 from services.inprocess import train_local
 from services.presets import preset
 from tests.conftest import small_config
+
+register(app)
 
 
 @pytest.fixture(scope="module")

@@ -183,7 +183,7 @@ def write_report(
     calibrations: list[dict], results: list[dict], out: Path, docs: Path, command: str,
     name: str = "single_instance",
 ) -> Path:  # fmt: skip
-    from services.plots import plot_curves
+    from lab.plots import plot_curves
 
     out.mkdir(parents=True, exist_ok=True)
     (out / f"{name}.json").write_text(json.dumps({"calibrations": calibrations, "runs": results}))

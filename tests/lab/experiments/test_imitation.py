@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from services.experiments.imitation import ImitationSpec, run_one, teacher_data, write_report
+from lab.experiments.imitation import ImitationSpec, run_one, teacher_data, write_report
 from workers.tasks import make_simulator
 
 

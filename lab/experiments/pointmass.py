@@ -120,7 +120,7 @@ def select(results: list[dict]) -> dict[str, dict[str, dict]]:
 
 
 def write_report(results: list[dict], out: Path, docs: Path, command: str) -> Path:
-    from services.plots import plot_curves
+    from lab.plots import plot_curves
 
     out.mkdir(parents=True, exist_ok=True)
     (out / "pointmass_runs.json").write_text(json.dumps(results))

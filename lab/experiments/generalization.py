@@ -21,11 +21,11 @@ import numpy as np
 from rich.console import Console
 from rich.progress import Progress
 
+from lab.experiments import code_list
 from pigps.tasks.registry import effective_options
 from services.checkpoint import load_demos
 from services.config import RunConfig, load_config
 from services.eval_defaults import FINAL_SEED
-from services.experiments import code_list
 from services.launcher import launch
 from services.presets import preset
 
@@ -179,7 +179,7 @@ def _overrides(result: dict) -> str:
 
 
 def write_report(result: dict, docs: Path, command: str, name: str | None = None) -> Path:
-    from services.plots import plot_curves
+    from lab.plots import plot_curves
 
     task = result["task"]
     runs = result["runs"]

@@ -24,8 +24,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 from rich.progress import Progress
 
+from lab.experiments import code_list
 from pigps.mdgps import derive_seed
-from services.experiments import code_list
 
 if TYPE_CHECKING:
     from workers.arm_env import ArmTask
@@ -125,7 +125,7 @@ def _overrides(spec: dict) -> str:
 
 def write_report(results: list[dict], out: Path, docs: Path, command: str,
                  name: str) -> Path:  # fmt: skip
-    from services.plots import plot_curves
+    from lab.plots import plot_curves
 
     out.mkdir(parents=True, exist_ok=True)
     (out / f"{name}.json").write_text(json.dumps(results, indent=1))

@@ -1,0 +1,258 @@
+"""The lab's commands: the paper's experiments and the diagnostics of a run.
+
+`register(app)` adds them to the `pigps` command line (it is the `pigps.cli` entry
+point of pyproject.toml); the product's commands never import this package.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from services.cli import RunDirArg, SetOpt, command_line, counts_text, load_run_config
+from services.eval_defaults import EVAL_POSES, EVAL_SEED, FINAL_SEED
+
+PANEL = "Lab: the paper's experiments and diagnostics"
+
+experiment = typer.Typer(help="Reproduce the paper's experiments.", no_args_is_help=True)
+
+
+def steps(run_dir: RunDirArg) -> None:
+    """Where global sampling's gains go, pose by pose; writes RUN_DIR/steps.json.
+
+    On each global iteration's poses: the sampled policy, the policy PI² stepped it to
+    (the fit's targets), the fitted policy and the final one, all noiseless.
+    """
+    from rich.progress import Progress
+
+    from lab.diagnose import format_outcomes, pose_count, step_outcomes
+
+    try:
+        total = pose_count(run_dir)
+        with Progress(transient=True) as progress:
+            bar = progress.add_task("rolling out", total=total)
+            result = step_outcomes(run_dir, on_pose=lambda: progress.advance(bar))
+    except (FileNotFoundError, ValueError) as exc:
+        raise typer.BadParameter(str(exc), param_hint="RUN_DIR") from None
+    (run_dir / "steps.json").write_text(json.dumps(result, indent=2))
+    typer.echo(format_outcomes(result))
+    typer.echo(f"wrote {run_dir / 'steps.json'}")
+
+
+def rounds(run_dir: RunDirArg) -> None:
+    """What the later PI² rounds of an `algorithm.pi2_rounds` run changed, pose by pose.
+
+    How often their samples cost less, or succeed more or less often, than round 0's.
+    """
+    from lab.diagnose import round_gains
+
+    try:
+        gains = round_gains(run_dir)
+    except (FileNotFoundError, ValueError) as exc:
+        raise typer.BadParameter(str(exc), param_hint="RUN_DIR") from None
+    for later, g in sorted(gains.items()):
+        typer.echo(
+            f"round {later} against round 0 on {g['poses']} poses: cheaper on {g['cheaper']}, "
+            f"succeeds more often on {g['more_successful']}, less often on {g['less_successful']}"
+        )
+
+
+def poses(
+    run_dirs: Annotated[
+        list[Path],
+        typer.Argument(exists=True, file_okay=False, help="Run directories evaluated alike."),
+    ],
+    file: Annotated[
+        str, typer.Option(help="The evaluation in each run (a `pigps eval` JSON file).")
+    ] = "eval.json",
+    show: Annotated[int, typer.Option(min=1, help="How many poses to list.")] = 10,
+    teacher: Annotated[
+        bool, typer.Option(help="Also roll out the scripted demonstration on each pose listed.")
+    ] = False,
+) -> None:
+    """The test poses several evaluated runs fail most.
+
+    From each run's `pigps eval` result: how many runs succeed on each pose, how the
+    others ended, and (--teacher) whether the scripted demonstration places it.
+    """
+    from lab.diagnose import hardest_poses, teacher_success
+
+    evaluations = []
+    for run_dir in run_dirs:
+        path = run_dir / file
+        if not path.exists():
+            raise typer.BadParameter(f"{path} does not exist: run `pigps eval` first",
+                                     param_hint="RUN_DIRS")  # fmt: skip
+        try:
+            evaluations.append(json.loads(path.read_text()))
+        except json.JSONDecodeError as exc:
+            raise typer.BadParameter(f"{path}: {exc}", param_hint="--file") from None
+    try:
+        rows = hardest_poses(evaluations)[:show]
+        taught = None
+        if teacher:
+            from rich.progress import Progress
+
+            with Progress(transient=True) as progress:
+                bar = progress.add_task("teacher", total=len(rows))
+                taught = teacher_success(run_dirs[0], [r["pose"] for r in rows],
+                                         on_pose=lambda: progress.advance(bar))  # fmt: skip
+    except (KeyError, TypeError) as exc:
+        raise typer.BadParameter(f"not a `pigps eval` result: {exc}", param_hint="--file") from None
+    except (FileNotFoundError, ValueError) as exc:
+        raise typer.BadParameter(str(exc), param_hint="RUN_DIRS") from None
+    for i, row in enumerate(rows):
+        pose = ", ".join(f"{v:.3f}" for v in row["pose"])
+        ended = counts_text(row["failures"])
+        line = f"({pose})  succeeds in {row['successes']} of {row['runs']} runs"
+        if ended:
+            line += f"; failed: {ended}"
+        if taught is not None:
+            line += f"; teacher {'succeeds' if taught[i] else 'fails'}"
+        typer.echo(line)
+
+
+def parse_ints(text: str, what: str = "seeds", minimum: int = 0) -> list[int]:
+    try:
+        values = [int(s) for s in text.split(",") if s.strip()]
+    except ValueError:
+        raise typer.BadParameter(f"{what} must be comma-separated integers, got {text!r}") from None
+    if not values or any(v < minimum for v in values):
+        raise typer.BadParameter(f"{what}: need at least one, each >= {minimum}, got {text!r}")
+    return values
+
+
+def parse_seeds(text: str) -> list[int]:
+    return parse_ints(text)
+
+
+@experiment.command("pointmass")
+def experiment_pointmass(
+    seeds: Annotated[str, typer.Option(help="Comma-separated seeds per grid point.")] = "0,1,2",
+    iterations: Annotated[int, typer.Option(min=2, help="Iterations per run.")] = 50,
+    samples: Annotated[int, typer.Option(min=2, help="Samples per iteration.")] = 30,
+    fit_steps: Annotated[int, typer.Option(min=1, help="Gradient steps per fit.")] = 200,
+    workers: Annotated[int, typer.Option(min=1, help="Parallel processes.")] = 2,
+    out: Annotated[Path, typer.Option(help="Where raw results go.")] = Path("runs/pointmass"),
+    docs: Annotated[Path, typer.Option(help="Where the table and figures go.")] = Path("docs"),
+) -> None:
+    """PI-GPS vs PI-GPS-W vs REPS on the point mass (paper V-B), with a grid search."""
+    from lab.experiments import pointmass
+
+    specs = pointmass.grid(parse_seeds(seeds), iterations, samples, fit_steps)
+    results = pointmass.run_grid(specs, workers)
+    report = pointmass.write_report(results, out, docs, command_line())
+    typer.echo(f"wrote {report}")
+
+
+@experiment.command("single")
+def experiment_single(
+    cases: Annotated[str, typer.Option(help="Comma-separated: door-along, door-away, bottle.")] = (
+        "door-along,door-away,bottle"
+    ),
+    optimisers: Annotated[str, typer.Option(help="Comma-separated: pi2, lqr.")] = "pi2",
+    seeds: Annotated[str, typer.Option(help="Comma-separated seeds.")] = "0,1,2,3,4",
+    epsilon: Annotated[float, typer.Option(min=1e-6, help="KL bound per step.")] = 1.0,
+    workers: Annotated[int, typer.Option(min=1, help="Parallel processes.")] = 2,
+    name: Annotated[str, typer.Option(help="Report name under docs/.")] = "single_instance",
+    out: Annotated[Path, typer.Option(help="Where raw results go.")] = Path("runs/single"),
+    docs: Annotated[Path, typer.Option(help="Where the table and figures go.")] = Path("docs"),
+) -> None:
+    """Adapt a demonstration to a displaced door or bottle (paper V-B): PI² (and LQR)."""
+    from lab.experiments import single
+
+    chosen = [c.strip() for c in cases.split(",") if c.strip()]
+    unknown = sorted(set(chosen) - set(single.CASES))
+    if unknown or not chosen:
+        raise typer.BadParameter(f"unknown cases {unknown}; known: {sorted(single.CASES)}")
+    opts = [o.strip() for o in optimisers.split(",") if o.strip()]
+    if not opts or set(opts) - {"pi2", "lqr"}:
+        raise typer.BadParameter(f"optimisers must be pi2 and/or lqr, got {optimisers!r}")
+    calibrations, results = single.run_all(chosen, opts, parse_seeds(seeds), epsilon, workers)
+    report = single.write_report(calibrations, results, out, docs, command_line(), name)
+    typer.echo(f"wrote {report}")
+
+
+@experiment.command("generalization")
+def experiment_generalization(
+    task: Annotated[str, typer.Argument(help="door or bottle.")],
+    seeds: Annotated[str, typer.Option(help="Comma-separated training seeds.")] = "0",
+    poses: Annotated[int, typer.Option(min=1, help="Test poses per evaluation.")] = EVAL_POSES,
+    eval_seed: Annotated[int, typer.Option(min=0, help="Seed of the test poses.")] = EVAL_SEED,
+    final_poses: Annotated[
+        int, typer.Option(min=0, help="Other test poses for each final policy (0: none).")
+    ] = 100,
+    final_seed: Annotated[int, typer.Option(min=0, help="Seed of those poses.")] = FINAL_SEED,
+    workers: Annotated[int, typer.Option(min=1, help="Worker processes per run.")] = 2,
+    set_: SetOpt = None,
+    name: Annotated[
+        str | None, typer.Option(help="Report name (default generalization_TASK).")
+    ] = None,
+    out: Annotated[Path, typer.Option(help="Where the runs go.")] = Path("runs/generalization"),
+    docs: Annotated[Path, typer.Option(help="Where the table and figures go.")] = Path("docs"),
+) -> None:
+    """Global vs local policy sampling on random poses (paper V-C), via the service."""
+    from lab.experiments import generalization
+
+    if task not in ("door", "bottle"):
+        raise typer.BadParameter(f"task must be door or bottle, got {task!r}", param_hint="TASK")
+    name = name or f"generalization_{task}"
+    runs_dir = out / name  # finished runs here are reused, so each report has its own
+    try:
+        generalization.check_final_seed(final_poses, final_seed, eval_seed)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--final-seed") from None
+    result = generalization.run(task, parse_seeds(seeds), runs_dir, poses, eval_seed, workers,
+                                set_ or [], final_poses, final_seed)  # fmt: skip
+    (runs_dir / "result.json").write_text(json.dumps(result))
+    report = generalization.write_report(result, docs, command_line(), name)
+    typer.echo(f"wrote {report}")
+
+
+@experiment.command("imitation")
+def experiment_imitation(
+    task: Annotated[str, typer.Argument(help="door or bottle.")],
+    train_poses: Annotated[
+        str, typer.Option(help="Comma-separated numbers of teacher-labelled training poses.")
+    ] = "5,25,50,150",
+    samples: Annotated[int, typer.Option(min=1, help="Teacher rollouts per training pose.")] = 2,
+    seeds: Annotated[str, typer.Option(help="Comma-separated seeds.")] = "0,1",
+    poses: Annotated[int, typer.Option(min=1, help="Test poses per evaluation.")] = EVAL_POSES,
+    eval_seed: Annotated[int, typer.Option(min=0, help="Seed of the test poses.")] = EVAL_SEED,
+    workers: Annotated[int, typer.Option(min=1, help="Parallel processes.")] = 2,
+    set_: SetOpt = None,
+    name: Annotated[str | None, typer.Option(help="Report name (default imitation_TASK).")] = None,
+    out: Annotated[Path, typer.Option(help="Where raw results go.")] = Path("runs/imitation"),
+    docs: Annotated[Path, typer.Option(help="Where the table and figures go.")] = Path("docs"),
+) -> None:
+    """The imitation ceiling: the preset's network fit to the scripted teacher on P poses."""
+    from lab.experiments import imitation
+    from services.presets import preset
+
+    if task not in ("door", "bottle"):
+        raise typer.BadParameter(f"task must be door or bottle, got {task!r}", param_hint="TASK")
+    sizes = parse_ints(train_poses, "train poses", minimum=1)
+    load_run_config(None, set_, preset(task))  # bad overrides fail here, not in a worker process
+    specs = [
+        imitation.ImitationSpec(task, p, samples, s, poses, eval_seed, tuple(set_ or []))
+        for p in sizes
+        for s in parse_seeds(seeds)
+    ]
+    results = imitation.run_grid(specs, workers)
+    report = imitation.write_report(
+        results, out, docs, command_line(), name or f"imitation_{task}"
+    )
+    typer.echo(f"wrote {report}")
+
+
+
+def register(app: typer.Typer) -> None:
+    """Add the lab's commands to `app` (once; a second call changes nothing)."""
+    if any(group.typer_instance is experiment for group in app.registered_groups):
+        return
+    for command in (steps, rounds, poses):
+        app.command(rich_help_panel=PANEL)(command)
+    app.add_typer(experiment, name="experiment", rich_help_panel=PANEL)
