@@ -208,7 +208,7 @@ def experiment_generalization(
     result = generalization.run(task, parse_seeds(seeds), runs_dir, poses, eval_seed, workers,
                                 set_ or [], final_poses, final_seed)  # fmt: skip
     (runs_dir / "result.json").write_text(json.dumps(result))
-    report = generalization.write_report(result, docs, command_line(), name)
+    report = generalization.write_report(result, docs, command_line(), name, runs_dir)
     typer.echo(f"wrote {report}")
 
 

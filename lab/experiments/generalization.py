@@ -21,7 +21,7 @@ import numpy as np
 from rich.console import Console
 from rich.progress import Progress
 
-from lab.experiments import code_list
+from lab import reports
 from pigps.tasks.registry import effective_options
 from services.checkpoint import load_demos
 from services.config import RunConfig, load_config
@@ -173,103 +173,72 @@ def evaluate_runs(runs: dict[str, list[dict]], poses: int, eval_seed: int, worke
             r["final_success"] = final_by_run[r["run_dir"]]
 
 
-def _overrides(result: dict) -> str:
-    extra = result.get("overrides") or []
-    return ", with " + code_list(extra) if extra else ""
-
-
-def write_report(result: dict, docs: Path, command: str, name: str | None = None) -> Path:
-    from lab.plots import plot_curves
-
-    task = result["task"]
-    runs = result["runs"]
-    name = name or f"generalization_{task}"
-    train = {VARIANTS[v]: np.array([[float(m["success_rate"]) for m in r["metrics"]]
-                                    for r in runs[v]]) for v in VARIANTS}  # fmt: skip
-    evals = {VARIANTS[v]: np.array([r["eval_success"] for r in runs[v]]) for v in VARIANTS}
-    local_final = float(evals[VARIANTS["local"]][:, -1].mean())
-    fig_train = docs / "figures" / f"{name}_training.png"
-    fig_eval = docs / "figures" / f"{name}_eval.png"
-    plot_curves(fig_train, {VARIANTS["global"]: train[VARIANTS["global"]]},
-                title=f"{task}: success of the training samples", xlabel="iteration",
-                ylabel="success rate",
-                dashed={"local sampling, final (test poses)": local_final})  # fmt: skip
-    plot_curves(fig_eval, evals, title=f"{task}: noiseless policy on {result['poses']} test poses",
-                xlabel="iteration", ylabel="success rate")  # fmt: skip
-    rows = []
+def report_data(result: dict, command: str, name: str) -> dict:
+    """The numbers of the report, from the runs' metrics and evaluations."""
+    task, runs = result["task"], result["runs"]
+    variants = []
     for v in VARIANTS:
-        e = evals[VARIANTS[v]]
-        times = [sum(float(m["wall_s"]) for m in r["metrics"]) for r in runs[v]]
-        samples = [sum(int(float(m["samples"])) for m in r["metrics"]) for r in runs[v]]
+        e = np.array([r["eval_success"] for r in runs[v]])
         mean = e.mean(axis=0)
         best = int(np.argmax(mean))
-        final = ""
+        metrics = [row for r in runs[v] for row in r["metrics"]]
+        row = {
+            "label": VARIANTS[v],
+            "seeds": len(e),
+            "after_init": float(e[:, 1].mean()),
+            "final_mean": float(e[:, -1].mean()),
+            "final_std": float(e[:, -1].std()),
+            "best_mean": float(mean[best]),
+            "best_iteration": best + 1,
+            "per_iteration": mean.tolist(),
+            "samples": float(np.mean([sum(int(float(m["samples"])) for m in r["metrics"])
+                                      for r in runs[v]])),
+            "wall_s": float(np.mean([sum(float(m["wall_s"]) for m in r["metrics"])
+                                     for r in runs[v]])),
+            "split": {k: sum(float(m[k]) for m in metrics)
+                      for k in ("wall_s", "rollout_s", "pi2_s", "fit_s", "learner_idle_s")},
+        }
         if "final_poses" in result:
-            f = np.array([r["final_success"] for r in runs[v]])
-            final = f" {f.mean():.1%} ± {f.std():.1%} ({', '.join(f'{x:.0%}' for x in f)}) |"
-        rows.append(
-            f"| {VARIANTS[v]} | {len(e)} | {e[:, 1].mean():.1%} | {e[:, -1].mean():.1%} "
-            f"± {e[:, -1].std():.1%} |{final} {mean[best]:.1%} (iteration {best + 1}) | "
-            f"{' '.join(f'{x:.2f}' for x in mean)} | {np.mean(samples):.0f} | "
-            f"{np.mean(times):.0f} s |"
-        )
-    split_rows = []
-    for v in VARIANTS:
-        m = [row for r in runs[v] for row in r["metrics"]]
-        total = sum(float(x["wall_s"]) for x in m)
-        parts = {k: sum(float(x[k]) for x in m) for k in ("pi2_s", "fit_s", "learner_idle_s")}
-        rollout = sum(float(x["rollout_s"]) for x in m)
-        split_rows.append(
-            f"| {VARIANTS[v]} | {total:.0f} s | {rollout:.0f} s | {parts['pi2_s']:.0f} s | "
-            f"{parts['fit_s']:.0f} s | {parts['learner_idle_s']:.0f} s |"
-        )
-    seeds = sorted({r["seed"] for v in VARIANTS for r in runs[v]})
-    columns = [
-        "variant", "seeds", "test success after initialisation", "final test success",
-        "best mean", "mean per iteration", "samples", "wall-clock",
-    ]  # fmt: skip
-    final_note = ""
+            other = np.array([r["final_success"] for r in runs[v]])
+            row.update(other=other.tolist(), other_mean=float(other.mean()),
+                       other_std=float(other.std()))
+        variants.append(row)
+    columns = ["variant", "seeds", "test success after initialisation", "final test success",
+               "best mean", "mean per iteration", "samples", "wall-clock"]
     if "final_poses" in result:
         columns.insert(4, f"final, on {result['final_poses']} other poses (per seed)")
-        final_note = (
-            f"\nThe final policies are also evaluated on {result['final_poses']} other random"
-            f" poses\n(evaluation seed {result['final_seed']}): {result['poses']} poses resolve"
-            " a success rate only\nto about ±9 points."
-        )
-    header = "| " + " | ".join(columns) + " |\n" + "|---" * len(columns) + "|"
-    text = f"""# Generalisation on random {task} poses (paper V-C)
+    return {
+        "task": task,
+        "command": command,
+        "seeds": sorted({r["seed"] for v in VARIANTS for r in runs[v]}),
+        "poses": result["poses"],
+        "eval_seed": result["eval_seed"],
+        "final_poses": result.get("final_poses", 0),
+        "final_seed": result.get("final_seed"),
+        "overrides": result.get("overrides") or [],
+        "columns": columns,
+        "variants": variants,
+        "figures": {"training": f"{name}_training.png", "eval": f"{name}_eval.png"},
+    }
 
-Produced by `{command}`:
 
-```
-{command}
-```
+def write_report(result: dict, docs: Path, command: str, name: str, data_dir: Path) -> Path:
+    """The figures and docs/NAME.md, rendered from `report_data` (saved in DATA_DIR)."""
+    from lab.plots import plot_curves
 
-Training seeds {seeds}; each run goes through the distributed service (learner and
-2 worker processes over Zenoh on loopback). The state-based global policy is
-initialised with 2 iterations of local policy sampling on the 5 demonstrated poses,
-then trained either with **global policy sampling** (5 new random poses x 10 samples
-per iteration) or with **local policy sampling** (the same 5 poses). Every
-iteration's checkpoint is evaluated without noise on the same {result["poses"]} random
-test poses of the full range (evaluation seed {result["eval_seed"]}, a stream
-training never draws from).{final_note} The configuration of each run is its
-`config.json` (preset `{task}` of `services/presets.py`{_overrides(result)}).
-
-{header}
-{chr(10).join(rows)}
-
-Wall-clock and the split below come from each run's `metrics.csv`; other work shared
-the 2 cores while these ran, so for timing see `python -m benchmarks.bench_door_run`
-in [benchmarks.md](benchmarks.md). Where the time went (summed over runs; rollout
-time is summed over the 2 workers):
-
-| variant | wall-clock | rollouts (worker time) | PI² steps | supervised fits | learner waiting |
-|---|---|---|---|---|---|
-{chr(10).join(split_rows)}
-
-![training samples](figures/{fig_train.name})
-![test poses](figures/{fig_eval.name})
-"""
-    report = docs / f"{name}.md"
-    report.write_text(text)
-    return report
+    data = report_data(result, command, name)
+    runs = result["runs"]
+    train = {VARIANTS[v]: np.array([[float(m["success_rate"]) for m in r["metrics"]]
+                                    for r in runs[v]]) for v in VARIANTS}
+    evals = {VARIANTS[v]: np.array([r["eval_success"] for r in runs[v]]) for v in VARIANTS}
+    local_final = float(evals[VARIANTS["local"]][:, -1].mean())
+    figures = docs / "figures"
+    global_train = {VARIANTS["global"]: train[VARIANTS["global"]]}
+    plot_curves(figures / data["figures"]["training"], global_train,
+                title=f"{data['task']}: success of the training samples", xlabel="iteration",
+                ylabel="success rate",
+                dashed={"local sampling, final (test poses)": local_final})
+    plot_curves(figures / data["figures"]["eval"], evals,
+                title=f"{data['task']}: noiseless policy on {result['poses']} test poses",
+                xlabel="iteration", ylabel="success rate")
+    return reports.write_report("generalization.md.j2", data, docs, name, data_dir)

@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from rich.progress import Progress
 
-from lab.experiments import code_list
+from lab import reports
 from pigps.mdgps import derive_seed
 
 if TYPE_CHECKING:
@@ -118,62 +118,49 @@ def run_grid(specs: list[ImitationSpec], workers: int) -> list[dict]:
     return results
 
 
-def _overrides(spec: dict) -> str:
-    extra = spec.get("overrides") or []
-    return f" Preset overrides: {code_list(extra)}." if extra else ""
-
-
-def write_report(results: list[dict], out: Path, docs: Path, command: str,
-                 name: str) -> Path:  # fmt: skip
-    from lab.plots import plot_curves
-
-    out.mkdir(parents=True, exist_ok=True)
-    (out / f"{name}.json").write_text(json.dumps(results, indent=1))
-    task = results[0]["spec"]["task"]
+def _by_size(results: list[dict]) -> tuple[list[int], list[int], np.ndarray, np.ndarray]:
+    """-> training-pose counts, seeds, test and training success: [seeds, counts]."""
     sizes = sorted({r["spec"]["train_poses"] for r in results})
     seeds = sorted({r["spec"]["seed"] for r in results})
     by = {(r["spec"]["train_poses"], r["spec"]["seed"]): r for r in results}
     test = np.array([[by[p, s]["test_success"] for p in sizes] for s in seeds])
     train = np.array([[by[p, s]["train_success"] for p in sizes] for s in seeds])
-    figure = docs / "figures" / f"{name}.png"
-    plot_curves(figure, {"test poses": test, "training poses": train}, x=np.array(sizes),
-                title=f"{task}: teacher imitation", xlabel="training poses (teacher-labelled)",
-                ylabel="success rate")  # fmt: skip
+    return sizes, seeds, test, train
+
+
+def report_data(results: list[dict], command: str, name: str) -> dict:
+    """The numbers of the report: success on test and training poses per training-set size."""
+    sizes, seeds, test, train = _by_size(results)
     first = results[0]["spec"]
-    rows = [
-        f"| {p} | {first['samples']} | {test[:, j].mean():.1%} ± {test[:, j].std():.1%} | "
-        f"{train[:, j].mean():.1%} | "
-        f"{np.mean([by[p, s]['fit_final_loss'] for s in seeds]):.2f} |"
-        for j, p in enumerate(sizes)
-    ]
-    columns = ["training poses", "rollouts per pose", "test success (mean ± std over seeds)",
-               "training-pose success", "final fit loss"]  # fmt: skip
-    header = "| " + " | ".join(columns) + " |\n" + "|---" * len(columns) + "|"
-    text = f"""# Imitation ceiling on random {task} poses
+    loss = {p: [r["fit_final_loss"] for r in results if r["spec"]["train_poses"] == p]
+            for p in sizes}
+    return {
+        "command": command,
+        "task": first["task"],
+        "samples": first["samples"],
+        "test_poses": first["test_poses"],
+        "eval_seed": first["eval_seed"],
+        "seeds": seeds,
+        "overrides": list(first.get("overrides") or []),
+        "rows": [
+            {"train_poses": p, "test_mean": float(test[:, j].mean()),
+             "test_std": float(test[:, j].std()), "train_mean": float(train[:, j].mean()),
+             "fit_loss": float(np.mean(loss[p]))}
+            for j, p in enumerate(sizes)
+        ],
+        "figure": f"{name}.png",
+    }
 
-Produced by `{command}`:
 
-```
-{command}
-```
+def write_report(results: list[dict], out: Path, docs: Path, command: str, name: str) -> Path:
+    """The fits' results in OUT, the figure and docs/NAME.md (data in OUT too)."""
+    from lab.plots import plot_curves
 
-The {task} preset's network and supervised fit (`services/presets.py`), fitted to the
-scripted teacher on P random training poses: {first["samples"]} noisy rollout(s) of each
-pose's demonstration controller, labelled with the controller's mean action at every
-visited state. Evaluated without noise on the {first["test_poses"]} test poses of the
-generalisation experiment (evaluation seed {first["eval_seed"]}), and on the training
-poses (the first {first["test_poses"]} of them). Seeds {seeds}: each draws its own
-training poses, noise and network.{_overrides(first)}
-
-This is **not PI-GPS**: it needs a teacher on every pose, where PI-GPS has 5
-demonstrations. It tells how much of the gap to 100% the network and its fit leave
-with good data on many poses, and so how much is the data PI-GPS collects.
-
-{header}
-{chr(10).join(rows)}
-
-![imitation]({figure.relative_to(docs).as_posix()})
-"""
-    report = docs / f"{name}.md"
-    report.write_text(text)
-    return report
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"{name}.json").write_text(json.dumps(results, indent=1))
+    data = report_data(results, command, name)
+    sizes, _, test, train = _by_size(results)
+    plot_curves(docs / "figures" / data["figure"], {"test poses": test, "training poses": train},
+                x=np.array(sizes), title=f"{data['task']}: teacher imitation",
+                xlabel="training poses (teacher-labelled)", ylabel="success rate")
+    return reports.write_report("imitation.md.j2", data, docs, name, out)

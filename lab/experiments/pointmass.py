@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 from rich.progress import Progress
 
+from lab import reports
 from pigps.config import AlgorithmConfig, PolicyConfig
 from pigps.driver import evaluate_policy, train_in_process
 from pigps.mdgps import MDGPS
@@ -119,23 +120,58 @@ def select(results: list[dict]) -> dict[str, dict[str, dict]]:
     return chosen
 
 
+TITLES = {
+    "final": "Runs chosen by lowest mean cost at the last iteration",
+    "all": "Runs chosen by lowest mean cost over all iterations",
+}
+
+
+def report_data(results: list[dict], command: str, raw: Path) -> dict:
+    """The numbers of the report: per method and criterion, the chosen grid point's costs."""
+    chosen = select(results)
+    rows = []
+    for m in METHODS:
+        for criterion in TITLES:
+            c = chosen[m][criterion]
+            sc, pc = c["sample_cost"], c["policy_cost"]
+            rows.append({
+                "method": METHODS[m],
+                "criterion": criterion,
+                "epsilon": c["epsilon"],
+                "lr": c["lr"],
+                "sample_cost_last": float(sc[:, -1].mean()),
+                "sample_cost_last_std": float(sc[:, -1].std()),
+                "sample_cost_mean": float(sc.mean()),
+                "policy_cost_last": float(pc[:, -1].mean()),
+                "policy_cost_last_std": float(pc[:, -1].std()),
+                "jumps": int(np.sum(np.diff(sc, axis=1) > 0.5 * sc[:, 1:])),
+            })
+    return {
+        "command": command,
+        "seeds": sorted({r["spec"]["seed"] for r in results}),
+        "iterations": results[0]["spec"]["iterations"],
+        "samples": results[0]["spec"]["samples"],
+        "epsilons": list(EPSILONS),
+        "learning_rates": [f"{lr:g}" for lr in LEARNING_RATES],
+        "chosen": rows,
+        "raw": str(raw),
+    }
+
+
 def write_report(results: list[dict], out: Path, docs: Path, command: str) -> Path:
+    """Every run's curves in OUT, the figures and docs/pointmass.md (data in OUT too)."""
     from lab.plots import plot_curves
 
     out.mkdir(parents=True, exist_ok=True)
-    (out / "pointmass_runs.json").write_text(json.dumps(results))
+    raw = out / "pointmass_runs.json"
+    raw.write_text(json.dumps(results))
     chosen = select(results)
-    figures = docs / "figures"
-    titles = {
-        "final": "Runs chosen by lowest mean cost at the last iteration",
-        "all": "Runs chosen by lowest mean cost over all iterations",
-    }
     samples = results[0]["spec"]["samples"]
-    for criterion, title in titles.items():
+    for criterion, title in TITLES.items():
         curves = {METHODS[m]: chosen[m][criterion]["sample_cost"] for m in METHODS}
         n_iter = next(iter(curves.values())).shape[1]
         plot_curves(
-            figures / f"pointmass_{criterion}.png",
+            docs / "figures" / f"pointmass_{criterion}.png",
             curves,
             x=np.arange(1, n_iter + 1) * samples,
             title=title,
@@ -143,56 +179,5 @@ def write_report(results: list[dict], out: Path, docs: Path, command: str) -> Pa
             ylabel="mean trajectory cost",
             logy=True,
         )
-    seeds = sorted({r["spec"]["seed"] for r in results})
-    rows = []
-    for m in METHODS:
-        for criterion in titles:
-            c = chosen[m][criterion]
-            sc, pc = c["sample_cost"], c["policy_cost"]
-            rows.append(
-                f"| {METHODS[m]} | {criterion} | {c['epsilon']} | {c['lr']:g} | "
-                f"{sc[:, -1].mean():.2f} ± {sc[:, -1].std():.2f} | {sc.mean():.2f} | "
-                f"{pc[:, -1].mean():.2f} ± {pc[:, -1].std():.2f} | "
-                f"{int(np.sum(np.diff(sc, axis=1) > 0.5 * sc[:, 1:]))} |"
-            )
-    n_iter = results[0]["spec"]["iterations"]
-    columns = [
-        "method", "chosen by", "epsilon", "lr", "sample cost, last iteration",
-        "sample cost, mean over iterations", "noiseless policy cost, last", "cost jumps (>50%)",
-    ]  # fmt: skip
-    header = "| " + " | ".join(columns) + " |\n" + "|---" * len(columns) + "|"
-    text = f"""# Point mass: PI-GPS vs PI-GPS-W vs REPS (paper V-B, Simulation)
-
-Produced by `{command}`:
-
-```
-{command}
-```
-
-Seeds {seeds}; {n_iter} iterations of {samples} samples on one instance (goal at the
-centre of the goal range); grid: KL bound epsilon in {list(EPSILONS)} x learning rate in
-{[f"{lr:g}" for lr in LEARNING_RATES]}; network 2 x 40 ReLU; initial variance 1.0.
-All three methods sample the noisy global policy (`after_init = "global_fixed"`):
-
-- **PI-GPS**: per-time-step PI² step against the global policy, the network fit to the
-  optimised local controls, precision-weighted.
-- **PI-GPS-W**: the same PI² step, but the network fit to the raw sampled controls
-  weighted by the per-sample probabilities P_it.
-- **REPS**: no local policy; one temperature per trajectory (episodic KL bound), the
-  network fit to the samples reweighted by those probabilities.
-
-{header}
-{chr(10).join(rows)}
-
-Mean ± std over seeds. "Cost jumps" counts iteration-to-iteration increases of more
-than 50% across the chosen runs: a measure of the instability the paper describes.
-
-![chosen at the last iteration](figures/pointmass_final.png)
-![chosen over all iterations](figures/pointmass_all.png)
-
-Raw curves of every grid point: `{out / "pointmass_runs.json"}` (not committed;
-rerun the command).
-"""
-    report = docs / "pointmass.md"
-    report.write_text(text)
-    return report
+    data = report_data(results, command, raw)
+    return reports.write_report("pointmass.md.j2", data, docs, "pointmass", out)

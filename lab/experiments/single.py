@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 from rich.progress import Progress
 
+from lab import reports
 from services.presets import PRESETS
 
 VARIANCES = (1.0, 3.0, 5.0, 10.0)  # candidates shown in the calibration table
@@ -162,140 +163,96 @@ def run_all(
     return calibrations, results
 
 
-def _lqr_section(rows: list[str]) -> str:
-    if not rows:
-        return ""
-    return f"""
-## What the LQR optimiser's model predicted
-
-After each LQR step the next samples show whether the step's predicted improvement
-(under the fitted dynamics and quadratic cost) materialised. Median realised/predicted
-ratio over all steps and seeds, the number of steps that made things worse, and the KL
-bound multiplier at the end (the adaptation shrinks it towards 0.1 when predictions fail):
-
-| case | steps | realised / predicted (median) | steps that got worse | final multiplier |
-|---|---|---|---|---|
-{chr(10).join(rows)}
-"""
+LABELS = {"pi2": "PI²", "lqr": "LQR"}
 
 
-def write_report(
-    calibrations: list[dict], results: list[dict], out: Path, docs: Path, command: str,
-    name: str = "single_instance",
-) -> Path:  # fmt: skip
-    from lab.plots import plot_curves
-
-    out.mkdir(parents=True, exist_ok=True)
-    (out / f"{name}.json").write_text(json.dumps({"calibrations": calibrations, "runs": results}))
-    labels = {"pi2": "PI²", "lqr": "LQR"}
-    by_case: dict[str, dict[str, np.ndarray]] = {}
-    for r in results:
-        run = r["run"]
-        by_case.setdefault(run["case"], {}).setdefault(run["optimiser"], []).append(r["success"])
-    rows, figures, cost_rows = [], [], []
-    costs_by: dict[tuple[str, str], list] = {}
+def report_data(calibrations: list[dict], results: list[dict], command: str, raw: Path) -> dict:
+    """The numbers of the report: calibration, success and cost per case and optimiser,
+    and what the LQR optimiser's model predicted."""
+    success: dict[tuple[str, str], list] = {}
+    costs: dict[tuple[str, str], list] = {}
     traces: dict[str, list] = {}
     for r in results:
         key = (r["run"]["case"], r["run"]["optimiser"])
-        costs_by.setdefault(key, []).append(r["cost"])
+        success.setdefault(key, []).append(r["success"])
+        costs.setdefault(key, []).append(r["cost"])
         if r["trace"]:
             traces.setdefault(r["run"]["case"], []).append(r["trace"])
-    for (case_key, opt), values in costs_by.items():
+    cost_rows = []
+    for (case_key, opt), values in costs.items():
         c = np.array(values)
-        cost_rows.append(
-            f"| {CASES[case_key].name} | {labels[opt]} | {c[:, 0].mean():.2f} | "
-            f"{c[:, -1].mean():.2f} ± {c[:, -1].std():.2f} | {c.min(axis=1).mean():.2f} |"
-        )
-    trace_rows = []
+        cost_rows.append({
+            "case": CASES[case_key].name, "optimiser": LABELS[opt], "first": float(c[:, 0].mean()),
+            "last": float(c[:, -1].mean()), "last_std": float(c[:, -1].std()),
+            "best": float(c.min(axis=1).mean()),
+        })
+    lqr = []
     for case_key, runs in traces.items():
         steps = [s for run in runs for s in run if s["predicted_gain"] is not None]
-        realised = [
-            s["actual_gain"] / s["predicted_gain"] for s in steps if s["predicted_gain"] > 0
-        ]
-        final_mult = [run[-1]["multiplier"] for run in runs]
-        trace_rows.append(
-            f"| {CASES[case_key].name} | {len(steps)} | "
-            f"{np.median(realised) if realised else float('nan'):.2f} | "
-            f"{sum(1 for s in steps if s['actual_gain'] < 0)} | {np.mean(final_mult):.2f} |"
-        )
+        realised = [s["actual_gain"] / s["predicted_gain"] for s in steps
+                    if s["predicted_gain"] > 0]
+        lqr.append({
+            "case": CASES[case_key].name, "steps": len(steps),
+            "realised": float(np.median(realised)) if realised else float("nan"),
+            "worse": sum(1 for s in steps if s["actual_gain"] < 0),
+            "multiplier": float(np.mean([run[-1]["multiplier"] for run in runs])),
+        })
+    success_rows = []
+    for (case_key, opt), values in success.items():
+        mean = np.array(values).mean(axis=0)
+        success_rows.append({
+            "case": CASES[case_key].name, "optimiser": LABELS[opt], "seeds": len(values),
+            "per_iteration": mean.tolist(),
+            "first_full": next((i + 1 for i, m in enumerate(mean) if m >= 0.999), None),
+        })
+    cases_by_task = {CASES[r["run"]["case"]].task: CASES[r["run"]["case"]] for r in results}
+    exploration = [
+        f"{task}: noise smoothed over {c.noise_smoothing:g} steps, covariance damping "
+        f"{c.covariance_damping:g}"
+        if c.noise_smoothing or c.covariance_damping
+        else f"{task}: white noise, the weighted covariance itself"
+        for task, c in cases_by_task.items()
+    ]
+    return {
+        "command": command,
+        "seeds": sorted({r["run"]["seed"] for r in results}),
+        "epsilon": results[0]["run"]["epsilon"],
+        "exploration": exploration,
+        "calibration_samples": CALIBRATION_SAMPLES,
+        "calibration_seed": CALIBRATION_SEED,
+        "calibrations": [
+            {"case": CASES[c["case"]].name, "variance": c["variance"],
+             "rates": [{"variance": float(v), "touched": t, "success": s}
+                       for v, (t, s) in c["rates"].items()]}
+            for c in calibrations
+        ],
+        "success": success_rows,
+        "costs": cost_rows,
+        "lqr": lqr,
+        "raw": str(raw),
+    }
+
+
+def write_report(calibrations: list[dict], results: list[dict], out: Path, docs: Path,
+                 command: str, name: str = "single_instance") -> Path:
+    """The raw results in OUT, a figure per case and docs/NAME.md (data in OUT too)."""
+    from lab.plots import plot_curves
+
+    out.mkdir(parents=True, exist_ok=True)
+    raw = out / f"{name}.json"
+    raw.write_text(json.dumps({"calibrations": calibrations, "runs": results}))
+    data = report_data(calibrations, results, command, raw)
+    by_case: dict[str, dict[str, list]] = {}
+    for r in results:
+        run = r["run"]
+        by_case.setdefault(run["case"], {}).setdefault(run["optimiser"], []).append(r["success"])
+    data["figures"] = []
     for case_key, per_opt in by_case.items():
         case = CASES[case_key]
-        curves = {labels[o]: np.array(v) for o, v in per_opt.items()}
         fig = docs / "figures" / f"{name}_{case_key}.png"
-        plot_curves(fig, curves, title=f"Single instance: {case.name}", xlabel="iteration",
+        plot_curves(fig, {LABELS[o]: np.array(v) for o, v in per_opt.items()},
+                    title=f"Single instance: {case.name}", xlabel="iteration",
                     ylabel="success rate of the iteration's samples",
-                    x=np.arange(1, case.iterations + 1))  # fmt: skip
-        figures.append(f"![{case.name}](figures/{fig.name})")
-        for label, values in curves.items():
-            mean = values.mean(axis=0)
-            first_full = next((i + 1 for i, m in enumerate(mean) if m >= 0.999), None)
-            per_iter = " ".join(f"{m:.2f}" for m in mean)
-            rows.append(
-                f"| {case.name} | {label} | {len(values)} | {per_iter} | "
-                f"{first_full if first_full else 'never'} |"
-            )
-    seeds = sorted({r["run"]["seed"] for r in results})
-    cal_rows = [
-        f"| {CASES[c['case']].name} | {c['variance']:g} | "
-        + ", ".join(
-            f"{v:g}: {t:.0%} touched / {s:.0%} success"
-            for v, (t, s) in ((float(k), tuple(x)) for k, x in c["rates"].items())
-        )
-        + " |"
-        for c in calibrations
-    ]
-    epsilon = results[0]["run"]["epsilon"]
-    exploration = "; ".join(
-        f"{task}: noise smoothed over {c.noise_smoothing:g} steps, covariance damping "
-        f"{c.covariance_damping:g}" if c.noise_smoothing or c.covariance_damping
-        else f"{task}: white noise, the weighted covariance itself"
-        for task, c in {CASES[r["run"]["case"]].task: CASES[r["run"]["case"]]
-                        for r in results}.items()
-    )  # fmt: skip
-    text = f"""# Single-instance adaptation (paper V-B)
-
-Produced by `{command}`:
-
-```
-{command}
-```
-
-Seeds {seeds}; 10 samples per iteration; KL bound epsilon = {epsilon:g}; the feedback
-gains K of the demonstration stay fixed and the optimiser learns the feedforward
-torques and covariances. The demonstration is the scripted one of the nominal pose; the
-object is displaced before the first iteration. The exploration is each task's preset
-(`services/presets.py`): {exploration}.
-
-## Initial noise
-
-Torque-noise variance (Nm², every joint), set by hand per case as in the paper, which
-asks that at least 10% of samples touch the object. The calibration column is measured
-by the command: for each candidate variance, the share of {CALIBRATION_SAMPLES} samples
-(seed {CALIBRATION_SEED}) that touch the object (door: handle turned or door moved;
-bottle: lifted 1 cm) and that succeed.
-
-| case | variance | calibration (variance: touched / success) |
-|---|---|---|
-{chr(10).join(cal_rows)}
-
-## Success rate per iteration
-
-Mean over seeds of the fraction of each iteration's 10 samples that succeed.
-
-| case | optimiser | seeds | success per iteration | first iteration at 100% |
-|---|---|---|---|---|
-{chr(10).join(rows)}
-
-Mean trajectory cost of each iteration's samples:
-
-| case | optimiser | first iteration | last iteration | best iteration (mean over seeds) |
-|---|---|---|---|---|
-{chr(10).join(cost_rows)}
-
-{chr(10).join(figures)}
-{_lqr_section(trace_rows)}
-Raw results: `{out / (name + ".json")}` (not committed; rerun the command).
-"""
-    report = docs / f"{name}.md"
-    report.write_text(text)
-    return report
+                    x=np.arange(1, case.iterations + 1))
+        data["figures"].append({"case": case.name, "file": fig.name})
+    return reports.write_report("single_instance.md.j2", data, docs, name, out)

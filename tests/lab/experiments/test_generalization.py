@@ -1,5 +1,6 @@
 """Reusing finished runs: only those trained with this configuration and demonstrations."""
 
+import json
 from pathlib import Path
 
 import numpy as np
@@ -69,15 +70,17 @@ def test_the_report_shows_the_final_policies_on_more_poses_when_evaluated(tmp_pa
     from lab.experiments.generalization import write_report
 
     text = write_report(_result(final=True), tmp_path, "pigps experiment generalization door",
-                        "g").read_text()  # fmt: skip
+                        "g", tmp_path / "runs").read_text()  # fmt: skip
     assert "final, on 100 other poses (per seed)" in text
     assert "evaluation seed 4242" in text
     global_row = next(line for line in text.splitlines() if line.startswith("| global"))
     assert "| 91.0% ± 1.0% (90%, 92%) |" in global_row
     assert "| 95.0% ± 5.0% |" in global_row  # the 30 test poses' final success
-    plain = write_report(_result(final=False), tmp_path, "cmd", "h").read_text()
+    plain = write_report(_result(final=False), tmp_path, "cmd", "h", tmp_path / "runs").read_text()
     assert "other poses" not in plain
     assert (tmp_path / "figures" / "g_eval.png").exists()
+    data = json.loads((tmp_path / "runs" / "g.report.json").read_text())
+    assert data["variants"][0]["other"] == [0.9, 0.92]  # the page's numbers, as data
 
 
 def _pointmass_run(run_dir: Path, iterations: int) -> dict:
