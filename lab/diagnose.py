@@ -20,8 +20,8 @@ import numpy as np
 from safetensors import safe_open
 
 from pigps.actors import controller_actor, policy_actor
+from pigps.interfaces import Actor
 from pigps.policy import GlobalPolicy
-from pigps.types import Actor
 from services.checkpoint import INSTANCES, read_arrays, read_instances
 from services.evaluate import checkpoint_path, load_policy, run_config
 

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from pigps.interfaces import Actor
 from pigps.lingauss import LinearGaussianController
 from pigps.policy import GlobalPolicy
-from pigps.types import Actor
 
 
 def controller_actor(controller: LinearGaussianController) -> Actor:

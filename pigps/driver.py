@@ -7,24 +7,14 @@ same results, because a rollout depends only on its request and the policy array
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Protocol
 
 import numpy as np
 
 from pigps.actors import controller_actor, policy_actor, residual_actor
+from pigps.interfaces import Actor, Simulator
 from pigps.mdgps import MDGPS, IterationReport, RolloutRequest
 from pigps.policy import GlobalPolicy
 from pigps.samples import SampleBatch, standard_noise
-from pigps.tasks.spec import TaskSpec
-from pigps.types import Actor
-
-
-class Simulator(Protocol):
-    spec: TaskSpec
-
-    def rollout(self, params: np.ndarray, actor: Actor, noise: np.ndarray) -> SampleBatch:
-        """Roll out noise.shape[0] samples in lockstep on the instance `params`."""
-        ...
 
 
 def request_actor(request: RolloutRequest, policy: GlobalPolicy) -> Actor:

@@ -85,6 +85,10 @@ class LinearGaussianController:
 
     @classmethod
     def from_arrays(cls, arrays: dict[str, np.ndarray]) -> LinearGaussianController:
+        """The inverse of `to_arrays`; ValueError if an array is missing or invalid."""
+        missing = sorted({"K", "k", "C"} - set(arrays))
+        if missing:
+            raise ValueError(f"the controller lacks arrays {missing}")
         return cls(K=arrays["K"], k=arrays["k"], C=arrays["C"])
 
 

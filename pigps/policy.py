@@ -180,7 +180,9 @@ class GlobalPolicy:
         return arrays
 
     def load_arrays(self, arrays: dict[str, np.ndarray]) -> None:
-        """Load `to_arrays` output; raises ValueError on a missing, extra or misshapen array."""
+        """Load `to_arrays` output; raises ValueError on a missing, extra or misshapen array,
+        non-finite values or a covariance that is not positive definite, before changing
+        anything (`pigps.interfaces.ArrayState`)."""
         expected = self.to_arrays()
         if set(arrays) != set(expected):
             missing = sorted(set(expected) - set(arrays))
@@ -192,6 +194,8 @@ class GlobalPolicy:
                 raise ValueError(f"policy array {name}: shape {a.shape}, expected {ref.shape}")
             if a.dtype.kind == "f" and not np.isfinite(a).all():
                 raise ValueError(f"policy array {name} has non-finite values")
+        cov = np.array(arrays["cov"], dtype=np.float64)
+        np.linalg.cholesky(cov)  # LinAlgError (a ValueError) if not positive definite
         state = {
             name[len(_NET_PREFIX) :]: torch.from_numpy(np.array(arrays[name], dtype=np.float32))
             for name in expected
@@ -200,8 +204,6 @@ class GlobalPolicy:
         self.net.load_state_dict(state)
         self.obs_mean = np.array(arrays["obs_mean"], dtype=np.float64)
         self.obs_scale = np.array(arrays["obs_scale"], dtype=np.float64)
-        cov = np.array(arrays["cov"], dtype=np.float64)
-        np.linalg.cholesky(cov)  # raises LinAlgError if not positive definite
         self.cov = cov
         self.normaliser_fitted = bool(arrays["normaliser_fitted"])
 

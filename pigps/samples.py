@@ -68,4 +68,14 @@ class SampleBatch:
                 raise ValueError(f"sample batch {name} has non-finite values")
 
     def to_arrays(self) -> dict[str, np.ndarray]:
-        return {k: getattr(self, k) for k in ("X", "U", "O", "costs", "success")}
+        return {k: getattr(self, k) for k in _FIELDS}
+
+    @classmethod
+    def from_arrays(cls, arrays: dict[str, np.ndarray]) -> SampleBatch:
+        """The inverse of `to_arrays`; ValueError if the names are not the batch's."""
+        if set(arrays) != set(_FIELDS):
+            raise ValueError(f"a sample batch has arrays {list(_FIELDS)}, got {sorted(arrays)}")
+        return cls(**arrays)
+
+
+_FIELDS = ("X", "U", "O", "costs", "success")

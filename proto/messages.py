@@ -76,6 +76,8 @@ class RolloutJob(Message):
     covariance scaled by `noise_scale`, or, given a `controller` (a later PI² round), the
     global policy's mean plus the controller's action. The explicit noise comes from
     `seed`, filtered over time with a Gaussian of `noise_smoothing` steps (0: white).
+    `round`: the PI² round of the iteration it belongs to (`algorithm.pi2_rounds`).
+    The algorithm's form of a job is `pigps.mdgps.RolloutRequest` (`workers.wire`).
     """
 
     kind: Literal["job"] = "job"
@@ -88,7 +90,7 @@ class RolloutJob(Message):
     seed: Count
     noise_scale: Annotated[float, Field(ge=0)]
     noise_smoothing: Annotated[float, Field(ge=0, le=50)] = 0.0
-    lease_s: Annotated[float, Field(gt=0)]
+    round: Annotated[int, Field(ge=0, le=1_000)] = 0
     controller: ArrayMap | None = None
 
 

@@ -8,17 +8,20 @@ from __future__ import annotations
 import threading
 from pathlib import Path
 
+from pigps.interfaces import RequestHandler
 from services.config import RunConfig
 from services.learner import Learner
 from workers.worker import Worker, WorkerStats
 
 
 class LocalLink:
-    def __init__(self, learner: Learner):
-        self.learner = learner
+    """A `WorkerLink` that calls the learner's `handle` directly."""
+
+    def __init__(self, handler: RequestHandler):
+        self.handler = handler
 
     def request(self, endpoint: str, payload: bytes, timeout: float) -> bytes:
-        return self.learner.handle(endpoint, payload)
+        return self.handler.handle(endpoint, payload)
 
     def latest_policy(self) -> bytes | None:
         return None

@@ -22,7 +22,7 @@ from pigps.mdgps import MDGPS, RESUME_ONLY, IterationReport, RolloutRequest
 from pigps.policy import FitInterrupted
 from pigps.samples import SampleBatch
 from pigps.tasks.registry import task_definition
-from proto.arrays import WireArray, pack_arrays
+from proto.arrays import pack_arrays
 from proto.codec import DecodeError, Limits, decode, encode
 from proto.messages import (
     ENDPOINTS,
@@ -53,6 +53,7 @@ from services.checkpoint import (
 from services.config import RunConfig, save_config
 from services.jobs import JobBoard, Outcome, job_id
 from services.provenance import record_environment
+from workers.wire import job_from_request
 
 log = logging.getLogger("pigps.learner")
 
@@ -175,21 +176,7 @@ class Learner:
             self._jobs = {job_id(r.iteration, r.instance, r.round): self._job(r) for r in plan}
 
     def _job(self, r: RolloutRequest) -> RolloutJob:
-        return RolloutJob(
-            run_id=self.config.run_id,
-            policy_version=r.policy_version,
-            job_id=job_id(r.iteration, r.instance, r.round),
-            iteration=r.iteration,
-            instance=r.instance,
-            params=WireArray.of(r.params),
-            mode=r.mode,
-            n_samples=r.n_samples,
-            seed=r.seed,
-            noise_scale=r.noise_scale,
-            noise_smoothing=r.noise_smoothing,
-            lease_s=self.config.service.lease_s,
-            controller=pack_arrays(r.controller.to_arrays()) if r.controller else None,
-        )
+        return job_from_request(r, self.config.run_id, job_id(r.iteration, r.instance, r.round))
 
     # -- request handling (any thread) ---------------------------------------------
     def handle(self, endpoint: str, payload: bytes) -> bytes:
@@ -289,7 +276,7 @@ class Learner:
                 return ack("rejected", "unknown_job")
         self.last_accept_at = self.clock()
         arrival = _Arrival(
-            instance, msg.job_id, SampleBatch(**arrays), msg.env_steps, msg.rollout_s
+            instance, msg.job_id, SampleBatch.from_arrays(arrays), msg.env_steps, msg.rollout_s
         )
         self._inbox.put(arrival)
         return ack("accepted")

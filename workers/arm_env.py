@@ -17,10 +17,10 @@ import mujoco
 import numpy as np
 from scipy.interpolate import CubicSpline
 
+from pigps.interfaces import Actor
 from pigps.lingauss import LinearGaussianController
 from pigps.samples import SampleBatch
 from pigps.tasks.arm import DU, DX, HAND_POINTS, arm_spec
-from pigps.types import Actor
 from workers.kinematics import min_jerk, solve_ik
 from workers.mjcf import ARM_JOINTS, ARM_SENSOR_DIM, SUBSTEPS
 

@@ -8,7 +8,7 @@ import mujoco
 import numpy as np
 from PIL import Image
 
-from pigps.types import Actor
+from pigps.interfaces import Actor
 from workers.arm_env import ArmTask
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from pigps.driver import Simulator
+from pigps.interfaces import Simulator
 from pigps.tasks.pointmass import PointMass, PointMassConfig
 from pigps.tasks.registry import arm_flags, effective_options, finger_gap, hand_yaw_follow
 

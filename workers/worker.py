@@ -1,7 +1,8 @@
 """The rollout worker: pull a job, roll out N samples in lockstep, submit until acked.
 
-Transport-free: it talks through a `WorkerLink` (Zenoh in `workers.transport`, or the
-in-process link of `services.inprocess`), which moves encoded bytes.
+Transport-free: it talks through a `pigps.interfaces.WorkerLink` (Zenoh in
+`workers.transport`, or the in-process link of `services.inprocess`), which moves
+encoded bytes.
 """
 
 from __future__ import annotations
@@ -11,15 +12,10 @@ import queue
 import threading
 import time
 from dataclasses import dataclass
-from typing import Protocol
-
-import numpy as np
 
 from pigps.driver import execute
-from pigps.lingauss import LinearGaussianController
-from pigps.mdgps import RolloutRequest
+from pigps.interfaces import WorkerLink
 from pigps.policy import GlobalPolicy
-from pigps.tasks.spec import TaskSpec
 from proto.arrays import WireArray, unpack_arrays
 from proto.codec import DecodeError, decode, encode
 from proto.messages import (
@@ -36,22 +32,13 @@ from proto.messages import (
     WorkerHello,
 )
 from workers.tasks import make_simulator
+from workers.wire import request_from_job
 
 log = logging.getLogger("pigps.worker")
 
 
 class LinkError(RuntimeError):
     """No reply in time (learner busy, restarting or unreachable): retry later."""
-
-
-class WorkerLink(Protocol):
-    def request(self, endpoint: str, payload: bytes, timeout: float) -> bytes:
-        """Send a request to the learner's `endpoint`; the reply bytes, or LinkError."""
-        ...
-
-    def latest_policy(self) -> bytes | None:
-        """The newest policy publication received, if any."""
-        ...
 
 
 @dataclass
@@ -264,36 +251,3 @@ class Worker:
         elif ack.status == "rejected":
             self.stats.rejected += 1
             log.warning("%s: %s rejected: %s", self.worker_id, message.job_id, ack.reason)
-
-
-def request_from_job(job: RolloutJob, spec: TaskSpec) -> RolloutRequest:
-    """The algorithm's view of a job received over the wire; ValueError if it does not
-    fit the task `spec` (the pose's length, the controller's T, dU and dX) or a local
-    job has no controller. The controller checks its own finiteness and covariances."""
-    params = job.params.numpy(shape=(len(spec.instances.names),), dtype=("float64", "float32"))
-    controller = None
-    if job.controller:
-        arrays = unpack_arrays(job.controller)
-        missing = {"K", "k", "C"} - set(arrays)
-        if missing:
-            raise ValueError(f"the controller lacks arrays {sorted(missing)}")
-        controller = LinearGaussianController.from_arrays(arrays)
-        if controller.K.shape != (spec.T, spec.dU, spec.dX):
-            raise ValueError(
-                f"controller gains {controller.K.shape}, the task's are "
-                f"{(spec.T, spec.dU, spec.dX)} (T, dU, dX)"
-            )
-    elif job.mode == "local":
-        raise ValueError("a local job needs a controller")
-    return RolloutRequest(
-        iteration=job.iteration,
-        instance=job.instance,
-        params=params.astype(np.float64),
-        mode=job.mode,
-        n_samples=job.n_samples,
-        seed=job.seed,
-        noise_scale=job.noise_scale,
-        noise_smoothing=job.noise_smoothing,
-        policy_version=job.policy_version,
-        controller=controller,
-    )

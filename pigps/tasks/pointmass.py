@@ -11,10 +11,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pigps.interfaces import Actor
 from pigps.lingauss import LinearGaussianController
 from pigps.samples import SampleBatch
 from pigps.tasks.spec import InstanceSpace, TaskSpec
-from pigps.types import Actor
 
 
 @dataclass(frozen=True)

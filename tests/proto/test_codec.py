@@ -49,7 +49,7 @@ def test_job_with_controller_round_trips():
     job = RolloutJob(
         run_id=RUN, job_id="it2:inst0", iteration=2, instance=0,
         params=WireArray.of(np.array([1.0, 2.0])), mode="local", n_samples=10, seed=7,
-        noise_scale=1.0, noise_smoothing=2.0, lease_s=60.0,
+        noise_scale=1.0, noise_smoothing=2.0,
         controller={"K": WireArray.of(np.zeros((5, 2, 4))), "k": WireArray.of(np.zeros((5, 2)))},
     )  # fmt: skip
     assert decode(encode(job), [RolloutJob], RUN) == job
@@ -59,7 +59,7 @@ def test_job_noise_smoothing_is_bounded():
     fields = dict(
         run_id=RUN, job_id="it0:inst0", iteration=0, instance=0,
         params=WireArray.of(np.zeros(2)), mode="global", n_samples=4, seed=1,
-        noise_scale=1.0, lease_s=60.0,
+        noise_scale=1.0,
     )  # fmt: skip
     assert RolloutJob(**fields).noise_smoothing == 0.0
     for bad in (-1.0, 1e6):

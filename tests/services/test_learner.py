@@ -29,7 +29,8 @@ from services.inprocess import LocalLink, train_local
 from services.learner import Learner
 from tests.conftest import small_config
 from workers.tasks import make_simulator
-from workers.worker import Worker, request_from_job
+from workers.wire import request_from_job
+from workers.worker import Worker
 
 RUN = "default"
 

@@ -19,7 +19,8 @@ from tests.conftest import small_config
 from workers import worker as worker_module
 from workers.tasks import make_simulator
 from workers.transport import ZenohLink
-from workers.worker import LinkError, Worker, request_from_job
+from workers.wire import request_from_job
+from workers.worker import LinkError, Worker
 
 
 class LateLearner(LocalLink):
@@ -73,7 +74,7 @@ def test_a_query_nobody_answers_says_so_over_real_zenoh(endpoint):
 def _job(**fields) -> RolloutJob:
     base = dict(run_id="r", job_id="bad:0", iteration=0, instance=0,
                 params=WireArray.of(np.array([0.1, 0.2])), mode="global", n_samples=4,
-                seed=1, noise_scale=1.0, lease_s=5.0)  # fmt: skip
+                seed=1, noise_scale=1.0)  # fmt: skip
     return RolloutJob(**{**base, **fields})
 
 
@@ -145,12 +146,13 @@ class FirstLeaseGarbled(LocalLink):
 
     def __init__(self, learner: Learner):
         super().__init__(learner)
+        self.run_id = learner.config.run_id
         self.garbled = False
 
     def request(self, endpoint: str, payload: bytes, timeout: float) -> bytes:
         reply = super().request(endpoint, payload, timeout)
         if endpoint == "jobs" and not self.garbled:
-            job = decode(reply, (RolloutJob, NoJob), self.learner.config.run_id)
+            job = decode(reply, (RolloutJob, NoJob), self.run_id)
             if isinstance(job, RolloutJob):
                 self.garbled = True
                 return encode(job.model_copy(update={"params": WireArray.of(np.zeros(7))}))
