@@ -24,11 +24,12 @@ import time
 from pathlib import Path
 
 from pigps.driver import execute
+from proto.session import open_session
 from proto.settings import ZenohSettings
 from services.config import RunConfig, load_config, save_config
 from services.launcher import free_port
 from services.learner import Learner
-from services.transport import LearnerServer, open_session
+from services.transport import LearnerServer
 
 
 def _config(instances: int, samples: int, port: int) -> RunConfig:

@@ -26,10 +26,11 @@ from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 from pigps.tasks.registry import task_definition
 from proto.keys import Keys
 from proto.messages import Status
+from proto.session import open_session
 from proto.settings import ZenohSettings
 from services.checkpoint import DEMOS
 from services.config import RunConfig, save_config
-from services.transport import StatusRefused, open_session, query_status
+from services.transport import StatusRefused, query_status
 
 log = logging.getLogger("pigps.launcher")
 _CLI = [sys.executable, "-m", "services.cli"]

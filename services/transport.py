@@ -18,26 +18,13 @@ import zenoh
 from proto.codec import decode, encode
 from proto.keys import Keys
 from proto.messages import ENDPOINTS, ErrorReply, Status, StatusRequest
+from proto.session import open_session
 from proto.settings import ZenohSettings
 
 if TYPE_CHECKING:  # the router and `pigps status` need no learner (nor torch)
     from services.learner import Learner
 
 log = logging.getLogger("pigps.transport")
-
-
-def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
-    if settings.config_file is not None:
-        conf = zenoh.Config.from_file(str(settings.config_file))
-    else:
-        conf = zenoh.Config()
-    for key, value in settings.items():
-        conf.insert_json5(key, value)
-    return conf
-
-
-def open_session(settings: ZenohSettings) -> zenoh.Session:
-    return zenoh.open(zenoh_config(settings))
 
 
 class LearnerServer:

@@ -9,6 +9,7 @@ import time
 import zenoh
 
 from proto.keys import Keys
+from proto.session import open_session
 from proto.settings import ZenohSettings
 from workers.worker import LinkError
 
@@ -19,14 +20,8 @@ class ZenohLink:
     """A worker's session: declares its liveliness token, keeps the newest policy push."""
 
     def __init__(self, settings: ZenohSettings, run_id: str, worker_id: str):
-        if settings.config_file is not None:
-            conf = zenoh.Config.from_file(str(settings.config_file))
-        else:
-            conf = zenoh.Config()
-        for key, value in settings.items():
-            conf.insert_json5(key, value)
         self.keys = Keys(run_id)
-        self.session = zenoh.open(conf)
+        self.session = open_session(settings)
         self._latest: bytes | None = None
         self._lock = threading.Lock()
         self._subscriber = self.session.declare_subscriber(self.keys.policy, self._on_policy)

@@ -18,10 +18,10 @@ from proto.arrays import WireArray
 from proto.codec import encode
 from proto.keys import Keys
 from proto.messages import ENDPOINTS, JobRelease, JobRequest, StatusRequest, TrajectoryBatch
+from proto.session import open_session
 from proto.settings import ZenohSettings
 from proto.version import PROTOCOL_VERSION
 from services.learner import Learner
-from services.transport import open_session
 from tests.conftest import small_config
 from tests.integration.conftest import train_over_zenoh
 from workers.tasks import make_simulator

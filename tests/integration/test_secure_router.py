@@ -14,9 +14,10 @@ import zenoh
 
 from proto.codec import decode, encode
 from proto.messages import Ack, JobRelease, JobRequest, RolloutJob
+from proto.session import open_session
 from proto.settings import ZenohSettings
 from services.learner import Learner
-from services.transport import LearnerServer, open_session
+from services.transport import LearnerServer
 from tests.conftest import small_config
 from tests.integration.conftest import train_over_zenoh
 from workers.transport import ZenohLink

@@ -19,11 +19,12 @@ from pigps.tasks.registry import task_definition
 from proto.codec import encode
 from proto.keys import Keys
 from proto.messages import ErrorReply
+from proto.session import open_session
 from proto.settings import ZenohSettings
 from services.cli import app
 from services.config import save_config
 from services.learner import Learner
-from services.transport import LearnerServer, StatusRefused, fetch_status, open_session
+from services.transport import LearnerServer, StatusRefused, fetch_status
 from tests.conftest import small_config
 from tests.integration.conftest import train_over_zenoh
 

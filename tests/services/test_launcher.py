@@ -14,10 +14,10 @@ from rich.console import Console
 from proto.codec import encode
 from proto.keys import Keys
 from proto.messages import ErrorReply
+from proto.session import open_session
 from proto.settings import ZenohSettings
 from services import launcher
 from services.config import RunConfig
-from services.transport import open_session
 from tests.conftest import small_config
 
 
