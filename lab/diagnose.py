@@ -61,7 +61,7 @@ def step_outcomes(run_dir: Path, on_pose: Callable[[], None] | None = None) -> d
     from workers.tasks import make_simulator
 
     config, final = load_policy(run_dir)
-    sim = make_simulator(config.task, dict(config.task_options))
+    sim = make_simulator(config.task, config.task_options)
     quiet = np.zeros((1, sim.spec.T, sim.spec.dU))
     policies: dict[int, GlobalPolicy] = {}  # one iteration's fitted is the next's sampled
 
@@ -184,7 +184,7 @@ def teacher_success(run_dir: Path, poses: np.ndarray,
     from workers.tasks import make_simulator
 
     config = run_config(run_dir)
-    sim = make_simulator(config.task, dict(config.task_options))
+    sim = make_simulator(config.task, config.task_options)
     if not hasattr(sim, "demonstration"):
         raise ValueError(f"task {config.task!r} has no scripted teacher")
     quiet = np.zeros((1, sim.spec.T, sim.spec.dU))

@@ -21,7 +21,6 @@ class PolicyConfig(_Strict):
     )
     steps: int = Field(400, ge=0, description="Gradient steps per supervised fit.")
     batch_size: int = Field(64, ge=1, description="Minibatch size of the supervised fit.")
-    weight_decay: float = Field(0.0, ge=0, description="Adam weight decay.")
     time_input: bool = Field(
         False,
         description="The network also sees the phase of the episode (pigps.policy.GlobalPolicy).",

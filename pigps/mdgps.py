@@ -422,7 +422,6 @@ class MDGPS:
             steps=cfg.policy.steps,
             batch_size=cfg.policy.batch_size,
             seed=derive_seed(cfg.seed, _FIT_STREAM, self.iteration),
-            weight_decay=cfg.policy.weight_decay,
             should_stop=should_stop,
         )
 

@@ -110,7 +110,6 @@ class GlobalPolicy:
         steps: int,
         batch_size: int,
         seed: int,
-        weight_decay: float = 0.0,
         should_stop: Callable[[], bool] | None = None,
     ) -> FitReport:
         """Minimise mean_m w_m (mu_m - f(o_m))^T Lambda_m (mu_m - f(o_m)) with Adam.
@@ -147,7 +146,7 @@ class GlobalPolicy:
         w = torch.from_numpy(weights.astype(np.float32))
 
         gen = torch.Generator().manual_seed(seed)
-        opt = torch.optim.Adam(self.net.parameters(), lr=lr, weight_decay=weight_decay)
+        opt = torch.optim.Adam(self.net.parameters(), lr=lr)
         losses = []
         batch = min(batch_size, M)
         for step in range(steps):

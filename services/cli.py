@@ -62,15 +62,6 @@ def _pydantic_message(exc) -> str:
     return "; ".join(lines)
 
 
-def _check_task(config) -> None:
-    from pigps.tasks.registry import task_definition
-
-    try:
-        task_definition(config.task, dict(config.task_options), config.algorithm.initial_variance)
-    except ValueError as exc:
-        raise typer.BadParameter(str(exc), param_hint="task") from None
-
-
 def _stop_event() -> threading.Event:
     from services.serve import stop_on_signals
 
@@ -100,7 +91,6 @@ def train(
         raise typer.BadParameter(str(exc), param_hint="TASK") from None
     stamp = time.strftime("%Y%m%d-%H%M%S")
     cfg = load_run_config(config, [f"run_id={task}-{stamp}", *(set_ or [])], base)
-    _check_task(cfg)
     run_dir = run_dir or Path("runs") / cfg.run_id
     raise typer.Exit(launch(cfg, run_dir, workers, log_level=log_level))
 
@@ -117,10 +107,9 @@ def demos(
     from workers.demos import DEMOS_FILE, record_demos, save_demos
 
     cfg = load_run_config(config, set_)
-    _check_task(cfg)
     try:
         poses, controllers, success = record_demos(
-            cfg.task, dict(cfg.task_options), cfg.algorithm.initial_variance
+            cfg.task, cfg.task_options, cfg.algorithm.initial_variance
         )
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="task") from None
@@ -148,7 +137,6 @@ def learner(
     from services.serve import serve_learner
 
     cfg = load_run_config(config, set_)
-    _check_task(cfg)
     setup_logging(log_level, run_dir / "learner.log" if log_file else None)
     torch.set_num_threads(cfg.service.fit_threads)
     learner = serve_learner(cfg, run_dir, _stop_event())
@@ -232,6 +220,22 @@ def status(
         f"last success rate: {success}; {st.samples_total} samples, {st.samples_per_s:.1f}/s\n"
         f"rejected messages: {st.rejected or 'none'}"
     )
+
+
+@app.command("config")
+def config_(
+    task: Annotated[str, typer.Argument(help="door, bottle or pointmass.")],
+    set_: SetOpt = None,
+) -> None:
+    """Print the task's effective preset as a TOML run config, every setting described."""
+    from services.config import describe
+    from services.presets import preset
+
+    try:
+        base = preset(task)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="TASK") from None
+    typer.echo(describe(load_run_config(None, set_, base)))
 
 
 RunDirArg = Annotated[

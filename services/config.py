@@ -3,14 +3,17 @@
 from __future__ import annotations
 
 import json
+import textwrap
 import tomllib
 from pathlib import Path
 from typing import Any
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from pigps.config import AlgorithmConfig
+from pigps.tasks.options import PointMassOptions, TaskOptions, read_options
+from pigps.tasks.registry import TaskDefinition, task_definition
 from proto.keys import check_name
 from proto.settings import DEFAULT_ENDPOINT, ZenohSettings
 
@@ -46,8 +49,9 @@ class RunConfig(BaseModel):
 
     run_id: str = Field("default", description="Names the run's keys: pigps/<run_id>/...")
     task: str = Field("pointmass", description="Task name (pointmass, door, bottle).")
-    task_options: dict[str, float | int | str | bool] = Field(
-        default_factory=dict, description="Task-specific options."
+    task_options: TaskOptions = Field(
+        default_factory=PointMassOptions,
+        description="The task's options (pigps.tasks.options; `pigps config TASK` lists them).",
     )
     algorithm: AlgorithmConfig = Field(default_factory=AlgorithmConfig)
     service: ServiceConfig = Field(default_factory=ServiceConfig)
@@ -64,6 +68,20 @@ class RunConfig(BaseModel):
     @classmethod
     def _run_id(cls, v: str) -> str:
         return check_name("run id", v)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _typed_task_options(cls, data: Any) -> Any:
+        """task_options as the task's own model (the union alone cannot tell a door's
+        options from a bottle's)."""
+        if isinstance(data, dict):
+            task = data.get("task", cls.model_fields["task"].default)
+            data = {**data, "task_options": read_options(task, data.get("task_options", {}))}
+        return data
+
+    def task_definition(self) -> TaskDefinition:
+        """The run's task as the algorithm sees it: spec, fixed instances, controllers."""
+        return task_definition(self.task, self.task_options, self.algorithm.initial_variance)
 
 
 def _set_path(tree: dict[str, Any], dotted: str, value: Any) -> None:
@@ -122,3 +140,36 @@ def save_config(config: RunConfig, run_dir: Path) -> Path:
     path = run_dir / "config.json"
     path.write_text(config.model_dump_json(indent=2))
     return path
+
+
+def _toml_value(value: Any) -> str | None:
+    """A TOML literal for a plain value; None for what TOML cannot say (null)."""
+    if value is None:
+        return None
+    if isinstance(value, Path):
+        value = str(value)
+    if isinstance(value, tuple):
+        value = list(value)
+    return json.dumps(value)  # JSON's strings, numbers, booleans and arrays are TOML's too
+
+
+def describe(config: BaseModel, section: str = "") -> str:
+    """`config` as a TOML file, every setting with its description as a comment above
+    it; settings without a value are commented out. Loads back as the same config."""
+    lines: list[str] = []
+    nested: list[tuple[str, BaseModel]] = []
+    for name, field in type(config).model_fields.items():
+        value = getattr(config, name)
+        if isinstance(value, BaseModel):
+            nested.append((name, value))
+            continue
+        if field.description:
+            lines += [f"# {line}" for line in textwrap.wrap(field.description, 86)]
+        literal = _toml_value(value)
+        lines.append(f"{name} = {literal}" if literal is not None else f"# {name} = (unset)")
+    text = "\n".join(lines)
+    if section:
+        text = f"[{section}]\n{text}" if text else f"[{section}]"
+    for name, value in nested:
+        text += "\n\n" + describe(value, f"{section}.{name}" if section else name)
+    return text

@@ -41,9 +41,8 @@ def run_config(run_dir: Path) -> RunConfig:
 def load_policy(run_dir: Path, iteration: int | None = None) -> tuple[RunConfig, GlobalPolicy]:
     """The run's config and the global policy of a checkpoint (default: the latest)."""
     config = run_config(run_dir)
-    from pigps.tasks.registry import task_definition
 
-    spec = task_definition(config.task, dict(config.task_options), 1.0).spec
+    spec = config.task_definition().spec
     pc = config.algorithm.policy
     policy = GlobalPolicy.for_task(spec, pc.hidden, pc.time_input)
     policy.load_arrays(read_arrays(checkpoint_path(run_dir, iteration), "policy/"))
@@ -111,7 +110,7 @@ def evaluate(run_dir: Path, poses: int, seed: int = EVAL_SEED,
     from workers.tasks import make_simulator
 
     config, policy = load_policy(run_dir, iteration)
-    sim = make_simulator(config.task, dict(config.task_options))
+    sim = make_simulator(config.task, config.task_options)
     if demonstrated:
         test = demonstrated_poses(run_dir, iteration)
     else:
@@ -149,7 +148,7 @@ def replay(run_dir: Path, pose: np.ndarray | None, out: Path, iteration: int | N
     from workers.tasks import make_simulator
 
     config, policy = load_policy(run_dir, iteration)
-    sim = make_simulator(config.task, dict(config.task_options))
+    sim = make_simulator(config.task, config.task_options)
     if not hasattr(sim, "model"):
         raise ValueError(f"task {config.task} has no MuJoCo scene to render")
     pose = sim.nominal if pose is None else np.asarray(pose, dtype=np.float64)

@@ -23,7 +23,6 @@ from pathlib import Path
 from rich.console import Console
 from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
-from pigps.tasks.registry import task_definition
 from proto.keys import Keys
 from proto.messages import Status
 from proto.session import open_session
@@ -187,7 +186,7 @@ def launch(
 
 def _record_demos(config: RunConfig, config_path: Path, run_dir: Path, console: Console) -> int:
     """Record the task's demonstrations into the run directory unless they are there."""
-    definition = task_definition(config.task, dict(config.task_options), 1.0)
+    definition = config.task_definition()
     if definition.initial_controllers is not None or (run_dir / DEMOS).exists():
         return 0
     console.print(f"recording the {config.task} demonstrations")

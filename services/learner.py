@@ -21,7 +21,6 @@ import numpy as np
 from pigps.mdgps import MDGPS, RESUME_ONLY, IterationReport, RolloutRequest
 from pigps.policy import FitInterrupted
 from pigps.samples import SampleBatch
-from pigps.tasks.registry import task_definition
 from proto.arrays import pack_arrays
 from proto.codec import DecodeError, Limits, decode, encode
 from proto.messages import (
@@ -87,7 +86,7 @@ class Learner:
         self.run_dir = run_dir
         self.clock = clock
         alg = config.algorithm
-        task = task_definition(config.task, dict(config.task_options), alg.initial_variance)
+        task = config.task_definition()
         instances, controllers = task.fixed_instances, task.initial_controllers
         if controllers is None:
             demos = load_demos(run_dir)
@@ -215,7 +214,7 @@ class Learner:
             run_id=self.config.run_id,
             policy_version=self.algo.policy_version,
             task=self.config.task,
-            task_options=dict(self.config.task_options),
+            task_options=self.config.task_options.model_dump(),
             T=s.T,
             dX=s.dX,
             dU=s.dU,

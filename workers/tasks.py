@@ -2,48 +2,51 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 
 from pigps.interfaces import Simulator
+from pigps.tasks.options import (
+    BottleOptions,
+    DoorOptions,
+    PointMassOptions,
+    TaskOptions,
+    read_options,
+)
 from pigps.tasks.pointmass import PointMass, PointMassConfig
-from pigps.tasks.registry import arm_flags, effective_options, finger_gap, hand_yaw_follow
 
 
-def _pointmass(options: dict) -> Simulator:
+def _pointmass(options: PointMassOptions) -> Simulator:
     # fixed_instances is the learner's; the worker only needs the simulation options.
-    return PointMass(
-        PointMassConfig(step_delay_s=effective_options("pointmass", options)["step_delay_s"])
-    )
+    return PointMass(PointMassConfig(step_delay_s=options.step_delay_s))
 
 
-def _door(options: dict) -> Simulator:
+def _door(options: DoorOptions) -> Simulator:
     from workers.door import DoorTask
 
-    return DoorTask(**arm_flags(options))
+    return DoorTask(demo_pauses=options.demo_pauses, relative_points=options.relative_points)
 
 
-def _bottle(options: dict) -> Simulator:
+def _bottle(options: BottleOptions) -> Simulator:
     from workers.bottle import BottleTask
 
     return BottleTask(
-        **arm_flags(options),
-        finger_gap=finger_gap(options),
-        hand_yaw_follow=hand_yaw_follow(options),
+        demo_pauses=options.demo_pauses,
+        relative_points=options.relative_points,
+        finger_gap=options.finger_gap,
+        hand_yaw_follow=options.hand_yaw_follow,
     )
 
 
-SIMULATORS: dict[str, Callable[[dict], Simulator]] = {
+SIMULATORS: dict[str, Callable] = {
     "pointmass": _pointmass,
     "door": _door,
     "bottle": _bottle,
 }
 
 
-def make_simulator(task: str, options: dict) -> Simulator:
-    try:
-        factory = SIMULATORS[task]
-    except KeyError:
-        raise ValueError(
-            f"this worker cannot simulate task {task!r}; known: {sorted(SIMULATORS)}"
-        ) from None
-    return factory(options)
+def make_simulator(task: str, options: Mapping | TaskOptions) -> Simulator:
+    """Task `task`'s simulator set up with `options` (validated here too: they may come
+    from the wire); ValueError on a task this worker cannot simulate or a bad option."""
+    if task not in SIMULATORS:
+        raise ValueError(f"this worker cannot simulate task {task!r}; known: {sorted(SIMULATORS)}")
+    return SIMULATORS[task](read_options(task, options))

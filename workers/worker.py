@@ -148,7 +148,7 @@ class Worker:
         if info is None:
             return None
         self.info = info
-        self.sim = make_simulator(info.task, dict(info.task_options))
+        self.sim = make_simulator(info.task, info.task_options)
         spec = self.sim.spec
         if (spec.T, spec.dX, spec.dU, spec.dO) != (info.T, info.dX, info.dU, info.dO):
             raise RuntimeError(

@@ -18,11 +18,11 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
+from pydantic import ValidationError
 from rich.console import Console
 from rich.progress import Progress
 
 from lab import reports
-from pigps.tasks.registry import effective_options
 from services.checkpoint import load_demos
 from services.config import RunConfig, load_config
 from services.eval_defaults import FINAL_SEED
@@ -49,10 +49,6 @@ def _finished(run_dir: Path, config: RunConfig) -> bool:
     )
 
 
-def _options(config: RunConfig) -> dict:
-    return effective_options(config.task, dict(config.task_options))
-
-
 def _stale(run_dir: Path, config: RunConfig) -> str | None:
     """Why an earlier run in run_dir is not this configuration's, or None if it is."""
     from workers.demos import record_demos
@@ -60,20 +56,20 @@ def _stale(run_dir: Path, config: RunConfig) -> str | None:
     saved_file = run_dir / "config.json"
     if not saved_file.exists():
         return None
-    saved = RunConfig.model_validate_json(saved_file.read_text())
+    try:
+        saved = RunConfig.model_validate_json(saved_file.read_text())
+    except ValidationError as exc:  # e.g. an option this version no longer has
+        return f"its configuration is not this version's ({exc.error_count()} errors)"
     # The Zenoh endpoints differ run to run (a free port each); the rest must agree, the
     # task options with their defaults (a run from before an option existed left it out).
-    if saved.task != config.task or saved.algorithm != config.algorithm:
+    if (saved.task, saved.task_options, saved.algorithm) != (
+        config.task, config.task_options, config.algorithm
+    ):
         return "its configuration differs"
-    try:
-        if _options(saved) != _options(config):
-            return "its configuration differs"
-    except ValueError as exc:  # an option this version no longer has
-        return f"its task options are not this version's ({exc})"
     demos = load_demos(run_dir)
     if demos is not None:
         poses, controllers, _ = record_demos(
-            config.task, dict(config.task_options), config.algorithm.initial_variance
+            config.task, config.task_options, config.algorithm.initial_variance
         )
         same = np.allclose(demos[0], poses) and all(
             np.allclose(a.k, b.k) and np.allclose(a.K, b.K)

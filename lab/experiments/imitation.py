@@ -81,7 +81,7 @@ def run_one(spec: ImitationSpec) -> dict:
     torch.set_num_threads(1)
     config = load_config(overrides=list(spec.overrides), base=preset(spec.task))
     alg, pc = config.algorithm, config.algorithm.policy
-    sim = make_simulator(spec.task, dict(config.task_options))
+    sim = make_simulator(spec.task, config.task_options)
     space = sim.spec.instances
     poses = space.sample(np.random.default_rng(derive_seed(_POSE_STREAM, spec.seed)),
                          spec.train_poses)  # fmt: skip
@@ -92,7 +92,7 @@ def run_one(spec: ImitationSpec) -> dict:
     fit = policy.fit(
         O, targets, np.broadcast_to(np.eye(dU), (M, dU, dU)), np.ones(M), t=t,
         lr=pc.lr_init, steps=pc.steps,
-        batch_size=pc.batch_size, seed=spec.seed, weight_decay=pc.weight_decay,
+        batch_size=pc.batch_size, seed=spec.seed,
     )  # fmt: skip
     test = evaluation_poses(space, spec.test_poses, spec.eval_seed)
     test_success, _ = evaluate_policy(sim, policy, test)

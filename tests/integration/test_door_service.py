@@ -26,7 +26,7 @@ def test_door_training_over_zenoh_improves_on_the_initial_policy(tmp_path, endpo
         ],
         base=preset("door"),
     )
-    poses, controllers, ok = record_demos("door", dict(config.task_options), 3.0)
+    poses, controllers, ok = record_demos("door", config.task_options, 3.0)
     assert ok.all()
     save_demos(tmp_path / DEMOS_FILE, poses, controllers)
     learner = Learner(config, tmp_path)

@@ -15,7 +15,6 @@ from safetensors.numpy import load_file
 
 from pigps.driver import train_in_process
 from pigps.mdgps import MDGPS
-from pigps.tasks.registry import task_definition
 from proto.settings import ZenohSettings
 from services.checkpoint import read_metrics
 from services.config import save_config
@@ -30,7 +29,7 @@ CLI = [sys.executable, "-m", "services.cli"]
 
 def _reference(config):
     alg = config.algorithm
-    task = task_definition(config.task, dict(config.task_options), alg.initial_variance)
+    task = config.task_definition()
     algo = MDGPS(alg, task.spec, task.fixed_instances, task.initial_controllers)
     reports = train_in_process(algo, make_simulator(config.task, {}))
     return algo, reports

@@ -13,7 +13,6 @@ import numpy as np
 
 from pigps.driver import train_in_process
 from pigps.mdgps import MDGPS
-from pigps.tasks.registry import task_definition
 from proto.arrays import WireArray
 from proto.codec import encode
 from proto.keys import Keys
@@ -113,7 +112,7 @@ def test_hostile_client_is_rejected_and_changes_nothing(tmp_path, endpoint):
         assert learner.rejected[reason] > 0, reason
     # The stranger's noise changed nothing: same results as an undisturbed run.
     alg = config.algorithm
-    task = task_definition(config.task, dict(config.task_options), alg.initial_variance)
+    task = config.task_definition()
     reference = MDGPS(alg, task.spec, task.fixed_instances, task.initial_controllers)
     expected = train_in_process(reference, make_simulator(config.task, {}))
     assert [r.mean_cost for r in learner.reports] == [r.mean_cost for r in expected]

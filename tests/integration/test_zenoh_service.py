@@ -15,7 +15,6 @@ from typer.testing import CliRunner
 
 from pigps.driver import train_in_process
 from pigps.mdgps import MDGPS
-from pigps.tasks.registry import task_definition
 from proto.codec import encode
 from proto.keys import Keys
 from proto.messages import ErrorReply
@@ -53,7 +52,7 @@ def test_training_over_zenoh_equals_the_in_process_driver(tmp_path, endpoint, ro
     assert sum(s.jobs for s in stats) == 2 + rounds * (3 + 3)  # initialisation: 1 round
 
     alg = config.algorithm
-    task = task_definition(config.task, dict(config.task_options), alg.initial_variance)
+    task = config.task_definition()
     reference = MDGPS(alg, task.spec, task.fixed_instances, task.initial_controllers)
     from workers.tasks import make_simulator
 

@@ -9,7 +9,7 @@ def test_file_then_overrides(tmp_path):
     toml.write_text('run_id = "exp1"\n[algorithm]\nepsilon = 0.3\nn_samples = 12\n')
     cfg = load_config(toml, ["algorithm.n_samples=20", "task_options.fixed_instances=3"])
     assert cfg.run_id == "exp1" and cfg.algorithm.epsilon == 0.3
-    assert cfg.algorithm.n_samples == 20 and cfg.task_options == {"fixed_instances": 3}
+    assert cfg.algorithm.n_samples == 20 and cfg.task_options.fixed_instances == 3
     yml = tmp_path / "run.yaml"
     yml.write_text("algorithm:\n  policy:\n    hidden: [16, 16]\n")
     assert load_config(yml).algorithm.policy.hidden == (16, 16)
@@ -36,3 +36,24 @@ def test_effective_config_round_trips(tmp_path):
     cfg = load_config(overrides=["algorithm.epsilon=0.7"])
     path = save_config(cfg, tmp_path)
     assert load_config(path) == cfg
+
+
+@pytest.mark.parametrize("task", ["pointmass", "door", "bottle"])
+def test_pigps_config_prints_the_preset_described_and_it_loads_back(task, tmp_path):
+    from typer.testing import CliRunner
+
+    from pigps.config import AlgorithmConfig
+    from services.cli import app
+    from services.presets import preset
+
+    out = CliRunner().invoke(app, ["config", task, "--set", "algorithm.seed=3"])
+    assert out.exit_code == 0, out.output
+    assert "# KL bound of each PI² step, per time step.\nepsilon = " in out.output
+    assert "[algorithm.policy]" in out.output and "[task_options]" in out.output
+    path = tmp_path / "run.toml"
+    path.write_text(out.output)
+    expected = load_config(overrides=["algorithm.seed=3"], base=preset(task))
+    assert load_config(path) == expected
+    described = {line.split(" = ")[0].lstrip("# ") for line in out.output.splitlines()
+                 if (" = " in line and not line.startswith("# ")) or line.endswith("(unset)")}
+    assert set(AlgorithmConfig.model_fields) - {"policy"} <= described  # every one listed

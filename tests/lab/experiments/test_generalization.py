@@ -18,7 +18,7 @@ def _door(*overrides: str):
 
 def _trained(run_dir: Path, config, shift: float = 0.0) -> None:
     save_config(config, run_dir)
-    poses, controllers, _ = record_demos("door", dict(config.task_options), 3.0)
+    poses, controllers, _ = record_demos("door", config.task_options, 3.0)
     controllers[0] = controllers[0].with_feedforward(controllers[0].k + shift, controllers[0].C)
     save_demos(run_dir / DEMOS_FILE, poses, controllers)
 
@@ -86,13 +86,12 @@ def test_the_report_shows_the_final_policies_on_more_poses_when_evaluated(tmp_pa
 def _pointmass_run(run_dir: Path, iterations: int) -> dict:
     """A run directory with `iterations` checkpoints of an untrained point-mass policy."""
     from pigps.mdgps import MDGPS
-    from pigps.tasks.registry import task_definition
     from services.checkpoint import save_checkpoint
     from tests.conftest import small_config
 
     config = small_config()
     save_config(config, run_dir)
-    task = task_definition(config.task, dict(config.task_options), 1.0)
+    task = config.task_definition()
     algo = MDGPS(config.algorithm, task.spec, task.fixed_instances, task.initial_controllers)
     for it in range(1, iterations + 1):
         save_checkpoint(run_dir, algo.state_arrays(), it)

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from pigps.tasks.arm import DO
-from pigps.tasks.registry import effective_options, task_definition
+from pigps.tasks.options import BottleOptions, read_options
+from pigps.tasks.registry import task_definition
 from workers.tasks import make_simulator
 
 
@@ -25,7 +26,7 @@ def test_an_unknown_arm_option_is_refused_by_name():
 def test_a_switch_that_is_not_a_bool_is_refused_on_both_sides():
     # `--set task_options.relative_points=no` arrives as the string "no", which is truthy.
     for build in (lambda o: task_definition("door", o, 1.0), lambda o: make_simulator("door", o)):
-        with pytest.raises(ValueError, match="true or false"):
+        with pytest.raises(ValueError, match="relative_points: Input should be a valid boolean"):
             build({"relative_points": "no"})
 
 
@@ -73,17 +74,29 @@ def test_demo_spread_moves_the_demonstrated_corners_towards_the_range_edges(task
             task_definition(task, {"demo_spread": bad}, 1.0)
 
 
-def test_effective_options_fill_in_every_default_and_check_the_rest():
-    bottle = effective_options("bottle", {"demos": 5, "hand_yaw_follow": 0})
-    assert bottle == {
+def test_options_fill_in_every_default_and_check_the_rest():
+    bottle = read_options("bottle", {"demos": 5, "hand_yaw_follow": 0})
+    assert isinstance(bottle, BottleOptions) and read_options("bottle", bottle) is bottle
+    assert bottle.model_dump() == {
         "demos": 5, "demo_spread": 0.6, "demo_pauses": False, "relative_points": False,
         "finger_gap": 0.10, "hand_yaw_follow": 0.0,
     }  # fmt: skip
-    assert effective_options("door", {}) == effective_options("door", {"demo_spread": 0.6})
-    assert effective_options("pointmass", {}) == {"fixed_instances": 1, "step_delay_s": 0.0}
+    assert read_options("door", {}) == read_options("door", {"demo_spread": 0.6})
+    assert read_options("pointmass", {}).model_dump() == {"fixed_instances": 1,
+                                                          "step_delay_s": 0.0}  # fmt: skip
     with pytest.raises(ValueError, match="unknown task 'cart'"):
-        effective_options("cart", {})
+        read_options("cart", {})
     with pytest.raises(ValueError, match="finger_gap"):
-        effective_options("bottle", {"finger_gap": 1.0})
+        read_options("bottle", {"finger_gap": 1.0})
     with pytest.raises(ValueError, match="unknown door options"):
-        effective_options("door", {"finger_gap": 0.1})
+        read_options("door", {"finger_gap": 0.1})
+
+
+def test_a_run_config_holds_its_task_s_own_options_model():
+    from services.config import load_config
+
+    config = load_config(overrides=["task=bottle", "task_options.finger_gap=0.12"])
+    assert isinstance(config.task_options, BottleOptions) and config.task_options.finger_gap == 0.12
+    assert load_config(overrides=["task=door"]).task_options == read_options("door", {})
+    with pytest.raises(ValueError, match="unknown door options"):
+        load_config(overrides=["task=door", "task_options.finger_gap=0.12"])
