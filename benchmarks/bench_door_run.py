@@ -42,10 +42,23 @@ def main() -> None:
     run_dir = Path(tempfile.mkdtemp()) / "door"
     start = time.perf_counter()
     subprocess.run(
-        [sys.executable, "-m", "services.cli", "train", "door", "--workers", str(args.workers),
-         "--run-dir", str(run_dir), "--log-level", "WARNING"],
-        check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "services.cli",
+            "train",
+            "door",
+            "--workers",
+            str(args.workers),
+            "--run-dir",
+            str(run_dir),
+            "--log-level",
+            "WARNING",
+        ],
+        check=True,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     total = time.perf_counter() - start
     with (run_dir / "metrics.csv").open() as fh:
         rows = list(csv.DictReader(fh))

@@ -56,8 +56,10 @@ def main() -> None:
         env_runs = [env_steps_per_s(task, args.samples) for _ in range(args.repeats)]
         env = max(r[0] for r in env_runs)
         raw = max(raw_steps_per_s(task, env_runs[0][1]) for _ in range(args.repeats))
-        print(f"{task.name:6s}: raw mj_step {raw:7.0f} control steps/s, env {env:7.0f} "
-              f"control steps/s, ratio {env / raw:.3f}")  # fmt: skip
+        print(
+            f"{task.name:6s}: raw mj_step {raw:7.0f} control steps/s, env {env:7.0f} "
+            f"control steps/s, ratio {env / raw:.3f}"
+        )
 
 
 if __name__ == "__main__":

@@ -33,8 +33,9 @@ def observation_size(task: str) -> int:
     return task_definition(task, options, 1.0).spec.dO
 
 
-def steps_per_s(task: str, hidden: tuple[int, ...], batch: int, time_input: bool,
-                rows: int) -> float:  # fmt: skip
+def steps_per_s(
+    task: str, hidden: tuple[int, ...], batch: int, time_input: bool, rows: int
+) -> float:
     rng = np.random.default_rng(0)
     dO = observation_size(task)
     policy = GlobalPolicy(dO, DU, hidden, 1.0, 0, T if time_input else None)
@@ -42,8 +43,7 @@ def steps_per_s(task: str, hidden: tuple[int, ...], batch: int, time_input: bool
     precision = np.broadcast_to(np.eye(DU), (rows, DU, DU))
     t = np.tile(np.arange(T), rows // T)
     start = time.perf_counter()
-    policy.fit(O, Y, precision, np.ones(rows), t=t, lr=1e-3, steps=STEPS, batch_size=batch,
-               seed=0)  # fmt: skip
+    policy.fit(O, Y, precision, np.ones(rows), t=t, lr=1e-3, steps=STEPS, batch_size=batch, seed=0)
     return STEPS / (time.perf_counter() - start)
 
 
@@ -54,8 +54,10 @@ def main() -> None:
             for threads in (1, 2):
                 torch.set_num_threads(threads)
                 best[threads] = max(best[threads], steps_per_s(*case))
-        print(f"{name:36s}: 1 thread {best[1]:6.0f} steps/s, 2 threads {best[2]:6.0f} "
-              f"steps/s, ratio 1/2 {best[1] / best[2]:.2f}")  # fmt: skip
+        print(
+            f"{name:36s}: 1 thread {best[1]:6.0f} steps/s, 2 threads {best[2]:6.0f} "
+            f"steps/s, ratio 1/2 {best[1] / best[2]:.2f}"
+        )
 
 
 if __name__ == "__main__":

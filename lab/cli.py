@@ -84,8 +84,9 @@ def poses(
     for run_dir in run_dirs:
         path = run_dir / file
         if not path.exists():
-            raise typer.BadParameter(f"{path} does not exist: run `pigps eval` first",
-                                     param_hint="RUN_DIRS")  # fmt: skip
+            raise typer.BadParameter(
+                f"{path} does not exist: run `pigps eval` first", param_hint="RUN_DIRS"
+            )
         try:
             evaluations.append(json.loads(path.read_text()))
         except json.JSONDecodeError as exc:
@@ -98,8 +99,9 @@ def poses(
 
             with Progress(transient=True) as progress:
                 bar = progress.add_task("teacher", total=len(rows))
-                taught = teacher_success(run_dirs[0], [r["pose"] for r in rows],
-                                         on_pose=lambda: progress.advance(bar))  # fmt: skip
+                taught = teacher_success(
+                    run_dirs[0], [r["pose"] for r in rows], on_pose=lambda: progress.advance(bar)
+                )
     except (KeyError, TypeError) as exc:
         raise typer.BadParameter(f"not a `pigps eval` result: {exc}", param_hint="--file") from None
     except (FileNotFoundError, ValueError) as exc:
@@ -205,8 +207,17 @@ def experiment_generalization(
         generalization.check_final_seed(final_poses, final_seed, eval_seed)
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="--final-seed") from None
-    result = generalization.run(task, parse_seeds(seeds), runs_dir, poses, eval_seed, workers,
-                                set_ or [], final_poses, final_seed)  # fmt: skip
+    result = generalization.run(
+        task,
+        parse_seeds(seeds),
+        runs_dir,
+        poses,
+        eval_seed,
+        workers,
+        set_ or [],
+        final_poses,
+        final_seed,
+    )
     (runs_dir / "result.json").write_text(json.dumps(result))
     report = generalization.write_report(result, docs, command_line(), name, runs_dir)
     typer.echo(f"wrote {report}")
@@ -242,11 +253,8 @@ def experiment_imitation(
         for s in parse_seeds(seeds)
     ]
     results = imitation.run_grid(specs, workers)
-    report = imitation.write_report(
-        results, out, docs, command_line(), name or f"imitation_{task}"
-    )
+    report = imitation.write_report(results, out, docs, command_line(), name or f"imitation_{task}")
     typer.echo(f"wrote {report}")
-
 
 
 def register(app: typer.Typer) -> None:

@@ -100,8 +100,12 @@ def step_outcomes(run_dir: Path, on_pose: Callable[[], None] | None = None) -> d
     totals = {
         p: float(np.mean([s for it in iterations for s in it[f"{p}_success"]])) for p in POLICIES
     }
-    return {"run_dir": str(run_dir), "task": config.task, "iterations": iterations,
-            "totals": totals}  # fmt: skip
+    return {
+        "run_dir": str(run_dir),
+        "task": config.task,
+        "iterations": iterations,
+        "totals": totals,
+    }
 
 
 def format_outcomes(result: dict) -> str:
@@ -129,8 +133,9 @@ def round_gains(run_dir: Path) -> dict[int, dict[str, int]]:
     round r's samples against round 0's (the global policy's own). ValueError if the run
     has no later round."""
     if not (run_dir / INSTANCES).exists():
-        raise FileNotFoundError(f"{run_dir} has no {INSTANCES}: not a run directory, or no "
-                                "iteration finished yet")  # fmt: skip
+        raise FileNotFoundError(
+            f"{run_dir} has no {INSTANCES}: not a run directory, or no iteration finished yet"
+        )
     rows = read_instances(run_dir)
     first = {(r["iteration"], r["instance"]): r for r in rows if int(r.get("round") or 0) == 0}
     gains: dict[int, dict[str, int]] = {}
@@ -140,8 +145,9 @@ def round_gains(run_dir: Path) -> dict[int, dict[str, int]]:
             continue
         base = first[r["iteration"], r["instance"]]
         cost, success = float(r["mean_cost"]), float(r["success_rate"])
-        g = gains.setdefault(later, dict.fromkeys(
-            ("poses", "cheaper", "more_successful", "less_successful"), 0))  # fmt: skip
+        g = gains.setdefault(
+            later, dict.fromkeys(("poses", "cheaper", "more_successful", "less_successful"), 0)
+        )
         g["poses"] += 1
         g["cheaper"] += cost < float(base["mean_cost"])
         g["more_successful"] += success > float(base["success_rate"])
@@ -162,21 +168,33 @@ def hardest_poses(evaluations: list[dict]) -> list[dict]:
     for e in evaluations[1:]:
         other = np.asarray(e["instances"], dtype=float)
         if other.shape != poses.shape or not np.allclose(other, poses):
-            raise ValueError(f"{e.get('run_dir')} was evaluated on other poses than "
-                             f"{evaluations[0].get('run_dir')}")  # fmt: skip
+            raise ValueError(
+                f"{e.get('run_dir')} was evaluated on other poses than "
+                f"{evaluations[0].get('run_dir')}"
+            )
     success = np.array([e["success"] for e in evaluations], dtype=bool)  # [runs, poses]
     rows = []
     for i, pose in enumerate(poses):
-        ended = [e["outcomes"][i] for e, ok in zip(evaluations, success[:, i], strict=True)
-                 if e.get("outcomes") and not ok]  # fmt: skip
-        rows.append({"pose": pose.tolist(), "successes": int(success[:, i].sum()),
-                     "runs": len(evaluations), "failures": dict(Counter(ended))})  # fmt: skip
+        ended = [
+            e["outcomes"][i]
+            for e, ok in zip(evaluations, success[:, i], strict=True)
+            if e.get("outcomes") and not ok
+        ]
+        rows.append(
+            {
+                "pose": pose.tolist(),
+                "successes": int(success[:, i].sum()),
+                "runs": len(evaluations),
+                "failures": dict(Counter(ended)),
+            }
+        )
     order = sorted(range(len(rows)), key=lambda i: rows[i]["successes"])
     return [rows[i] for i in order]
 
 
-def teacher_success(run_dir: Path, poses: np.ndarray,
-                    on_pose: Callable[[], None] | None = None) -> list[bool]:  # fmt: skip
+def teacher_success(
+    run_dir: Path, poses: np.ndarray, on_pose: Callable[[], None] | None = None
+) -> list[bool]:
     """The task's noiseless scripted demonstration, with the run's task options, on each
     pose: can the task be done there at all? A pose its inverse kinematics cannot reach
     fails. poses: [M, dP]; `on_pose` is called after each (progress). ValueError for a

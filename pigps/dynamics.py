@@ -29,8 +29,9 @@ class LinearDynamics:
 class GaussianMixture:
     """A small full-covariance GMM fitted by EM (seeded, regularised)."""
 
-    def __init__(self, n_components: int = 8, iterations: int = 30, reg: float = 1e-6,
-                 seed: int = 0):  # fmt: skip
+    def __init__(
+        self, n_components: int = 8, iterations: int = 30, reg: float = 1e-6, seed: int = 0
+    ):
         self.k, self.iterations, self.reg, self.seed = n_components, iterations, reg, seed
 
     def fit(self, Z: np.ndarray) -> GaussianMixture:

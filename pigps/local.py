@@ -13,9 +13,13 @@ from pigps.samples import SampleBatch
 
 
 def pi2_local_update(
-    controller: LinearGaussianController, batch: SampleBatch, costs: np.ndarray,
-    epsilon: float, cov_floor: float, damping: float = 0.0,
-) -> tuple[LinearGaussianController, PI2Result]:  # fmt: skip
+    controller: LinearGaussianController,
+    batch: SampleBatch,
+    costs: np.ndarray,
+    epsilon: float,
+    cov_floor: float,
+    damping: float = 0.0,
+) -> tuple[LinearGaussianController, PI2Result]:
     """PI² on k and C with K fixed, KL-bounded against `controller` (which sampled batch);
     damping > 0 damps the covariance update against controller.C (`damp_covariance`)."""
     kbar = controller.feedforward_samples(batch.X, batch.U)

@@ -97,9 +97,11 @@ def expected_cost(cost: QuadraticCost, mu: np.ndarray, sigma: np.ndarray) -> flo
 
 
 def expected_kl(
-    new: LinearGaussianController, old: LinearGaussianController, mu: np.ndarray,
+    new: LinearGaussianController,
+    old: LinearGaussianController,
+    mu: np.ndarray,
     sigma: np.ndarray,
-) -> np.ndarray:  # fmt: skip
+) -> np.ndarray:
     """E_x[KL(new(u|x) || old(u|x))] per step under x ~ N(mu_x, Sigma_x): [T]."""
     _T, dU, dX = new.K.shape
     P = np.linalg.inv(old.C)
@@ -115,9 +117,12 @@ def expected_kl(
 
 
 def backward(
-    dyn: LinearDynamics, cost: QuadraticCost, old: LinearGaussianController, eta: float,
+    dyn: LinearDynamics,
+    cost: QuadraticCost,
+    old: LinearGaussianController,
+    eta: float,
     reg: float = 1e-8,
-) -> LinearGaussianController:  # fmt: skip
+) -> LinearGaussianController:
     """The controller minimising E[cost]/eta - E[log p_old] - H under the dynamics."""
     T, dU, dX = old.K.shape
     P = np.linalg.inv(old.C)
@@ -157,9 +162,13 @@ class LQRStep:
 
 
 def kl_constrained_step(
-    dyn: LinearDynamics, cost: QuadraticCost, old: LinearGaussianController, epsilon: float,
-    log_eta_range: tuple[float, float] = (-12.0, 30.0), steps: int = 50,
-) -> LQRStep:  # fmt: skip
+    dyn: LinearDynamics,
+    cost: QuadraticCost,
+    old: LinearGaussianController,
+    epsilon: float,
+    log_eta_range: tuple[float, float] = (-12.0, 30.0),
+    steps: int = 50,
+) -> LQRStep:
     """Bisection on log eta (KL falls as eta grows) to the largest step within epsilon."""
     lo, hi = log_eta_range  # lo: greedy (KL large), hi: conservative (KL ~ 0)
 
@@ -196,9 +205,13 @@ class _LQRState:
 
 
 def lqr_optimiser(
-    epsilon: float, spec: TaskSpec, prior_iterations: int = 3, components: int = 4,
-    seed: int = 0, trace: list[dict] | None = None,
-) -> LocalStep:  # fmt: skip
+    epsilon: float,
+    spec: TaskSpec,
+    prior_iterations: int = 3,
+    components: int = 4,
+    seed: int = 0,
+    trace: list[dict] | None = None,
+) -> LocalStep:
     """A `LocalStep` for `pigps.local.optimise_local`: fit, then one KL-constrained LQR step.
 
     `trace`, if given, receives per step the bound multiplier and the model's predicted
@@ -222,8 +235,14 @@ def lqr_optimiser(
             state.multiplier = float(np.clip(state.multiplier * change, 0.1, 10.0))
         result = kl_constrained_step(dyn, cost, controller, epsilon * state.multiplier)
         if trace is not None:
-            trace.append({"multiplier": state.multiplier, "predicted_gain": predicted_gain,
-                          "actual_gain": actual_gain, "kl": result.kl})  # fmt: skip
+            trace.append(
+                {
+                    "multiplier": state.multiplier,
+                    "predicted_gain": predicted_gain,
+                    "actual_gain": actual_gain,
+                    "kl": result.kl,
+                }
+            )
         state.previous, state.predicted = current, result.predicted_cost
         return result.controller
 

@@ -96,8 +96,9 @@ class _Accepted:
     residual: LinearGaussianController | None = None  # what a global-mode round samples next
 
 
-def _replayed(O: np.ndarray, targets: np.ndarray, weights: np.ndarray,
-              covariance: np.ndarray) -> _Accepted:  # fmt: skip
+def _replayed(
+    O: np.ndarray, targets: np.ndarray, weights: np.ndarray, covariance: np.ndarray
+) -> _Accepted:
     """Training data of an earlier iteration, rebuilt from its checkpointed arrays."""
     T = covariance.shape[0]
     n = O.shape[0] // T
@@ -105,9 +106,12 @@ def _replayed(O: np.ndarray, targets: np.ndarray, weights: np.ndarray,
     empty = np.zeros(T)
     return _Accepted(
         update=InstanceUpdate(-1, 0.0, 0.0, empty, empty, 0),
-        O=O, targets=targets, precision=precision.reshape(n * T, *covariance.shape[1:]),
-        weights=weights, covariance=covariance,
-    )  # fmt: skip
+        O=O,
+        targets=targets,
+        precision=precision.reshape(n * T, *covariance.shape[1:]),
+        weights=weights,
+        covariance=covariance,
+    )
 
 
 def derive_seed(*words: int) -> int:
@@ -309,8 +313,15 @@ class MDGPS:
             epsilon = cfg.epsilon
             if request.mode == "local" and cfg.local_epsilon is not None:
                 epsilon = cfg.local_epsilon
-            result = pi2_step(kbar, costs, epsilon, cfg.cov_floor, C_old,
-                              cfg.covariance_damping, cfg.unbiased_covariance)  # fmt: skip
+            result = pi2_step(
+                kbar,
+                costs,
+                epsilon,
+                cfg.cov_floor,
+                C_old,
+                cfg.covariance_damping,
+                cfg.unbiased_covariance,
+            )
             weights, C = result.temperatures.weights, result.C
             eta, kl = result.temperatures.eta, result.temperatures.kl
             clamped = result.temperatures.clamped
@@ -409,8 +420,9 @@ class MDGPS:
         self._rounds = []
         return report
 
-    def _fit(self, data: list[_Accepted], T: int, lr: float,
-             should_stop: Callable[[], bool] | None) -> FitReport:  # fmt: skip
+    def _fit(
+        self, data: list[_Accepted], T: int, lr: float, should_stop: Callable[[], bool] | None
+    ) -> FitReport:
         cfg = self.config
         return self.policy.fit(
             np.concatenate([a.O for a in data]),

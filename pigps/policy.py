@@ -49,8 +49,15 @@ class GlobalPolicy:
     what checkpoints and the wire carry; `load_arrays` rebuilds an identical policy.
     """
 
-    def __init__(self, dO: int, dU: int, hidden: Sequence[int], variance: float, seed: int,
-                 horizon: int | None = None):  # fmt: skip
+    def __init__(
+        self,
+        dO: int,
+        dU: int,
+        hidden: Sequence[int],
+        variance: float,
+        seed: int,
+        horizon: int | None = None,
+    ):
         if horizon is not None and horizon < 2:
             raise ValueError(f"a policy's horizon must be at least 2 steps, got {horizon}")
         self.dO, self.dU, self.hidden = dO, dU, tuple(int(h) for h in hidden)
@@ -65,8 +72,14 @@ class GlobalPolicy:
         self.cov = variance * np.eye(dU)
 
     @classmethod
-    def for_task(cls, spec: TaskSpec, hidden: Sequence[int], time_input: bool,
-                 variance: float = 1.0, seed: int = 0) -> GlobalPolicy:  # fmt: skip
+    def for_task(
+        cls,
+        spec: TaskSpec,
+        hidden: Sequence[int],
+        time_input: bool,
+        variance: float = 1.0,
+        seed: int = 0,
+    ) -> GlobalPolicy:
         """The policy of a task's dimensions; with `time_input` it sees the phase of spec.T."""
         return cls(spec.dO, spec.dU, hidden, variance, seed, spec.T if time_input else None)
 

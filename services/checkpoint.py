@@ -41,8 +41,9 @@ def _save_arrays(path: Path, arrays: dict[str, np.ndarray]) -> None:
     os.replace(tmp, path)
 
 
-def save_checkpoint(run_dir: Path, arrays: dict[str, np.ndarray], iteration: int,
-                    resume_only: tuple[str, ...] = ()) -> Path:  # fmt: skip
+def save_checkpoint(
+    run_dir: Path, arrays: dict[str, np.ndarray], iteration: int, resume_only: tuple[str, ...] = ()
+) -> Path:
     """Write checkpoints/iter_NNNN.safetensors, then point latest.json at it (atomically).
 
     Arrays whose names start with a `resume_only` prefix (the replay buffer) matter only
@@ -128,20 +129,29 @@ def append_instances(run_dir: Path, rows: list[dict]) -> None:
     _append_rows(run_dir / INSTANCES, rows)
 
 
-def instance_rows(iteration: int, names: tuple[str, ...],
-                  updates: list[tuple[np.ndarray, InstanceUpdate]],
-                  pi2_round: int = 0) -> list[dict]:  # fmt: skip
+def instance_rows(
+    iteration: int,
+    names: tuple[str, ...],
+    updates: list[tuple[np.ndarray, InstanceUpdate]],
+    pi2_round: int = 0,
+) -> list[dict]:
     """instances.csv's rows of one PI² round of one iteration: each instance's parameters
     and PI² step."""
     rows = []
     for params, u in updates:
-        rows.append({
-            "iteration": iteration, "instance": u.instance, "round": pi2_round,
-            **{name: float(v) for name, v in zip(names, params, strict=True)},
-            "success_rate": u.success_rate, "mean_cost": u.mean_cost,
-            "mean_kl": float(u.kl.mean()), "mean_eta": float(u.eta.mean()),
-            "clamped_steps": u.clamped_steps,
-        })  # fmt: skip
+        rows.append(
+            {
+                "iteration": iteration,
+                "instance": u.instance,
+                "round": pi2_round,
+                **{name: float(v) for name, v in zip(names, params, strict=True)},
+                "success_rate": u.success_rate,
+                "mean_cost": u.mean_cost,
+                "mean_kl": float(u.kl.mean()),
+                "mean_eta": float(u.eta.mean()),
+                "clamped_steps": u.clamped_steps,
+            }
+        )
     return rows
 
 

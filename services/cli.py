@@ -163,8 +163,14 @@ def worker(
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="--id") from None
     setup_logging(log_level)
-    stats = serve_worker(cfg.worker_zenoh, cfg.run_id, worker_id, _stop_event(),
-                         timeout=cfg.service.query_timeout_s, max_jobs=max_jobs)  # fmt: skip
+    stats = serve_worker(
+        cfg.worker_zenoh,
+        cfg.run_id,
+        worker_id,
+        _stop_event(),
+        timeout=cfg.service.query_timeout_s,
+        max_jobs=max_jobs,
+    )
     typer.echo(json.dumps(stats.__dict__), err=True)
 
 
@@ -183,8 +189,9 @@ def router(
     from services.transport import run_router
 
     setup_logging(log_level)
-    settings = ZenohSettings(mode="router", listen=listen or ["tcp/0.0.0.0:7447"],
-                             config_file=zenoh_config)  # fmt: skip
+    settings = ZenohSettings(
+        mode="router", listen=listen or ["tcp/0.0.0.0:7447"], config_file=zenoh_config
+    )
     run_router(settings, _stop_event())
 
 
@@ -279,8 +286,10 @@ def eval_(
     name = f"{stem}.json" if iteration is None else f"{stem}_{iteration:04d}.json"
     (run_dir / name).write_text(json.dumps(result, indent=2))
     where = "demonstrated poses" if demonstrated else f"poses (seed {seed})"
-    typer.echo(f"success {result['success_rate']:.1%} on {result['poses']} {where}; "
-               f"mean cost {result['mean_cost']:.3f}; wrote {run_dir / name}")  # fmt: skip
+    typer.echo(
+        f"success {result['success_rate']:.1%} on {result['poses']} {where}; "
+        f"mean cost {result['mean_cost']:.3f}; wrote {run_dir / name}"
+    )
     if result["failures"]:
         typer.echo("failures by outcome: " + counts_text(result["failures"]))
     if not demonstrated:
@@ -314,8 +323,9 @@ def replay(
     from services.evaluate import replay as render
 
     try:
-        path, success = render(run_dir, _parse_pose(pose), out or run_dir / "replay.gif",
-                               iteration, camera)  # fmt: skip
+        path, success = render(
+            run_dir, _parse_pose(pose), out or run_dir / "replay.gif", iteration, camera
+        )
     except (FileNotFoundError, ValueError) as exc:
         raise typer.BadParameter(str(exc)) from None
     typer.echo(f"wrote {path} ({'success' if success else 'failure'})")
@@ -343,4 +353,3 @@ def main() -> None:
 
 if __name__ == "__main__":
     main()
-

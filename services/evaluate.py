@@ -53,8 +53,9 @@ def evaluation_poses(space, n: int, seed: int = EVAL_SEED) -> np.ndarray:
     return space.sample(np.random.default_rng(derive_seed(EVAL_STREAM, seed)), n)
 
 
-def success_by_parameter(instances: np.ndarray, success: np.ndarray, space,
-                         bins: int = 3) -> dict[str, list[dict]]:  # fmt: skip
+def success_by_parameter(
+    instances: np.ndarray, success: np.ndarray, space, bins: int = 3
+) -> dict[str, list[dict]]:
     """Where the policy fails: the success rate over equal-width bins of each parameter.
 
     instances: [P, dP] poses, success: [P] bool, space: their InstanceSpace (names and
@@ -100,8 +101,13 @@ def demonstrated_poses(run_dir: Path, iteration: int | None = None) -> np.ndarra
     return np.atleast_2d(arrays[""])
 
 
-def evaluate(run_dir: Path, poses: int, seed: int = EVAL_SEED,
-             iteration: int | None = None, demonstrated: bool = False) -> dict:  # fmt: skip
+def evaluate(
+    run_dir: Path,
+    poses: int,
+    seed: int = EVAL_SEED,
+    iteration: int | None = None,
+    demonstrated: bool = False,
+) -> dict:
     """The noiseless global policy on `poses` random poses of the full range, or on the
     run's demonstrated poses (does the policy reproduce what it was initialised from?).
     For the arm tasks, also how each rollout ended (`outcomes`) and the failures counted
@@ -140,8 +146,13 @@ def evaluate(run_dir: Path, poses: int, seed: int = EVAL_SEED,
     }
 
 
-def replay(run_dir: Path, pose: np.ndarray | None, out: Path, iteration: int | None = None,
-           camera: str = "overview") -> tuple[Path, bool]:  # fmt: skip
+def replay(
+    run_dir: Path,
+    pose: np.ndarray | None,
+    out: Path,
+    iteration: int | None = None,
+    camera: str = "overview",
+) -> tuple[Path, bool]:
     """Render the noiseless policy on `pose` (default: the task's nominal pose) to a GIF."""
     from pigps.actors import policy_actor
     from workers.render import render_rollout

@@ -150,8 +150,9 @@ def launch(
         def start(args: list[str], log_name: str) -> subprocess.Popen:
             out = (run_dir / log_name).open("ab")
             with deferred():
-                proc = subprocess.Popen([*_CLI, *args, *common], stdout=out,
-                                        stderr=subprocess.STDOUT)  # fmt: skip
+                proc = subprocess.Popen(
+                    [*_CLI, *args, *common], stdout=out, stderr=subprocess.STDOUT
+                )
                 procs.append(proc)
             return proc
 
@@ -160,8 +161,9 @@ def launch(
             if code != 0:
                 return code
             learner = start(["learner", "--run-dir", str(run_dir), "--no-log-file"], "learner.log")
-            pool = [start(["worker", "--id", f"worker-{i}"], f"worker-{i}.log")
-                    for i in range(workers)]  # fmt: skip
+            pool = [
+                start(["worker", "--id", f"worker-{i}"], f"worker-{i}.log") for i in range(workers)
+            ]
             (run_dir / "processes.json").write_text(
                 json.dumps({"learner": learner.pid, "workers": [p.pid for p in pool]})
             )
@@ -190,15 +192,19 @@ def _record_demos(config: RunConfig, config_path: Path, run_dir: Path, console: 
     if definition.initial_controllers is not None or (run_dir / DEMOS).exists():
         return 0
     console.print(f"recording the {config.task} demonstrations")
-    demos = subprocess.run([*_CLI, "demos", "--config", str(config_path), "--run-dir",
-                            str(run_dir)], capture_output=True, text=True)  # fmt: skip
+    demos = subprocess.run(
+        [*_CLI, "demos", "--config", str(config_path), "--run-dir", str(run_dir)],
+        capture_output=True,
+        text=True,
+    )
     if demos.returncode != 0:
         console.print(f"[red]recording the demonstrations failed:\n{demos.stderr[-2000:]}")
     return demos.returncode
 
 
-def _watch(config: RunConfig, learner: subprocess.Popen, pool: list[subprocess.Popen],
-           console: Console) -> None:  # fmt: skip
+def _watch(
+    config: RunConfig, learner: subprocess.Popen, pool: list[subprocess.Popen], console: Console
+) -> None:
     """A progress bar from the learner's status until the learner exits."""
     keys = Keys(config.run_id)
     watcher = ZenohSettings(connect=list(config.worker_zenoh.connect))
@@ -225,8 +231,10 @@ def _watch(config: RunConfig, learner: subprocess.Popen, pool: list[subprocess.P
                     status = query_status(session, keys, timeout=1.0) or status
                 except StatusRefused as exc:  # e.g. the learner runs other pigps code
                     refused = True
-                    console.print(f"[red]the learner refused the status request ({exc}); "
-                                  "training goes on without progress")  # fmt: skip
+                    console.print(
+                        f"[red]the learner refused the status request ({exc}); "
+                        "training goes on without progress"
+                    )
             if status is not None:
                 progress.update(bar, completed=status.iteration)
             progress.update(bar, description=_describe(status))

@@ -304,8 +304,9 @@ class Learner:
                 return ack("duplicate", "not leased to this worker")
             self.given_back += 1
             self.requeued_total += 1
-        log.warning("worker %s gave back %s unrun; re-queued: %s", msg.worker_id, msg.job_id,
-                    msg.reason)  # fmt: skip
+        log.warning(
+            "worker %s gave back %s unrun; re-queued: %s", msg.worker_id, msg.job_id, msg.reason
+        )
         return ack("accepted")
 
     def _expire_leases(self) -> None:
@@ -377,9 +378,13 @@ class Learner:
         if self.algo.round_complete and not self.algo.complete:
             rows = instance_rows(self.algo.iteration, names, self.algo.updates, self.algo.round)
             self._round_rows += rows
-            log.info("iteration %d, PI² round %d of %d: success %.2f", self.algo.iteration,
-                     self.algo.round + 1, self.algo.rounds,
-                     np.mean([r["success_rate"] for r in rows]))  # fmt: skip
+            log.info(
+                "iteration %d, PI² round %d of %d: success %.2f",
+                self.algo.iteration,
+                self.algo.round + 1,
+                self.algo.rounds,
+                np.mean([r["success_rate"] for r in rows]),
+            )
             self.algo.next_round()
             self._open_round()
             return None
@@ -394,8 +399,10 @@ class Learner:
         try:
             report = self.algo.finish_iteration(should_stop=self._stop.is_set)
         except FitInterrupted:
-            log.info("stopped during the fit of iteration %d: it is redone on resume",
-                     self.algo.iteration)  # fmt: skip
+            log.info(
+                "stopped during the fit of iteration %d: it is redone on resume",
+                self.algo.iteration,
+            )
             with self._lock:
                 self._training = False
             return None
@@ -423,9 +430,13 @@ class Learner:
         save_checkpoint(self.run_dir, self.algo.state_arrays(), self.algo.iteration, RESUME_ONLY)
         log.info(
             "iteration %d (%s): cost %.3f success %.2f kl %.3f noise std %.3f",
-            report.iteration, report.phase, report.mean_cost, report.success_rate,
-            report.mean_kl, noise_std,
-        )  # fmt: skip
+            report.iteration,
+            report.phase,
+            report.mean_cost,
+            report.success_rate,
+            report.mean_kl,
+            noise_std,
+        )
         self._open_iteration()
         with self._lock:
             self._training = False

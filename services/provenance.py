@@ -29,8 +29,9 @@ def _version(package: str) -> str | None:
 
 def _git(directory: Path, *args: str) -> str | None:
     try:
-        out = subprocess.run(["git", *args], cwd=directory, capture_output=True, text=True,
-                             timeout=5)  # fmt: skip
+        out = subprocess.run(
+            ["git", *args], cwd=directory, capture_output=True, text=True, timeout=5
+        )
     except (OSError, subprocess.SubprocessError):
         return None
     return out.stdout.strip() if out.returncode == 0 else None

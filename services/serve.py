@@ -31,8 +31,9 @@ def serve_learner(config: RunConfig, run_dir: Path, stop: threading.Event) -> Le
     try:
         learner.run(stop)
         if learner.algo.done:
-            log.info("training done after %d iterations; run dir %s", learner.algo.iteration,
-                     run_dir)  # fmt: skip
+            log.info(
+                "training done after %d iterations; run dir %s", learner.algo.iteration, run_dir
+            )
             stop.wait(config.service.linger_s)  # let idle workers hear 'done'
     finally:
         server.close()

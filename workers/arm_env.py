@@ -95,8 +95,9 @@ class ArmTask(ABC):
         pos, R = self.target_hand(params)
         return (pos + self.hand_offsets @ R.T).ravel()
 
-    def observe_batch(self, X: np.ndarray, params: np.ndarray,
-                      target: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
+    def observe_batch(
+        self, X: np.ndarray, params: np.ndarray, target: np.ndarray | None = None
+    ) -> np.ndarray:
         """X: [N, dX] states on pose params: [3] -> O: [N, dO]; `target` is
         target_points(params), passed in by callers that observe a pose many times."""
         O = [X, np.broadcast_to(params, (X.shape[0], len(params)))]
@@ -244,8 +245,9 @@ class ArmTask(ABC):
         dt = SUBSTEPS * self.model.opt.timestep
         if not self.demo_pauses:
             times = [0] + [t for t, _ in waypoints]
-            spline = CubicSpline(times, np.stack([HOME] + [q for _, q in waypoints]),
-                                 bc_type="clamped")  # fmt: skip
+            spline = CubicSpline(
+                times, np.stack([HOME] + [q for _, q in waypoints]), bc_type="clamped"
+            )
             s = np.minimum(np.arange(1, self.T + 1), times[-1])
             return spline(s), spline(s, 1) / dt
         q_des = np.empty((self.T, 7))

@@ -62,10 +62,16 @@ class BottleTask(ArmTask):
     task_name = "bottle"
     nominal = BOTTLE.instances.center
 
-    def __init__(self, final_weight: float = 100.0, velocity_weight: float = 1e-3,
-                 control_weight: float = 1e-3, demo_pauses: bool = False,
-                 relative_points: bool = False, finger_gap: float = FINGER_GAP,
-                 hand_yaw_follow: float = 1.0):  # fmt: skip
+    def __init__(
+        self,
+        final_weight: float = 100.0,
+        velocity_weight: float = 1e-3,
+        control_weight: float = 1e-3,
+        demo_pauses: bool = False,
+        relative_points: bool = False,
+        finger_gap: float = FINGER_GAP,
+        hand_yaw_follow: float = 1.0,
+    ):
         super().__init__(scene_xml(_OBJECTS, finger_gap=finger_gap), demo_pauses, relative_points)
         m = self.model
         self.bottle = m.body("bottle").id
@@ -164,10 +170,13 @@ class BottleTask(ArmTask):
         above the bottle, grasp, lifted, over the goal, placed, retreated."""
         (x, y, grasp_z), hand = self.target_hand(params)
         targets = (
-            (30, [x, y, grasp_z + 0.15]), (50, [x, y, grasp_z]), (80, [x, y, grasp_z + 0.12]),
-            (120, [*GOAL, grasp_z + 0.12]), (140, [*GOAL, grasp_z + 0.005]),
+            (30, [x, y, grasp_z + 0.15]),
+            (50, [x, y, grasp_z]),
+            (80, [x, y, grasp_z + 0.12]),
+            (120, [*GOAL, grasp_z + 0.12]),
+            (140, [*GOAL, grasp_z + 0.005]),
             (175, [*GOAL, grasp_z + 0.15]),
-        )  # fmt: skip
+        )
         q = HOME
         waypoints = []
         for t, pos in targets:

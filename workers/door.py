@@ -84,9 +84,14 @@ class DoorTask(ArmTask):
     task_name = "door"
     nominal = DOOR.instances.center
 
-    def __init__(self, imu_weight: float = 1.0, velocity_weight: float = 1e-3,
-                 control_weight: float = 1e-3, demo_pauses: bool = False,
-                 relative_points: bool = False):  # fmt: skip
+    def __init__(
+        self,
+        imu_weight: float = 1.0,
+        velocity_weight: float = 1e-3,
+        control_weight: float = 1e-3,
+        demo_pauses: bool = False,
+        relative_points: bool = False,
+    ):
         super().__init__(scene_xml(_OBJECTS, _SENSORS, _EQUALITY), demo_pauses, relative_points)
         m = self.model
         self.frame = m.body("door_frame").id

@@ -97,8 +97,9 @@ def make_bottle(
     the relative points are measured from (`BottleTask.grasp_yaw`)."""
     from workers.bottle import BottleTask
 
-    task = BottleTask(relative_points=relative_points, finger_gap=finger_gap,
-                      hand_yaw_follow=hand_yaw_follow)  # fmt: skip
+    task = BottleTask(
+        relative_points=relative_points, finger_gap=finger_gap, hand_yaw_follow=hand_yaw_follow
+    )
     return ArmEnv(task, render_mode)
 
 

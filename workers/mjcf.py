@@ -44,9 +44,11 @@ def arm_xml(finger_gap: float = FINGER_GAP) -> str:
     the hand (the end-effector points of the robot state).
     """
     opening = 0.5 * finger_gap
-    xml = ['<body name="base" pos="0 0 0">',
-           '<geom type="cylinder" size="0.08 0.055" pos="0 0 0.055" rgba=".3 .3 .35 1"'
-           ' contype="0" conaffinity="0"/>']  # fmt: skip
+    xml = [
+        '<body name="base" pos="0 0 0">',
+        '<geom type="cylinder" size="0.08 0.055" pos="0 0 0.055" rgba=".3 .3 .35 1"'
+        ' contype="0" conaffinity="0"/>',
+    ]
     for i, (name, pos, axis, end, radius, mass) in enumerate(_LINKS):
         lim = _RANGES[i]
         xml.append(f'<body name="{name}" pos="{_fmt(pos)}" gravcomp="1">')
@@ -107,8 +109,9 @@ ARM_SENSORS = "\n".join(
 ARM_SENSOR_DIM = 18
 
 
-def scene_xml(objects: str, sensors: str = "", equalities: str = "",
-              finger_gap: float = FINGER_GAP) -> str:  # fmt: skip
+def scene_xml(
+    objects: str, sensors: str = "", equalities: str = "", finger_gap: float = FINGER_GAP
+) -> str:
     """A full model: floor, light, cameras, the arm (its gripper opening `finger_gap` m),
     `objects`, the gripper coupling."""
     return f"""

@@ -48,8 +48,9 @@ class ZenohLink:
             raise LinkError(f"{endpoint}: {exc}") from exc
         if time.monotonic() - started < timeout / 2:
             # Zenoh ends a query at once when no queryable matches its key.
-            raise LinkError(f"nothing answers on {key} (learner not reachable yet, or not "
-                            "serving this run)")  # fmt: skip
+            raise LinkError(
+                f"nothing answers on {key} (learner not reachable yet, or not serving this run)"
+            )
         raise LinkError(f"no reply on {key} within {timeout:.1f}s")
 
     def close(self) -> None:

@@ -93,19 +93,34 @@ class Worker:
                 now = time.monotonic()
                 if failures == 0:
                     first_failure = warned = now
-                    log.warning("%s: %s request failed (%s); retrying every %.1f s",
-                                self.worker_id, endpoint, exc, self.retry_s)  # fmt: skip
+                    log.warning(
+                        "%s: %s request failed (%s); retrying every %.1f s",
+                        self.worker_id,
+                        endpoint,
+                        exc,
+                        self.retry_s,
+                    )
                 elif now - warned >= WARN_EVERY_S:  # a learner down for long: no log flood
                     warned = now
-                    log.warning("%s: %s still failing after %d tries over %.0f s (%s)",
-                                self.worker_id, endpoint, failures + 1, now - first_failure,
-                                exc)  # fmt: skip
+                    log.warning(
+                        "%s: %s still failing after %d tries over %.0f s (%s)",
+                        self.worker_id,
+                        endpoint,
+                        failures + 1,
+                        now - first_failure,
+                        exc,
+                    )
                 failures += 1
                 stop.wait(self.retry_s)
                 continue
             if failures:
-                log.info("%s: %s answered after %d failed tries over %.1f s", self.worker_id,
-                         endpoint, failures, time.monotonic() - first_failure)  # fmt: skip
+                log.info(
+                    "%s: %s answered after %d failed tries over %.1f s",
+                    self.worker_id,
+                    endpoint,
+                    failures,
+                    time.monotonic() - first_failure,
+                )
             if isinstance(reply, ErrorReply):
                 # A refusal is not transient for a hello (wrong run, wrong version).
                 if endpoint == "hello":
@@ -129,8 +144,12 @@ class Worker:
             if update is not None and update.policy_version == version:
                 self._load_policy(update)
                 return True
-        reply = self._call("policy", PolicyRequest(run_id=self.run_id, worker_id=self.worker_id),
-                           (PolicyUpdate,), stop)  # fmt: skip
+        reply = self._call(
+            "policy",
+            PolicyRequest(run_id=self.run_id, worker_id=self.worker_id),
+            (PolicyUpdate,),
+            stop,
+        )
         if not isinstance(reply, PolicyUpdate):
             return False
         self._load_policy(reply)
@@ -163,8 +182,9 @@ class Worker:
         """Serve jobs until the learner says done, `stop` is set, or `max_jobs` ran."""
         if self.info is None and self.connect(stop) is None:
             return self.stats
-        submitter = threading.Thread(target=self._submitter, args=(stop,), daemon=True,
-                                     name=f"{self.worker_id}-submit")  # fmt: skip
+        submitter = threading.Thread(
+            target=self._submitter, args=(stop,), daemon=True, name=f"{self.worker_id}-submit"
+        )
         submitter.start()
         try:
             self._pull(stop, max_jobs)
@@ -176,8 +196,12 @@ class Worker:
     def _pull(self, stop: threading.Event, max_jobs: int | None) -> None:
         started = 0
         while not stop.is_set() and (max_jobs is None or started < max_jobs):
-            reply = self._call("jobs", JobRequest(run_id=self.run_id, worker_id=self.worker_id),
-                               (RolloutJob, NoJob), stop)  # fmt: skip
+            reply = self._call(
+                "jobs",
+                JobRequest(run_id=self.run_id, worker_id=self.worker_id),
+                (RolloutJob, NoJob),
+                stop,
+            )
             if reply is None:
                 break
             if isinstance(reply, ErrorReply):
@@ -193,8 +217,12 @@ class Worker:
 
     def _serve(self, job: RolloutJob, stop: threading.Event) -> None:
         if not self._ensure_policy(job.policy_version, stop):
-            log.warning("%s: policy %d unavailable; giving %s back", self.worker_id,
-                        job.policy_version, job.job_id)  # fmt: skip
+            log.warning(
+                "%s: policy %d unavailable; giving %s back",
+                self.worker_id,
+                job.policy_version,
+                job.job_id,
+            )
             self._give_back(job, f"policy {job.policy_version} unavailable", stop)
             return
         try:
@@ -224,8 +252,13 @@ class Worker:
     def _give_back(self, job: RolloutJob, reason: str, stop: threading.Event) -> None:
         """Return a job unrun, so that it is re-queued now rather than at its lease's end;
         then pause a retry interval, so that another worker may take it first."""
-        message = JobRelease(run_id=self.run_id, worker_id=self.worker_id, job_id=job.job_id,
-                             iteration=job.iteration, reason=reason[:512])  # fmt: skip
+        message = JobRelease(
+            run_id=self.run_id,
+            worker_id=self.worker_id,
+            job_id=job.job_id,
+            iteration=job.iteration,
+            reason=reason[:512],
+        )
         ack = self._call("release", message, (Ack,), stop)
         if isinstance(ack, Ack) and ack.status == "accepted":
             self.stats.given_back += 1

@@ -63,7 +63,9 @@ def _stale(run_dir: Path, config: RunConfig) -> str | None:
     # The Zenoh endpoints differ run to run (a free port each); the rest must agree, the
     # task options with their defaults (a run from before an option existed left it out).
     if (saved.task, saved.task_options, saved.algorithm) != (
-        config.task, config.task_options, config.algorithm
+        config.task,
+        config.task_options,
+        config.algorithm,
     ):
         return "its configuration differs"
     demos = load_demos(run_dir)
@@ -80,9 +82,17 @@ def _stale(run_dir: Path, config: RunConfig) -> str | None:
     return None
 
 
-def run(task: str, seeds: list[int], out: Path, poses: int, eval_seed: int, workers: int,
-        overrides: list[str], final_poses: int = 0,
-        final_seed: int = FINAL_SEED) -> dict:  # fmt: skip
+def run(
+    task: str,
+    seeds: list[int],
+    out: Path,
+    poses: int,
+    eval_seed: int,
+    workers: int,
+    overrides: list[str],
+    final_poses: int = 0,
+    final_seed: int = FINAL_SEED,
+) -> dict:
     """Train (or reuse the finished runs in `out`) and evaluate every checkpoint on
     `poses` test poses; with `final_poses`, each final policy also on that many other
     poses (seed `final_seed`, which must differ from `eval_seed`): 30 poses resolve
@@ -91,8 +101,13 @@ def run(task: str, seeds: list[int], out: Path, poses: int, eval_seed: int, work
     check_final_seed(final_poses, final_seed, eval_seed)
     runs = train_runs(task, seeds, out, workers, overrides)
     evaluate_runs(runs, poses, eval_seed, workers, final_poses, final_seed)
-    result = {"task": task, "poses": poses, "eval_seed": eval_seed, "runs": runs,
-              "overrides": overrides}  # fmt: skip
+    result = {
+        "task": task,
+        "poses": poses,
+        "eval_seed": eval_seed,
+        "runs": runs,
+        "overrides": overrides,
+    }
     if final_poses:
         result.update(final_poses=final_poses, final_seed=final_seed)
     return result
@@ -104,8 +119,9 @@ def check_final_seed(final_poses: int, final_seed: int, eval_seed: int) -> None:
         raise ValueError(f"the final poses' seed must differ from the test poses' ({eval_seed})")
 
 
-def train_runs(task: str, seeds: list[int], out: Path, workers: int,
-               overrides: list[str]) -> dict[str, list[dict]]:  # fmt: skip
+def train_runs(
+    task: str, seeds: list[int], out: Path, workers: int, overrides: list[str]
+) -> dict[str, list[dict]]:
     """Each variant's run per seed, trained through the service unless finished in `out`
     -> {variant: [{run_dir, seed, metrics}]}.
 
@@ -118,10 +134,14 @@ def train_runs(task: str, seeds: list[int], out: Path, workers: int,
         for variant in VARIANTS:
             run_dir = out / f"{task}-{variant}-seed{seed}"
             config = load_config(
-                overrides=[f"run_id={task}-{variant}-{seed}", f"algorithm.seed={seed}",
-                           f"algorithm.after_init={variant}", *overrides],
+                overrides=[
+                    f"run_id={task}-{variant}-{seed}",
+                    f"algorithm.seed={seed}",
+                    f"algorithm.after_init={variant}",
+                    *overrides,
+                ],
                 base=preset(task),
-            )  # fmt: skip
+            )
             reason = _stale(run_dir, config)
             if reason is not None:
                 console.print(f"[yellow]retraining {run_dir}: {reason}")
@@ -137,13 +157,22 @@ def train_runs(task: str, seeds: list[int], out: Path, workers: int,
     return runs
 
 
-def evaluate_runs(runs: dict[str, list[dict]], poses: int, eval_seed: int, workers: int,
-                  final_poses: int, final_seed: int) -> None:  # fmt: skip
+def evaluate_runs(
+    runs: dict[str, list[dict]],
+    poses: int,
+    eval_seed: int,
+    workers: int,
+    final_poses: int,
+    final_seed: int,
+) -> None:
     """Add to each run its checkpoints' success on `poses` test poses (`eval_success`, one
     per iteration) and, with `final_poses`, its final policy's on those (`final_success`)."""
     every = [r for variant in VARIANTS for r in runs[variant]]
-    jobs = [(r["run_dir"], it, poses, eval_seed)
-            for r in every for it in range(1, len(r["metrics"]) + 1)]  # fmt: skip
+    jobs = [
+        (r["run_dir"], it, poses, eval_seed)
+        for r in every
+        for it in range(1, len(r["metrics"]) + 1)
+    ]
     finals = [(r["run_dir"], None, final_poses, final_seed) for r in every] if final_poses else []
     console = Console(stderr=True)
     what = f"{len(jobs)} checkpoints on {poses} test poses" + (
@@ -187,20 +216,33 @@ def report_data(result: dict, command: str, name: str) -> dict:
             "best_mean": float(mean[best]),
             "best_iteration": best + 1,
             "per_iteration": mean.tolist(),
-            "samples": float(np.mean([sum(int(float(m["samples"])) for m in r["metrics"])
-                                      for r in runs[v]])),
-            "wall_s": float(np.mean([sum(float(m["wall_s"]) for m in r["metrics"])
-                                     for r in runs[v]])),
-            "split": {k: sum(float(m[k]) for m in metrics)
-                      for k in ("wall_s", "rollout_s", "pi2_s", "fit_s", "learner_idle_s")},
+            "samples": float(
+                np.mean([sum(int(float(m["samples"])) for m in r["metrics"]) for r in runs[v]])
+            ),
+            "wall_s": float(
+                np.mean([sum(float(m["wall_s"]) for m in r["metrics"]) for r in runs[v]])
+            ),
+            "split": {
+                k: sum(float(m[k]) for m in metrics)
+                for k in ("wall_s", "rollout_s", "pi2_s", "fit_s", "learner_idle_s")
+            },
         }
         if "final_poses" in result:
             other = np.array([r["final_success"] for r in runs[v]])
-            row.update(other=other.tolist(), other_mean=float(other.mean()),
-                       other_std=float(other.std()))
+            row.update(
+                other=other.tolist(), other_mean=float(other.mean()), other_std=float(other.std())
+            )
         variants.append(row)
-    columns = ["variant", "seeds", "test success after initialisation", "final test success",
-               "best mean", "mean per iteration", "samples", "wall-clock"]
+    columns = [
+        "variant",
+        "seeds",
+        "test success after initialisation",
+        "final test success",
+        "best mean",
+        "mean per iteration",
+        "samples",
+        "wall-clock",
+    ]
     if "final_poses" in result:
         columns.insert(4, f"final, on {result['final_poses']} other poses (per seed)")
     return {
@@ -224,17 +266,27 @@ def write_report(result: dict, docs: Path, command: str, name: str, data_dir: Pa
 
     data = report_data(result, command, name)
     runs = result["runs"]
-    train = {VARIANTS[v]: np.array([[float(m["success_rate"]) for m in r["metrics"]]
-                                    for r in runs[v]]) for v in VARIANTS}
+    train = {
+        VARIANTS[v]: np.array([[float(m["success_rate"]) for m in r["metrics"]] for r in runs[v]])
+        for v in VARIANTS
+    }
     evals = {VARIANTS[v]: np.array([r["eval_success"] for r in runs[v]]) for v in VARIANTS}
     local_final = float(evals[VARIANTS["local"]][:, -1].mean())
     figures = docs / "figures"
     global_train = {VARIANTS["global"]: train[VARIANTS["global"]]}
-    plot_curves(figures / data["figures"]["training"], global_train,
-                title=f"{data['task']}: success of the training samples", xlabel="iteration",
-                ylabel="success rate",
-                dashed={"local sampling, final (test poses)": local_final})
-    plot_curves(figures / data["figures"]["eval"], evals,
-                title=f"{data['task']}: noiseless policy on {result['poses']} test poses",
-                xlabel="iteration", ylabel="success rate")
+    plot_curves(
+        figures / data["figures"]["training"],
+        global_train,
+        title=f"{data['task']}: success of the training samples",
+        xlabel="iteration",
+        ylabel="success rate",
+        dashed={"local sampling, final (test poses)": local_final},
+    )
+    plot_curves(
+        figures / data["figures"]["eval"],
+        evals,
+        title=f"{data['task']}: noiseless policy on {result['poses']} test poses",
+        xlabel="iteration",
+        ylabel="success rate",
+    )
     return reports.write_report("generalization.md.j2", data, docs, name, data_dir)

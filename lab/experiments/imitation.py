@@ -45,8 +45,9 @@ class ImitationSpec:
     overrides: tuple[str, ...] = ()  # KEY=VALUE onto the task's preset (its policy and fit)
 
 
-def teacher_data(sim: ArmTask, poses: np.ndarray, samples: int, variance: float, smoothing: float,
-                 seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+def teacher_data(
+    sim: ArmTask, poses: np.ndarray, samples: int, variance: float, smoothing: float, seed: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Rollouts of each pose's demonstration controller, labelled with its mean actions.
 
     poses: [P, dP] -> O: [P N T, dO], targets: [P N T, dU], t: [P N T] (the time steps).
@@ -58,8 +59,9 @@ def teacher_data(sim: ArmTask, poses: np.ndarray, samples: int, variance: float,
     O, targets, t = [], [], []
     for i, pose in enumerate(poses):
         teacher = sim.demonstration(pose, variance)
-        noise = standard_noise(derive_seed(_NOISE_STREAM, seed, i), samples, spec.T, spec.dU,
-                               smoothing)  # fmt: skip
+        noise = standard_noise(
+            derive_seed(_NOISE_STREAM, seed, i), samples, spec.T, spec.dU, smoothing
+        )
         batch = sim.rollout(pose, controller_actor(teacher), noise)
         O.append(batch.O.reshape(samples * spec.T, -1))
         targets.append(teacher.mean_actions(batch.X).reshape(samples * spec.T, spec.dU))
@@ -83,17 +85,25 @@ def run_one(spec: ImitationSpec) -> dict:
     alg, pc = config.algorithm, config.algorithm.policy
     sim = make_simulator(spec.task, config.task_options)
     space = sim.spec.instances
-    poses = space.sample(np.random.default_rng(derive_seed(_POSE_STREAM, spec.seed)),
-                         spec.train_poses)  # fmt: skip
-    O, targets, t = teacher_data(sim, poses, spec.samples, alg.initial_variance,
-                                 alg.noise_smoothing, spec.seed)  # fmt: skip
+    poses = space.sample(
+        np.random.default_rng(derive_seed(_POSE_STREAM, spec.seed)), spec.train_poses
+    )
+    O, targets, t = teacher_data(
+        sim, poses, spec.samples, alg.initial_variance, alg.noise_smoothing, spec.seed
+    )
     policy = GlobalPolicy.for_task(sim.spec, pc.hidden, pc.time_input, seed=spec.seed)
     M, dU = targets.shape
     fit = policy.fit(
-        O, targets, np.broadcast_to(np.eye(dU), (M, dU, dU)), np.ones(M), t=t,
-        lr=pc.lr_init, steps=pc.steps,
-        batch_size=pc.batch_size, seed=spec.seed,
-    )  # fmt: skip
+        O,
+        targets,
+        np.broadcast_to(np.eye(dU), (M, dU, dU)),
+        np.ones(M),
+        t=t,
+        lr=pc.lr_init,
+        steps=pc.steps,
+        batch_size=pc.batch_size,
+        seed=spec.seed,
+    )
     test = evaluation_poses(space, spec.test_poses, spec.eval_seed)
     test_success, _ = evaluate_policy(sim, policy, test)
     train_success, _ = evaluate_policy(sim, policy, poses[: min(len(poses), spec.test_poses)])
@@ -132,8 +142,9 @@ def report_data(results: list[dict], command: str, name: str) -> dict:
     """The numbers of the report: success on test and training poses per training-set size."""
     sizes, seeds, test, train = _by_size(results)
     first = results[0]["spec"]
-    loss = {p: [r["fit_final_loss"] for r in results if r["spec"]["train_poses"] == p]
-            for p in sizes}
+    loss = {
+        p: [r["fit_final_loss"] for r in results if r["spec"]["train_poses"] == p] for p in sizes
+    }
     return {
         "command": command,
         "task": first["task"],
@@ -143,9 +154,13 @@ def report_data(results: list[dict], command: str, name: str) -> dict:
         "seeds": seeds,
         "overrides": list(first.get("overrides") or []),
         "rows": [
-            {"train_poses": p, "test_mean": float(test[:, j].mean()),
-             "test_std": float(test[:, j].std()), "train_mean": float(train[:, j].mean()),
-             "fit_loss": float(np.mean(loss[p]))}
+            {
+                "train_poses": p,
+                "test_mean": float(test[:, j].mean()),
+                "test_std": float(test[:, j].std()),
+                "train_mean": float(train[:, j].mean()),
+                "fit_loss": float(np.mean(loss[p])),
+            }
             for j, p in enumerate(sizes)
         ],
         "figure": f"{name}.png",
@@ -160,7 +175,12 @@ def write_report(results: list[dict], out: Path, docs: Path, command: str, name:
     (out / f"{name}.json").write_text(json.dumps(results, indent=1))
     data = report_data(results, command, name)
     sizes, _, test, train = _by_size(results)
-    plot_curves(docs / "figures" / data["figure"], {"test poses": test, "training poses": train},
-                x=np.array(sizes), title=f"{data['task']}: teacher imitation",
-                xlabel="training poses (teacher-labelled)", ylabel="success rate")
+    plot_curves(
+        docs / "figures" / data["figure"],
+        {"test poses": test, "training poses": train},
+        x=np.array(sizes),
+        title=f"{data['task']}: teacher imitation",
+        xlabel="training poses (teacher-labelled)",
+        ylabel="success rate",
+    )
     return reports.write_report("imitation.md.j2", data, docs, name, out)

@@ -134,18 +134,20 @@ def report_data(results: list[dict], command: str, raw: Path) -> dict:
         for criterion in TITLES:
             c = chosen[m][criterion]
             sc, pc = c["sample_cost"], c["policy_cost"]
-            rows.append({
-                "method": METHODS[m],
-                "criterion": criterion,
-                "epsilon": c["epsilon"],
-                "lr": c["lr"],
-                "sample_cost_last": float(sc[:, -1].mean()),
-                "sample_cost_last_std": float(sc[:, -1].std()),
-                "sample_cost_mean": float(sc.mean()),
-                "policy_cost_last": float(pc[:, -1].mean()),
-                "policy_cost_last_std": float(pc[:, -1].std()),
-                "jumps": int(np.sum(np.diff(sc, axis=1) > 0.5 * sc[:, 1:])),
-            })
+            rows.append(
+                {
+                    "method": METHODS[m],
+                    "criterion": criterion,
+                    "epsilon": c["epsilon"],
+                    "lr": c["lr"],
+                    "sample_cost_last": float(sc[:, -1].mean()),
+                    "sample_cost_last_std": float(sc[:, -1].std()),
+                    "sample_cost_mean": float(sc.mean()),
+                    "policy_cost_last": float(pc[:, -1].mean()),
+                    "policy_cost_last_std": float(pc[:, -1].std()),
+                    "jumps": int(np.sum(np.diff(sc, axis=1) > 0.5 * sc[:, 1:])),
+                }
+            )
     return {
         "command": command,
         "seeds": sorted({r["spec"]["seed"] for r in results}),

@@ -98,8 +98,13 @@ def calibrate(case_key: str) -> dict:
     if case.task == "pointmass":  # only the arm tasks report touches
         return {"case": case_key, "variance": case.variance, "rates": rates}
     for variance in VARIANCES:
-        noise = standard_noise(CALIBRATION_SEED, CALIBRATION_SAMPLES, task.spec.T, task.spec.dU,
-                               smoothing=case.noise_smoothing)  # fmt: skip
+        noise = standard_noise(
+            CALIBRATION_SEED,
+            CALIBRATION_SAMPLES,
+            task.spec.T,
+            task.spec.dU,
+            smoothing=case.noise_smoothing,
+        )
         batch = task.rollout(target, controller_actor(_with_variance(demo, variance)), noise)
         rates[variance] = (float(task.last_touched.mean()), float(batch.success.mean()))
     return {"case": case_key, "variance": case.variance, "rates": rates}
@@ -127,12 +132,18 @@ def run_one(run: Run) -> dict:
         raise ValueError(f"unknown optimiser {run.optimiser!r}")
 
     def sample(controller, iteration: int):
-        noise = standard_noise(derive_seed(run.seed, iteration), case.samples, task.spec.T,
-                               task.spec.dU, smoothing=case.noise_smoothing)  # fmt: skip
+        noise = standard_noise(
+            derive_seed(run.seed, iteration),
+            case.samples,
+            task.spec.T,
+            task.spec.dU,
+            smoothing=case.noise_smoothing,
+        )
         return task.rollout(target, controller_actor(controller), noise)
 
-    _, history = optimise_local(_with_variance(demo, run.variance), sample, optimiser,
-                                case.iterations)  # fmt: skip
+    _, history = optimise_local(
+        _with_variance(demo, run.variance), sample, optimiser, case.iterations
+    )
     return {
         "run": asdict(run),
         "success": [h.success_rate for h in history],
@@ -181,30 +192,43 @@ def report_data(calibrations: list[dict], results: list[dict], command: str, raw
     cost_rows = []
     for (case_key, opt), values in costs.items():
         c = np.array(values)
-        cost_rows.append({
-            "case": CASES[case_key].name, "optimiser": LABELS[opt], "first": float(c[:, 0].mean()),
-            "last": float(c[:, -1].mean()), "last_std": float(c[:, -1].std()),
-            "best": float(c.min(axis=1).mean()),
-        })
+        cost_rows.append(
+            {
+                "case": CASES[case_key].name,
+                "optimiser": LABELS[opt],
+                "first": float(c[:, 0].mean()),
+                "last": float(c[:, -1].mean()),
+                "last_std": float(c[:, -1].std()),
+                "best": float(c.min(axis=1).mean()),
+            }
+        )
     lqr = []
     for case_key, runs in traces.items():
         steps = [s for run in runs for s in run if s["predicted_gain"] is not None]
-        realised = [s["actual_gain"] / s["predicted_gain"] for s in steps
-                    if s["predicted_gain"] > 0]
-        lqr.append({
-            "case": CASES[case_key].name, "steps": len(steps),
-            "realised": float(np.median(realised)) if realised else float("nan"),
-            "worse": sum(1 for s in steps if s["actual_gain"] < 0),
-            "multiplier": float(np.mean([run[-1]["multiplier"] for run in runs])),
-        })
+        realised = [
+            s["actual_gain"] / s["predicted_gain"] for s in steps if s["predicted_gain"] > 0
+        ]
+        lqr.append(
+            {
+                "case": CASES[case_key].name,
+                "steps": len(steps),
+                "realised": float(np.median(realised)) if realised else float("nan"),
+                "worse": sum(1 for s in steps if s["actual_gain"] < 0),
+                "multiplier": float(np.mean([run[-1]["multiplier"] for run in runs])),
+            }
+        )
     success_rows = []
     for (case_key, opt), values in success.items():
         mean = np.array(values).mean(axis=0)
-        success_rows.append({
-            "case": CASES[case_key].name, "optimiser": LABELS[opt], "seeds": len(values),
-            "per_iteration": mean.tolist(),
-            "first_full": next((i + 1 for i, m in enumerate(mean) if m >= 0.999), None),
-        })
+        success_rows.append(
+            {
+                "case": CASES[case_key].name,
+                "optimiser": LABELS[opt],
+                "seeds": len(values),
+                "per_iteration": mean.tolist(),
+                "first_full": next((i + 1 for i, m in enumerate(mean) if m >= 0.999), None),
+            }
+        )
     cases_by_task = {CASES[r["run"]["case"]].task: CASES[r["run"]["case"]] for r in results}
     exploration = [
         f"{task}: noise smoothed over {c.noise_smoothing:g} steps, covariance damping "
@@ -221,9 +245,14 @@ def report_data(calibrations: list[dict], results: list[dict], command: str, raw
         "calibration_samples": CALIBRATION_SAMPLES,
         "calibration_seed": CALIBRATION_SEED,
         "calibrations": [
-            {"case": CASES[c["case"]].name, "variance": c["variance"],
-             "rates": [{"variance": float(v), "touched": t, "success": s}
-                       for v, (t, s) in c["rates"].items()]}
+            {
+                "case": CASES[c["case"]].name,
+                "variance": c["variance"],
+                "rates": [
+                    {"variance": float(v), "touched": t, "success": s}
+                    for v, (t, s) in c["rates"].items()
+                ],
+            }
             for c in calibrations
         ],
         "success": success_rows,
@@ -233,8 +262,14 @@ def report_data(calibrations: list[dict], results: list[dict], command: str, raw
     }
 
 
-def write_report(calibrations: list[dict], results: list[dict], out: Path, docs: Path,
-                 command: str, name: str = "single_instance") -> Path:
+def write_report(
+    calibrations: list[dict],
+    results: list[dict],
+    out: Path,
+    docs: Path,
+    command: str,
+    name: str = "single_instance",
+) -> Path:
     """The raw results in OUT, a figure per case and docs/NAME.md (data in OUT too)."""
     from lab.plots import plot_curves
 
@@ -250,9 +285,13 @@ def write_report(calibrations: list[dict], results: list[dict], out: Path, docs:
     for case_key, per_opt in by_case.items():
         case = CASES[case_key]
         fig = docs / "figures" / f"{name}_{case_key}.png"
-        plot_curves(fig, {LABELS[o]: np.array(v) for o, v in per_opt.items()},
-                    title=f"Single instance: {case.name}", xlabel="iteration",
-                    ylabel="success rate of the iteration's samples",
-                    x=np.arange(1, case.iterations + 1))
+        plot_curves(
+            fig,
+            {LABELS[o]: np.array(v) for o, v in per_opt.items()},
+            title=f"Single instance: {case.name}",
+            xlabel="iteration",
+            ylabel="success rate of the iteration's samples",
+            x=np.arange(1, case.iterations + 1),
+        )
         data["figures"].append({"case": case.name, "file": fig.name})
     return reports.write_report("single_instance.md.j2", data, docs, name, out)

@@ -70,8 +70,18 @@ def demo_poses(spec: TaskSpec, n: int = 5, spread: float = DEMO_SPREAD) -> np.nd
         raise ValueError(f"the demonstrations' spread must be in (0, 1], got {spread}")
     space = spec.instances
     half = 0.5 * spread * (space.high - space.low)
-    corners = np.array([[1, 1, 1], [1, -1, -1], [-1, 1, -1], [-1, -1, 1],
-                        [-1, -1, -1], [-1, 1, 1], [1, -1, 1], [1, 1, -1]])  # fmt: skip
+    corners = np.array(
+        [
+            [1, 1, 1],
+            [1, -1, -1],
+            [-1, 1, -1],
+            [-1, -1, 1],
+            [-1, -1, -1],
+            [-1, 1, 1],
+            [1, -1, 1],
+            [1, 1, -1],
+        ]
+    )
     poses = [space.center] + [space.center + c * half for c in corners]
     if not 1 <= n <= len(poses):
         raise ValueError(f"between 1 and {len(poses)} demonstrated poses, got {n}")

@@ -35,8 +35,9 @@ class InstanceSpace:
         half = 0.5 * fraction * (self.high - self.low)
         return self.center + rng.uniform(-1.0, 1.0, size=(n, len(self.names))) * half
 
-    def sample_around(self, rng: np.random.Generator, anchors: np.ndarray, n: int,
-                      fraction: float) -> np.ndarray:  # fmt: skip
+    def sample_around(
+        self, rng: np.random.Generator, anchors: np.ndarray, n: int, fraction: float
+    ) -> np.ndarray:
         """n instances grown from `anchors` [A, dP] toward the whole box -> [n, dP].
 
         Each is a uniform sample of the box pulled toward a random anchor:

@@ -208,8 +208,10 @@ def test_slow_learner_never_gets_a_worker_link_closed(tmp_path, endpoint):
     learner = Learner(config, tmp_path / "run")
     departures = []
     left = learner.worker_left
-    learner.worker_left = lambda worker: (departures.append((worker, learner.algo.done)),
-                                          left(worker))  # fmt: skip
+    learner.worker_left = lambda worker: (
+        departures.append((worker, learner.algo.done)),
+        left(worker),
+    )
     server = LearnerServer(learner, config.learner_zenoh)
     log = (tmp_path / "workers.log").open("wb")
     workers = [_spawn(["worker", "--config", str(cfg), "--id", f"w{i}"], log) for i in range(2)]

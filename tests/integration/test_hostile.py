@@ -29,11 +29,17 @@ from workers.tasks import make_simulator
 def _batch(run_id: str, **override) -> bytes:
     rng = np.random.default_rng(0)
     fields = dict(
-        run_id=run_id, job_id="it0:inst0", worker_id="mallory", iteration=0, instance=0,
-        X=WireArray.of(rng.normal(size=(8, 100, 4))), U=WireArray.of(rng.normal(size=(8, 100, 2))),
-        O=WireArray.of(rng.normal(size=(8, 100, 6))), costs=WireArray.of(np.ones((8, 100))),
+        run_id=run_id,
+        job_id="it0:inst0",
+        worker_id="mallory",
+        iteration=0,
+        instance=0,
+        X=WireArray.of(rng.normal(size=(8, 100, 4))),
+        U=WireArray.of(rng.normal(size=(8, 100, 2))),
+        O=WireArray.of(rng.normal(size=(8, 100, 6))),
+        costs=WireArray.of(np.ones((8, 100))),
         success=WireArray.of(np.zeros(8, dtype=bool)),
-    )  # fmt: skip
+    )
     fields.update(override)
     return encode(TrajectoryBatch(**fields))
 
@@ -97,18 +103,30 @@ def test_hostile_client_is_rejected_and_changes_nothing(tmp_path, endpoint):
     learner.paused = True
     workers_start = threading.Event()
     train_over_zenoh(
-        learner, ZenohSettings(listen=[endpoint]), ZenohSettings(connect=[endpoint]),
-        during=attack, workers_start=workers_start,
-    )  # fmt: skip
+        learner,
+        ZenohSettings(listen=[endpoint]),
+        ZenohSettings(connect=[endpoint]),
+        during=attack,
+        workers_start=workers_start,
+    )
 
     assert learner.algo.done
     assert learner.requeued_total >= 1, "the flood overlapped training: its leases expired"
     assert status_reply and status_reply[0].ok is not None, "the learner stopped answering"
     assert len(replies) == len(garbage) + len(floods), "every request got exactly one reply"
     assert all(r.ok is not None for r in replies), "replies are answers, not transport errors"
-    for reason in ("malformed", "oversized", "unknown_kind", "run_id", "schema",
-                   "unexpected_kind", "bad_arrays", "future_iteration", "unknown_job",
-                   "policy_version"):  # fmt: skip
+    for reason in (
+        "malformed",
+        "oversized",
+        "unknown_kind",
+        "run_id",
+        "schema",
+        "unexpected_kind",
+        "bad_arrays",
+        "future_iteration",
+        "unknown_job",
+        "policy_version",
+    ):
         assert learner.rejected[reason] > 0, reason
     # The stranger's noise changed nothing: same results as an undisturbed run.
     alg = config.algorithm

@@ -29,8 +29,11 @@ DEPLOY = ROOT / "deploy"
 @pytest.fixture
 def secure(tmp_path, endpoint):
     certs = tmp_path / "certs"
-    subprocess.run(["bash", str(DEPLOY / "make-certs.sh"), str(certs), "127.0.0.1"], check=True,
-                   capture_output=True)  # fmt: skip
+    subprocess.run(
+        ["bash", str(DEPLOY / "make-certs.sh"), str(certs), "127.0.0.1"],
+        check=True,
+        capture_output=True,
+    )
     (tmp_path / "credentials.txt").write_text("learner:pw-learner\nworker:pw-worker\n")
 
     def localise(name: str, password: str | None = None) -> Path:
@@ -46,10 +49,20 @@ def secure(tmp_path, endpoint):
     port = endpoint.rsplit(":", 1)[1]
     tls = f"tls/127.0.0.1:{port}"
     router = subprocess.Popen(
-        [sys.executable, "-m", "services.cli", "router", "--listen", tls,
-         "--zenoh-config", str(localise("router.json5"))],
-        cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "services.cli",
+            "router",
+            "--listen",
+            tls,
+            "--zenoh-config",
+            str(localise("router.json5")),
+        ],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
 
     def client(name: str, password: str) -> ZenohSettings:
         return ZenohSettings(mode="client", connect=[tls], config_file=localise(name, password))
@@ -121,8 +134,13 @@ def test_a_worker_may_give_a_leased_job_back_through_the_router(tmp_path, secure
     try:
         request = JobRequest(run_id=config.run_id, worker_id="w0")
         job = decode(link.request("jobs", encode(request), 10.0), (RolloutJob,), config.run_id)
-        release = JobRelease(run_id=config.run_id, worker_id="w0", job_id=job.job_id,
-                             iteration=job.iteration, reason="test")  # fmt: skip
+        release = JobRelease(
+            run_id=config.run_id,
+            worker_id="w0",
+            job_id=job.job_id,
+            iteration=job.iteration,
+            reason="test",
+        )
         ack = decode(link.request("release", encode(release), 10.0), (Ack,), config.run_id)
     finally:
         link.close()

@@ -66,10 +66,20 @@ def test_training_over_zenoh_equals_the_in_process_driver(tmp_path, endpoint, ro
 
 def _worker_process(config_path, worker_id, log):
     return subprocess.Popen(
-        [sys.executable, "-m", "services.cli", "worker", "--config", str(config_path),
-         "--id", worker_id],
-        cwd=ROOT, stdout=log, stderr=subprocess.STDOUT,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "services.cli",
+            "worker",
+            "--config",
+            str(config_path),
+            "--id",
+            worker_id,
+        ],
+        cwd=ROOT,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
 
 
 def test_sigkilled_worker_mid_iteration_loses_nothing_and_counts_once(tmp_path, endpoint):
@@ -132,11 +142,28 @@ def test_status_queryable_answers_a_separate_session(tmp_path, endpoint):
 def test_pigps_train_as_a_user_runs_it(tmp_path):
     run_dir = tmp_path / "run"
     proc = subprocess.run(
-        [sys.executable, "-m", "services.cli", "train", "pointmass", "--workers", "2",
-         "--run-dir", str(run_dir), "--set", "algorithm.iterations=3",
-         "--set", "algorithm.policy.steps=30", "--set", "algorithm.n_samples=8"],
-        cwd=ROOT, capture_output=True, text=True, timeout=240,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "services.cli",
+            "train",
+            "pointmass",
+            "--workers",
+            "2",
+            "--run-dir",
+            str(run_dir),
+            "--set",
+            "algorithm.iterations=3",
+            "--set",
+            "algorithm.policy.steps=30",
+            "--set",
+            "algorithm.n_samples=8",
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "training done" in proc.stderr
     pids = json.loads((run_dir / "processes.json").read_text())
@@ -163,11 +190,28 @@ def test_sigterm_to_pigps_train_stops_the_learner_and_the_workers(tmp_path):
     run_dir = tmp_path / "run"
     children: list[int] = []
     proc = subprocess.Popen(
-        [sys.executable, "-m", "services.cli", "train", "pointmass", "--workers", "2",
-         "--run-dir", str(run_dir), "--set", "algorithm.iterations=500",
-         "--set", "algorithm.policy.steps=30", "--set", "algorithm.n_samples=8"],
-        cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "services.cli",
+            "train",
+            "pointmass",
+            "--workers",
+            "2",
+            "--run-dir",
+            str(run_dir),
+            "--set",
+            "algorithm.iterations=500",
+            "--set",
+            "algorithm.policy.steps=30",
+            "--set",
+            "algorithm.n_samples=8",
+        ],
+        cwd=ROOT,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         deadline = time.monotonic() + 120
         while not (run_dir / "metrics.csv").exists():  # the learner is training

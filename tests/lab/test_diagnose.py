@@ -122,8 +122,9 @@ def test_pigps_poses_lists_the_poses_of_several_evaluated_runs(tmp_path, run):
     other = tmp_path / "other"
     train_local(small_config("algorithm.iterations=2"), other)
     assert CliRunner().invoke(app, ["eval", str(other), "--poses", "5"]).exit_code == 0
-    out = CliRunner().invoke(app, ["poses", str(run), str(other), "--file",
-                                   "eval_5poses_seed2017.json", "--show", "3"])  # fmt: skip
+    out = CliRunner().invoke(
+        app, ["poses", str(run), str(other), "--file", "eval_5poses_seed2017.json", "--show", "3"]
+    )
     assert out.exit_code == 0, out.output
     lines = out.output.splitlines()
     counts = [int(line.split("succeeds in ")[1].split()[0]) for line in lines]
@@ -133,7 +134,8 @@ def test_pigps_poses_lists_the_poses_of_several_evaluated_runs(tmp_path, run):
     missing = CliRunner().invoke(app, ["poses", str(run), str(other)])  # no eval.json there
     words = " ".join(missing.output.replace("│", " ").split())
     assert missing.exit_code != 0 and "run `pigps eval` first" in words
-    no_teacher = CliRunner().invoke(app, ["poses", str(run), "--file",
-                                          "eval_5poses_seed2017.json", "--teacher"])  # fmt: skip
+    no_teacher = CliRunner().invoke(
+        app, ["poses", str(run), "--file", "eval_5poses_seed2017.json", "--teacher"]
+    )
     words = " ".join(no_teacher.output.replace("│", " ").split())
     assert no_teacher.exit_code != 0 and "has no scripted teacher" in words

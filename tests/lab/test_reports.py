@@ -9,10 +9,25 @@ from lab import reports
 
 
 def test_a_report_is_its_data_rendered_and_the_data_is_saved(tmp_path):
-    data = {"command": "pigps x", "task": "door", "samples": 2, "test_poses": 30,
-            "eval_seed": 2017, "seeds": [0], "overrides": ["a=1"], "figure": "f.png",
-            "rows": [{"train_poses": 5, "test_mean": 0.5, "test_std": 0.1, "train_mean": 1.0,
-                      "fit_loss": 0.25}]}  # fmt: skip
+    data = {
+        "command": "pigps x",
+        "task": "door",
+        "samples": 2,
+        "test_poses": 30,
+        "eval_seed": 2017,
+        "seeds": [0],
+        "overrides": ["a=1"],
+        "figure": "f.png",
+        "rows": [
+            {
+                "train_poses": 5,
+                "test_mean": 0.5,
+                "test_std": 0.1,
+                "train_mean": 1.0,
+                "fit_loss": 0.25,
+            }
+        ],
+    }
     page = reports.write_report("imitation.md.j2", data, tmp_path / "docs", "im", tmp_path)
     text = page.read_text()
     assert "| 5 | 2 | 50.0% ± 10.0% | 100.0% | 0.25 |" in text

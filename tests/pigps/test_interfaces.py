@@ -18,9 +18,13 @@ def _controller() -> LinearGaussianController:
 
 def _batch() -> SampleBatch:
     rng = np.random.default_rng(1)
-    return SampleBatch(X=rng.normal(size=(3, 5, 4)), U=rng.normal(size=(3, 5, 2)),
-                       O=rng.normal(size=(3, 5, 4)), costs=rng.normal(size=(3, 5)),
-                       success=np.array([True, False, True]))  # fmt: skip
+    return SampleBatch(
+        X=rng.normal(size=(3, 5, 4)),
+        U=rng.normal(size=(3, 5, 2)),
+        O=rng.normal(size=(3, 5, 4)),
+        costs=rng.normal(size=(3, 5)),
+        success=np.array([True, False, True]),
+    )
 
 
 @pytest.mark.parametrize("value", [_controller(), _batch()], ids=["controller", "batch"])

@@ -45,9 +45,12 @@ def problem():
     Cm = np.tile(2 * np.block([[Q, np.zeros((DX, DU))], [np.zeros((DU, DX)), R]]), (T, 1, 1))
     cost = QuadraticCost(Cm, np.zeros((T, DX + DU)), np.zeros(T))
     dyn = LinearDynamics(
-        np.tile(F_TRUE, (T - 1, 1, 1)), np.zeros((T - 1, DX)),
-        np.tile(1e-4 * np.eye(DX), (T - 1, 1, 1)), X0, 1e-4 * np.eye(DX),
-    )  # fmt: skip
+        np.tile(F_TRUE, (T - 1, 1, 1)),
+        np.zeros((T - 1, DX)),
+        np.tile(1e-4 * np.eye(DX), (T - 1, 1, 1)),
+        X0,
+        1e-4 * np.eye(DX),
+    )
     old = LinearGaussianController.constant(T, DX, DU, 0.5)
     return dyn, cost, old
 

@@ -207,17 +207,26 @@ def test_time_input_trains_a_policy_of_the_horizon_and_resumes():
 
 def test_continuation_about_the_demonstrated_instances():
     algo = _algo(
-        init_iterations=1, iterations=4, continuation_iterations=10, continuation_start=0.1,
-        continuation_around="demonstrated", instances_per_iteration=20,
-    )  # fmt: skip
+        init_iterations=1,
+        iterations=4,
+        continuation_iterations=10,
+        continuation_start=0.1,
+        continuation_around="demonstrated",
+        instances_per_iteration=20,
+    )
     train_in_process_one(algo)
     space = SIM.spec.instances
     params = np.stack([r.params for r in algo.plan()])
     span = space.high - space.low
     dist = np.abs(params[:, None] - algo.fixed_instances[None]) / span
     assert (dist.max(axis=2).min(axis=1) <= 0.1 + 1e-12).all()
-    centred = _algo(init_iterations=1, iterations=4, continuation_iterations=10,
-                    continuation_start=0.1, instances_per_iteration=20)  # fmt: skip
+    centred = _algo(
+        init_iterations=1,
+        iterations=4,
+        continuation_iterations=10,
+        continuation_start=0.1,
+        instances_per_iteration=20,
+    )
     train_in_process_one(centred)
     around = np.stack([r.params for r in centred.plan()])
     assert (np.abs(around - space.center) <= 0.05 * span + 1e-12).all()
@@ -327,8 +336,14 @@ def test_a_residual_round_acts_as_the_policy_plus_the_steps_feedforward():
 def test_a_second_pi2_round_improves_on_the_first_step():
     """The round-1 samples are drawn around the first step's result, so on the point
     mass they cost less than the global policy's own samples, pose by pose."""
-    algo = _algo(pi2_rounds=2, init_iterations=0, iterations=1, epsilon=2.0, n_samples=20,
-                 instances_per_iteration=6)  # fmt: skip
+    algo = _algo(
+        pi2_rounds=2,
+        init_iterations=0,
+        iterations=1,
+        epsilon=2.0,
+        n_samples=20,
+        instances_per_iteration=6,
+    )
     _submit_round(algo)
     before = [u.mean_cost for _, u in algo.updates]
     algo.next_round()

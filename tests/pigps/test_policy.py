@@ -90,8 +90,17 @@ def test_a_policy_with_a_horizon_needs_the_step_and_keeps_it_through_arrays():
     with pytest.raises(ValueError, match="pass t"):
         policy.mean_actions(np.zeros((1, 3)))
     with pytest.raises(ValueError, match="t must be"):
-        policy.fit(np.zeros((4, 3)), np.zeros((4, 2)), np.ones((4, 2, 2)), np.ones(4),
-                   t=np.arange(3), lr=1e-3, steps=1, batch_size=4, seed=0)  # fmt: skip
+        policy.fit(
+            np.zeros((4, 3)),
+            np.zeros((4, 2)),
+            np.ones((4, 2, 2)),
+            np.ones(4),
+            t=np.arange(3),
+            lr=1e-3,
+            steps=1,
+            batch_size=4,
+            seed=0,
+        )
     copy = policy.copy()
     O = np.random.default_rng(0).normal(size=(5, 3))
     np.testing.assert_array_equal(copy.mean_actions(O, 7), policy.mean_actions(O, 7))

@@ -32,9 +32,13 @@ def _batch(n=3, T=4, **override):
     )
     arrays.update(override)
     return TrajectoryBatch(
-        run_id=RUN, job_id="it0:inst1", worker_id="w0", iteration=0, instance=1,
+        run_id=RUN,
+        job_id="it0:inst1",
+        worker_id="w0",
+        iteration=0,
+        instance=1,
         **{k: WireArray.of(v) for k, v in arrays.items()},
-    )  # fmt: skip
+    )
 
 
 def test_round_trip_preserves_arrays_exactly():
@@ -47,20 +51,33 @@ def test_round_trip_preserves_arrays_exactly():
 
 def test_job_with_controller_round_trips():
     job = RolloutJob(
-        run_id=RUN, job_id="it2:inst0", iteration=2, instance=0,
-        params=WireArray.of(np.array([1.0, 2.0])), mode="local", n_samples=10, seed=7,
-        noise_scale=1.0, noise_smoothing=2.0,
+        run_id=RUN,
+        job_id="it2:inst0",
+        iteration=2,
+        instance=0,
+        params=WireArray.of(np.array([1.0, 2.0])),
+        mode="local",
+        n_samples=10,
+        seed=7,
+        noise_scale=1.0,
+        noise_smoothing=2.0,
         controller={"K": WireArray.of(np.zeros((5, 2, 4))), "k": WireArray.of(np.zeros((5, 2)))},
-    )  # fmt: skip
+    )
     assert decode(encode(job), [RolloutJob], RUN) == job
 
 
 def test_job_noise_smoothing_is_bounded():
     fields = dict(
-        run_id=RUN, job_id="it0:inst0", iteration=0, instance=0,
-        params=WireArray.of(np.zeros(2)), mode="global", n_samples=4, seed=1,
+        run_id=RUN,
+        job_id="it0:inst0",
+        iteration=0,
+        instance=0,
+        params=WireArray.of(np.zeros(2)),
+        mode="global",
+        n_samples=4,
+        seed=1,
         noise_scale=1.0,
-    )  # fmt: skip
+    )
     assert RolloutJob(**fields).noise_smoothing == 0.0
     for bad in (-1.0, 1e6):
         with pytest.raises(ValueError):

@@ -20,9 +20,23 @@ def _text(output: str) -> str:
     return " ".join(re.sub(r"[│╭╮╰╯─]", " ", output).split())
 
 
-COMMANDS = ["train", "learner", "worker", "demos", "router", "status", "eval", "replay", "steps",
-            "rounds", "poses", "experiment pointmass", "experiment single",
-            "experiment generalization", "experiment imitation"]  # fmt: skip
+COMMANDS = [
+    "train",
+    "learner",
+    "worker",
+    "demos",
+    "router",
+    "status",
+    "eval",
+    "replay",
+    "steps",
+    "rounds",
+    "poses",
+    "experiment pointmass",
+    "experiment single",
+    "experiment generalization",
+    "experiment imitation",
+]
 
 
 @pytest.mark.parametrize("command", COMMANDS)

@@ -54,6 +54,9 @@ def test_pigps_config_prints_the_preset_described_and_it_loads_back(task, tmp_pa
     path.write_text(out.output)
     expected = load_config(overrides=["algorithm.seed=3"], base=preset(task))
     assert load_config(path) == expected
-    described = {line.split(" = ")[0].lstrip("# ") for line in out.output.splitlines()
-                 if (" = " in line and not line.startswith("# ")) or line.endswith("(unset)")}
+    described = {
+        line.split(" = ")[0].lstrip("# ")
+        for line in out.output.splitlines()
+        if (" = " in line and not line.startswith("# ")) or line.endswith("(unset)")
+    }
     assert set(AlgorithmConfig.model_fields) - {"policy"} <= described  # every one listed

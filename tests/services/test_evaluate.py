@@ -22,8 +22,18 @@ def test_success_is_split_by_equal_thirds_of_each_parameter():
     assert [c["poses"] for c in yaw] == [1, 2, 2]
     assert [c["success_rate"] for c in yaw] == [0.0, 0.5, 0.5]
     text = format_by_parameter(table)
-    assert text.splitlines()[0].split() == ["x", "0.00..0.33", "0%", "(2)", "0.33..0.67", "100%",
-                                            "(1)", "0.67..1.00", "50%", "(2)"]  # fmt: skip
+    assert text.splitlines()[0].split() == [
+        "x",
+        "0.00..0.33",
+        "0%",
+        "(2)",
+        "0.33..0.67",
+        "100%",
+        "(1)",
+        "0.67..1.00",
+        "50%",
+        "(2)",
+    ]
 
 
 def test_an_empty_bin_has_no_rate_and_bad_shapes_are_refused():

@@ -64,9 +64,14 @@ def rollout(learner, job: RolloutJob, **override) -> TrajectoryBatch:
     )
     arrays = {k: WireArray.of(v) for k, v in batch.to_arrays().items()}
     fields = dict(
-        run_id=RUN, policy_version=job.policy_version, job_id=job.job_id, worker_id="w0",
-        iteration=job.iteration, instance=job.instance, **arrays,
-    )  # fmt: skip
+        run_id=RUN,
+        policy_version=job.policy_version,
+        job_id=job.job_id,
+        worker_id="w0",
+        iteration=job.iteration,
+        instance=job.instance,
+        **arrays,
+    )
     fields.update(override)
     return TrajectoryBatch(**fields)
 
@@ -105,8 +110,13 @@ def test_expired_lease_is_redone_and_the_late_submit_is_a_duplicate(learner):
 
 
 def give_back(learner, job: RolloutJob, worker="w0", **override) -> Ack:
-    fields = dict(run_id=RUN, job_id=job.job_id, worker_id=worker, iteration=job.iteration,
-                  reason="policy unavailable")  # fmt: skip
+    fields = dict(
+        run_id=RUN,
+        job_id=job.job_id,
+        worker_id=worker,
+        iteration=job.iteration,
+        reason="policy unavailable",
+    )
     fields.update(override)
     return ask(learner, "release", JobRelease(**fields), (Ack,))
 
@@ -195,7 +205,15 @@ def test_local_wiring_trains_and_resumes_from_checkpoints(tmp_path):
     assert sum(s.jobs for s in stats) == 2 + 3 + 3
     rows = read_instances(tmp_path)  # each instance's pose and PI² step, per iteration
     assert [(int(r["iteration"]), int(r["instance"])) for r in rows] == [
-        (0, 0), (0, 1), (1, 0), (1, 1), (1, 2), (2, 0), (2, 1), (2, 2)]  # fmt: skip
+        (0, 0),
+        (0, 1),
+        (1, 0),
+        (1, 1),
+        (1, 2),
+        (2, 0),
+        (2, 1),
+        (2, 2),
+    ]
     space = learner.spec.instances
     for report in learner.reports:
         mine = [r for r in rows if int(r["iteration"]) == report.iteration]
@@ -279,7 +297,15 @@ def test_pi2_rounds_train_locally_and_log_every_round(tmp_path):
     assert sum(s.jobs for s in stats) == 2 + 2 * 3 + 2 * 3
     rows = read_instances(tmp_path)
     assert [(int(r["iteration"]), int(r["round"])) for r in rows[:8]] == [
-        (0, 0), (0, 0), (1, 0), (1, 0), (1, 0), (1, 1), (1, 1), (1, 1)]  # fmt: skip
+        (0, 0),
+        (0, 0),
+        (1, 0),
+        (1, 0),
+        (1, 0),
+        (1, 1),
+        (1, 1),
+        (1, 1),
+    ]
     for report in learner.reports[1:]:
         mine = [r for r in rows if int(r["iteration"]) == report.iteration]
         assert len(mine) == 2 * 3

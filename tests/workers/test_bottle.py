@@ -23,8 +23,10 @@ def test_a_hand_that_does_not_turn_with_the_bottle_still_places_it_across_the_ra
     # The box's diagonal (7.5 cm) fits the open gripper (10 cm): the closing fingers turn
     # the bottle into line with them, whatever its yaw.
     task = BottleTask(hand_yaw_follow=0.0)
-    yaws = [np.arctan2(*task.target_hand(np.array([0.5, -0.1, yaw]))[1][1::-1, 0])
-            for yaw in (-1.0, 0.0, 1.0)]  # fmt: skip
+    yaws = [
+        np.arctan2(*task.target_hand(np.array([0.5, -0.1, yaw]))[1][1::-1, 0])
+        for yaw in (-1.0, 0.0, 1.0)
+    ]
     np.testing.assert_allclose(np.unwrap(yaws), np.unwrap(yaws)[0])
     assert demo_success_rate(task, seed=99) >= 0.9
 

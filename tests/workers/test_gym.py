@@ -10,8 +10,11 @@ from pigps.tasks.arm import HAND_POINTS
 
 # The checker's advice that does not apply: the actions are torques in newton-metres, not
 # a normalised range, and the observed velocities have no bound.
-ADVISORIES = ("symmetric and normalized space", "minimum value is -infinity",
-              "maximum value is infinity")  # fmt: skip
+ADVISORIES = (
+    "symmetric and normalized space",
+    "minimum value is -infinity",
+    "maximum value is infinity",
+)
 
 
 @pytest.mark.parametrize("env_id", ["pigps/Door-v0", "pigps/Bottle-v0"])

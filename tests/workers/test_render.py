@@ -14,8 +14,9 @@ def test_scene_png_and_rollout_gif(tmp_path):
     image = np.asarray(Image.open(png))
     assert image.shape == (360, 480, 3) and image.std() > 10  # not a blank frame
     controller = task.demonstration(task.nominal, 1e-6)
-    gif, success = render_rollout(task, task.nominal, controller_actor(controller),
-                                  tmp_path / "door.gif", every=10)  # fmt: skip
+    gif, success = render_rollout(
+        task, task.nominal, controller_actor(controller), tmp_path / "door.gif", every=10
+    )
     assert success
     with Image.open(gif) as animation:
         assert animation.n_frames == 11

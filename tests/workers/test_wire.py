@@ -16,12 +16,23 @@ def test_every_field_of_a_request_round_trips_through_the_encoded_job():
     spec = PointMass().spec
     rng = np.random.default_rng(0)
     controller = LinearGaussianController(
-        K=np.zeros((spec.T, spec.dU, spec.dX)), k=rng.normal(size=(spec.T, spec.dU)),
+        K=np.zeros((spec.T, spec.dU, spec.dX)),
+        k=rng.normal(size=(spec.T, spec.dU)),
         C=np.tile(0.5 * np.eye(spec.dU), (spec.T, 1, 1)),
-    )  # fmt: skip
-    request = RolloutRequest(iteration=3, instance=2, params=rng.normal(size=2), mode="global",
-                             n_samples=7, seed=12345, noise_scale=0.7, policy_version=4,
-                             controller=controller, noise_smoothing=1.5, round=2)  # fmt: skip
+    )
+    request = RolloutRequest(
+        iteration=3,
+        instance=2,
+        params=rng.normal(size=2),
+        mode="global",
+        n_samples=7,
+        seed=12345,
+        noise_scale=0.7,
+        policy_version=4,
+        controller=controller,
+        noise_smoothing=1.5,
+        round=2,
+    )
     job = decode(encode(job_from_request(request, "run1", "it3:r2:inst2")), (RolloutJob,), "run1")
     assert job.job_id == "it3:r2:inst2"
     again = request_from_job(job, spec)

@@ -39,8 +39,9 @@ class LateLearner(LocalLink):
 
 def _connect(tmp_path, failures: int, caplog) -> tuple[Worker, list[logging.LogRecord]]:
     config = small_config()
-    worker = Worker(LateLearner(Learner(config, tmp_path), failures), config.run_id, "w0",
-                    retry_s=0.001)  # fmt: skip
+    worker = Worker(
+        LateLearner(Learner(config, tmp_path), failures), config.run_id, "w0", retry_s=0.001
+    )
     with caplog.at_level(logging.INFO, logger="pigps.worker"):
         assert worker.connect(threading.Event()) is not None
     return worker, [r for r in caplog.records if r.name == "pigps.worker"]
@@ -72,15 +73,24 @@ def test_a_query_nobody_answers_says_so_over_real_zenoh(endpoint):
 
 
 def _job(**fields) -> RolloutJob:
-    base = dict(run_id="r", job_id="bad:0", iteration=0, instance=0,
-                params=WireArray.of(np.array([0.1, 0.2])), mode="global", n_samples=4,
-                seed=1, noise_scale=1.0)  # fmt: skip
+    base = dict(
+        run_id="r",
+        job_id="bad:0",
+        iteration=0,
+        instance=0,
+        params=WireArray.of(np.array([0.1, 0.2])),
+        mode="global",
+        n_samples=4,
+        seed=1,
+        noise_scale=1.0,
+    )
     return RolloutJob(**{**base, **fields})
 
 
 def _controller(T: int, dU: int, dX: int) -> dict:
-    c = LinearGaussianController(K=np.zeros((T, dU, dX)), k=np.zeros((T, dU)),
-                                 C=np.tile(np.eye(dU), (T, 1, 1)))  # fmt: skip
+    c = LinearGaussianController(
+        K=np.zeros((T, dU, dX)), k=np.zeros((T, dU)), C=np.tile(np.eye(dU), (T, 1, 1))
+    )
     return pack_arrays(c.to_arrays())
 
 
@@ -136,8 +146,9 @@ def test_a_worker_refuses_a_malformed_job_and_the_run_still_completes(tmp_path, 
     # The same run with well-formed jobs only ends in the same policy.
     clean, _ = train_local(config, tmp_path / "clean", workers=1)
     o = np.ones((1, learner.spec.dO))
-    np.testing.assert_array_equal(learner.algo.policy.mean_actions(o),
-                                  clean.algo.policy.mean_actions(o))  # fmt: skip
+    np.testing.assert_array_equal(
+        learner.algo.policy.mean_actions(o), clean.algo.policy.mean_actions(o)
+    )
 
 
 class FirstLeaseGarbled(LocalLink):
@@ -178,5 +189,6 @@ def test_a_refused_job_is_given_back_and_redone_long_before_its_lease_ends(tmp_p
     assert learner.given_back == 1 and learner.requeued_total == 1
     clean, _ = train_local(config, tmp_path / "clean", workers=1)
     o = np.ones((1, learner.spec.dO))
-    np.testing.assert_array_equal(learner.algo.policy.mean_actions(o),
-                                  clean.algo.policy.mean_actions(o))  # fmt: skip
+    np.testing.assert_array_equal(
+        learner.algo.policy.mean_actions(o), clean.algo.policy.mean_actions(o)
+    )

@@ -26,8 +26,11 @@ def _trained(run_dir: Path, config, shift: float = 0.0) -> None:
 def test_a_run_with_the_same_configuration_and_demonstrations_is_reused(tmp_path):
     config = _door()
     _trained(tmp_path, config)
-    moved = config.model_copy(update={"worker_zenoh": config.worker_zenoh.model_copy(
-        update={"connect": ["tcp/127.0.0.1:1"]})})  # fmt: skip
+    moved = config.model_copy(
+        update={
+            "worker_zenoh": config.worker_zenoh.model_copy(update={"connect": ["tcp/127.0.0.1:1"]})
+        }
+    )
     assert _stale(tmp_path, moved) is None  # endpoints differ from run to run
     assert _stale(tmp_path / "absent", config) is None
 
@@ -51,13 +54,24 @@ def test_task_options_left_at_their_defaults_are_the_same_configuration(tmp_path
 
 
 def _result(final: bool) -> dict:
-    row = {"success_rate": "0.5", "wall_s": "10", "samples": "50", "rollout_s": "8",
-           "pi2_s": "0.1", "fit_s": "1", "learner_idle_s": "0.5"}  # fmt: skip
+    row = {
+        "success_rate": "0.5",
+        "wall_s": "10",
+        "samples": "50",
+        "rollout_s": "8",
+        "pi2_s": "0.1",
+        "fit_s": "1",
+        "learner_idle_s": "0.5",
+    }
 
     def run(variant: str, seed: int, rate: float) -> dict:
-        return {"run_dir": f"runs/{variant}{seed}", "seed": seed, "metrics": [row] * 3,
-                "eval_success": [0.2, 0.3, rate + 0.1 * seed],
-                "final_success": rate + 0.02 * seed}  # fmt: skip
+        return {
+            "run_dir": f"runs/{variant}{seed}",
+            "seed": seed,
+            "metrics": [row] * 3,
+            "eval_success": [0.2, 0.3, rate + 0.1 * seed],
+            "final_success": rate + 0.02 * seed,
+        }
 
     runs = {v: [run(v, s, rate) for s in (0, 1)] for v, rate in (("global", 0.9), ("local", 0.4))}
     result = {"task": "door", "poses": 30, "eval_seed": 2017, "runs": runs, "overrides": []}
@@ -69,8 +83,13 @@ def _result(final: bool) -> dict:
 def test_the_report_shows_the_final_policies_on_more_poses_when_evaluated(tmp_path):
     from lab.experiments.generalization import write_report
 
-    text = write_report(_result(final=True), tmp_path, "pigps experiment generalization door",
-                        "g", tmp_path / "runs").read_text()  # fmt: skip
+    text = write_report(
+        _result(final=True),
+        tmp_path,
+        "pigps experiment generalization door",
+        "g",
+        tmp_path / "runs",
+    ).read_text()
     assert "final, on 100 other poses (per seed)" in text
     assert "evaluation seed 4242" in text
     global_row = next(line for line in text.splitlines() if line.startswith("| global"))

@@ -30,12 +30,25 @@ def test_imitating_one_door_demonstration_opens_that_door_and_an_unfitted_net_do
 
 def test_the_report_has_one_row_per_pose_count_and_a_figure(tmp_path):
     results = [
-        {"spec": {"task": "door", "train_poses": p, "samples": 2, "seed": s, "test_poses": 30,
-                  "eval_seed": 2017, "overrides": ["algorithm.policy.steps=9"]},
-         "test_success": p / 10 + s / 100, "train_success": 1.0, "fit_initial_loss": 2.0,
-         "fit_final_loss": 1.0, "rows": 100}
-        for p in (1, 5) for s in (0, 1)
-    ]  # fmt: skip
+        {
+            "spec": {
+                "task": "door",
+                "train_poses": p,
+                "samples": 2,
+                "seed": s,
+                "test_poses": 30,
+                "eval_seed": 2017,
+                "overrides": ["algorithm.policy.steps=9"],
+            },
+            "test_success": p / 10 + s / 100,
+            "train_success": 1.0,
+            "fit_initial_loss": 2.0,
+            "fit_final_loss": 1.0,
+            "rows": 100,
+        }
+        for p in (1, 5)
+        for s in (0, 1)
+    ]
     report = write_report(results, tmp_path / "out", tmp_path / "docs", "pigps x", "imit")
     text = report.read_text()
     assert "| 1 | 2 | 10.5% ± 0.5% | 100.0% | 1.00 |" in text

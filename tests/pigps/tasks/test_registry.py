@@ -67,8 +67,9 @@ def test_demo_spread_moves_the_demonstrated_corners_towards_the_range_edges(task
     offset = np.abs(wide.fixed_instances[1:] - space.center)
     width = space.high - space.low
     np.testing.assert_allclose(offset, np.broadcast_to(0.45 * width, offset.shape))
-    np.testing.assert_allclose(wide.fixed_instances[1:] - space.center,
-                               1.5 * (default.fixed_instances[1:] - space.center))  # fmt: skip
+    np.testing.assert_allclose(
+        wide.fixed_instances[1:] - space.center, 1.5 * (default.fixed_instances[1:] - space.center)
+    )
     for bad in (0.0, 1.2, "0.9", True):
         with pytest.raises(ValueError, match="demo_spread"):
             task_definition(task, {"demo_spread": bad}, 1.0)
@@ -78,12 +79,15 @@ def test_options_fill_in_every_default_and_check_the_rest():
     bottle = read_options("bottle", {"demos": 5, "hand_yaw_follow": 0})
     assert isinstance(bottle, BottleOptions) and read_options("bottle", bottle) is bottle
     assert bottle.model_dump() == {
-        "demos": 5, "demo_spread": 0.6, "demo_pauses": False, "relative_points": False,
-        "finger_gap": 0.10, "hand_yaw_follow": 0.0,
-    }  # fmt: skip
+        "demos": 5,
+        "demo_spread": 0.6,
+        "demo_pauses": False,
+        "relative_points": False,
+        "finger_gap": 0.10,
+        "hand_yaw_follow": 0.0,
+    }
     assert read_options("door", {}) == read_options("door", {"demo_spread": 0.6})
-    assert read_options("pointmass", {}).model_dump() == {"fixed_instances": 1,
-                                                          "step_delay_s": 0.0}  # fmt: skip
+    assert read_options("pointmass", {}).model_dump() == {"fixed_instances": 1, "step_delay_s": 0.0}
     with pytest.raises(ValueError, match="unknown task 'cart'"):
         read_options("cart", {})
     with pytest.raises(ValueError, match="finger_gap"):
