@@ -12,8 +12,9 @@ from typing import Annotated
 
 import typer
 
-from services.cli import RunDirArg, SetOpt, command_line, counts_text, load_run_config
+from services.cli import RunDirArg, SetOpt, command_line, load_run_config
 from services.eval_defaults import EVAL_POSES, EVAL_SEED, FINAL_SEED
+from services.summary import counts_text
 
 PANEL = "Lab: the paper's experiments and diagnostics"
 
@@ -241,12 +242,11 @@ def experiment_imitation(
 ) -> None:
     """The imitation ceiling: the preset's network fit to the scripted teacher on P poses."""
     from lab.experiments import imitation
-    from services.presets import preset
 
     if task not in ("door", "bottle"):
         raise typer.BadParameter(f"task must be door or bottle, got {task!r}", param_hint="TASK")
     sizes = parse_ints(train_poses, "train poses", minimum=1)
-    load_run_config(None, set_, preset(task))  # bad overrides fail here, not in a worker process
+    load_run_config(None, set_, task)  # bad overrides fail here, not in a worker process
     specs = [
         imitation.ImitationSpec(task, p, samples, s, poses, eval_seed, tuple(set_ or []))
         for p in sizes

@@ -41,25 +41,18 @@ def command_line() -> str:
     return "pigps " + " ".join(shlex.quote(a) for a in sys.argv[1:])
 
 
-def load_run_config(config: Path | None, overrides: list[str] | None, base: dict | None = None):
+def load_run_config(config: Path | None, overrides: list[str] | None, task: str | None = None):
+    """`services.config.resolve_config`, its errors as the command line's."""
     from pydantic import ValidationError
 
-    from services.config import load_config
+    from services.config import config_errors, resolve_config
 
     try:
-        return load_config(config, overrides or [], base)
+        return resolve_config(config, overrides or [], task)
     except ValidationError as exc:
-        raise typer.BadParameter(_pydantic_message(exc), param_hint="--config/--set") from None
+        raise typer.BadParameter(config_errors(exc), param_hint="--config/--set") from None
     except (ValueError, OSError) as exc:
         raise typer.BadParameter(str(exc), param_hint="--config/--set") from None
-
-
-def _pydantic_message(exc) -> str:
-    lines = []
-    for err in exc.errors():
-        where = ".".join(str(p) for p in err["loc"])
-        lines.append(f"{where}: {err['msg']}")
-    return "; ".join(lines)
 
 
 def _stop_event() -> threading.Event:
@@ -76,23 +69,26 @@ def train(
     workers: Annotated[int, typer.Option("--workers", "-w", min=1, max=256)] = 2,
     config: ConfigOpt = None,
     set_: SetOpt = None,
-    run_dir: Annotated[
-        Path | None, typer.Option(help="Run directory (resumes if it has one).")
-    ] = None,
+    run_dir: Annotated[Path | None, typer.Option(help="Run directory (resumes one).")] = None,
     log_level: LogOpt = "INFO",
+    evaluate: Annotated[bool, typer.Option(help="Evaluate the final policy at the end.")] = True,
 ) -> None:
     """Train locally: the learner and N worker processes, Zenoh peers on loopback."""
     from services.launcher import launch
-    from services.presets import preset
+    from services.presets import PRESETS
 
-    try:
-        base = preset(task)
-    except ValueError as exc:
-        raise typer.BadParameter(str(exc), param_hint="TASK") from None
+    if task not in PRESETS:
+        raise typer.BadParameter(f"no preset for task {task!r}; known: {sorted(PRESETS)}")
     stamp = time.strftime("%Y%m%d-%H%M%S")
-    cfg = load_run_config(config, [f"run_id={task}-{stamp}", *(set_ or [])], base)
+    cfg = load_run_config(config, [f"run_id={task}-{stamp}", *(set_ or [])], task)
     run_dir = run_dir or Path("runs") / cfg.run_id
-    raise typer.Exit(launch(cfg, run_dir, workers, log_level=log_level))
+    code = launch(cfg, run_dir, workers, log_level=log_level)
+    if code == 0 and evaluate:
+        from services.summary import summarise_run
+
+        typer.echo("evaluating the final policy on the test poses", err=True)
+        typer.echo(summarise_run(run_dir))
+    raise typer.Exit(code)
 
 
 @app.command()
@@ -104,19 +100,12 @@ def demos(
     ] = Path("runs/default"),
 ) -> None:
     """Record the scripted demonstrations of the run's task (its initial controllers)."""
-    from workers.demos import DEMOS_FILE, record_demos, save_demos
+    from workers.demos import record_run_demos
 
-    cfg = load_run_config(config, set_)
-    try:
-        poses, controllers, success = record_demos(
-            cfg.task, cfg.task_options, cfg.algorithm.initial_variance
-        )
-    except ValueError as exc:
-        raise typer.BadParameter(str(exc), param_hint="task") from None
+    poses, success = record_run_demos(load_run_config(config, set_), run_dir)
     if not success.all():
         failed = [list(p) for p, ok in zip(poses, success, strict=True) if not ok]
         typer.echo(f"warning: demonstrations failed on poses {failed}", err=True)
-    save_demos(run_dir / DEMOS_FILE, poses, controllers)
     typer.echo(f"recorded {len(poses)} demonstrations ({success.mean():.0%} succeed) in {run_dir}")
 
 
@@ -203,6 +192,7 @@ def status(
     timeout: Annotated[float, typer.Option(min=0.1)] = 5.0,
 ) -> None:
     """Ask a running learner for iteration, phase, jobs, workers, success and throughput."""
+    from services.summary import status_text
     from services.transport import StatusRefused, fetch_status
 
     cfg = load_run_config(config, set_)
@@ -219,14 +209,7 @@ def status(
     if as_json:
         typer.echo(st.model_dump_json(indent=2))
         return
-    success = "-" if st.last_success_rate is None else f"{st.last_success_rate:.1%}"
-    typer.echo(
-        f"run {st.run_id} ({st.task}): iteration {st.iteration}/{st.iterations} [{st.phase}]\n"
-        f"jobs: {st.jobs_pending} pending, {st.jobs_in_flight} in flight, {st.jobs_done} done\n"
-        f"workers: {', '.join(st.live_workers) or 'none'}\n"
-        f"last success rate: {success}; {st.samples_total} samples, {st.samples_per_s:.1f}/s\n"
-        f"rejected messages: {st.rejected or 'none'}"
-    )
+    typer.echo(status_text(st))
 
 
 @app.command("config")
@@ -236,13 +219,11 @@ def config_(
 ) -> None:
     """Print the task's effective preset as a TOML run config, every setting described."""
     from services.config import describe
-    from services.presets import preset
+    from services.presets import PRESETS
 
-    try:
-        base = preset(task)
-    except ValueError as exc:
-        raise typer.BadParameter(str(exc), param_hint="TASK") from None
-    typer.echo(describe(load_run_config(None, set_, base)))
+    if task not in PRESETS:
+        raise typer.BadParameter(f"no preset for task {task!r}; known: {sorted(PRESETS)}")
+    typer.echo(describe(load_run_config(None, set_, task)))
 
 
 RunDirArg = Annotated[
@@ -250,82 +231,43 @@ RunDirArg = Annotated[
 ]
 
 
-def counts_text(counts: dict[str, int]) -> str:
-    """{"fell over": 1, "never lifted": 3} -> "never lifted 3, fell over 1"."""
-    return ", ".join(f"{k} {n}" for k, n in sorted(counts.items(), key=lambda kv: (-kv[1], kv[0])))
-
-
 @app.command("eval")
 def eval_(
     run_dir: RunDirArg,
-    poses: Annotated[
-        int, typer.Option(min=1, help="Random test poses from the full range.")
-    ] = EVAL_POSES,
-    seed: Annotated[
-        int, typer.Option(min=0, help="Evaluation seed (distinct from training's).")
-    ] = EVAL_SEED,
+    poses: Annotated[int, typer.Option(min=1, help="Random poses of the full range.")] = EVAL_POSES,
+    seed: Annotated[int, typer.Option(min=0, help="Seed of the test poses.")] = EVAL_SEED,
     iteration: Annotated[int | None, typer.Option(help="Checkpoint (default: the latest).")] = None,
-    demonstrated: Annotated[
-        bool, typer.Option(help="Evaluate on the run's demonstrated poses instead.")
-    ] = False,
+    demonstrated: Annotated[bool, typer.Option(help="On the demonstrated poses instead.")] = False,
 ) -> None:
     """Success rate of a run's noiseless policy on random (or demonstrated) poses; writes JSON."""
-    from services.evaluate import evaluate, format_by_parameter
+    from services.evaluate import evaluate
+    from services.summary import eval_file_name, evaluation_text
 
     try:
         result = evaluate(run_dir, poses, seed, iteration, demonstrated)
     except (FileNotFoundError, ValueError) as exc:
         raise typer.BadParameter(str(exc), param_hint="RUN_DIR") from None
-    # One file per evaluation setting, so an evaluation on other poses keeps the default's.
-    if demonstrated:
-        stem = "eval_demonstrated"
-    elif (poses, seed) == (EVAL_POSES, EVAL_SEED):
-        stem = "eval"
-    else:
-        stem = f"eval_{poses}poses_seed{seed}"
-    name = f"{stem}.json" if iteration is None else f"{stem}_{iteration:04d}.json"
-    (run_dir / name).write_text(json.dumps(result, indent=2))
+    path = run_dir / eval_file_name(poses, seed, iteration, demonstrated)
+    path.write_text(json.dumps(result, indent=2))
     where = "demonstrated poses" if demonstrated else f"poses (seed {seed})"
-    typer.echo(
-        f"success {result['success_rate']:.1%} on {result['poses']} {where}; "
-        f"mean cost {result['mean_cost']:.3f}; wrote {run_dir / name}"
-    )
-    if result["failures"]:
-        typer.echo("failures by outcome: " + counts_text(result["failures"]))
-    if not demonstrated:
-        typer.echo("success by pose parameter (equal thirds of its range, poses in brackets):")
-        typer.echo(format_by_parameter(result["by_parameter"]))
-
-
-def _parse_pose(text: str | None):
-    if text is None:
-        return None
-    try:
-        values = [float(v) for v in text.split(",")]
-    except ValueError:
-        raise typer.BadParameter(f"pose must be x,y,yaw, got {text!r}") from None
-    if len(values) != 3:
-        raise typer.BadParameter(f"pose must be x,y,yaw, got {text!r}")
-    return values
+    typer.echo(evaluation_text(result, where, path, by_parameter=not demonstrated))
 
 
 @app.command()
 def replay(
     run_dir: RunDirArg,
     pose: Annotated[str | None, typer.Option(help="x,y,yaw (default: the nominal pose).")] = None,
-    out: Annotated[
-        Path | None, typer.Option(help="GIF to write (default RUN_DIR/replay.gif).")
-    ] = None,
+    out: Annotated[Path | None, typer.Option(help="GIF to write (RUN_DIR/replay.gif).")] = None,
     iteration: Annotated[int | None, typer.Option(help="Checkpoint (default: the latest).")] = None,
     camera: Annotated[str, typer.Option(help="Camera: overview or shoulder.")] = "overview",
 ) -> None:
     """Render a run's policy on one pose to an animated GIF (offscreen, EGL)."""
+    from services.evaluate import parse_pose
     from services.evaluate import replay as render
 
     try:
-        path, success = render(
-            run_dir, _parse_pose(pose), out or run_dir / "replay.gif", iteration, camera
-        )
+        chosen = None if pose is None else parse_pose(pose)
+        path, success = render(run_dir, chosen, out or run_dir / "replay.gif", iteration, camera)
     except (FileNotFoundError, ValueError) as exc:
         raise typer.BadParameter(str(exc)) from None
     typer.echo(f"wrote {path} ({'success' if success else 'failure'})")

@@ -9,7 +9,14 @@ from pathlib import Path
 from typing import Any
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 from pigps.config import AlgorithmConfig
 from pigps.tasks.options import PointMassOptions, TaskOptions, read_options
@@ -106,11 +113,9 @@ def parse_override(text: str) -> tuple[str, Any]:
     return key.strip(), value
 
 
-def load_config(
-    path: Path | None = None, overrides: list[str] | None = None, base: dict | None = None
-) -> RunConfig:
-    """Defaults <- `base` <- the file (TOML or YAML) <- KEY=VALUE overrides."""
-    tree: dict[str, Any] = json.loads(json.dumps(base or {}))
+def _user_tree(path: Path | None, overrides: list[str] | None) -> dict[str, Any]:
+    """What the user wrote: the file (TOML, YAML or JSON) with the KEY=VALUE overrides."""
+    tree: dict[str, Any] = {}
     if path is not None:
         text = path.read_text()
         if path.suffix == ".toml":
@@ -121,10 +126,47 @@ def load_config(
             loaded = json.loads(text)
         else:
             raise ValueError(f"config {path}: use .toml, .yaml or .json")
-        _merge(tree, loaded)
+        if not isinstance(loaded, dict):
+            raise ValueError(f"config {path}: not a table of settings")
+        tree = loaded
     for item in overrides or []:
         _set_path(tree, *parse_override(item))
+    return tree
+
+
+def load_config(
+    path: Path | None = None, overrides: list[str] | None = None, base: dict | None = None
+) -> RunConfig:
+    """Defaults <- `base` <- the file (TOML or YAML) <- KEY=VALUE overrides."""
+    tree: dict[str, Any] = json.loads(json.dumps(base or {}))
+    _merge(tree, _user_tree(path, overrides))
     return RunConfig.model_validate(tree)
+
+
+def resolve_config(
+    path: Path | None = None, overrides: list[str] | None = None, task: str | None = None
+) -> RunConfig:
+    """A run's configuration, as every command that starts a run resolves it: the
+    defaults <- the task's preset (services/presets.py) <- the file <- the overrides.
+
+    The task is `task` (`pigps train TASK`) or else the one the file or the overrides
+    name (default: pointmass); ValueError if they name another than `task`.
+    """
+    from services.presets import PRESETS
+
+    tree = _user_tree(path, overrides)
+    named = tree.get("task")
+    if task is not None and named is not None and named != task:
+        raise ValueError(f"the config names task {named!r}, the command {task!r}")
+    task = task or named or RunConfig.model_fields["task"].default
+    base = json.loads(json.dumps(PRESETS.get(task, {"task": task})))
+    _merge(base, tree)
+    return RunConfig.model_validate(base)
+
+
+def config_errors(exc: ValidationError) -> str:
+    """A pydantic error as one line: `where: what; where: what`."""
+    return "; ".join(f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}" for e in exc.errors())
 
 
 def _merge(into: dict, other: dict) -> None:

@@ -169,3 +169,14 @@ def replay(
             f"pose {pose.tolist()} is outside {space.low.tolist()}..{space.high.tolist()}"
         )
     return render_rollout(sim, pose, policy_actor(policy, 0.0), out, camera=camera)
+
+
+def parse_pose(text: str) -> list[float]:
+    """'0.5,0,0.1' -> [0.5, 0.0, 0.1]; ValueError unless three comma-separated numbers."""
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise ValueError(f"pose must be x,y,yaw, got {text!r}") from None
+    if len(values) != 3:
+        raise ValueError(f"pose must be x,y,yaw, got {text!r}")
+    return values

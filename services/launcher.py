@@ -205,26 +205,28 @@ def _record_demos(config: RunConfig, config_path: Path, run_dir: Path, console: 
 def _watch(
     config: RunConfig, learner: subprocess.Popen, pool: list[subprocess.Popen], console: Console
 ) -> None:
-    """A progress bar from the learner's status until the learner exits."""
+    """Progress from the learner's status until the learner exits: a bar on a terminal,
+    a line per iteration (and phase) in a log, which a bar would cut to its width."""
     keys = Keys(config.run_id)
     watcher = ZenohSettings(connect=list(config.worker_zenoh.connect))
-    status: Status | None = None
-    with (
-        open_session(watcher) as session,
-        Progress(
-            TextColumn("[bold]{task.fields[task_name]}"),
-            BarColumn(),
-            TextColumn("iteration {task.completed}/{task.total}"),
-            TextColumn("{task.description}"),
-            TimeElapsedColumn(),
-            console=console,
-            transient=False,
-        ) as progress,
-    ):
-        bar = progress.add_task(
-            "starting", total=config.algorithm.iterations, task_name=config.task
-        )
-        refused = False
+    total = config.algorithm.iterations
+    with contextlib.ExitStack() as stack:
+        session = stack.enter_context(open_session(watcher))
+        progress = bar = None
+        if console.is_terminal:
+            progress = stack.enter_context(
+                Progress(
+                    TextColumn("[bold]{task.fields[task_name]}"),
+                    BarColumn(),
+                    TextColumn("iteration {task.completed}/{task.total}"),
+                    TextColumn("{task.description}"),
+                    TimeElapsedColumn(),
+                    console=console,
+                )
+            )
+            bar = progress.add_task("starting", total=total, task_name=config.task)
+        status: Status | None = None
+        refused, said = False, None
         while learner.poll() is None:
             if not refused:
                 try:
@@ -235,9 +237,16 @@ def _watch(
                         f"[red]the learner refused the status request ({exc}); "
                         "training goes on without progress"
                     )
-            if status is not None:
-                progress.update(bar, completed=status.iteration)
-            progress.update(bar, description=_describe(status))
+            if progress is not None:
+                if status is not None:
+                    progress.update(bar, completed=status.iteration)
+                progress.update(bar, description=_describe(status))
+            elif status is not None and (status.iteration, status.phase) != said:
+                said = (status.iteration, status.phase)
+                console.print(
+                    f"{config.task} iteration {status.iteration}/{total}  {_describe(status)}",
+                    soft_wrap=True,
+                )
             if any(p.poll() is not None and p.returncode != 0 for p in pool):
                 dead = [p.pid for p in pool if p.poll() is not None and p.returncode != 0]
                 console.print(f"[yellow]worker process(es) {dead} exited with an error")

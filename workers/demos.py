@@ -43,3 +43,13 @@ def record_demos(
 def save_demos(path: Path, poses: np.ndarray, controllers: list[LinearGaussianController]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     save_file(controllers_to_arrays(poses, controllers), str(path))
+
+
+def record_run_demos(config, run_dir: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Record the demonstrations of `config`'s task (a `services.config.RunConfig`) into
+    RUN_DIR/demos.safetensors -> poses [n, 3], success [n]."""
+    poses, controllers, success = record_demos(
+        config.task, config.task_options, config.algorithm.initial_variance
+    )
+    save_demos(run_dir / DEMOS_FILE, poses, controllers)
+    return poses, success

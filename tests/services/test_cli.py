@@ -95,3 +95,23 @@ def test_eval_on_random_and_on_demonstrated_poses(tmp_path):
     demo = json.loads((tmp_path / "eval_demonstrated_0001.json").read_text())
     np.testing.assert_allclose(demo["instances"], learner.algo.fixed_instances)
     assert demo["iteration"] == 1 and demo["seed"] is None
+
+
+def test_a_finished_run_is_summarised_with_its_test_pose_success_and_files(tmp_path):
+    from services.summary import summarise_run
+
+    train_local(small_config(), tmp_path, workers=1)
+    text = summarise_run(tmp_path, poses=4)
+    evaluation = json.loads((tmp_path / "eval_4poses_seed2017.json").read_text())
+    assert f"success {evaluation['success_rate']:.1%} on 4 test poses (seed 2017)" in text
+    assert (tmp_path / "training.png").stat().st_size > 0
+    assert f"training curve: {tmp_path / 'training.png'}" in text
+    assert f"pigps eval {tmp_path}" in text
+
+
+def test_a_config_that_names_another_task_than_train_is_refused(tmp_path):
+    path = tmp_path / "run.toml"
+    path.write_text('task = "door"\n')
+    result = runner.invoke(app, ["train", "pointmass", "--config", str(path)])
+    assert result.exit_code == 2
+    assert "names task 'door', the command 'pointmass'" in _text(result.output)

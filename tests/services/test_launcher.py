@@ -13,7 +13,7 @@ from rich.console import Console
 
 from proto.codec import encode
 from proto.keys import Keys
-from proto.messages import ErrorReply
+from proto.messages import ErrorReply, Status
 from proto.session import open_session
 from proto.settings import ZenohSettings
 from services import launcher
@@ -87,3 +87,34 @@ def test_a_refused_status_request_is_said_once_and_training_is_watched_on(endpoi
         launcher._watch(config, _FinishesAfter(4), [], Console(file=out, width=200))
     assert out.getvalue().count("the learner refused the status request") == 1
     assert "protocol_version: 3 != 4" in out.getvalue()
+
+
+def test_in_a_log_the_progress_is_a_whole_line_per_iteration(endpoint):
+    keys = Keys("default")
+    answers = iter(range(100))
+
+    def status(query) -> None:
+        i = min(next(answers) // 2, 3)  # each iteration answered twice: said once
+        reply = Status(
+            run_id="default",
+            task="pointmass",
+            iteration=i,
+            iterations=3,
+            phase="global",
+            done=False,
+            jobs_pending=0,
+            jobs_in_flight=1,
+            jobs_done=i,
+            live_workers=["w0"],
+            last_success_rate=0.5,
+        )
+        query.reply(keys.status, encode(reply))
+
+    config = small_config(f'worker_zenoh.connect=["{endpoint}"]')
+    out = io.StringIO()  # not a terminal, as a launcher's output redirected to a file
+    with open_session(ZenohSettings(listen=[endpoint])) as learner_side:
+        learner_side.declare_queryable(keys.status, status)
+        launcher._watch(config, _FinishesAfter(10), [], Console(file=out, width=40))
+    lines = [line for line in out.getvalue().splitlines() if "iteration" in line]
+    assert [line.split()[2] for line in lines] == ["0/3", "1/3", "2/3", "3/3"]
+    assert all("success  50%" in line and "workers 1" in line for line in lines)
