@@ -180,9 +180,11 @@ def launch(
     _stop([p for p in procs if p is not learner], grace_s=10.0, natural_s=10.0)
     code = learner.wait()
     if code == 0:
-        console.print(f"training done: run directory {run_dir}")
+        console.print(f"training done: run directory {run_dir}", soft_wrap=True)
     else:
-        console.print(f"[red]learner exited with {code}: see {run_dir / 'learner.log'}")
+        console.print(
+            f"[red]learner exited with {code}: see {run_dir / 'learner.log'}", soft_wrap=True
+        )
     return code
 
 

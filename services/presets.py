@@ -32,7 +32,7 @@ PRESETS: dict[str, dict] = {
             "initial_variance": 3.0,
             # Smoothed noise moves the hand coherently (white torque noise at 20 Hz mostly
             # cancels out); damped covariances keep all 8 torque directions explored.
-            # docs/generalization_door_white.md measures the run without both.
+            # docs/door.md (variants) measures the run without both.
             "noise_smoothing": 2.0,
             "covariance_damping": 2.0,
             # Paper IV-C: the local steps' cost includes a KL penalty against the global
@@ -50,8 +50,8 @@ PRESETS: dict[str, dict] = {
         # fingers turn the bottle into line), as the paper's learned policy grasped, and
         # the network sees the hand's points relative to the grasp (GPS's end-effector
         # points): 37% -> 53% on the 30 test poses (2 seeds) became 58% -> 77% (3 seeds, an
-        # earlier session's builds; docs/generalization_bottle_turning.md,
-        # docs/generalization_bottle_eps1.md).
+        # earlier session's builds; docs/bottle.md, reports of variants: "turning" and
+        # "eps1").
         # The demonstrations span 75% of each pose parameter's range, not 60%: every run
         # failed the poses nearest the robot, beyond the demonstrations (docs/bottle.md);
         # 67.8% -> 82.2% on the 30 test poses, 77.7% -> 79.7% on 100 others (3 seeds).

@@ -151,7 +151,7 @@ class BottleTask(ArmTask):
         gripper, and the closing fingers turn the bottle into line with them. The paper
         (V-C) saw its learned bottle policy do this, grasping with "only a slight change
         of the orientation", and a network imitates a fixed hand across poses far
-        better (docs/imitation_bottle_fixed_hand.md).
+        better (docs/bottle.md, the imitation ceiling's "hand fixed" row).
 
         The gripper is symmetric under a half turn, so yaw and yaw + pi grasp alike,
         and yaw + pi is reachable over the whole range; choosing per pose whichever
