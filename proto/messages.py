@@ -159,6 +159,7 @@ class Status(Message):
     rejected: dict[Annotated[str, Field(max_length=64)], Count] = Field(
         default_factory=dict, max_length=64
     )
+    warning: Text = ""  # e.g. the run diverges (services.learner.divergence)
 
 
 class ErrorReply(Message):

@@ -1,5 +1,5 @@
 """Bumped on any incompatible change of a message; peers of another version are refused."""
 
 # 2: RolloutJob.noise_smoothing; 3: RunInfo.time_input; 4: JobRelease;
-# 5: RolloutJob carries the PI² round and no longer the (unread) lease_s
+# 5: RolloutJob carries the PI² round and no longer the (unread) lease_s; Status.warning
 PROTOCOL_VERSION = 5

@@ -142,6 +142,7 @@ def worker(
 ) -> None:
     """Serve rollouts: pull jobs from the learner, simulate, submit until acked."""
     from proto.keys import check_name
+    from services.config import named_task
     from services.logs import setup_logging
     from workers.main import default_worker_id, serve_worker
 
@@ -159,6 +160,7 @@ def worker(
         _stop_event(),
         timeout=cfg.service.query_timeout_s,
         max_jobs=max_jobs,
+        expected_task=named_task(config, set_),
     )
     typer.echo(json.dumps(stats.__dict__), err=True)
 

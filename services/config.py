@@ -38,6 +38,20 @@ class ServiceConfig(BaseModel):
         ge=0,
         description="How long the learner keeps answering 'done' after the last iteration.",
     )
+    divergence_factor: float = Field(
+        100.0,
+        gt=1,
+        description=(
+            "Warn when the sampled policy's mean cost is this many times the "
+            "initialisation's (its iterations' mean cost; the first iteration's without one)."
+        ),
+    )
+    divergence_iterations: int = Field(
+        2, ge=1, description="... for this many iterations in a row."
+    )
+    stop_on_divergence: bool = Field(
+        False, description="Stop the run (the learner exits 1) when it diverges, not only warn."
+    )
     fit_threads: int = Field(
         1,
         ge=1,
@@ -132,6 +146,12 @@ def _user_tree(path: Path | None, overrides: list[str] | None) -> dict[str, Any]
     for item in overrides or []:
         _set_path(tree, *parse_override(item))
     return tree
+
+
+def named_task(path: Path | None, overrides: list[str] | None) -> str | None:
+    """The task the user's file or overrides name, if they name one."""
+    task = _user_tree(path, overrides).get("task")
+    return task if isinstance(task, str) else None
 
 
 def load_config(

@@ -128,6 +128,7 @@ def _describe(status: Status | None) -> str:
     return (
         f"{status.phase:<12} success {success:>4}  {status.samples_per_s:6.1f} samples/s  "
         f"workers {len(status.live_workers)}  jobs {status.jobs_in_flight} in flight"
+        + ("  DIVERGING" if status.warning else "")
     )
 
 
@@ -228,7 +229,7 @@ def _watch(
             )
             bar = progress.add_task("starting", total=total, task_name=config.task)
         status: Status | None = None
-        refused, said = False, None
+        refused, said, warned = False, None, ""
         while learner.poll() is None:
             if not refused:
                 try:
@@ -239,6 +240,9 @@ def _watch(
                         f"[red]the learner refused the status request ({exc}); "
                         "training goes on without progress"
                     )
+            if status is not None and status.warning and status.warning != warned:
+                warned = status.warning
+                console.print(f"[red]warning: {warned}", soft_wrap=True)
             if progress is not None:
                 if status is not None:
                     progress.update(bar, completed=status.iteration)

@@ -57,6 +57,24 @@ from workers.wire import job_from_request
 log = logging.getLogger("pigps.learner")
 
 
+def divergence(reports: list[IterationReport], factor: float, iterations: int) -> str | None:
+    """Why the run diverges, or None: the last `iterations` reports after the
+    initialisation all cost over `factor` x its mean cost (the mean over its iterations;
+    the first iteration's where there are none)."""
+    init = [r.mean_cost for r in reports if r.phase == "init"]
+    if not reports:
+        return None
+    baseline = float(np.mean(init or [reports[0].mean_cost]))
+    recent = reports[len(init) if init else 1 :][-iterations:]
+    if len(recent) < iterations or not all(r.mean_cost > factor * abs(baseline) for r in recent):
+        return None
+    costs = ", ".join(f"{r.mean_cost:.3g}" for r in recent)
+    return (
+        f"diverging: mean cost {costs} in iterations {recent[0].iteration}-"
+        f"{recent[-1].iteration}, over {factor:g}x the initialisation's {baseline:.3g}"
+    )
+
+
 @dataclass
 class _Arrival:
     instance: int
@@ -120,6 +138,8 @@ class Learner:
         self.done_event = threading.Event()
         self.paused = False  # while True, job requests are answered 'wait'
         self.on_policy: Callable[[bytes], None] | None = None
+        self.warning = ""  # why the run diverges, once it does (shown by status)
+        self.diverged = False  # stopped for diverging (service.stop_on_divergence)
         self._started = clock()
         self._resume()
         save_config(config, run_dir)
@@ -226,7 +246,7 @@ class Learner:
     def _next_job(self, worker: str) -> RolloutJob | NoJob:
         with self._lock:
             self.live_workers.add(worker)
-            if self.board is None:
+            if self.board is None or self.diverged:
                 return NoJob(run_id=self.config.run_id, reason="done")
             busy = self._training or self.paused
             if not busy:
@@ -351,6 +371,7 @@ class Learner:
                 samples_per_s=self.samples_total / elapsed,
                 samples_total=self.samples_total,
                 rejected=dict(self.rejected),
+                warning=self.warning,
             )
 
     # -- compute loop (one thread) --------------------------------------------------
@@ -437,12 +458,24 @@ class Learner:
             report.mean_kl,
             noise_std,
         )
+        self._check_divergence()
         self._open_iteration()
         with self._lock:
             self._training = False
         if self.algo.done:
             self.done_event.set()
         return report
+
+    def _check_divergence(self) -> None:
+        service = self.config.service
+        why = divergence(self.reports, service.divergence_factor, service.divergence_iterations)
+        if why is None or why == self.warning:
+            return
+        self.warning = why
+        log.warning("run %s is %s", self.config.run_id, why)
+        if service.stop_on_divergence:
+            log.error("stopping the run (service.stop_on_divergence): %s", why)
+            self.diverged = True
 
     def _noise_std(self) -> float:
         """The global policy's exploration noise now: sqrt(mean_u C_pi[u, u])."""
@@ -454,5 +487,5 @@ class Learner:
         self._stop = stop
         if self.algo.done:
             self.done_event.set()
-        while not stop.is_set() and not self.algo.done:
+        while not stop.is_set() and not self.algo.done and not self.diverged:
             self.step()

@@ -26,6 +26,7 @@ def stop_on_signals(stop: threading.Event) -> None:
 
 
 def serve_learner(config: RunConfig, run_dir: Path, stop: threading.Event) -> Learner:
+    log.info("run %s, resolved configuration: %s", config.run_id, config.model_dump_json())
     learner = Learner(config, run_dir)
     server = LearnerServer(learner, config.learner_zenoh)
     try:
@@ -35,6 +36,9 @@ def serve_learner(config: RunConfig, run_dir: Path, stop: threading.Event) -> Le
                 "training done after %d iterations; run dir %s", learner.algo.iteration, run_dir
             )
             stop.wait(config.service.linger_s)  # let idle workers hear 'done'
+        elif learner.diverged:
+            log.error("run %s stopped: %s", config.run_id, learner.warning)
+            stop.wait(config.service.linger_s)  # the workers hear 'done' too
     finally:
         server.close()
     return learner

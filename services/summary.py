@@ -25,6 +25,7 @@ def status_text(st: Status) -> str:
         f"workers: {', '.join(st.live_workers) or 'none'}\n"
         f"last success rate: {success}; {st.samples_total} samples, {st.samples_per_s:.1f}/s\n"
         f"rejected messages: {st.rejected or 'none'}"
+        + (f"\nwarning: {st.warning}" if st.warning else "")
     )
 
 

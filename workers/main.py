@@ -23,10 +23,14 @@ def serve_worker(
     stop: threading.Event,
     timeout: float = 30.0,
     max_jobs: int | None = None,
+    expected_task: str | None = None,
 ) -> WorkerStats:
+    """Serve jobs of run `run_id` until done or `stop`; the task is the learner's, and
+    a different `expected_task` (the worker's own config named one) is warned about."""
     import torch
 
     # One worker per core: torch's intra-op threads would only fight the other workers.
     torch.set_num_threads(1)
     with ZenohLink(settings, run_id, worker_id) as link:
-        return Worker(link, run_id, worker_id, timeout=timeout).run(stop, max_jobs=max_jobs)
+        worker = Worker(link, run_id, worker_id, timeout=timeout, expected_task=expected_task)
+        return worker.run(stop, max_jobs=max_jobs)

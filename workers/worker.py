@@ -67,12 +67,14 @@ class Worker:
         timeout: float = 30.0,
         retry_s: float = 0.2,
         pipeline: int = 1,
+        expected_task: str | None = None,
     ):
         self.link = link
         self.run_id = run_id
         self.worker_id = worker_id
         self.timeout = timeout
         self.retry_s = retry_s
+        self.expected_task = expected_task
         self.stats = WorkerStats()
         self.info: RunInfo | None = None
         self.policy: GlobalPolicy | None = None
@@ -167,6 +169,16 @@ class Worker:
         if info is None:
             return None
         self.info = info
+        if self.expected_task is not None and self.expected_task != info.task:
+            log.warning(
+                "%s: this worker's config names task %r, the learner's run %s is %r: "
+                "serving %r (a worker takes the task from the learner)",
+                self.worker_id,
+                self.expected_task,
+                self.run_id,
+                info.task,
+                info.task,
+            )
         self.sim = make_simulator(info.task, info.task_options)
         spec = self.sim.spec
         if (spec.T, spec.dX, spec.dU, spec.dO) != (info.T, info.dX, info.dU, info.dO):

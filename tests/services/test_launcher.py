@@ -118,3 +118,24 @@ def test_in_a_log_the_progress_is_a_whole_line_per_iteration(endpoint):
     lines = [line for line in out.getvalue().splitlines() if "iteration" in line]
     assert [line.split()[2] for line in lines] == ["0/3", "1/3", "2/3", "3/3"]
     assert all("success  50%" in line and "workers 1" in line for line in lines)
+
+
+def test_a_diverging_run_is_said_by_status_and_by_the_progress_line():
+    from services.summary import status_text
+
+    st = Status(
+        run_id="r",
+        task="pointmass",
+        iteration=4,
+        iterations=7,
+        phase="global",
+        done=False,
+        jobs_pending=0,
+        jobs_in_flight=0,
+        jobs_done=0,
+        live_workers=[],
+        warning="diverging: mean cost 1e+06",
+    )
+    assert "warning: diverging: mean cost 1e+06" in status_text(st)
+    assert launcher._describe(st).endswith("DIVERGING")
+    assert "DIVERGING" not in launcher._describe(st.model_copy(update={"warning": ""}))

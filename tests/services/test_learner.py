@@ -25,8 +25,10 @@ from proto.messages import (
     WorkerHello,
 )
 from services.checkpoint import read_instances, read_metrics
+from services.config import load_config
 from services.inprocess import LocalLink, train_local
 from services.learner import Learner
+from services.presets import preset
 from tests.conftest import small_config
 from workers.tasks import make_simulator
 from workers.wire import request_from_job
@@ -315,3 +317,43 @@ def test_pi2_rounds_train_locally_and_log_every_round(tmp_path):
         # Both rounds of one iteration sample the same poses.
         poses = {tuple(float(r[n]) for n in learner.spec.instances.names) for r in mine}
         assert len(poses) == 3
+
+
+def _reports(*costs: float, init: int = 2) -> list:
+    from pigps.mdgps import IterationReport
+
+    return [
+        IterationReport(i, "init" if i < init else "global", 10, c, 0.0, 0.1, 1.0, 1.0, 1.0)
+        for i, c in enumerate(costs)
+    ]
+
+
+def test_divergence_is_two_iterations_in_a_row_far_above_the_initialisation():
+    from services.learner import divergence
+
+    why = divergence(_reports(45, 55, 1.7e6, 3.1e6), 100.0, 2)
+    assert why is not None and "1.7e+06, 3.1e+06 in iterations 2-3" in why and "50" in why
+    assert divergence(_reports(45, 55, 1.7e6, 100.0), 100.0, 2) is None  # not in a row
+    assert divergence(_reports(45, 55, 1.7e6), 100.0, 2) is None  # one is not two
+    assert divergence(_reports(45, 55, 1.7e6), 100.0, 1) is not None
+    assert divergence(_reports(10, 2000, 3000, init=0), 100.0, 2) is not None  # no init
+    assert divergence(_reports(10, 2000, 900, init=0), 100.0, 2) is None
+    assert divergence([], 100.0, 2) is None
+
+
+def test_a_run_made_to_diverge_is_warned_about_and_stopped_when_asked(tmp_path):
+    # The generic defaults on the point mass (no preset) diverge after initialisation.
+    warned, _ = train_local(load_config(), tmp_path / "warned", workers=1)
+    assert warned.algo.done and "diverging" in warned.warning
+    assert "diverging" in warned.status().warning
+    stopped, _ = train_local(
+        load_config(overrides=["service.stop_on_divergence=true"]), tmp_path / "stopped", 1
+    )
+    assert not stopped.algo.done and stopped.diverged
+    assert [r.iteration for r in stopped.reports] == [0, 1, 2, 3]  # two after the init
+    preset_run, _ = train_local(
+        load_config(overrides=["algorithm.iterations=4"], base=preset("pointmass")),
+        tmp_path / "preset",
+        1,
+    )
+    assert preset_run.warning == ""
