@@ -1,0 +1,222 @@
+"""The paper's vision layers (Fig. 3): a CNN with skip connections ending in a spatial
+soft-argmax, and the pose head it is pre-trained with. Pure torch, no simulator.
+
+Images are float tensors [B, 3, H, W] in [0, 1] (`to_tensor` converts the renderer's
+uint8 [B, H, W, 3]); feature points are the expected image coordinates of each of the
+32 final feature maps, in [-1, 1] (x along the width, y along the height): [B, 64].
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+FEATURE_MAPS = 32  # the final 1x1 convolution's maps, one feature point each
+POSE_DIM = 18  # the object's three points and the end effector's, world frame (9 + 9)
+
+
+def spatial_soft_argmax(
+    maps: torch.Tensor, temperature: torch.Tensor | float = 1.0
+) -> torch.Tensor:
+    """maps: [B, C, H, W] -> [B, 2C]: per map the expected (x, y) under its softmax over
+    pixels, pixel centres at -1 + (2 i + 1) / W (x) and likewise in y: (x_0, y_0, x_1, ...)."""
+    B, C, H, W = maps.shape
+    weights = F.softmax(maps.reshape(B, C, H * W) / temperature, dim=-1).reshape(B, C, H, W)
+    xs = (2 * torch.arange(W, dtype=maps.dtype, device=maps.device) + 1) / W - 1
+    ys = (2 * torch.arange(H, dtype=maps.dtype, device=maps.device) + 1) / H - 1
+    x = (weights.sum(dim=2) * xs).sum(dim=-1)  # [B, C]
+    y = (weights.sum(dim=3) * ys).sum(dim=-1)
+    return torch.stack([x, y], dim=-1).reshape(B, 2 * C)
+
+
+class FeatureNet(nn.Module):
+    """3x3 conv stride 2 -> 16 maps; five blocks of 3x3 conv + 2x2 max-pool, 32 maps each;
+    each block's output through a 1x1 conv, nearest-neighbour upsampled to the first
+    layer's resolution and summed; a final 1x1 conv -> 32 maps; spatial soft-argmax.
+
+    images: [B, 3, H, W] -> feature points [B, 64]. H and W must allow five poolings
+    after the stride-2 layer (at least 64 each: 64x80 gives maps of 32x40 ... 1x1).
+    """
+
+    def __init__(self, channels: int = 32, blocks: int = 5, seed: int = 0):
+        super().__init__()
+        generator_state = torch.random.get_rng_state()
+        torch.manual_seed(seed)  # the network's initial weights are a function of seed
+        try:
+            self.first = nn.Conv2d(3, 16, 3, stride=2, padding=1)
+            self.blocks = nn.ModuleList(
+                nn.Conv2d(16 if i == 0 else channels, channels, 3, padding=1) for i in range(blocks)
+            )
+            self.skips = nn.ModuleList(nn.Conv2d(channels, channels, 1) for _ in range(blocks))
+            self.final = nn.Conv2d(channels, FEATURE_MAPS, 1)
+            # A learned softmax temperature, as in Levine et al. 2016, starting sharp: at
+            # 1 the random maps' softmax is near uniform, every point sits at the centre
+            # and pre-training stalls for epochs (measured on tests/pigps/test_vision.py's
+            # squares: 21 cm after 2 epochs at 1, 2.5 cm at 0.1).
+            self.log_temperature = nn.Parameter(torch.tensor(np.log(0.1), dtype=torch.float32))
+        finally:
+            torch.random.set_rng_state(generator_state)
+        self.blocks_n = blocks
+
+    def maps(self, images: torch.Tensor) -> torch.Tensor:
+        """images: [B, 3, H, W] -> the final feature maps [B, 32, H', W'] (H' = ceil(H/2))."""
+        h = F.relu(self.first(images))
+        size = h.shape[-2:]
+        total = torch.zeros((), dtype=h.dtype, device=h.device)
+        for conv, skip in zip(self.blocks, self.skips, strict=True):
+            h = F.max_pool2d(F.relu(conv(h)), 2, ceil_mode=True)
+            total = total + F.interpolate(skip(h), size=size, mode="nearest")
+        return self.final(F.relu(total))
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        return spatial_soft_argmax(self.maps(images), self.log_temperature.exp())
+
+    def freeze(self) -> FeatureNet:
+        """No more gradients into the vision layers (the paper's frozen conv layers)."""
+        for p in self.parameters():
+            p.requires_grad_(False)
+        return self.eval()
+
+    def digest(self) -> str:
+        """A content hash of the weights (sha256 of their bytes in a fixed order): the
+        version a worker checks before it computes features with them."""
+        h = hashlib.sha256()
+        for name, p in sorted(self.state_dict().items()):
+            h.update(name.encode())
+            h.update(p.detach().cpu().contiguous().numpy().tobytes())
+        return h.hexdigest()
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        return {k: v.detach().cpu().numpy().copy() for k, v in self.state_dict().items()}
+
+    def load_arrays(self, arrays: dict[str, np.ndarray]) -> None:
+        """Load `to_arrays` output; ValueError on a missing, extra, misshapen or non-finite
+        array, before changing anything."""
+        expected = self.state_dict()
+        if set(arrays) != set(expected):
+            raise ValueError(
+                f"vision arrays mismatch: missing {sorted(set(expected) - set(arrays))}, "
+                f"unexpected {sorted(set(arrays) - set(expected))}"
+            )
+        for name, ref in expected.items():
+            a = np.asarray(arrays[name])
+            if a.shape != tuple(ref.shape):
+                raise ValueError(f"vision array {name}: shape {a.shape}, expected {ref.shape}")
+            if not np.isfinite(a).all():
+                raise ValueError(f"vision array {name} has non-finite values")
+        self.load_state_dict(
+            {k: torch.from_numpy(np.array(v, np.float32)) for k, v in arrays.items()}
+        )
+
+
+def to_tensor(frames: np.ndarray, device: torch.device | str = "cpu") -> torch.Tensor:
+    """frames: [B, H, W, 3] uint8 -> [B, 3, H, W] float32 in [0, 1]."""
+    t = torch.from_numpy(np.ascontiguousarray(frames)).to(device)
+    return t.permute(0, 3, 1, 2).float().div_(255.0)
+
+
+def default_device() -> torch.device:
+    """CUDA when present; everything works on the CPU."""
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+@torch.inference_mode()
+def features(net: FeatureNet, frames: np.ndarray, batch: int = 64) -> np.ndarray:
+    """The frozen net's feature points of frames [B, H, W, 3] uint8 -> [B, 64] float32."""
+    device = next(net.parameters()).device
+    out = [
+        net(to_tensor(frames[i : i + batch], device)).cpu() for i in range(0, len(frames), batch)
+    ]
+    return torch.cat(out).numpy() if out else np.zeros((0, 2 * FEATURE_MAPS), np.float32)
+
+
+@dataclass(frozen=True)
+class PretrainReport:
+    """Per epoch: the held-out mean point error (metres) of the object's three points and
+    of the end effector's, and the training loss."""
+
+    epochs: list[int]
+    train_loss: list[float]
+    object_error: list[float]
+    hand_error: list[float]
+
+
+def point_errors(predicted: np.ndarray, true: np.ndarray) -> tuple[float, float]:
+    """predicted, true: [B, 18] -> the mean Euclidean error of the object's three points
+    (the first 9 numbers) and of the end effector's (the last 9), metres."""
+    d = np.linalg.norm((predicted - true).reshape(len(true), 6, 3), axis=-1)
+    return float(d[:, :3].mean()), float(d[:, 3:].mean())
+
+
+def pretrain(
+    net: FeatureNet,
+    images: np.ndarray,
+    poses: np.ndarray,
+    held_out: tuple[np.ndarray, np.ndarray],
+    epochs: int,
+    batch_size: int = 32,
+    lr: float = 0.05,
+    momentum: float = 0.9,
+    clip: float = 1.0,
+    seed: int = 0,
+    on_epoch=None,
+) -> tuple[nn.Linear, PretrainReport]:
+    """Pre-train `net` and a linear pose head on images [N, H, W, 3] uint8 labelled with
+    poses [N, 18] (world-frame points, metres): SGD with momentum, Euclidean loss, the
+    gradient's norm clipped at `clip`; the poses are standardised for the fit and the
+    head maps back to metres.
+
+    held_out: (images, poses) never trained on, evaluated after every epoch;
+    on_epoch(epoch, train_loss, object_error, hand_error) for progress.
+    -> (the pose head [64 -> 18], the per-epoch report). `net` is left in train mode;
+    call `net.freeze()` to fix it for the policy.
+    """
+    device = next(net.parameters()).device
+    mean = torch.tensor(poses.mean(axis=0), dtype=torch.float32, device=device)
+    scale = torch.tensor(poses.std(axis=0) + 1e-3, dtype=torch.float32, device=device)
+    head = nn.Linear(2 * FEATURE_MAPS, POSE_DIM).to(device)
+    params = [*net.parameters(), *head.parameters()]
+    opt = torch.optim.SGD(params, lr=lr, momentum=momentum)
+    gen = torch.Generator().manual_seed(seed)
+    targets = (torch.tensor(poses, dtype=torch.float32, device=device) - mean) / scale
+    report = PretrainReport([], [], [], [])
+
+    def predict(frames: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            out = [
+                head(net(to_tensor(frames[i : i + 128], device)))
+                for i in range(0, len(frames), 128)
+            ]
+        return (torch.cat(out) * scale + mean).cpu().numpy()
+
+    for epoch in range(1, epochs + 1):
+        net.train()
+        order = torch.randperm(len(images), generator=gen)
+        losses = []
+        for start in range(0, len(images), batch_size):
+            idx = order[start : start + batch_size]
+            x = to_tensor(images[idx.numpy()], device)
+            loss = ((head(net(x)) - targets[idx.to(device)]) ** 2).sum(dim=-1).mean()
+            opt.zero_grad()
+            loss.backward()
+            nn.utils.clip_grad_norm_(params, clip)
+            opt.step()
+            losses.append(loss.item())
+        obj, hand = point_errors(predict(held_out[0]), held_out[1])
+        report.epochs.append(epoch)
+        report.train_loss.append(float(np.mean(losses)))
+        report.object_error.append(obj)
+        report.hand_error.append(hand)
+        if on_epoch is not None:
+            on_epoch(epoch, report.train_loss[-1], obj, hand)
+    head.eval()
+    # The head in metres: y = (W f + b) * scale + mean.
+    with torch.no_grad():
+        head.weight.mul_(scale[:, None])
+        head.bias.mul_(scale).add_(mean)
+    return head, report

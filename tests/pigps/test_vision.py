@@ -1,0 +1,79 @@
+"""The vision layers: soft-argmax finds a blob to a fraction of a pixel, the network's
+shapes, pre-training learns a pose from pixels, frozen layers stay bit-unchanged."""
+
+import numpy as np
+import pytest
+import torch
+
+from pigps.vision import FeatureNet, features, point_errors, pretrain, spatial_soft_argmax
+
+
+@pytest.mark.parametrize(("cx", "cy"), [(17.3, 9.6), (8.75, 22.2), (31.5, 15.0)])
+def test_soft_argmax_returns_a_blob_s_coordinates_to_a_fraction_of_a_pixel(cx, cy):
+    H, W = 32, 40
+    ys, xs = np.mgrid[0:H, 0:W] + 0.5  # pixel centres, in pixels
+    logits = -((xs - cx) ** 2 + (ys - cy) ** 2) / (2 * 1.5**2)
+    maps = torch.tensor(logits, dtype=torch.float64)[None, None]
+    x, y = spatial_soft_argmax(maps)[0].numpy()
+    # [-1, 1] back to pixels: the expectation of a Gaussian blob is its centre.
+    assert (x + 1) / 2 * W == pytest.approx(cx, abs=0.02)
+    assert (y + 1) / 2 * H == pytest.approx(cy, abs=0.02)
+
+
+@pytest.mark.parametrize(("H", "W"), [(64, 80), (96, 128)])
+def test_the_network_gives_32_feature_points_at_any_resolution(H, W):
+    net = FeatureNet()
+    images = torch.rand(3, 3, H, W)
+    assert net.maps(images).shape == (3, 32, H // 2, W // 2)
+    points = net(images)
+    assert points.shape == (3, 64) and bool((points.abs() <= 1).all())
+
+
+def test_the_same_seed_builds_the_same_network_and_arrays_round_trip():
+    a, b, c = FeatureNet(seed=3), FeatureNet(seed=3), FeatureNet(seed=4)
+    assert a.digest() == b.digest() != c.digest()
+    c.load_arrays(a.to_arrays())
+    assert c.digest() == a.digest()
+    bad = a.to_arrays()
+    bad["final.bias"] = np.full_like(bad["final.bias"], np.nan)
+    with pytest.raises(ValueError, match="non-finite"):
+        c.load_arrays(bad)
+    assert c.digest() == a.digest()  # unchanged by the refused arrays
+
+
+def _squares(n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """A bright square at a random place on a dark image; its 'pose' is the square's
+    centre (metres, 1 px = 1 cm) repeated as six points."""
+    H, W = 64, 80
+    frames = np.full((n, H, W, 3), 20, np.uint8)
+    centres = rng.uniform([8, 8], [W - 8, H - 8], size=(n, 2))
+    for frame, (cx, cy) in zip(frames, centres, strict=True):
+        frame[int(cy) - 4 : int(cy) + 4, int(cx) - 4 : int(cx) + 4] = (230, 60, 40)
+    points = np.concatenate([centres / 100, np.zeros((n, 1))], axis=1)  # [n, 3]
+    return frames, np.tile(points, (1, 6))
+
+
+def test_pretraining_locates_an_object_in_held_out_images():
+    torch.manual_seed(0)
+    rng = np.random.default_rng(0)
+    train, held = _squares(512, rng), _squares(128, rng)
+    net = FeatureNet(seed=0)
+    before = point_errors(np.tile(train[1].mean(axis=0), (128, 1)), held[1])[0]
+    head, report = pretrain(net, *train, held_out=held, epochs=6, batch_size=32)
+    assert before > 0.15  # guessing the mean is ~20 px off
+    assert report.object_error[-1] < 0.03 < before / 5  # under 3 px on images never seen
+    predicted = head(torch.from_numpy(features(net, held[0]))).detach().numpy()
+    assert point_errors(predicted, held[1])[0] == pytest.approx(report.object_error[-1], rel=1e-4)
+
+
+def test_frozen_vision_layers_are_bit_unchanged_by_training_on_top_of_them():
+    net = FeatureNet(seed=1).freeze()
+    before = net.digest()
+    top = torch.nn.Linear(64, 8)
+    opt = torch.optim.Adam([*net.parameters(), *top.parameters()], lr=1e-2)
+    for _ in range(5):
+        loss = top(net(torch.rand(4, 3, 64, 80))).pow(2).sum()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert net.digest() == before
