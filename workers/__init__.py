@@ -4,4 +4,5 @@ import os
 
 # Offscreen rendering needs a GL backend chosen before mujoco is first imported; EGL
 # (software Mesa here) works headless. Nothing renders unless asked to.
-os.environ.setdefault("MUJOCO_GL", "egl")
+if not os.environ.get("MUJOCO_GL"):  # unset or empty (an empty one is inherited here)
+    os.environ["MUJOCO_GL"] = "egl"

@@ -127,7 +127,8 @@ def scene_xml(
   <worldbody>
     <light pos="0.4 -0.6 2.0" dir="0 0.3 -1" directional="true"/>
     <geom name="floor" type="plane" size="3 3 0.1" material="grid" contype="1" conaffinity="1"/>
-    <camera name="shoulder" pos="-0.45 -0.35 1.25" xyaxes="0.55 -0.83 0 0.45 0.3 0.84"/>
+    <camera name="shoulder" pos="-0.35 -0.55 1.35" xyaxes="0.484 -0.875 0 0.595 0.329 0.734"
+            fovy="50"/>
     <camera name="overview" pos="0.45 -1.6 1.2" xyaxes="1 0 0 0 0.5 0.87"/>
     {arm_xml(finger_gap)}
     {objects}

@@ -1,0 +1,59 @@
+"""The shoulder camera: frames at any size, the door's handle and the whole bottle in view
+at every pose of the range, and a projection that agrees with the rendered pixels."""
+
+import mujoco
+import numpy as np
+import pytest
+
+from workers.bottle import BottleTask
+from workers.camera import Camera, geom_corners
+from workers.door import DoorTask
+
+
+def _posed(task, pose):
+    task.apply_instance(pose)
+    data = task.new_data(pose)
+    mujoco.mj_forward(task.model, data)  # a freshly posed MjData renders garbage without
+    return data
+
+
+def _poses(task, n: int = 60) -> list[np.ndarray]:
+    space = task.spec.instances
+    corners = [
+        np.array([x, y, yaw])
+        for x in (space.low[0], space.high[0])
+        for y in (space.low[1], space.high[1])
+        for yaw in (space.low[2], space.high[2])
+    ]
+    return corners + list(space.sample(np.random.default_rng(7), n))
+
+
+@pytest.mark.parametrize(("task_type", "body"), [(DoorTask, "handle"), (BottleTask, "bottle")])
+def test_the_object_is_in_view_at_every_pose_of_the_range(task_type, body):
+    task = task_type()
+    with Camera(task.model) as camera:
+        for pose in _poses(task):
+            data = _posed(task, pose)
+            assert camera.in_view(data, geom_corners(task.model, data, body), margin=1), pose
+
+
+@pytest.mark.parametrize(("height", "width"), [(64, 80), (96, 128)])
+def test_frames_have_the_asked_size_and_show_where_the_bottle_is(height, width):
+    task = BottleTask()
+    with Camera(task.model, height, width) as camera:
+        a, b = (_posed(task, p) for p in _poses(task, 0)[:2])
+        frame_a, frame_b = camera.frames([a, b])[0], camera.frame(b)
+        assert frame_a.shape == (height, width, 3) and frame_a.dtype == np.uint8
+        assert not np.array_equal(frame_a, frame_b)  # the bottle moved
+        # The bottle's centre projects onto a pixel of its own blue.
+        centre = a.xpos[task.model.body("bottle").id]
+        pixels, front = camera.project(a, centre[None])
+        col, row = pixels[0]
+        assert front.all()
+        r, g, blue = frame_a[int(row), int(col)].astype(int)
+        assert blue > r + 30 and blue > g
+
+
+def test_the_camera_refuses_an_absurd_size():
+    with pytest.raises(ValueError, match="16-2048"):
+        Camera(DoorTask().model, 8, 80)

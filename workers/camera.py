@@ -1,0 +1,119 @@
+"""The camera a visuomotor policy sees: the over-the-shoulder view, rendered offscreen
+(EGL) into a buffer sized to the image, without multisampling, skybox, haze,
+reflections or shadows (2.9 ms a 64x80 frame against 16-35 ms in the model's default
+640x480 4x buffer: ../shared/NOTES.md). One renderer per worker, reused for every frame.
+"""
+
+from __future__ import annotations
+
+import os
+
+if not os.environ.get("MUJOCO_GL"):  # unset or empty (an empty one is inherited here)
+    os.environ["MUJOCO_GL"] = "egl"
+
+import mujoco
+import numpy as np
+
+DEFAULT_SIZE = (64, 80)  # height, width: the paper's aspect, a 5 ms CNN forward on one core
+_OFF = (
+    mujoco.mjtRndFlag.mjRND_SKYBOX,
+    mujoco.mjtRndFlag.mjRND_HAZE,
+    mujoco.mjtRndFlag.mjRND_REFLECTION,
+    mujoco.mjtRndFlag.mjRND_SHADOW,
+)
+
+
+class Camera:
+    """Frames of one named camera of `model` at height x width, uint8 RGB.
+
+    The model's offscreen buffer is resized to the image and its multisampling turned
+    off (rendering only: the physics is untouched). `data` must have its kinematics
+    computed (`mj_forward`, or any `mj_step`): a freshly posed MjData renders garbage.
+    """
+
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        height: int = DEFAULT_SIZE[0],
+        width: int = DEFAULT_SIZE[1],
+        name: str = "shoulder",
+    ):
+        if not (16 <= height <= 2048 and 16 <= width <= 2048):
+            raise ValueError(f"camera image must be 16-2048 pixels a side, got {height}x{width}")
+        self.model = model
+        self.height, self.width = height, width
+        self.camera_id = model.camera(name).id
+        model.vis.global_.offheight = height
+        model.vis.global_.offwidth = width
+        model.vis.quality.offsamples = 0
+        self.renderer = mujoco.Renderer(model, height=height, width=width)
+        for flag in _OFF:
+            self.renderer.scene.flags[flag] = 0
+        self._options = mujoco.MjvOption()
+
+    def frame(self, data: mujoco.MjData) -> np.ndarray:
+        """-> [height, width, 3] uint8."""
+        self.renderer.update_scene(data, camera=self.camera_id, scene_option=self._options)
+        for flag in _OFF:
+            self.renderer.scene.flags[flag] = 0
+        return self.renderer.render().copy()
+
+    def frames(self, datas: list[mujoco.MjData]) -> np.ndarray:
+        """-> [N, height, width, 3] uint8, one frame of each MjData."""
+        return np.stack([self.frame(d) for d in datas])
+
+    def project(self, data: mujoco.MjData, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """points: [P, 3] world -> pixel coordinates [P, 2] (column, row from the top left)
+        and whether each is in front of the camera [P]."""
+        pos = data.cam_xpos[self.camera_id]
+        R = data.cam_xmat[self.camera_id].reshape(3, 3)  # columns: the camera's x, y, z
+        local = (np.asarray(points) - pos) @ R
+        depth = -local[:, 2]  # a MuJoCo camera looks along its -z
+        f = 0.5 * self.height / np.tan(np.deg2rad(self.model.cam_fovy[self.camera_id]) / 2)
+        safe = np.where(depth > 1e-9, depth, np.inf)
+        col = 0.5 * self.width + f * local[:, 0] / safe
+        row = 0.5 * self.height - f * local[:, 1] / safe
+        return np.stack([col, row], axis=1), depth > 1e-9
+
+    def in_view(self, data: mujoco.MjData, points: np.ndarray, margin: float = 0.0) -> bool:
+        """Whether every point projects inside the image, `margin` pixels from its edges."""
+        pixels, front = self.project(data, points)
+        inside = (
+            (pixels[:, 0] >= margin)
+            & (pixels[:, 0] <= self.width - margin)
+            & (pixels[:, 1] >= margin)
+            & (pixels[:, 1] <= self.height - margin)
+        )
+        return bool((front & inside).all())
+
+    def close(self) -> None:
+        self.renderer.close()
+
+    def __enter__(self) -> Camera:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def geom_corners(model: mujoco.MjModel, data: mujoco.MjData, body: str) -> np.ndarray:
+    """The world-frame corners of the bounding boxes of every geom of `body` and its
+    descendants: [8 G, 3] (what must be in view for the whole object to be)."""
+    root = model.body(body).id
+    bodies = {b for b in range(model.nbody) if _descends(model, b, root)}
+    corners = []
+    signs = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
+    for g in range(model.ngeom):
+        if model.geom_bodyid[g] not in bodies:
+            continue
+        half = model.geom_aabb[g, 3:]
+        centre = model.geom_aabb[g, :3]
+        R = data.geom_xmat[g].reshape(3, 3)
+        corners.append(data.geom_xpos[g] + (centre + signs * half) @ R.T)
+    return np.concatenate(corners)
+
+
+def _descends(model: mujoco.MjModel, body: int, root: int) -> bool:
+    while body != root and body != 0:
+        body = model.body_parentid[body]
+    return body == root
