@@ -86,6 +86,15 @@ class ArmTask(ABC):
         return x
 
     @abstractmethod
+    def object_points(self, data: mujoco.MjData) -> np.ndarray:
+        """[3, 3]: three points rigidly attached to the object, in the world: the pose
+        label of pre-training images (the paper's PPF estimate)."""
+
+    def hand_points(self, data: mujoco.MjData) -> np.ndarray:
+        """[3, 3]: the hand's three points in the world (the paper's forward kinematics)."""
+        return data.sensordata[:9].reshape(3, 3).copy()
+
+    @abstractmethod
     def target_hand(self, params: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Where the demonstration's hand takes hold of the object at pose `params`:
         (`ee` position [3], hand orientation [3, 3])."""

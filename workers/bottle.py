@@ -98,6 +98,13 @@ class BottleTask(ArmTask):
         R = data.xmat[self.bottle].reshape(3, 3)
         return data.xpos[self.bottle] + AXIS_POINTS @ R.T
 
+    def object_points(self, data: mujoco.MjData) -> np.ndarray:
+        """[3, 3]: the bottle's centre, a point 3 cm along its long side and its top:
+        its position, yaw and tilt (AXIS_POINTS alone are blind to yaw)."""
+        local = np.array([[0.0, 0.0, 0.0], [HALF[0], 0.0, 0.0], [0.0, 0.0, HALF[2]]])
+        R = data.xmat[self.bottle].reshape(3, 3)
+        return data.xpos[self.bottle] + local @ R.T
+
     def tilt(self, data: mujoco.MjData) -> float:
         return float(np.arccos(np.clip(data.xmat[self.bottle].reshape(3, 3)[2, 2], -1.0, 1.0)))
 

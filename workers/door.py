@@ -120,6 +120,13 @@ class DoorTask(ArmTask):
         elif not data.eq_active[self.latch] and handle < LATCH_RELEASE and door < 0.01:
             data.eq_active[self.latch] = 1
 
+    def object_points(self, data: mujoco.MjData) -> np.ndarray:
+        """[3, 3]: the door frame's points at the handle's pivot, 20 cm along the door
+        from it and 20 cm above it: the door's pose, whether or not it has opened."""
+        local = HANDLE_POS + np.array([[0.0, 0.0, 0.0], [0.0, 0.2, 0.0], [0.0, 0.0, 0.2]])
+        R = data.xmat[self.frame].reshape(3, 3)
+        return data.xpos[self.frame] + local @ R.T
+
     def door_angle(self, data: mujoco.MjData) -> float:
         return float(data.qpos[self.door_q])
 
