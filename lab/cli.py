@@ -12,7 +12,7 @@ from typing import Annotated
 
 import typer
 
-from services.cli import RunDirArg, SetOpt, command_line, load_run_config
+from services.cli_support import RunDirArg, SetOpt, command_line, load_run_config
 from services.eval_defaults import EVAL_POSES, EVAL_SEED, FINAL_SEED
 from services.summary import counts_text
 

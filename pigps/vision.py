@@ -116,8 +116,13 @@ class FeatureNet(nn.Module):
 
 def to_tensor(frames: np.ndarray, device: torch.device | str = "cpu") -> torch.Tensor:
     """frames: [B, H, W, 3] uint8 -> [B, 3, H, W] float32 in [0, 1]."""
-    t = torch.from_numpy(np.ascontiguousarray(frames)).to(device)
-    return t.permute(0, 3, 1, 2).float().div_(255.0)
+    # A fresh copy: one memory layout whatever the input's strides (a single frame's
+    # frame[None] has a batch stride of 0). The convolutions' kernels, and so the last
+    # bits of their results, depend on the layout, and a worker's features must be the
+    # learner's for the same image.
+    t = torch.from_numpy(np.array(frames, dtype=np.uint8, order="C", copy=True)).to(device)
+    t = t.permute(0, 3, 1, 2).float().div_(255.0)
+    return t.contiguous(memory_format=torch.channels_last)
 
 
 def default_device() -> torch.device:

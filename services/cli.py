@@ -7,15 +7,21 @@ entry point group (the lab's experiments and diagnostics: `lab.cli.register`).
 from __future__ import annotations
 
 import json
-import shlex
-import sys
-import threading
 import time
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
+from services.cli_support import (
+    ConfigOpt,
+    LogOpt,
+    RunDirArg,
+    SetOpt,
+    load_plugins,
+    load_run_config,
+    stop_event,
+)
 from services.eval_defaults import EVAL_POSES, EVAL_SEED
 
 app = typer.Typer(
@@ -23,44 +29,6 @@ app = typer.Typer(
     no_args_is_help=True,
     add_completion=False,
 )
-
-ConfigOpt = Annotated[
-    Path | None,
-    typer.Option("--config", "-c", exists=True, dir_okay=False, help="TOML/YAML/JSON run config."),
-]
-SetOpt = Annotated[
-    list[str] | None,
-    typer.Option(
-        "--set", "-s", help="Override a config value: KEY=VALUE, e.g. algorithm.epsilon=0.5."
-    ),
-]
-LogOpt = Annotated[str, typer.Option(help="Log level (DEBUG, INFO, WARNING).")]
-
-
-def command_line() -> str:
-    return "pigps " + " ".join(shlex.quote(a) for a in sys.argv[1:])
-
-
-def load_run_config(config: Path | None, overrides: list[str] | None, task: str | None = None):
-    """`services.config.resolve_config`, its errors as the command line's."""
-    from pydantic import ValidationError
-
-    from services.config import config_errors, resolve_config
-
-    try:
-        return resolve_config(config, overrides or [], task)
-    except ValidationError as exc:
-        raise typer.BadParameter(config_errors(exc), param_hint="--config/--set") from None
-    except (ValueError, OSError) as exc:
-        raise typer.BadParameter(str(exc), param_hint="--config/--set") from None
-
-
-def _stop_event() -> threading.Event:
-    from services.serve import stop_on_signals
-
-    stop = threading.Event()
-    stop_on_signals(stop)
-    return stop
 
 
 @app.command()
@@ -89,6 +57,49 @@ def train(
         typer.echo("evaluating the final policy on the test poses", err=True)
         typer.echo(summarise_run(run_dir))
     raise typer.Exit(code)
+
+
+@app.command()
+def pretrain(
+    task: Annotated[str, typer.Argument(help="door or bottle.")],
+    config: ConfigOpt = None,
+    set_: SetOpt = None,
+    run_dir: Annotated[
+        Path | None, typer.Option(help="Run directory (runs/pretrain-TASK).")
+    ] = None,
+    data_dir: Annotated[Path, typer.Option(help="Image cache.")] = Path("runs/datasets"),
+    workers: Annotated[int, typer.Option("--workers", "-w", min=1, max=256)] = 2,
+) -> None:
+    """Pre-train the vision layers: render labelled camera images, fit the paper's CNN."""
+    from rich.progress import Progress
+
+    from services.pretrain import pretrain_run
+
+    if task not in ("door", "bottle"):
+        raise typer.BadParameter(f"task must be door or bottle, got {task!r}", param_hint="TASK")
+    cfg = load_run_config(config, set_, task)
+    run_dir = run_dir or Path("runs") / f"pretrain-{task}"
+    with Progress() as progress:
+        images = progress.add_task("rendering images", total=None)
+        epochs = progress.add_task("pre-training", total=cfg.vision.epochs)
+
+        def epoch(i: int, loss: float, obj: float, hand: float) -> None:
+            progress.update(
+                epochs,
+                completed=i,
+                description=f"pre-training: held-out error "
+                f"{100 * obj:.1f} cm object, {100 * hand:.1f} cm hand",
+            )
+
+        summary = pretrain_run(
+            cfg,
+            run_dir,
+            data_dir,
+            workers,
+            on_batch=lambda d, n: progress.update(images, completed=d, total=n),
+            on_epoch=epoch,
+        )
+    typer.echo(json.dumps(summary, indent=1))
 
 
 @app.command()
@@ -128,7 +139,7 @@ def learner(
     cfg = load_run_config(config, set_)
     setup_logging(log_level, run_dir / "learner.log" if log_file else None)
     torch.set_num_threads(cfg.service.fit_threads)
-    learner = serve_learner(cfg, run_dir, _stop_event())
+    learner = serve_learner(cfg, run_dir, stop_event())
     raise typer.Exit(0 if learner.algo.done else 1)
 
 
@@ -157,7 +168,7 @@ def worker(
         cfg.worker_zenoh,
         cfg.run_id,
         worker_id,
-        _stop_event(),
+        stop_event(),
         timeout=cfg.service.query_timeout_s,
         max_jobs=max_jobs,
         expected_task=named_task(config, set_),
@@ -183,7 +194,7 @@ def router(
     settings = ZenohSettings(
         mode="router", listen=listen or ["tcp/0.0.0.0:7447"], config_file=zenoh_config
     )
-    run_router(settings, _stop_event())
+    run_router(settings, stop_event())
 
 
 @app.command()
@@ -228,11 +239,6 @@ def config_(
     typer.echo(describe(load_run_config(None, set_, task)))
 
 
-RunDirArg = Annotated[
-    Path, typer.Argument(exists=True, file_okay=False, help="A run directory of `pigps train`.")
-]
-
-
 @app.command("eval")
 def eval_(
     run_dir: RunDirArg,
@@ -275,23 +281,8 @@ def replay(
     typer.echo(f"wrote {path} ({'success' if success else 'failure'})")
 
 
-def load_plugins(target: typer.Typer = app) -> None:
-    """Register the commands of every installed `pigps.cli` entry point into `target`.
-
-    A plugin that fails to load is reported and left out: the product's commands work
-    without it.
-    """
-    from importlib.metadata import entry_points
-
-    for point in entry_points(group="pigps.cli"):
-        try:
-            point.load()(target)
-        except Exception as exc:  # a broken plugin must not take the product down
-            print(f"pigps: the {point.name!r} commands are unavailable: {exc}", file=sys.stderr)
-
-
 def main() -> None:
-    load_plugins()
+    load_plugins(app)
     app()
 
 

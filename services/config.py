@@ -63,6 +63,32 @@ class ServiceConfig(BaseModel):
     )
 
 
+class VisionConfig(BaseModel):
+    """The camera and the pre-training of the vision layers (`pigps pretrain`)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    height: int = Field(64, ge=16, le=2048, description="Camera image height, pixels.")
+    width: int = Field(80, ge=16, le=2048, description="Camera image width, pixels.")
+    object_images: int = Field(
+        1800,
+        ge=0,
+        description="Pre-training images of the object at random poses (paper: 1,813 door).",
+    )
+    task_images: int = Field(
+        6000,
+        ge=0,
+        description="Pre-training images of the demonstrations under noise (paper: 15,150 door).",
+    )
+    held_out: float = Field(
+        0.1, gt=0, lt=1, description="Fraction of the images never trained on, to measure error."
+    )
+    epochs: int = Field(8, ge=1, description="Pre-training epochs.")
+    batch_size: int = Field(32, ge=1, description="Pre-training minibatch size.")
+    lr: float = Field(0.05, gt=0, description="SGD learning rate (momentum 0.9).")
+    seed: int = Field(0, ge=0, description="Seed of the images, the split and the network.")
+
+
 class RunConfig(BaseModel):
     """Everything a run needs; saved as `config.json` in the run directory."""
 
@@ -76,6 +102,7 @@ class RunConfig(BaseModel):
     )
     algorithm: AlgorithmConfig = Field(default_factory=AlgorithmConfig)
     service: ServiceConfig = Field(default_factory=ServiceConfig)
+    vision: VisionConfig = Field(default_factory=VisionConfig)
     learner_zenoh: ZenohSettings = Field(
         default_factory=lambda: ZenohSettings(listen=[DEFAULT_ENDPOINT]),
         description="The learner's session (listens by default).",

@@ -12,6 +12,7 @@ hold of the object (`ArmTask.target_hand`).
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from typing import TYPE_CHECKING
 
 import mujoco
 import numpy as np
@@ -23,6 +24,9 @@ from pigps.samples import SampleBatch
 from pigps.tasks.arm import DU, DX, HAND_POINTS, arm_spec
 from workers.kinematics import min_jerk, solve_ik
 from workers.mjcf import ARM_JOINTS, ARM_SENSOR_DIM, SUBSTEPS
+
+if TYPE_CHECKING:
+    from workers.eyes import Eyes
 
 # Joint-space PD gains of the demonstration controllers (the fixed feedback K).
 KP = np.array([300.0, 300.0, 160.0, 160.0, 60.0, 30.0, 10.0, 30.0])
@@ -54,6 +58,13 @@ class ArmTask(ABC):
         self.hand_offsets -= m.site_pos[self.ee_site]
         self.ctrl_lo, self.ctrl_hi = m.actuator_ctrlrange[:, 0], m.actuator_ctrlrange[:, 1]
         self._scratch = mujoco.MjData(m)
+        self.eyes: Eyes | None = None
+
+    def use_vision(self, eyes: Eyes) -> None:
+        """Observe through `eyes` (workers.eyes): the camera's feature points and the
+        robot state instead of the state and the object's true pose."""
+        self.eyes = eyes
+        self.spec = arm_spec(self.task_name, self.relative_points, "vision")
 
     # -- instance and state ---------------------------------------------------------
     @abstractmethod
@@ -89,6 +100,11 @@ class ArmTask(ABC):
     def object_points(self, data: mujoco.MjData) -> np.ndarray:
         """[3, 3]: three points rigidly attached to the object, in the world: the pose
         label of pre-training images (the paper's PPF estimate)."""
+
+    @abstractmethod
+    def pose_from_points(self, points: np.ndarray) -> np.ndarray:
+        """The instance (x, y, yaw) whose `object_points` at rest are `points` [3, 3]
+        (from a pose estimate: the pose head's prediction)."""
 
     def hand_points(self, data: mujoco.MjData) -> np.ndarray:
         """[3, 3]: the hand's three points in the world (the paper's forward kinematics)."""
@@ -170,7 +186,10 @@ class ArmTask(ABC):
         target = self.target_points(params) if self.relative_points else None
         for t in range(T):
             x = np.stack([self.state(d) for d in datas])
-            o = self.observe_batch(x, params, target)
+            if self.eyes is None:
+                o = self.observe_batch(x, params, target)
+            else:
+                o = self.eyes.observe(t, datas, x)
             u = actor(t, x, o, noise[:, t])
             X[:, t], O[:, t], U[:, t] = x, o, u
             applied = np.clip(u, self.ctrl_lo, self.ctrl_hi)

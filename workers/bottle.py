@@ -105,6 +105,10 @@ class BottleTask(ArmTask):
         R = data.xmat[self.bottle].reshape(3, 3)
         return data.xpos[self.bottle] + local @ R.T
 
+    def pose_from_points(self, points: np.ndarray) -> np.ndarray:
+        along = points[1] - points[0]  # the long side: (cos yaw, sin yaw, 0) x HALF[0]
+        return np.array([points[0][0], points[0][1], float(np.arctan2(along[1], along[0]))])
+
     def tilt(self, data: mujoco.MjData) -> float:
         return float(np.arccos(np.clip(data.xmat[self.bottle].reshape(3, 3)[2, 2], -1.0, 1.0)))
 

@@ -127,6 +127,12 @@ class DoorTask(ArmTask):
         R = data.xmat[self.frame].reshape(3, 3)
         return data.xpos[self.frame] + local @ R.T
 
+    def pose_from_points(self, points: np.ndarray) -> np.ndarray:
+        along = points[1] - points[0]  # the door's y axis: (-sin yaw, cos yaw, 0) x 0.2
+        yaw = float(np.arctan2(-along[0], along[1]))
+        origin = points[0] - _yaw(yaw) @ HANDLE_POS
+        return np.array([origin[0], origin[1], yaw])
+
     def door_angle(self, data: mujoco.MjData) -> float:
         return float(data.qpos[self.door_q])
 

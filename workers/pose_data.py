@@ -24,8 +24,8 @@ import numpy as np
 from pigps.actors import controller_actor
 from pigps.samples import standard_noise
 from workers.arm_env import HOME, ArmTask
-from workers.mjcf import ARM_JOINTS
 from workers.camera import Camera
+from workers.mjcf import ARM_JOINTS
 
 Kind = Literal["objects", "task"]
 KINDS: tuple[Kind, ...] = ("objects", "task")

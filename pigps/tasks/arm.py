@@ -3,7 +3,9 @@
 State x (dX = 34): joint angles (7) and velocities (7), finger closure and rate (2),
 three points on the hand (9) and their velocities (9). Action u (dU = 8): seven joint
 torques and the finger force. Observation o (dO = 37): x and the object's pose
-(x, y, yaw). The instance is that pose. With the task option `relative_points` the
+(x, y, yaw). The instance is that pose. With the task option `observation = "vision"`
+the pose is not observed: o holds the camera image's 32 feature points now and at the
+episode's first step, then x (dO = 64 + 64 + 34 = 162). With the task option `relative_points` the
 observation also holds the hand's three points minus where they are when the hand takes
 hold of the object (dO = 46): GPS's end-effector points relative to the target, which
 make reaching a pose a function of the remaining error rather than of the pose.
@@ -24,6 +26,8 @@ HAND_POINTS = slice(16, 25)  # the state's three hand points, [9]
 FINGER_GAP = 0.10
 FINGER_GAP_RANGE = (0.07, 0.20)
 RELATIVE_POINTS_DIM = 9
+FEATURE_POINTS_DIM = 64  # 32 feature points (x, y) of the vision layers (pigps.vision)
+VISION_DO = 2 * FEATURE_POINTS_DIM + DX  # now, the first step's, the robot state
 
 DOOR = TaskSpec(
     name="door",
@@ -48,10 +52,13 @@ BOTTLE = TaskSpec(
 SPECS = {"door": DOOR, "bottle": BOTTLE}
 
 
-def arm_spec(name: str, relative_points: bool = False) -> TaskSpec:
-    """The spec of arm task `name`, its observation widened by the relative hand points."""
+def arm_spec(name: str, relative_points: bool = False, observation: str = "state") -> TaskSpec:
+    """The spec of arm task `name`: its observation the state and the object's pose
+    (`state`) or the state and the camera's feature points now and at the first step
+    (`vision`, VISION_DO), widened by the relative hand points."""
     spec = SPECS[name]
-    return replace(spec, dO=spec.dO + RELATIVE_POINTS_DIM) if relative_points else spec
+    dO = VISION_DO if observation == "vision" else spec.dO
+    return replace(spec, dO=dO + RELATIVE_POINTS_DIM * relative_points)
 
 
 DEMO_SPREAD = 0.6

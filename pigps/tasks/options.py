@@ -7,6 +7,7 @@ fields in `RunInfo`, and a worker validates them again with the same model.
 from __future__ import annotations
 
 from collections.abc import Mapping
+from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
@@ -47,6 +48,17 @@ class ArmOptions(_Options):
             "demonstration takes hold of the object (46 numbers instead of 37)."
         ),
     )
+
+    observation: Literal["state", "vision"] = Field(
+        "state",
+        description=(
+            "What the global policy sees besides the robot's state: the object's true pose "
+            "(state), or the feature points of the camera image, now and at the episode's "
+            "first step, from the frozen pre-trained vision layers (vision: `pigps pretrain`)."
+        ),
+    )
+    camera_height: int = Field(64, ge=16, le=2048, description="Camera image height, pixels.")
+    camera_width: int = Field(80, ge=16, le=2048, description="Camera image width, pixels.")
 
 
 class DoorOptions(ArmOptions):

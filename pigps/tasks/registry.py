@@ -48,7 +48,7 @@ def _pointmass(options: PointMassOptions, initial_variance: float) -> TaskDefini
 
 def _arm(name: str) -> Callable[[ArmOptions, float], TaskDefinition]:
     def define(options: ArmOptions, initial_variance: float) -> TaskDefinition:
-        spec = arm_spec(name, options.relative_points)
+        spec = arm_spec(name, options.relative_points, options.observation)
         # The demonstrations are recorded in the simulator (`pigps demos`), not here.
         return TaskDefinition(spec, demo_poses(spec, options.demos, options.demo_spread), None)
 

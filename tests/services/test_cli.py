@@ -7,11 +7,12 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from services.cli import app, load_plugins
+from services.cli import app
+from services.cli_support import load_plugins
 from services.inprocess import train_local
 from tests.conftest import small_config
 
-load_plugins()  # the lab's commands, as the installed `pigps` has them
+load_plugins(app)  # the lab's commands, as the installed `pigps` has them
 runner = CliRunner()
 
 

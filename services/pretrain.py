@@ -1,0 +1,228 @@
+"""Pre-training a run's vision layers (paper IV-D): labelled camera images, rendered in
+parallel processes and cached by what makes them, then the paper's CNN fitted to the
+object's and the hand's poses; the weights, the per-epoch held-out error and a figure
+go to RUN_DIR/pretrain/.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+import multiprocessing
+import os
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+from safetensors.numpy import load_file, save_file
+
+from pigps.mdgps import derive_seed
+from services.config import RunConfig
+
+BATCH = 100  # images rendered per process task
+_KIND_STREAM = {"objects": 21, "task": 22}
+
+
+def dataset_key(config: RunConfig) -> dict:
+    """What the images depend on: the task and its options, the camera (its pose in the
+    model and the image size), the counts and the seed."""
+    from workers.tasks import make_simulator
+
+    sim = make_simulator(config.task, config.task_options)
+    model = sim.model
+    cam = model.camera("shoulder").id
+    camera = np.concatenate([model.cam_pos[cam], model.cam_quat[cam], [model.cam_fovy[cam]]])
+    v = config.vision
+    return {
+        "format": 1,
+        "task": config.task,
+        "task_options": config.task_options.model_dump(),
+        "camera": [round(float(c), 9) for c in camera],
+        "height": v.height,
+        "width": v.width,
+        "object_images": v.object_images,
+        "task_images": v.task_images,
+        "seed": v.seed,
+    }
+
+
+def dataset_dir(data_root: Path, key: dict) -> Path:
+    digest = hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()[:16]
+    return data_root / f"{key['task']}-{key['height']}x{key['width']}-{digest}"
+
+
+def _render(job: tuple) -> tuple[np.ndarray, np.ndarray]:
+    """One process task: `count` images of `kind` (runs in a spawned process)."""
+    from workers.camera import Camera
+    from workers.pose_data import render_batch
+    from workers.tasks import make_simulator
+
+    task, options, kind, seed, count, height, width = job
+    sim = make_simulator(task, options)
+    with Camera(sim.model, height, width) as camera:
+        return render_batch(sim, camera, kind, seed, count)
+
+
+def render_jobs(key: dict) -> list[tuple]:
+    """The process tasks that make the dataset of `key`, each a deterministic batch."""
+    jobs = []
+    for kind, total in (("objects", key["object_images"]), ("task", key["task_images"])):
+        for i, start in enumerate(range(0, total, BATCH)):
+            seed = derive_seed(key["seed"], _KIND_STREAM[kind], i)
+            count = min(BATCH, total - start)
+            jobs.append(
+                (key["task"], key["task_options"], kind, seed, count, key["height"], key["width"])
+            )
+    return jobs
+
+
+def load_or_collect(
+    config: RunConfig,
+    data_root: Path,
+    workers: int,
+    on_batch: Callable[[int, int], None] | None = None,
+) -> tuple[dict[str, np.ndarray], Path, bool]:
+    """The labelled images of `config` -> ({images [N, H, W, 3] uint8, labels [N, 18],
+    kind [N] (0 objects, 1 task)}, the dataset's directory, whether it was reused).
+
+    Rendered by `workers` spawned processes unless DATA_ROOT holds the same dataset;
+    on_batch(done, total) after each batch."""
+    key = dataset_key(config)
+    where = dataset_dir(data_root, key)
+    if (where / "key.json").exists() and json.loads((where / "key.json").read_text()) == key:
+        return load_file(str(where / "images.safetensors")), where, True
+    jobs = render_jobs(key)
+    if not jobs:
+        raise ValueError("vision.object_images and vision.task_images are both 0: no images")
+    images, labels, kinds = [], [], []
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+        batches = zip(jobs, pool.map(_render, jobs), strict=True)
+        for done, (job, (im, lab)) in enumerate(batches, start=1):
+            images.append(im)
+            labels.append(lab)
+            kinds.append(np.full(len(im), 0 if job[2] == "objects" else 1, np.uint8))
+            if on_batch is not None:
+                on_batch(done, len(jobs))
+    data = {
+        "images": np.concatenate(images),
+        "labels": np.concatenate(labels),
+        "kind": np.concatenate(kinds),
+    }
+    where.mkdir(parents=True, exist_ok=True)
+    save_file(data, str(where / "images.safetensors"))
+    counts = {"objects": int((data["kind"] == 0).sum()), "task": int((data["kind"] == 1).sum())}
+    (where / "key.json").write_text(json.dumps(key, indent=1))
+    (where / "counts.json").write_text(json.dumps(counts))
+    return data, where, False
+
+
+def split(n: int, held_out: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Indices of the training and the held-out images (a seeded permutation)."""
+    order = np.random.default_rng(derive_seed(seed, 23)).permutation(n)
+    cut = max(1, round(n * held_out))
+    return np.sort(order[cut:]), np.sort(order[:cut])
+
+
+def pretrain_run(
+    config: RunConfig,
+    run_dir: Path,
+    data_root: Path,
+    workers: int = 2,
+    on_batch: Callable[[int, int], None] | None = None,
+    on_epoch: Callable[[int, float, float, float], None] | None = None,
+) -> dict:
+    """Images (cached in DATA_ROOT), pre-training, and RUN_DIR/pretrain/: vision.safetensors
+    (the network and the pose head; the network's digest in its metadata), metrics.csv
+    (per epoch: training loss, held-out mean error of the object's and the hand's three
+    points, metres) and heldout.png -> a summary."""
+    import torch
+
+    from pigps.vision import FeatureNet, default_device, pretrain
+
+    data, where, reused = load_or_collect(config, data_root, workers, on_batch)
+    v = config.vision
+    train_idx, held_idx = split(len(data["images"]), v.held_out, v.seed)
+    torch.set_num_threads(max(1, os.cpu_count() or 1))  # alone on the host while it trains
+    net = FeatureNet(seed=v.seed).to(default_device())
+    out = run_dir / "pretrain"
+    out.mkdir(parents=True, exist_ok=True)
+    metrics = out / "metrics.csv"
+    with metrics.open("w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(["epoch", "train_loss", "object_error_m", "hand_error_m"])
+
+        def epoch_done(epoch: int, loss: float, obj: float, hand: float) -> None:
+            writer.writerow([epoch, loss, obj, hand])
+            fh.flush()
+            if on_epoch is not None:
+                on_epoch(epoch, loss, obj, hand)
+
+        head, report = pretrain(
+            net,
+            data["images"][train_idx],
+            data["labels"][train_idx],
+            held_out=(data["images"][held_idx], data["labels"][held_idx]),
+            epochs=v.epochs,
+            batch_size=v.batch_size,
+            lr=v.lr,
+            seed=v.seed,
+            on_epoch=epoch_done,
+        )
+    net = net.cpu().freeze()
+    head = head.cpu()
+    arrays = {f"net/{k}": a for k, a in net.to_arrays().items()}
+    arrays["head/weight"] = head.weight.detach().numpy().copy()
+    arrays["head/bias"] = head.bias.detach().numpy().copy()
+    save_file(arrays, str(out / "vision.safetensors"), metadata={"digest": net.digest()})
+    figure = plot_held_out(config, net, head, data["images"][held_idx], data["labels"][held_idx])
+    figure_path = out / "heldout.png"
+    figure.savefig(figure_path)
+    import matplotlib.pyplot as plt
+
+    plt.close(figure)
+    return {
+        "images": len(data["images"]),
+        "held_out": len(held_idx),
+        "dataset": str(where),
+        "reused": reused,
+        "object_error_m": report.object_error[-1],
+        "hand_error_m": report.hand_error[-1],
+        "digest": net.digest(),
+        "figure": str(figure_path),
+        "metrics": str(metrics),
+    }
+
+
+def plot_held_out(config: RunConfig, net, head, images: np.ndarray, labels: np.ndarray, n: int = 6):
+    """Held-out images with the true (circles) and predicted (crosses) points of the
+    object (blue) and the hand (orange), projected by the camera -> a matplotlib figure."""
+    os.environ.setdefault("MPLBACKEND", "Agg")
+    import matplotlib.pyplot as plt
+    import mujoco
+    import torch
+
+    from pigps.vision import features
+    from workers.camera import Camera
+    from workers.tasks import make_simulator
+
+    sim = make_simulator(config.task, config.task_options)
+    data = mujoco.MjData(sim.model)
+    mujoco.mj_forward(sim.model, data)  # the camera is fixed in the world: any state projects
+    with torch.no_grad():
+        predicted = head(torch.from_numpy(features(net, images[:n]))).numpy()
+    n = min(n, len(images))
+    fig, axes = plt.subplots(1, n, figsize=(2.2 * n, 2.2), dpi=110, squeeze=False)
+    with Camera(sim.model, config.vision.height, config.vision.width) as camera:
+        for ax, image, true, guess in zip(axes[0], images[:n], labels[:n], predicted, strict=True):
+            ax.imshow(image)
+            for points, marker in ((true, "o"), (guess, "x")):
+                px, _ = camera.project(data, points.reshape(6, 3))
+                ax.scatter(px[:3, 0], px[:3, 1], marker=marker, s=18, color="tab:blue")
+                ax.scatter(px[3:, 0], px[3:, 1], marker=marker, s=18, color="tab:orange")
+            ax.set_axis_off()
+    fig.suptitle("held-out images: true (o) and predicted (x) points, object / hand", fontsize=8)
+    fig.tight_layout()
+    return fig

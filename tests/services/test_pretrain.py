@@ -1,0 +1,48 @@
+"""Pre-training a run's vision layers from rendered images: the images are a function of
+the config and are reused; the weights, metrics and figure land in the run."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+from safetensors import safe_open
+
+from pigps.vision import FeatureNet
+from services.config import resolve_config
+from services.pretrain import _render, dataset_key, load_or_collect, pretrain_run, render_jobs
+
+
+def _config(*overrides: str):
+    small = ["vision.object_images=150", "vision.task_images=50", "vision.epochs=1"]
+    return resolve_config(overrides=[*small, *overrides], task="door")
+
+
+def test_a_batch_of_images_is_the_same_wherever_it_is_rendered():
+    job = render_jobs(dataset_key(_config()))[0]
+    (a, la), (b, lb) = _render(job), _render(job)
+    assert a.shape == (100, 64, 80, 3) and la.shape == (100, 18)
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(la, lb)
+
+
+def test_pretraining_writes_weights_metrics_and_figure_and_reuses_the_images(tmp_path):
+    config = _config()
+    summary = pretrain_run(config, tmp_path / "run", tmp_path / "data", workers=2)
+    out = tmp_path / "run" / "pretrain"
+    assert summary["images"] == 200 and summary["held_out"] == 20 and not summary["reused"]
+    rows = (out / "metrics.csv").read_text().splitlines()
+    assert rows[0] == "epoch,train_loss,object_error_m,hand_error_m" and len(rows) == 2
+    with safe_open(str(out / "vision.safetensors"), "np") as f:
+        digest = f.metadata()["digest"]
+        net = FeatureNet()
+        net.load_arrays({k[4:]: f.get_tensor(k) for k in f.keys() if k.startswith("net/")})  # noqa: SIM118
+    assert net.digest() == digest == summary["digest"]
+    assert (out / "heldout.png").stat().st_size > 0
+    data, where, reused = load_or_collect(config, tmp_path / "data", workers=1)
+    assert data["images"].shape == (200, 64, 80, 3) and data["labels"].shape == (200, 18)
+    assert reused and where == Path(summary["dataset"])
+    assert json.loads((where / "counts.json").read_text()) == {"objects": 150, "task": 50}
+    # Another camera size is other images.
+    taller = _config("vision.object_images=100", "vision.task_images=0", "vision.height=72")
+    _, other, reused = load_or_collect(taller, tmp_path / "data", 1)
+    assert not reused and other != where

@@ -1,0 +1,80 @@
+"""A worker's eyes: the observation is the camera's feature points (now and at the first
+step) and the robot state, computed by the worker exactly as the learner would."""
+
+import mujoco
+import numpy as np
+import pytest
+import torch
+
+from pigps.actors import controller_actor
+from pigps.tasks.arm import DX, VISION_DO
+from pigps.vision import FeatureNet, features
+from workers.bottle import BottleTask
+from workers.door import DoorTask
+from workers.eyes import Eyes, load_vision
+
+
+@pytest.mark.parametrize("task_type", [DoorTask, BottleTask])
+def test_a_pose_is_recovered_from_its_object_points(task_type):
+    task = task_type()
+    for pose in task.spec.instances.sample(np.random.default_rng(3), 20):
+        task.apply_instance(pose)
+        data = task.new_data(pose)
+        mujoco.mj_forward(task.model, data)
+        np.testing.assert_allclose(task.pose_from_points(task.object_points(data)), pose, atol=1e-9)
+
+
+def _vision_arrays(seed: int = 0) -> dict[str, np.ndarray]:
+    net = FeatureNet(seed=seed)
+    arrays = {f"net/{k}": v for k, v in net.to_arrays().items()}
+    head = torch.nn.Linear(64, 18)
+    arrays["head/weight"] = head.weight.detach().numpy()
+    arrays["head/bias"] = head.bias.detach().numpy()
+    return arrays
+
+
+def test_a_rollout_observes_feature_points_and_the_state_never_the_pose():
+    task = DoorTask()
+    net, head = load_vision(_vision_arrays())
+    eyes = Eyes(task, net, 64, 80, head)
+    task.use_vision(eyes)
+    assert task.spec.dO == VISION_DO == 162
+    pose = task.spec.instances.center
+    controller = task.demonstration(pose, 1.0)
+    noise = np.random.default_rng(0).standard_normal((3, task.T, task.spec.dU))
+    batch = task.rollout(pose, controller_actor(controller), noise)
+    assert batch.O.shape == (3, task.T, 162)
+    np.testing.assert_array_equal(batch.O[:, :, 128:], batch.X)  # then the robot state
+    first = batch.O[:, 0, :64]
+    assert all(np.array_equal(batch.O[:, t, 64:128], first) for t in range(task.T))
+    assert not np.allclose(batch.O[:, -1, :64], first)  # the arm moved in view
+    assert eyes.timing.frames == 3 * task.T
+    assert DX == 34
+
+
+def test_the_features_a_worker_computes_are_the_learner_s_for_the_same_image():
+    task = BottleTask()
+    worker_net, _ = load_vision(_vision_arrays(seed=5))
+    eyes = Eyes(task, worker_net, 64, 80)
+    pose = task.spec.instances.center
+    task.apply_instance(pose)
+    data = task.new_data(pose)
+    on_worker = eyes.features([data])
+    image = eyes.camera.frame(data)
+    learner_net = FeatureNet()
+    learner_net.load_arrays({k[4:]: v for k, v in _vision_arrays(seed=5).items() if "net/" in k})
+    np.testing.assert_array_equal(on_worker, features(learner_net.freeze(), image[None]))
+
+
+def test_relative_points_need_the_pose_head_and_vision_arrays_are_checked():
+    net, _ = load_vision(_vision_arrays())
+    with pytest.raises(ValueError, match="pose head"):
+        Eyes(BottleTask(relative_points=True), net, 64, 80)
+    arrays = _vision_arrays()
+    del arrays["head/bias"]
+    with pytest.raises(ValueError, match="pose head"):
+        load_vision(arrays)
+    arrays = _vision_arrays()
+    arrays["net/final.weight"] = arrays["net/final.weight"][:3]
+    with pytest.raises(ValueError, match="shape"):
+        load_vision(arrays)

@@ -1,0 +1,114 @@
+"""A worker's eyes: what a visuomotor policy observes, computed where the pixels are.
+
+The N samples of a job are rendered in lockstep, and the frozen vision layers run once
+per control step on the batch; the observation carries the 32 feature points of the
+current image and of the episode's first (the paper keeps those for occlusions by the
+arm), then the robot state: o = [f_t (64), f_0 (64), x (34)], never the object's pose.
+With the task option `relative_points` the hand's points relative to the grasp follow,
+the grasp placed where the pose head predicts the object from the first image.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+import torch
+
+from pigps.tasks.arm import HAND_POINTS
+from pigps.vision import POSE_DIM, FeatureNet, features
+from workers.arm_env import ArmTask
+from workers.camera import Camera
+
+
+@dataclass
+class EyesTiming:
+    """Seconds spent rendering and in the vision layers, summed over rollouts."""
+
+    render_s: float = 0.0
+    cnn_s: float = 0.0
+    frames: int = 0
+    extra: dict = field(default_factory=dict)
+
+
+class Eyes:
+    """Observes a task's samples through its camera and the frozen `net`.
+
+    head: the pose head of pre-training ([64] -> [18], metres), needed only with
+    relative points. The first image's features are taken at t = 0 of each rollout.
+    """
+
+    def __init__(
+        self,
+        task: ArmTask,
+        net: FeatureNet,
+        height: int,
+        width: int,
+        head: torch.nn.Linear | None = None,
+    ):
+        if task.relative_points and head is None:
+            raise ValueError("relative points from the camera need the pose head")
+        self.task = task
+        self.net = net.freeze()
+        self.head = head
+        self.camera = Camera(task.model, height, width)
+        self.timing = EyesTiming()
+        self._first: np.ndarray | None = None
+        self._target: np.ndarray | None = None
+
+    def features(self, datas: list[mujoco.MjData]) -> np.ndarray:
+        """The current image's feature points of each sample: [N, 64] float32."""
+        start = time.perf_counter()
+        frames = self.camera.frames(datas)
+        rendered = time.perf_counter()
+        f = features(self.net, frames)
+        self.timing.render_s += rendered - start
+        self.timing.cnn_s += time.perf_counter() - rendered
+        self.timing.frames += len(datas)
+        return f
+
+    def observe(self, t: int, datas: list[mujoco.MjData], X: np.ndarray) -> np.ndarray:
+        """X: [N, dX] -> O: [N, dO] at time step t (t = 0 starts a rollout)."""
+        f = self.features(datas).astype(np.float64)
+        if t == 0:
+            self._first = f
+            if self.task.relative_points:
+                self._target = self.task.target_points(self.predicted_pose(f[0]))
+        assert self._first is not None, "a rollout observes t = 0 first"
+        O = [f, self._first, X]
+        if self.task.relative_points:
+            O.append(X[:, HAND_POINTS] - self._target)
+        return np.concatenate(O, axis=1)
+
+    def predicted_pose(self, feature_points: np.ndarray) -> np.ndarray:
+        """The object's pose (x, y, yaw) the pose head sees in one image's features."""
+        assert self.head is not None
+        with torch.no_grad():
+            points = self.head(torch.as_tensor(feature_points, dtype=torch.float32)[None])[0]
+        assert points.shape[-1] == POSE_DIM
+        return self.task.pose_from_points(points.numpy()[:9].reshape(3, 3).astype(np.float64))
+
+    def close(self) -> None:
+        self.camera.close()
+
+
+def load_vision(arrays: dict[str, np.ndarray]) -> tuple[FeatureNet, torch.nn.Linear]:
+    """The network and pose head of `services.pretrain`'s vision.safetensors arrays
+    ("net/..." and "head/weight", "head/bias"); ValueError if they do not fit."""
+    net = FeatureNet()
+    net.load_arrays({k[4:]: v for k, v in arrays.items() if k.startswith("net/")})
+    try:
+        weight, bias = arrays["head/weight"], arrays["head/bias"]
+    except KeyError as exc:
+        raise ValueError(f"the vision arrays lack the pose head ({exc})") from None
+    if weight.shape != (POSE_DIM, 64) or bias.shape != (POSE_DIM,):
+        raise ValueError(f"pose head of shape {weight.shape}, {bias.shape}")
+    if not (np.isfinite(weight).all() and np.isfinite(bias).all()):
+        raise ValueError("the pose head has non-finite values")
+    head = torch.nn.Linear(64, POSE_DIM)
+    with torch.no_grad():
+        head.weight.copy_(torch.from_numpy(np.array(weight, np.float32)))
+        head.bias.copy_(torch.from_numpy(np.array(bias, np.float32)))
+    return net.freeze(), head.eval()
