@@ -55,6 +55,11 @@ class Keys:
         return f"{self.root}/release"
 
     @property
+    def vision(self) -> str:
+        """Queryable: the frozen vision layers of a camera run, by content digest."""
+        return f"{self.root}/vision"
+
+    @property
     def status(self) -> str:
         """Queryable: iteration, jobs in flight, workers, success, throughput."""
         return f"{self.root}/status"

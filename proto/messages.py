@@ -47,6 +47,8 @@ class RunInfo(Message):
     dO: Count
     hidden: list[Count] = Field(max_length=16)
     time_input: bool = False  # the policy also sees the time step (pigps.policy)
+    # A camera run's frozen vision layers, by the sha256 of their weights; "" without.
+    vision_digest: Annotated[str, Field(pattern=r"^([0-9a-f]{64})?$")] = ""
 
 
 class PolicyRequest(Message):
@@ -61,6 +63,23 @@ class PolicyUpdate(Message):
 
     kind: Literal["policy"] = "policy"
     iteration: Count
+    arrays: ArrayMap
+
+
+class VisionRequest(Message):
+    """Ask for the frozen vision layers of `digest` (a camera run's RunInfo names it)."""
+
+    kind: Literal["vision_request"] = "vision_request"
+    worker_id: Name
+    digest: Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")]
+
+
+class VisionWeights(Message):
+    """The frozen vision layers and pose head (`services.pretrain`): sent once per
+    worker, apart from the policy's versions; the worker checks `digest` itself."""
+
+    kind: Literal["vision"] = "vision"
+    digest: Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")]
     arrays: ArrayMap
 
 
@@ -174,6 +193,8 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
     RunInfo,
     PolicyRequest,
     PolicyUpdate,
+    VisionRequest,
+    VisionWeights,
     JobRequest,
     RolloutJob,
     NoJob,
@@ -192,6 +213,7 @@ ENDPOINTS: dict[str, tuple[type[Message], ...]] = {
     "results": (TrajectoryBatch,),
     "release": (JobRelease,),
     "status": (StatusRequest,),
+    "vision": (VisionRequest,),
 }
 KINDS: dict[str, type[Message]] = {m.model_fields["kind"].default: m for m in ALL_MESSAGES}
 

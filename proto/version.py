@@ -1,5 +1,6 @@
 """Bumped on any incompatible change of a message; peers of another version are refused."""
 
 # 2: RolloutJob.noise_smoothing; 3: RunInfo.time_input; 4: JobRelease;
-# 5: RolloutJob carries the PI² round and no longer the (unread) lease_s; Status.warning
+# 5: RolloutJob carries the PI² round and no longer the (unread) lease_s; Status.warning;
+#    RunInfo.vision_digest and the vision endpoint (VisionRequest, VisionWeights)
 PROTOCOL_VERSION = 5

@@ -187,3 +187,25 @@ def read_arrays(path: Path, prefix: str) -> dict[str, np.ndarray]:
     with safe_open(str(path), "np") as f:
         names = [k for k in f.keys() if k.startswith(prefix)]  # noqa: SIM118 - a safetensors handle
         return {k[len(prefix) :]: f.get_tensor(k) for k in names}
+
+
+VISION = "pretrain/vision.safetensors"  # written by services.pretrain
+
+
+def load_vision_weights(run_dir: Path) -> tuple[dict[str, np.ndarray], str] | None:
+    """The run's frozen vision layers and pose head ("net/...", "head/...") and their
+    digest, checked against the weights; None if the run has none. ValueError if the
+    file's digest is not its weights' (a corrupt or edited file)."""
+    from pigps.vision import FeatureNet
+
+    path = run_dir / VISION
+    if not path.exists():
+        return None
+    with safe_open(str(path), "np") as f:
+        arrays = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 - a safetensors handle
+        stated = (f.metadata() or {}).get("digest", "")
+    net = FeatureNet()
+    net.load_arrays({k[4:]: v for k, v in arrays.items() if k.startswith("net/")})
+    if net.digest() != stated:
+        raise ValueError(f"{path}: its weights' digest is not the one it states")
+    return arrays, stated

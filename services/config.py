@@ -64,12 +64,11 @@ class ServiceConfig(BaseModel):
 
 
 class VisionConfig(BaseModel):
-    """The camera and the pre-training of the vision layers (`pigps pretrain`)."""
+    """The pre-training of the vision layers (`pigps pretrain`); the camera's image size
+    is a task option (camera_height, camera_width)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    height: int = Field(64, ge=16, le=2048, description="Camera image height, pixels.")
-    width: int = Field(80, ge=16, le=2048, description="Camera image width, pixels.")
     object_images: int = Field(
         1800,
         ge=0,

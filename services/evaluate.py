@@ -10,7 +10,7 @@ import numpy as np
 
 from pigps.mdgps import derive_seed
 from pigps.policy import GlobalPolicy
-from services.checkpoint import read_arrays
+from services.checkpoint import load_vision_weights, read_arrays
 from services.config import RunConfig, load_config
 from services.eval_defaults import EVAL_SEED
 
@@ -101,6 +101,14 @@ def demonstrated_poses(run_dir: Path, iteration: int | None = None) -> np.ndarra
     return np.atleast_2d(arrays[""])
 
 
+def run_simulator(run_dir: Path, config: RunConfig):
+    """The run's simulator; a camera run's observes through its pre-trained vision layers."""
+    from workers.tasks import make_simulator
+
+    vision = load_vision_weights(run_dir)
+    return make_simulator(config.task, config.task_options, vision[0] if vision else None)
+
+
 def evaluate(
     run_dir: Path,
     poses: int,
@@ -113,10 +121,9 @@ def evaluate(
     For the arm tasks, also how each rollout ended (`outcomes`) and the failures counted
     by outcome (`failures`, e.g. {"fell over": 3}); None for the point mass."""
     from pigps.driver import evaluate_policy
-    from workers.tasks import make_simulator
 
     config, policy = load_policy(run_dir, iteration)
-    sim = make_simulator(config.task, config.task_options)
+    sim = run_simulator(run_dir, config)
     if demonstrated:
         test = demonstrated_poses(run_dir, iteration)
     else:
@@ -156,10 +163,9 @@ def replay(
     """Render the noiseless policy on `pose` (default: the task's nominal pose) to a GIF."""
     from pigps.actors import policy_actor
     from workers.render import render_rollout
-    from workers.tasks import make_simulator
 
     config, policy = load_policy(run_dir, iteration)
-    sim = make_simulator(config.task, config.task_options)
+    sim = run_simulator(run_dir, config)
     if not hasattr(sim, "model"):
         raise ValueError(f"task {config.task} has no MuJoCo scene to render")
     pose = sim.nominal if pose is None else np.asarray(pose, dtype=np.float64)

@@ -36,6 +36,8 @@ from proto.messages import (
     RunInfo,
     Status,
     TrajectoryBatch,
+    VisionRequest,
+    VisionWeights,
     WorkerHello,
     batch_arrays,
 )
@@ -46,6 +48,7 @@ from services.checkpoint import (
     instance_rows,
     load_demos,
     load_latest,
+    load_vision_weights,
     save_checkpoint,
     truncate_logs,
 )
@@ -119,6 +122,7 @@ class Learner:
                     f"{run_dir / DEMOS} was recorded for other poses than this config's"
                 )
         self.spec = task.spec
+        self.vision_digest, self._vision_bytes = self._load_vision(config, run_dir)
         self.algo = MDGPS(alg, task.spec, instances, controllers)
         self.limits = Limits(
             max_message_bytes=int(config.service.max_message_mb * 1024 * 1024),
@@ -150,6 +154,22 @@ class Learner:
         self._open_iteration()
 
     # -- lifecycle -------------------------------------------------------------------
+    @staticmethod
+    def _load_vision(config: RunConfig, run_dir: Path) -> tuple[str, bytes]:
+        """A camera run's frozen vision layers (`pigps pretrain`): their digest and the
+        encoded message that sends them; ("", b"") for a state-based run."""
+        if getattr(config.task_options, "observation", "state") != "vision":
+            return "", b""
+        loaded = load_vision_weights(run_dir)
+        if loaded is None:
+            raise ValueError(
+                f"task {config.task} observes through the camera: pre-train its vision layers "
+                f"first with `pigps pretrain {config.task} --run-dir {run_dir}`"
+            )
+        arrays, digest = loaded
+        message = VisionWeights(run_id=config.run_id, digest=digest, arrays=pack_arrays(arrays))
+        return digest, encode(message)
+
     def _resume(self) -> None:
         arrays = load_latest(self.run_dir)
         if arrays is None:
@@ -218,6 +238,10 @@ class Learner:
                 return encode(self._accept(msg))
             if isinstance(msg, JobRelease):
                 return encode(self._give_back(msg))
+            if isinstance(msg, VisionRequest):
+                if not self.vision_digest or msg.digest != self.vision_digest:
+                    return self._reject(endpoint, "unknown_vision", msg.digest[:16], payload)
+                return self._vision_bytes
             return encode(self.status())
         except Exception as exc:  # a bug must not take the service down
             log.exception("handler %s failed", endpoint)
@@ -241,6 +265,7 @@ class Learner:
             dO=s.dO,
             hidden=list(self.config.algorithm.policy.hidden),
             time_input=self.config.algorithm.policy.time_input,
+            vision_digest=self.vision_digest,
         )
 
     def _next_job(self, worker: str) -> RolloutJob | NoJob:

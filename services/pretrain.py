@@ -28,9 +28,9 @@ _KIND_STREAM = {"objects": 21, "task": 22}
 def dataset_key(config: RunConfig) -> dict:
     """What the images depend on: the task and its options, the camera (its pose in the
     model and the image size), the counts and the seed."""
-    from workers.tasks import make_simulator
+    from workers.tasks import make_simulator, state_only
 
-    sim = make_simulator(config.task, config.task_options)
+    sim = make_simulator(config.task, state_only(config.task_options))
     model = sim.model
     cam = model.camera("shoulder").id
     camera = np.concatenate([model.cam_pos[cam], model.cam_quat[cam], [model.cam_fovy[cam]]])
@@ -38,10 +38,10 @@ def dataset_key(config: RunConfig) -> dict:
     return {
         "format": 1,
         "task": config.task,
-        "task_options": config.task_options.model_dump(),
+        "task_options": state_only(config.task_options).model_dump(),
         "camera": [round(float(c), 9) for c in camera],
-        "height": v.height,
-        "width": v.width,
+        "height": config.task_options.camera_height,
+        "width": config.task_options.camera_width,
         "object_images": v.object_images,
         "task_images": v.task_images,
         "seed": v.seed,
@@ -57,10 +57,10 @@ def _render(job: tuple) -> tuple[np.ndarray, np.ndarray]:
     """One process task: `count` images of `kind` (runs in a spawned process)."""
     from workers.camera import Camera
     from workers.pose_data import render_batch
-    from workers.tasks import make_simulator
+    from workers.tasks import make_simulator, read_options, state_only
 
     task, options, kind, seed, count, height, width = job
-    sim = make_simulator(task, options)
+    sim = make_simulator(task, state_only(read_options(task, options)))
     with Camera(sim.model, height, width) as camera:
         return render_batch(sim, camera, kind, seed, count)
 
@@ -206,16 +206,17 @@ def plot_held_out(config: RunConfig, net, head, images: np.ndarray, labels: np.n
 
     from pigps.vision import features
     from workers.camera import Camera
-    from workers.tasks import make_simulator
+    from workers.tasks import make_simulator, state_only
 
-    sim = make_simulator(config.task, config.task_options)
+    sim = make_simulator(config.task, state_only(config.task_options))
     data = mujoco.MjData(sim.model)
     mujoco.mj_forward(sim.model, data)  # the camera is fixed in the world: any state projects
     with torch.no_grad():
         predicted = head(torch.from_numpy(features(net, images[:n]))).numpy()
     n = min(n, len(images))
     fig, axes = plt.subplots(1, n, figsize=(2.2 * n, 2.2), dpi=110, squeeze=False)
-    with Camera(sim.model, config.vision.height, config.vision.width) as camera:
+    options = config.task_options
+    with Camera(sim.model, options.camera_height, options.camera_width) as camera:
         for ax, image, true, guess in zip(axes[0], images[:n], labels[:n], predicted, strict=True):
             ax.imshow(image)
             for points, marker in ((true, "o"), (guess, "x")):

@@ -43,10 +43,22 @@ class Camera:
         self.model = model
         self.height, self.width = height, width
         self.camera_id = model.camera(name).id
-        model.vis.global_.offheight = height
-        model.vis.global_.offwidth = width
+        # The buffer is made when the renderer is: sized for it, then put back for others.
+        saved = (
+            model.vis.global_.offheight,
+            model.vis.global_.offwidth,
+            model.vis.quality.offsamples,
+        )
+        model.vis.global_.offheight, model.vis.global_.offwidth = height, width
         model.vis.quality.offsamples = 0
-        self.renderer = mujoco.Renderer(model, height=height, width=width)
+        try:
+            self.renderer = mujoco.Renderer(model, height=height, width=width)
+        finally:
+            (
+                model.vis.global_.offheight,
+                model.vis.global_.offwidth,
+                model.vis.quality.offsamples,
+            ) = saved
         for flag in _OFF:
             self.renderer.scene.flags[flag] = 0
         self._options = mujoco.MjvOption()

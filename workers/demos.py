@@ -5,20 +5,22 @@ Saved as plain arrays (safetensors): the learner loads them without a simulator.
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
 from safetensors.numpy import save_file
 
 from pigps.lingauss import LinearGaussianController, controllers_to_arrays
+from pigps.tasks.options import TaskOptions
 from pigps.tasks.registry import task_definition
-from workers.tasks import make_simulator
+from workers.tasks import make_simulator, read_options, state_only
 
 DEMOS_FILE = "demos.safetensors"
 
 
 def record_demos(
-    task: str, options: dict, variance: float
+    task: str, options: Mapping | TaskOptions, variance: float
 ) -> tuple[np.ndarray, list[LinearGaussianController], np.ndarray]:
     """The task's demonstrated poses, their controllers, and whether each demo succeeds.
 
@@ -27,7 +29,7 @@ def record_demos(
     from pigps.actors import controller_actor
 
     definition = task_definition(task, options, variance)
-    sim = make_simulator(task, options)
+    sim = make_simulator(task, state_only(read_options(task, options)))  # controllers see no O
     poses = definition.fixed_instances
     controllers = [sim.demonstration(p, variance) for p in poses]
     quiet = np.zeros((1, sim.spec.T, sim.spec.dU))

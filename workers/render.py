@@ -6,7 +6,7 @@ from pathlib import Path
 
 import mujoco
 import numpy as np
-from PIL import Image
+from PIL import Image, ImageDraw
 
 from pigps.interfaces import Actor
 from workers.arm_env import ArmTask
@@ -29,6 +29,17 @@ class FrameRenderer:
 
     def close(self) -> None:
         self.renderer.close()
+
+
+def draw_points(frame: Image.Image, feature_points: np.ndarray) -> Image.Image:
+    """The vision layers' feature points [64] ((x, y) in [-1, 1] of the image) drawn on
+    a frame of the same camera, as red dots."""
+    draw = ImageDraw.Draw(frame)
+    w, h = frame.size
+    for x, y in np.asarray(feature_points).reshape(-1, 2):
+        cx, cy = (x + 1) / 2 * w, (y + 1) / 2 * h
+        draw.ellipse([cx - 3, cy - 3, cx + 3, cy + 3], fill=(230, 30, 30))
+    return frame
 
 
 def save_png(path: Path, frame: np.ndarray) -> Path:
@@ -65,14 +76,24 @@ def render_rollout(
     task.apply_instance(params)
     data = task.new_data(params)
     noise = np.zeros((task.T, task.spec.dU)) if noise is None else noise
-    renderer = FrameRenderer(task, camera=camera)
+    show_points = task.eyes is not None and camera == "shoulder"
+    if show_points:  # the policy's camera at its aspect, so that its points fall in place
+        eyes = task.eyes.camera
+        renderer = FrameRenderer(task, round(320 * eyes.width / eyes.height), 320, camera)
+    else:
+        renderer = FrameRenderer(task, camera=camera)
     frames = []
     try:
         for t in range(task.T):
-            if t % every == 0:
-                frames.append(Image.fromarray(renderer.frame(data)))
             x = task.state(data)
-            u = actor(t, x[None], task.observe(x, params)[None], noise[t][None])[0]
+            if task.eyes is None:
+                o = task.observe(x, params)
+            else:
+                o = task.eyes.observe(t, [data], x[None])[0]
+            if t % every == 0:
+                frame = Image.fromarray(renderer.frame(data))
+                frames.append(draw_points(frame, o[:64]) if show_points else frame)
+            u = actor(t, x[None], o[None], noise[t][None])[0]
             task.step(data, u)
         frames.append(Image.fromarray(renderer.frame(data)))
     finally:

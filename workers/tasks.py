@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping
 
+import numpy as np
+
 from pigps.interfaces import Simulator
 from pigps.tasks.options import (
     BottleOptions,
@@ -13,6 +15,8 @@ from pigps.tasks.options import (
     read_options,
 )
 from pigps.tasks.pointmass import PointMass, PointMassConfig
+
+__all__ = ["make_simulator", "read_options", "state_only"]
 
 
 def _pointmass(options: PointMassOptions) -> Simulator:
@@ -44,9 +48,33 @@ SIMULATORS: dict[str, Callable] = {
 }
 
 
-def make_simulator(task: str, options: Mapping | TaskOptions) -> Simulator:
+def make_simulator(
+    task: str, options: Mapping | TaskOptions, vision: Mapping[str, np.ndarray] | None = None
+) -> Simulator:
     """Task `task`'s simulator set up with `options` (validated here too: they may come
-    from the wire); ValueError on a task this worker cannot simulate or a bad option."""
+    from the wire); ValueError on a task this worker cannot simulate or a bad option.
+
+    A camera task (option observation = "vision") observes through the frozen vision
+    layers `vision` (the arrays of `services.pretrain`'s vision.safetensors), which it
+    then needs; `state_only` of its options gives the same simulator without them.
+    """
     if task not in SIMULATORS:
         raise ValueError(f"this worker cannot simulate task {task!r}; known: {sorted(SIMULATORS)}")
-    return SIMULATORS[task](read_options(task, options))
+    chosen = read_options(task, options)
+    sim = SIMULATORS[task](chosen)
+    if getattr(chosen, "observation", "state") == "vision":
+        if vision is None:
+            raise ValueError(f"task {task} observes through the camera: it needs vision layers")
+        from workers.eyes import Eyes, load_vision
+
+        net, head = load_vision(dict(vision))
+        sim.use_vision(Eyes(sim, net, chosen.camera_height, chosen.camera_width, head))
+    return sim
+
+
+def state_only(options: TaskOptions) -> TaskOptions:
+    """`options` observing the state: the simulator needs no vision layers (demonstrations,
+    pre-training images)."""
+    if getattr(options, "observation", "state") == "state":
+        return options
+    return options.model_copy(update={"observation": "state"})

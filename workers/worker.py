@@ -29,6 +29,8 @@ from proto.messages import (
     RolloutJob,
     RunInfo,
     TrajectoryBatch,
+    VisionRequest,
+    VisionWeights,
     WorkerHello,
 )
 from workers.tasks import make_simulator
@@ -179,7 +181,10 @@ class Worker:
                 info.task,
                 info.task,
             )
-        self.sim = make_simulator(info.task, info.task_options)
+        vision = self._vision_arrays(info, stop) if info.vision_digest else None
+        if info.vision_digest and vision is None:
+            return None
+        self.sim = make_simulator(info.task, info.task_options, vision)
         spec = self.sim.spec
         if (spec.T, spec.dX, spec.dU, spec.dO) != (info.T, info.dX, info.dU, info.dO):
             raise RuntimeError(
@@ -189,6 +194,25 @@ class Worker:
         self.policy = GlobalPolicy.for_task(spec, info.hidden, info.time_input)
         log.info("%s serving run %s (task %s)", self.worker_id, self.run_id, info.task)
         return info
+
+    def _vision_arrays(self, info: RunInfo, stop: threading.Event) -> dict | None:
+        """The run's frozen vision layers, fetched once and checked against the digest
+        RunInfo names; None if stopped first. RuntimeError if they are not those."""
+        from pigps.vision import FeatureNet
+
+        request = VisionRequest(
+            run_id=self.run_id, worker_id=self.worker_id, digest=info.vision_digest
+        )
+        reply = self._call("vision", request, (VisionWeights,), stop)
+        if not isinstance(reply, VisionWeights):
+            return None
+        arrays = unpack_arrays(reply.arrays)
+        net = FeatureNet()
+        net.load_arrays({k[4:]: v for k, v in arrays.items() if k.startswith("net/")})
+        if net.digest() != info.vision_digest:
+            raise RuntimeError("the vision layers received are not the run's (digest differs)")
+        log.info("%s: vision layers %s loaded", self.worker_id, info.vision_digest[:12])
+        return arrays
 
     def run(self, stop: threading.Event, max_jobs: int | None = None) -> WorkerStats:
         """Serve jobs until the learner says done, `stop` is set, or `max_jobs` ran."""

@@ -43,6 +43,8 @@ def test_pretraining_writes_weights_metrics_and_figure_and_reuses_the_images(tmp
     assert reused and where == Path(summary["dataset"])
     assert json.loads((where / "counts.json").read_text()) == {"objects": 150, "task": 50}
     # Another camera size is other images.
-    taller = _config("vision.object_images=100", "vision.task_images=0", "vision.height=72")
+    taller = _config(
+        "vision.object_images=100", "vision.task_images=0", "task_options.camera_height=72"
+    )
     _, other, reused = load_or_collect(taller, tmp_path / "data", 1)
     assert not reused and other != where

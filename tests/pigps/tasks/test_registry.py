@@ -83,6 +83,9 @@ def test_options_fill_in_every_default_and_check_the_rest():
         "demo_spread": 0.6,
         "demo_pauses": False,
         "relative_points": False,
+        "observation": "state",
+        "camera_height": 64,
+        "camera_width": 80,
         "finger_gap": 0.10,
         "hand_yaw_follow": 0.0,
     }
