@@ -168,13 +168,15 @@ def pretrain(
     lr: float = 0.05,
     momentum: float = 0.9,
     clip: float = 1.0,
+    decay_from: float = 0.75,
     seed: int = 0,
     on_epoch=None,
 ) -> tuple[nn.Linear, PretrainReport]:
     """Pre-train `net` and a linear pose head on images [N, H, W, 3] uint8 labelled with
     poses [N, 18] (world-frame points, metres): SGD with momentum, Euclidean loss, the
-    gradient's norm clipped at `clip`; the poses are standardised for the fit and the
-    head maps back to metres.
+    gradient's norm clipped at `clip`, the learning rate a tenth of `lr` from the
+    `decay_from` fraction of the epochs on; the poses are standardised for the fit and
+    the head maps back to metres.
 
     held_out: (images, poses) never trained on, evaluated after every epoch;
     on_epoch(epoch, train_loss, object_error, hand_error) for progress.
@@ -200,6 +202,8 @@ def pretrain(
         return (torch.cat(out) * scale + mean).cpu().numpy()
 
     for epoch in range(1, epochs + 1):
+        for group in opt.param_groups:
+            group["lr"] = lr if epoch <= decay_from * epochs else lr / 10
         net.train()
         order = torch.randperm(len(images), generator=gen)
         losses = []

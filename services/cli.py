@@ -71,6 +71,7 @@ def pretrain(
     workers: Annotated[int, typer.Option("--workers", "-w", min=1, max=256)] = 2,
 ) -> None:
     """Pre-train the vision layers: render labelled camera images, fit the paper's CNN."""
+    from rich.console import Console
     from rich.progress import Progress
 
     from services.pretrain import pretrain_run
@@ -79,7 +80,7 @@ def pretrain(
         raise typer.BadParameter(f"task must be door or bottle, got {task!r}", param_hint="TASK")
     cfg = load_run_config(config, set_, task)
     run_dir = run_dir or Path("runs") / f"pretrain-{task}"
-    with Progress() as progress:
+    with Progress(console=Console(stderr=True)) as progress:
         images = progress.add_task("rendering images", total=None)
         epochs = progress.add_task("pre-training", total=cfg.vision.epochs)
 

@@ -27,7 +27,7 @@ from proto.keys import Keys
 from proto.messages import Status
 from proto.session import open_session
 from proto.settings import ZenohSettings
-from services.checkpoint import DEMOS
+from services.checkpoint import DEMOS, VISION
 from services.config import RunConfig, save_config
 from services.transport import StatusRefused, query_status
 
@@ -159,6 +159,8 @@ def launch(
 
         try:
             code = _record_demos(config, config_path, run_dir, console)
+            if code == 0:
+                code = _pretrain(config, config_path, run_dir, workers, console)
             if code != 0:
                 return code
             learner = start(["learner", "--run-dir", str(run_dir), "--no-log-file"], "learner.log")
@@ -203,6 +205,29 @@ def _record_demos(config: RunConfig, config_path: Path, run_dir: Path, console: 
     if demos.returncode != 0:
         console.print(f"[red]recording the demonstrations failed:\n{demos.stderr[-2000:]}")
     return demos.returncode
+
+
+def _pretrain(
+    config: RunConfig, config_path: Path, run_dir: Path, workers: int, console: Console
+) -> int:
+    """Pre-train a camera run's vision layers into the run directory unless they are there."""
+    if getattr(config.task_options, "observation", "state") != "vision":
+        return 0
+    if (run_dir / VISION).exists():
+        return 0
+    console.print(f"pre-training the {config.task} vision layers (pigps pretrain)")
+    args = ["pretrain", config.task, "--config", str(config_path), "--run-dir", str(run_dir)]
+    done = subprocess.run([*_CLI, *args, "--workers", str(workers)], capture_output=True, text=True)
+    if done.returncode != 0:
+        console.print(f"[red]pre-training failed:\n{done.stderr[-2000:]}")
+    else:
+        summary = json.loads(done.stdout)
+        console.print(
+            f"vision layers: held-out error {100 * summary['object_error_m']:.1f} cm (object), "
+            f"{100 * summary['hand_error_m']:.1f} cm (hand) on {summary['held_out']} images",
+            soft_wrap=True,
+        )
+    return done.returncode
 
 
 def _watch(

@@ -99,6 +99,7 @@ class Camera:
         return bool((front & inside).all())
 
     def close(self) -> None:
+        """Free the GL context (from the thread that made it: EGL contexts are per thread)."""
         self.renderer.close()
 
     def __enter__(self) -> Camera:

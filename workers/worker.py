@@ -227,6 +227,9 @@ class Worker:
         finally:
             self._outbox.put(None)  # finish the pending submits first: nothing is dropped
             submitter.join()
+            eyes = getattr(self.sim, "eyes", None)
+            if eyes is not None:  # a GL context is closed by the thread that made it
+                eyes.close()
         return self.stats
 
     def _pull(self, stop: threading.Event, max_jobs: int | None) -> None:

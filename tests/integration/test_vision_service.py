@@ -1,0 +1,87 @@
+"""A camera run through the service: the vision layers are pre-trained from rendered
+images, reach two in-process workers over Zenoh once, by digest, and the trajectories
+carry feature points, never images nor the object's pose."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from proto.arrays import WireArray
+from proto.codec import DecodeError, Limits, decode, encode
+from proto.messages import ErrorReply, TrajectoryBatch, VisionRequest
+from proto.settings import ZenohSettings
+from services.checkpoint import load_vision_weights
+from services.config import resolve_config
+from services.learner import Learner
+from services.pretrain import pretrain_run
+from tests.integration.conftest import train_over_zenoh
+from workers.demos import record_run_demos
+
+CAMERA_RUN = [
+    "task_options.observation=vision",
+    "task_options.demos=2",
+    "algorithm.n_samples=3",
+    "algorithm.iterations=2",
+    "algorithm.init_iterations=1",
+    "algorithm.instances_per_iteration=2",
+    "algorithm.replay_iterations=0",
+    "algorithm.policy.steps=20",
+    "algorithm.policy.hidden=[16, 16]",
+    "vision.object_images=60",
+    "vision.task_images=40",
+    "vision.epochs=1",
+]
+
+
+@pytest.fixture(scope="module")
+def camera_run(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("camera")
+    config = resolve_config(overrides=CAMERA_RUN, task="door")
+    record_run_demos(config, run_dir)
+    pretrain_run(config, run_dir, run_dir / "images", workers=1)
+    return config, run_dir
+
+
+def test_a_camera_run_trains_over_zenoh_on_feature_points(camera_run, endpoint):
+    config, run_dir = camera_run
+    learner = Learner(config, run_dir)
+    _, digest = load_vision_weights(run_dir)
+    assert learner.vision_digest == digest and learner.spec.dO == 162
+    stats = train_over_zenoh(
+        learner, ZenohSettings(listen=[endpoint]), ZenohSettings(connect=[endpoint])
+    )
+    assert learner.algo.done and all(s.jobs > 0 for s in stats)
+    assert learner.rejected == {}
+    # The fit saw [feature points now, at the first step, state]: 162 numbers a step.
+    assert learner.algo.policy.dO == 162
+
+
+def test_a_vision_request_for_other_layers_is_refused_and_counted(camera_run):
+    config, run_dir = camera_run
+    learner = Learner(config, run_dir)
+    request = VisionRequest(run_id=config.run_id, worker_id="w0", digest="0" * 64)
+    reply = decode(learner.handle("vision", encode(request)), (ErrorReply,), config.run_id)
+    assert "unknown_vision" in reply.reason and learner.rejected["unknown_vision"] == 1
+
+
+def test_a_trajectory_carrying_images_is_refused_by_the_size_limit(camera_run):
+    config, _ = camera_run
+    n, T = 2, 100
+    images = np.zeros((n, T, 64 * 80 * 3), np.float32)  # raw frames instead of features
+    batch = TrajectoryBatch(
+        run_id=config.run_id,
+        job_id="it0:inst0",
+        worker_id="w0",
+        iteration=0,
+        instance=0,
+        X=WireArray.of(np.zeros((n, T, 34))),
+        U=WireArray.of(np.zeros((n, T, 8))),
+        O=WireArray.of(images),
+        costs=WireArray.of(np.zeros((n, T))),
+        success=WireArray.of(np.zeros(n, bool)),
+    )
+    payload = encode(batch)
+    assert len(payload) > 8 * 2**20  # a door job of 2 samples: 12 MB of pixels
+    with pytest.raises(DecodeError, match="oversized"):
+        decode(payload, (TrajectoryBatch,), config.run_id, Limits(max_message_bytes=8 * 2**20))
