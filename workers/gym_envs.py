@@ -1,7 +1,10 @@
 """Gymnasium environments of the arm tasks: `pigps/Door-v0` and `pigps/Bottle-v0`.
 
 One episode is one rollout of T control steps at 20 Hz on a random pose (or
-`options={"pose": [x, y, yaw]}`); reward = -cost; truncated at T.
+`options={"pose": [x, y, yaw]}`); reward = -cost; truncated at T. The observation is the
+task's (the robot state and the object's pose), or with `observation="pixels"` a dict of
+the shoulder camera's image (`camera_height` x `camera_width`, uint8 RGB) and the robot
+state alone, which `render_mode="rgb_array"` then renders too.
 """
 
 from __future__ import annotations
@@ -19,13 +22,31 @@ from workers.arm_env import ArmTask
 class ArmEnv(gym.Env):
     metadata: ClassVar[dict] = {"render_modes": ["rgb_array"], "render_fps": 20}
 
-    def __init__(self, task: ArmTask, render_mode: str | None = None):
+    def __init__(
+        self,
+        task: ArmTask,
+        render_mode: str | None = None,
+        observation: str = "state",
+        camera_height: int = 64,
+        camera_width: int = 80,
+    ):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        if observation not in ("state", "pixels"):
+            raise ValueError(f"observation must be 'state' or 'pixels', got {observation!r}")
         self.task = task
         self.render_mode = render_mode
         spec = task.spec
-        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(spec.dO,), dtype=np.float64)
+        self._camera = None
+        if observation == "pixels":
+            from workers.camera import Camera
+
+            self._camera = Camera(task.model, camera_height, camera_width)
+            image = spaces.Box(0, 255, shape=(camera_height, camera_width, 3), dtype=np.uint8)
+            state = spaces.Box(-np.inf, np.inf, shape=(spec.dX,), dtype=np.float64)
+            self.observation_space = spaces.Dict({"image": image, "state": state})
+        else:
+            self.observation_space = spaces.Box(-np.inf, np.inf, shape=(spec.dO,), dtype=np.float64)
         self.action_space = spaces.Box(
             task.ctrl_lo.astype(np.float64), task.ctrl_hi.astype(np.float64), dtype=np.float64
         )
@@ -34,8 +55,11 @@ class ArmEnv(gym.Env):
         self._pose = task.nominal.copy()
         self._t = 0
 
-    def _obs(self) -> np.ndarray:
-        return self.task.observe(self.task.state(self._data), self._pose)
+    def _obs(self) -> np.ndarray | dict[str, np.ndarray]:
+        x = self.task.state(self._data)
+        if self._camera is not None:
+            return {"image": self._camera.frame(self._data), "state": x}
+        return self.task.observe(x, self._pose)
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
@@ -69,6 +93,8 @@ class ArmEnv(gym.Env):
     def render(self) -> np.ndarray | None:
         if self.render_mode != "rgb_array" or self._data is None:
             return None
+        if self._camera is not None:  # what the policy sees
+            return self._camera.frame(self._data)
         if self._renderer is None:
             from workers.render import FrameRenderer
 
@@ -79,12 +105,18 @@ class ArmEnv(gym.Env):
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
+        if self._camera is not None:
+            self._camera.close()
+            self._camera = None
 
 
-def make_door(render_mode: str | None = None, relative_points: bool = False) -> ArmEnv:
+def make_door(
+    render_mode: str | None = None, relative_points: bool = False, **camera: Any
+) -> ArmEnv:
+    """camera: observation ("state" or "pixels"), camera_height, camera_width."""
     from workers.door import DoorTask
 
-    return ArmEnv(DoorTask(relative_points=relative_points), render_mode)
+    return ArmEnv(DoorTask(relative_points=relative_points), render_mode, **camera)
 
 
 def make_bottle(
@@ -92,15 +124,16 @@ def make_bottle(
     relative_points: bool = False,
     finger_gap: float = FINGER_GAP,
     hand_yaw_follow: float = 1.0,
+    **camera: Any,
 ) -> ArmEnv:
     """hand_yaw_follow matters to the observation with relative_points: it sets the grasp
-    the relative points are measured from (`BottleTask.grasp_yaw`)."""
+    the relative points are measured from (`BottleTask.grasp_yaw`); camera: as make_door."""
     from workers.bottle import BottleTask
 
     task = BottleTask(
         relative_points=relative_points, finger_gap=finger_gap, hand_yaw_follow=hand_yaw_follow
     )
-    return ArmEnv(task, render_mode)
+    return ArmEnv(task, render_mode, **camera)
 
 
 def register() -> None:

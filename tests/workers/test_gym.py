@@ -50,3 +50,21 @@ def test_relative_points_widen_the_observation_space():
     obs, info = env.reset(seed=0)
     assert env.observation_space.shape == obs.shape == (46,)
     np.testing.assert_allclose(obs[37:], obs[HAND_POINTS] - env.task.target_points(info["pose"]))
+
+
+@pytest.mark.parametrize("env_id", ["pigps/Door-v0", "pigps/Bottle-v0"])
+def test_pixels_give_the_camera_image_and_the_robot_state_and_pass_check_env(env_id):
+    env = gym.make(env_id, observation="pixels", render_mode="rgb_array").unwrapped
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        check_env(env)
+    other = [str(w.message) for w in caught if not any(a in str(w.message) for a in ADVISORIES)]
+    assert other == []
+    obs, info = env.reset(seed=1)
+    assert set(obs) == {"image", "state"}
+    assert obs["image"].shape == (64, 80, 3) and obs["image"].dtype == np.uint8
+    assert obs["state"].shape == (34,)  # the robot alone: the pose is in the pixels
+    np.testing.assert_array_equal(env.render(), obs["image"])
+    moved, *_ = env.step(np.full(8, 5.0))
+    assert not np.array_equal(moved["image"], obs["image"])
+    env.close()
