@@ -1,7 +1,9 @@
 """The camera a visuomotor policy sees: the over-the-shoulder view, rendered offscreen
 (EGL) into a buffer sized to the image, without multisampling, skybox, haze,
-reflections or shadows (2.9 ms a 64x80 frame against 16-35 ms in the model's default
-640x480 4x buffer: ../shared/NOTES.md). One renderer per worker, reused for every frame.
+reflections, shadows or textures, its primitives coarsely tessellated (one renderer
+per worker, reused for every frame). Measured by `python -m benchmarks.bench_vision`
+(docs/vision.md): the buffer and flags take a 64x80 frame from 16-35 ms to about 2 ms,
+the coarse primitives and no textures to about 0.4 ms.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ if not os.environ.get("MUJOCO_GL"):  # unset or empty (an empty one is inherited
 import mujoco
 import numpy as np
 
+COARSE = (8, 4, 1)  # numslices, numstacks, numquads of the primitives' meshes
 DEFAULT_SIZE = (64, 80)  # height, width: the paper's aspect, a 5 ms CNN forward on one core
 _OFF = (
     mujoco.mjtRndFlag.mjRND_SKYBOX,
@@ -44,24 +47,33 @@ class Camera:
         self.height, self.width = height, width
         self.camera_id = model.camera(name).id
         # The buffer is made when the renderer is: sized for it, then put back for others.
+        q = model.vis.quality
         saved = (
             model.vis.global_.offheight,
             model.vis.global_.offwidth,
-            model.vis.quality.offsamples,
+            q.offsamples,
+            q.numslices,
+            q.numstacks,
+            q.numquads,
         )
         model.vis.global_.offheight, model.vis.global_.offwidth = height, width
-        model.vis.quality.offsamples = 0
+        q.offsamples = 0
+        q.numslices, q.numstacks, q.numquads = COARSE
         try:
             self.renderer = mujoco.Renderer(model, height=height, width=width)
         finally:
             (
                 model.vis.global_.offheight,
                 model.vis.global_.offwidth,
-                model.vis.quality.offsamples,
+                q.offsamples,
+                q.numslices,
+                q.numstacks,
+                q.numquads,
             ) = saved
         for flag in _OFF:
             self.renderer.scene.flags[flag] = 0
         self._options = mujoco.MjvOption()
+        self._options.flags[mujoco.mjtVisFlag.mjVIS_TEXTURE] = 0
 
     def frame(self, data: mujoco.MjData) -> np.ndarray:
         """-> [height, width, 3] uint8."""

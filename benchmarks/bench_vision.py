@@ -1,0 +1,130 @@
+"""A camera job against a state job: one 10-sample door job (100 steps) on one core.
+
+Run: python -m benchmarks.bench_vision [--samples 10 --repeats 3 --height 64 --width 80]
+
+Both jobs roll out the same noisy global policy (the door preset's 2 x 128 network) on
+the same pose; the camera job renders the 10 samples every control step and runs the
+vision layers on the batch (pigps.vision, random weights: the speed does not depend on
+them). Printed: the seconds of each job (median of the repeats), the camera job split
+into physics, rendering, the vision layers and the policy, the ratio camera / state;
+labelled pre-training images rendered per second on one core; the bytes of one job on
+the wire with the feature points (as sent) against raw images.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import numpy as np
+import torch
+
+import workers  # noqa: F401 - the GL backend, before mujoco
+from pigps.actors import policy_actor
+from pigps.policy import GlobalPolicy
+from pigps.vision import FeatureNet
+from proto.arrays import WireArray
+from proto.codec import encode
+from proto.messages import TrajectoryBatch
+from workers.camera import Camera
+from workers.door import DoorTask
+from workers.eyes import Eyes
+from workers.pose_data import render_batch
+
+
+def _timed_actor(actor, spent: list[float]):
+    def act(t, X, O, noise):
+        start = time.perf_counter()
+        u = actor(t, X, O, noise)
+        spent[0] += time.perf_counter() - start
+        return u
+
+    return act
+
+
+def job_seconds(task: DoorTask, samples: int, repeats: int) -> tuple[float, dict]:
+    """Median seconds of one job and the split of the last repeat."""
+    policy = GlobalPolicy.for_task(task.spec, (128, 128), False)
+    pose = task.spec.instances.center
+    noise = np.random.default_rng(0).standard_normal((samples, task.T, task.spec.dU))
+    times, split = [], {}
+    for _ in range(repeats):
+        spent = [0.0]
+        if task.eyes is not None:
+            task.eyes.timing.render_s = task.eyes.timing.cnn_s = 0.0
+        start = time.perf_counter()
+        batch = task.rollout(pose, _timed_actor(policy_actor(policy, 1.0), spent), noise)
+        times.append(time.perf_counter() - start)
+        render = task.eyes.timing.render_s if task.eyes else 0.0
+        cnn = task.eyes.timing.cnn_s if task.eyes else 0.0
+        split = {
+            "render": render,
+            "vision layers": cnn,
+            "policy": spent[0],
+            "physics and the rest": times[-1] - render - cnn - spent[0],
+        }
+    return statistics.median(times), {"split": split, "batch": batch}
+
+
+def wire_bytes(batch, raw_images: bool, height: int, width: int) -> int:
+    n, T = batch.X.shape[:2]
+    O = np.zeros((n, T, height * width * 3), np.uint8) if raw_images else batch.O
+    message = TrajectoryBatch(
+        run_id="bench",
+        job_id="it0:inst0",
+        worker_id="w0",
+        iteration=0,
+        instance=0,
+        X=WireArray.of(batch.X),
+        U=WireArray.of(batch.U),
+        O=WireArray.of(O),
+        costs=WireArray.of(batch.costs),
+        success=WireArray.of(batch.success),
+    )
+    return len(encode(message))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--samples", type=int, default=10)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--height", type=int, default=64)
+    parser.add_argument("--width", type=int, default=80)
+    args = parser.parse_args()
+    torch.set_num_threads(1)  # as a worker runs it: one core
+
+    state_task = DoorTask()
+    state_s, _ = job_seconds(state_task, args.samples, args.repeats)
+    camera_task = DoorTask()
+    camera_task.use_vision(Eyes(camera_task, FeatureNet(), args.height, args.width))
+    camera_s, camera = job_seconds(camera_task, args.samples, args.repeats)
+    print(f"{args.samples}-sample door job, {args.height}x{args.width}, one core:")
+    print(f"  state-based  {state_s:6.2f} s")
+    print(f"  camera       {camera_s:6.2f} s  ({camera_s / state_s:.1f}x)")
+    for part, seconds in camera["split"].items():
+        print(f"    {part:<22} {seconds:6.2f} s")
+
+    with Camera(state_task.model, args.height, args.width) as cam:
+        start = time.perf_counter()
+        images, _ = render_batch(state_task, cam, "objects", 0, 200)
+        objects_rate = len(images) / (time.perf_counter() - start)
+        start = time.perf_counter()
+        images, _ = render_batch(state_task, cam, "task", 0, 200)
+        task_rate = len(images) / (time.perf_counter() - start)
+    print(
+        f"labelled images per second, one core: {objects_rate:.0f} (objects), "
+        f"{task_rate:.0f} (task)"
+    )
+
+    batch = camera["batch"]
+    features = wire_bytes(batch, False, args.height, args.width)
+    raw = wire_bytes(batch, True, args.height, args.width)
+    print(
+        f"bytes of one job on the wire: {features / 1e6:.2f} MB with feature points "
+        f"(float64), {raw / 1e6:.1f} MB with raw images ({raw / features:.0f}x)"
+    )
+
+
+if __name__ == "__main__":
+    main()
