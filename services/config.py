@@ -75,14 +75,14 @@ class VisionConfig(BaseModel):
         description="Pre-training images of the object at random poses (paper: 1,813 door).",
     )
     task_images: int = Field(
-        6000,
+        12000,
         ge=0,
         description="Pre-training images of the demonstrations under noise (paper: 15,150 door).",
     )
     held_out: float = Field(
         0.1, gt=0, lt=1, description="Fraction of the images never trained on, to measure error."
     )
-    epochs: int = Field(8, ge=1, description="Pre-training epochs.")
+    epochs: int = Field(16, ge=1, description="Pre-training epochs.")
     batch_size: int = Field(32, ge=1, description="Pre-training minibatch size.")
     lr: float = Field(0.05, gt=0, description="SGD learning rate (momentum 0.9).")
     seed: int = Field(0, ge=0, description="Seed of the images, the split and the network.")

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from pigps.tasks.arm import HAND_POINTS
-from pigps.vision import POSE_DIM, FeatureNet, features
+from pigps.vision import POSE_DIM, FeatureNet, default_device, features
 from workers.arm_env import ArmTask
 from workers.camera import Camera
 
@@ -51,7 +51,7 @@ class Eyes:
         if task.relative_points and head is None:
             raise ValueError("relative points from the camera need the pose head")
         self.task = task
-        self.net = net.freeze()
+        self.net = net.freeze().to(default_device())  # the batched CNN on CUDA when present
         self.head = head
         self.camera = Camera(task.model, height, width)
         self.timing = EyesTiming()

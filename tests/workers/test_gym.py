@@ -60,7 +60,7 @@ def test_pixels_give_the_camera_image_and_the_robot_state_and_pass_check_env(env
         check_env(env)
     other = [str(w.message) for w in caught if not any(a in str(w.message) for a in ADVISORIES)]
     assert other == []
-    obs, info = env.reset(seed=1)
+    obs, _ = env.reset(seed=1)
     assert set(obs) == {"image", "state"}
     assert obs["image"].shape == (64, 80, 3) and obs["image"].dtype == np.uint8
     assert obs["state"].shape == (34,)  # the robot alone: the pose is in the pixels
