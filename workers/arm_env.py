@@ -59,6 +59,7 @@ class ArmTask(ABC):
         self.ctrl_lo, self.ctrl_hi = m.actuator_ctrlrange[:, 0], m.actuator_ctrlrange[:, 1]
         self._scratch = mujoco.MjData(m)
         self.eyes: Eyes | None = None
+        self.visual_randomisation = False  # workers.visuals, per job, with eyes only
 
     def use_vision(self, eyes: Eyes) -> None:
         """Observe through `eyes` (workers.eyes): the camera's feature points and the
@@ -172,9 +173,18 @@ class ArmTask(ABC):
     def rollout(self, params: np.ndarray, actor: Actor, noise: np.ndarray) -> SampleBatch:
         """N rollouts in lockstep: one actor call (one batched policy forward) per step.
 
-        params: [3] object pose; noise: [N, T, dU] standard normal.
+        params: [3] object pose; noise: [N, T, dU] standard normal. With eyes and visual
+        randomisation the scene's looks are drawn from the job (its pose and noise).
         """
         params = np.asarray(params, dtype=np.float64)
+        if self.eyes is not None and self.visual_randomisation:
+            from workers.visuals import job_seed, randomised
+
+            with randomised(self.model, np.random.default_rng(job_seed(params, noise))):
+                return self._rollout(params, actor, noise)
+        return self._rollout(params, actor, noise)
+
+    def _rollout(self, params: np.ndarray, actor: Actor, noise: np.ndarray) -> SampleBatch:
         self.apply_instance(params)
         n, T = noise.shape[0], self.T
         datas = [self.new_data(params) for _ in range(n)]

@@ -16,6 +16,8 @@ as a job, and the same job gives the same images anywhere.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Literal
 
 import mujoco
@@ -26,6 +28,7 @@ from pigps.samples import standard_noise
 from workers.arm_env import HOME, ArmTask
 from workers.camera import Camera
 from workers.mjcf import ARM_JOINTS
+from workers.visuals import randomised
 
 Kind = Literal["objects", "task"]
 KINDS: tuple[Kind, ...] = ("objects", "task")
@@ -50,11 +53,18 @@ def render_batch(
         raise ValueError(f"count must be >= 1, got {count}")
     rng = np.random.default_rng(seed)
     render = _objects if kind == "objects" else _task
-    images, poses = render(task, camera, rng, count)
+    looks_rng = np.random.default_rng([seed, 1])  # its own stream: the same poses either way
+    looks = (lambda model: randomised(model, looks_rng)) if task.visual_randomisation else None
+    images, poses = render(task, camera, rng, count, looks or _as_they_are)
     return np.stack(images[:count]), np.stack(poses[:count]).astype(np.float32)
 
 
-def _objects(task: ArmTask, camera: Camera, rng: np.random.Generator, count: int):
+@contextmanager
+def _as_they_are(model: mujoco.MjModel) -> Iterator[None]:
+    yield
+
+
+def _objects(task: ArmTask, camera: Camera, rng: np.random.Generator, count: int, looks):
     model = task.model
     lo, hi = model.jnt_range[[model.joint(j).id for j in ARM_JOINTS]].T
     images, poses = [], []
@@ -64,13 +74,14 @@ def _objects(task: ArmTask, camera: Camera, rng: np.random.Generator, count: int
         q = HOME + rng.uniform(-POSTURE_RANGE, POSTURE_RANGE, size=len(HOME))
         data.qpos[task.arm_qpos] = np.clip(q, lo, hi)
         data.qpos[task.finger_qpos] = rng.uniform(0.0, 0.03)
-        mujoco.mj_forward(model, data)
-        images.append(camera.frame(data))
+        with looks(model):
+            mujoco.mj_forward(model, data)  # the camera's place, jittered or not
+            images.append(camera.frame(data))
         poses.append(labels(task, data))
     return images, poses
 
 
-def _task(task: ArmTask, camera: Camera, rng: np.random.Generator, count: int):
+def _task(task: ArmTask, camera: Camera, rng: np.random.Generator, count: int, looks):
     spec = task.spec
     images, poses = [], []
     while len(images) < count:
@@ -79,12 +90,13 @@ def _task(task: ArmTask, camera: Camera, rng: np.random.Generator, count: int):
         actor = controller_actor(controller)
         noise = standard_noise(int(rng.integers(2**31)), 1, spec.T, spec.dU, smoothing=2.0)[0]
         task.apply_instance(pose)
-        data = task.new_data(pose)
-        for t in range(spec.T):
-            if t % TASK_EVERY == 0:
-                images.append(camera.frame(data))
-                poses.append(labels(task, data))
-            x = task.state(data)
-            u = actor(t, x[None], task.observe(x, pose)[None], noise[t][None])[0]
-            task.step(data, u)
+        with looks(task.model):
+            data = task.new_data(pose)
+            for t in range(spec.T):
+                if t % TASK_EVERY == 0:
+                    images.append(camera.frame(data))
+                    poses.append(labels(task, data))
+                x = task.state(data)
+                u = actor(t, x[None], task.observe(x, pose)[None], noise[t][None])[0]
+                task.step(data, u)
     return images, poses

@@ -62,6 +62,7 @@ def make_simulator(
         raise ValueError(f"this worker cannot simulate task {task!r}; known: {sorted(SIMULATORS)}")
     chosen = read_options(task, options)
     sim = SIMULATORS[task](chosen)
+    sim.visual_randomisation = getattr(chosen, "visual_randomisation", False)
     if getattr(chosen, "observation", "state") == "vision":
         if vision is None:
             raise ValueError(f"task {task} observes through the camera: it needs vision layers")

@@ -57,6 +57,13 @@ class ArmOptions(_Options):
             "first step, from the frozen pre-trained vision layers (vision: `pigps pretrain`)."
         ),
     )
+    visual_randomisation: bool = Field(
+        False,
+        description=(
+            "Camera runs: the object's and the table's colours, the light's direction and "
+            "a 1-2 cm jitter of the camera drawn anew for every job and pre-training image."
+        ),
+    )
     camera_height: int = Field(64, ge=16, le=2048, description="Camera image height, pixels.")
     camera_width: int = Field(80, ge=16, le=2048, description="Camera image width, pixels.")
 
