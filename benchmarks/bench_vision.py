@@ -5,16 +5,16 @@ Run: python -m benchmarks.bench_vision [--samples 10 --repeats 3 --height 64 --w
 Both jobs roll out the same noisy global policy (the door preset's 2 x 128 network) on
 the same pose; the camera job renders the 10 samples every control step and runs the
 vision layers on the batch (pigps.vision, random weights: the speed does not depend on
-them). Printed: the seconds of each job (median of the repeats), the camera job split
-into physics, rendering, the vision layers and the policy, the ratio camera / state;
-labelled pre-training images rendered per second on one core; the bytes of one job on
-the wire with the feature points (as sent) against raw images.
+them). Printed: the seconds of each job (the mean of the repeats, after one to warm
+up), the camera job's split into physics, rendering, the vision layers and the policy,
+the ratio camera / state; labelled pre-training images rendered per second on one
+core; the bytes of one job on the wire with the feature points (as sent) against raw
+images.
 """
 
 from __future__ import annotations
 
 import argparse
-import statistics
 import time
 
 import numpy as np
@@ -44,27 +44,29 @@ def _timed_actor(actor, spent: list[float]):
 
 
 def job_seconds(task: DoorTask, samples: int, repeats: int) -> tuple[float, dict]:
-    """Median seconds of one job and the split of the last repeat."""
+    """Mean seconds of one job over the repeats, and its mean split."""
     policy = GlobalPolicy.for_task(task.spec, (128, 128), False)
     pose = task.spec.instances.center
     noise = np.random.default_rng(0).standard_normal((samples, task.T, task.spec.dU))
-    times, split = [], {}
+    task.rollout(pose, policy_actor(policy, 1.0), noise)  # warm up (first GL and CNN calls)
+    totals = {"render": 0.0, "vision layers": 0.0, "policy": 0.0, "physics and the rest": 0.0}
+    elapsed, batch = 0.0, None
     for _ in range(repeats):
         spent = [0.0]
         if task.eyes is not None:
             task.eyes.timing.render_s = task.eyes.timing.cnn_s = 0.0
         start = time.perf_counter()
         batch = task.rollout(pose, _timed_actor(policy_actor(policy, 1.0), spent), noise)
-        times.append(time.perf_counter() - start)
+        seconds = time.perf_counter() - start
         render = task.eyes.timing.render_s if task.eyes else 0.0
         cnn = task.eyes.timing.cnn_s if task.eyes else 0.0
-        split = {
-            "render": render,
-            "vision layers": cnn,
-            "policy": spent[0],
-            "physics and the rest": times[-1] - render - cnn - spent[0],
-        }
-    return statistics.median(times), {"split": split, "batch": batch}
+        elapsed += seconds
+        totals["render"] += render
+        totals["vision layers"] += cnn
+        totals["policy"] += spent[0]
+        totals["physics and the rest"] += seconds - render - cnn - spent[0]
+    split = {part: value / repeats for part, value in totals.items()}
+    return elapsed / repeats, {"split": split, "batch": batch}
 
 
 def wire_bytes(batch, raw_images: bool, height: int, width: int) -> int:
