@@ -16,6 +16,12 @@ import numpy as np
 _LOG_ETA_LO = np.log(1e-6)
 _LOG_ETA_HI = np.log(1e6)
 _BISECTION_STEPS = 36  # bracket width 27.6 / 2**36: ~4e-10 in log eta
+_LOG_ETA_TOL = 27.6 / 2**36  # the same resolution where the bracket must be wider
+# Below the bracket's end, eta = (smallest positive cost gap) x e^-40: the next sample's
+# weight is then e^-40 of the best's, as greedy as float64 tells apart.
+_GREEDY_LOGIT = 40.0
+MIN_EPSILON = 1e-10  # below, the bisection's resolution no longer keeps KL <= epsilon
+_FLAT = 64 * np.finfo(np.float64).eps  # cost differences this small relative to the costs
 
 
 class PI2Warning(UserWarning):
@@ -58,18 +64,23 @@ def cost_to_go(costs: np.ndarray) -> np.ndarray:
     return np.flip(np.cumsum(np.flip(costs, axis=-1), axis=-1), axis=-1)
 
 
+def _check_finite(values: np.ndarray, what: str) -> None:
+    """ValueError naming the first non-finite value's sample and time step."""
+    bad = ~np.isfinite(values)
+    if bad.any():
+        i, t = np.argwhere(bad)[0]
+        raise ValueError(
+            f"{what} must be finite: {int(bad.sum())} non-finite values "
+            f"(first at sample {i}, time step {t})"
+        )
+
+
 def _check_costs(S: np.ndarray) -> None:
     if S.ndim != 2:
         raise ValueError(f"cost-to-go must be [N, T], got shape {S.shape}")
     if S.shape[0] < 2:
         raise ValueError(f"PI² needs at least 2 samples, got {S.shape[0]}")
-    bad = ~np.isfinite(S)
-    if bad.any():
-        i, t = np.argwhere(bad)[0]
-        raise ValueError(
-            f"costs must be finite: {int(bad.sum())} non-finite cost-to-go values "
-            f"(first at sample {i}, time step {t})"
-        )
+    _check_finite(S, "cost-to-go values")
 
 
 def _weights_and_kl(d: np.ndarray, log_eta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -93,14 +104,20 @@ def solve_temperatures(S: np.ndarray, epsilon: float) -> Temperatures:
     g'(eta) = eps - KL(P_t || uniform), and that KL falls monotonically in eta, so the
     optimum is the eta at which the weights' KL equals epsilon. A vectorised bisection
     on log eta finds it, keeping the side whose KL is <= epsilon, so the returned
-    weights never exceed the bound.
+    weights never exceed the bound. Where the bracket's low end is not greedy enough
+    (a cost outlier squeezes the others into a sliver of the range) that column's
+    bracket is lowered until the greediest weights exceed epsilon; `clamped` is then
+    True only where epsilon is beyond any weights' reach (log N less the log of the
+    number of samples tied at the lowest cost). A step whose costs differ by no more
+    than float64 resolves at their magnitude is flat: uniform weights.
 
-    S: [N, T] cost-to-go; epsilon > 0.
+    S: [N, T] cost-to-go; epsilon >= MIN_EPSILON. ValueError on non-finite costs, costs
+    whose range overflows float64, or an epsilon out of range.
     """
     S = np.asarray(S, dtype=np.float64)
     _check_costs(S)
-    if not (np.isfinite(epsilon) and epsilon > 0):
-        raise ValueError(f"epsilon must be positive and finite, got {epsilon}")
+    if not (np.isfinite(epsilon) and epsilon >= MIN_EPSILON):
+        raise ValueError(f"epsilon must be finite and >= {MIN_EPSILON:g}, got {epsilon}")
     n, horizon = S.shape
     if epsilon >= np.log(n):
         warnings.warn(
@@ -110,9 +127,16 @@ def solve_temperatures(S: np.ndarray, epsilon: float) -> Temperatures:
             stacklevel=2,
         )
 
-    d = S - S.min(axis=0, keepdims=True)
+    with np.errstate(over="ignore"):
+        d = S - S.min(axis=0, keepdims=True)
+    if not np.isfinite(d).all():
+        t = int(np.argwhere(~np.isfinite(d))[0][1])
+        raise ValueError(
+            f"the cost-to-go values of time step {t} span more than float64 holds "
+            f"({S[:, t].min():.3g} to {S[:, t].max():.3g})"
+        )
     scale = d.max(axis=0)
-    flat = scale <= 1e-12 * np.maximum(1.0, np.abs(S).max(axis=0))
+    flat = scale <= _FLAT * np.abs(S).max(axis=0)
     d = d / np.where(flat, 1.0, scale)[None, :]
     d[:, flat] = 0.0
 
@@ -120,16 +144,39 @@ def solve_temperatures(S: np.ndarray, epsilon: float) -> Temperatures:
     hi = np.full(horizon, _LOG_ETA_HI)  # KL(hi) <= eps
     _, kl_lo = _weights_and_kl(d, lo)
     clamped = (kl_lo <= epsilon) & ~flat
-    for _ in range(_BISECTION_STEPS):
+    log_eta = np.where(clamped, _LOG_ETA_LO, _bisect(d, lo, hi, epsilon, _BISECTION_STEPS))
+    if clamped.any():  # a greedier bracket for these columns alone; the others are as before
+        cols = np.flatnonzero(clamped)
+        sub = d[:, cols]
+        gap = np.where(sub > 0, sub, np.inf).min(axis=0)  # the smallest positive gap
+        deep = np.log(np.where(np.isfinite(gap), gap, 1.0)) - np.log(_GREEDY_LOGIT)
+        deep = np.minimum(deep, _LOG_ETA_LO)
+        _, kl_deep = _weights_and_kl(sub, deep)
+        reachable = kl_deep > epsilon
+        if reachable.any():
+            r = cols[reachable]
+            width = float(np.max(_LOG_ETA_HI - deep[reachable]))
+            steps = int(np.ceil(np.log2(width / _LOG_ETA_TOL)))
+            log_eta[r] = _bisect(d[:, r], deep[reachable], hi[r], epsilon, steps)
+            clamped[r] = False
+        log_eta[cols[~reachable]] = deep[~reachable]
+    weights, kl = _weights_and_kl(d, log_eta)
+    eta = np.exp(log_eta) * np.where(flat, 1.0, scale)
+    return Temperatures(eta=eta, weights=weights, kl=kl, clamped=clamped)
+
+
+def _bisect(
+    d: np.ndarray, lo: np.ndarray, hi: np.ndarray, epsilon: float, steps: int
+) -> np.ndarray:
+    """log eta per column with KL <= epsilon, within the bracket [lo, hi] ([T] each)
+    where KL(lo) > epsilon >= KL(hi): the high side of the final bracket."""
+    for _ in range(steps):
         mid = 0.5 * (lo + hi)
         _, kl_mid = _weights_and_kl(d, mid)
         above = kl_mid > epsilon
         lo = np.where(above, mid, lo)
         hi = np.where(above, hi, mid)
-    log_eta = np.where(clamped, _LOG_ETA_LO, hi)
-    weights, kl = _weights_and_kl(d, log_eta)
-    eta = np.exp(log_eta) * np.where(flat, 1.0, scale)
-    return Temperatures(eta=eta, weights=weights, kl=kl, clamped=clamped)
+    return hi
 
 
 def floor_covariance(C: np.ndarray, floor: float) -> np.ndarray:
@@ -211,6 +258,11 @@ def pi2_step(
         raise ValueError(f"kbar [N, T, dU] {kbar.shape} does not match costs [N, T] {costs.shape}")
     if not np.isfinite(kbar).all():
         raise ValueError("sampled controls must be finite")
+    _check_finite(costs, "costs")  # named where they are bad, before the cost-to-go smears them
+    if not (np.isfinite(cov_floor) and cov_floor >= 0):
+        raise ValueError(f"cov_floor must be finite and >= 0, got {cov_floor}")
+    if not (np.isfinite(damping) and damping >= 0):
+        raise ValueError(f"damping must be finite and >= 0, got {damping}")
     temps = solve_temperatures(cost_to_go(costs), epsilon)
     k, C = weighted_moments(kbar, temps.weights, cov_floor, unbiased)
     if damping > 0:

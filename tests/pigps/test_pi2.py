@@ -199,3 +199,71 @@ def test_uninformative_weights_shrink_the_plain_estimate_but_not_the_unbiased_on
     scale = lambda Cs: float(np.mean(np.trace(np.stack(Cs), axis1=-2, axis2=-1)) / du)  # noqa: E731
     assert scale(plain) < 0.8
     assert abs(scale(unbiased) - 1.0) < 0.05
+
+
+# -- edge cases an independent implementation found (issue 30) -------------------------
+
+
+@settings(max_examples=150, deadline=None)
+@given(
+    n=st.integers(3, 30),
+    magnitude=st.floats(3, 12),
+    eps_fraction=st.floats(0.05, 0.95),
+    seed=st.integers(0, 2**31),
+)
+def test_an_outlier_does_not_stop_the_temperature_reaching_epsilon(
+    n, magnitude, eps_fraction, seed
+):
+    """One cost 1e3-1e12 x the others' range: the others' weights can still reach the
+    bound, and the step must reach it (not stop at a too-hot bracket end)."""
+    rng = np.random.default_rng(seed)
+    S = rng.permutation(np.r_[rng.uniform(0.0, 1.0, n - 1), 10.0**magnitude])[:, None]
+    # The greediest weights: all on the best sample (no ties with continuous draws).
+    eps = eps_fraction * np.log(n)
+    temps = solve_temperatures(S, eps)
+    assert not temps.clamped.any()
+    assert temps.kl[0] <= eps + 1e-9
+    assert temps.kl[0] >= eps - 1e-3
+    assert np.isfinite(temps.eta).all() and (temps.eta > 0).all()
+
+
+def test_the_issue_s_outlier_example_reaches_its_bound():
+    temps = solve_temperatures(np.r_[np.arange(9.0), 1e7][:, None], 1.0)
+    assert not temps.clamped[0] and temps.kl[0] == pytest.approx(1.0, abs=1e-3)
+    np.testing.assert_allclose(temps.weights[:3, 0], [0.53, 0.25, 0.12], atol=0.01)
+
+
+def test_flatness_is_relative_to_the_costs_magnitude():
+    real = solve_temperatures((1e8 + 1e-5 * np.arange(10.0))[:, None], 0.5)
+    assert real.weights[0, 0] > 0.2 and real.kl[0] == pytest.approx(0.5, abs=1e-3)
+    # Differences float64 cannot resolve at 1e8 are no information: uniform weights.
+    noise = solve_temperatures((1e8 + 1e-9 * np.arange(10.0))[:, None], 0.5)
+    np.testing.assert_allclose(noise.weights[:, 0], 0.1)
+    small = solve_temperatures((1e-8 * np.arange(10.0))[:, None], 0.5)  # tiny but real
+    assert small.kl[0] == pytest.approx(0.5, abs=1e-3)
+
+
+def test_costs_whose_range_overflows_are_refused_clearly():
+    with pytest.raises(ValueError, match="span more than float64"):
+        solve_temperatures(np.array([[1e308], [-1e308]]), 0.5)
+
+
+def test_an_epsilon_below_the_bisection_s_resolution_is_refused():
+    S = np.random.default_rng(0).uniform(0, 1, (10, 3))
+    with pytest.raises(ValueError, match="epsilon"):
+        solve_temperatures(S, 1e-14)
+    assert (solve_temperatures(S, 1e-9).kl <= 1e-9 + 1e-15).all()
+
+
+@pytest.mark.parametrize(("floor", "damping"), [(np.nan, 0.0), (-1e-6, 0.0), (1e-6, -1.0)])
+def test_a_bad_covariance_floor_or_damping_is_refused(floor, damping):
+    kbar, costs = np.zeros((4, 5, 2)), np.random.default_rng(0).uniform(size=(4, 5))
+    with pytest.raises(ValueError, match="cov_floor|damping"):
+        pi2_step(kbar, costs, 1.0, floor, np.tile(np.eye(2), (5, 1, 1)), damping)
+
+
+def test_a_non_finite_cost_is_named_by_its_sample_and_time_step():
+    costs = np.ones((4, 6))
+    costs[2, 4] = np.nan
+    with pytest.raises(ValueError, match="sample 2, time step 4"):
+        pi2_step(np.zeros((4, 6, 2)), costs, 1.0, 1e-6)
