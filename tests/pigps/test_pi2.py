@@ -258,7 +258,7 @@ def test_an_epsilon_below_the_bisection_s_resolution_is_refused():
 @pytest.mark.parametrize(("floor", "damping"), [(np.nan, 0.0), (-1e-6, 0.0), (1e-6, -1.0)])
 def test_a_bad_covariance_floor_or_damping_is_refused(floor, damping):
     kbar, costs = np.zeros((4, 5, 2)), np.random.default_rng(0).uniform(size=(4, 5))
-    with pytest.raises(ValueError, match="cov_floor|damping"):
+    with pytest.raises(ValueError, match=r"cov_floor|damping"):
         pi2_step(kbar, costs, 1.0, floor, np.tile(np.eye(2), (5, 1, 1)), damping)
 
 
