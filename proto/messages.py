@@ -113,6 +113,32 @@ class RolloutJob(Message):
     controller: ArrayMap | None = None
 
 
+class ImageJob(Message):
+    """Render `count` labelled pre-training images of `image_kind` at height x width
+    (`workers.pose_data.render_batch`: a function of these fields, so a job redone
+    elsewhere gives the same images). The reply is an `ImageBatch` on `results`."""
+
+    kind: Literal["image_job"] = "image_job"
+    job_id: JobId
+    image_kind: Literal["objects", "task"]
+    seed: Count
+    count: Annotated[int, Field(ge=1, le=1000)]
+    height: Annotated[int, Field(ge=16, le=2048)]
+    width: Annotated[int, Field(ge=16, le=2048)]
+
+
+class ImageBatch(Message):
+    """The images of one `ImageJob`: images [count, height, width, 3] uint8, labels
+    [count, 18] (the object's and the hand's three points, world frame, metres)."""
+
+    kind: Literal["images"] = "images"
+    job_id: JobId
+    worker_id: Name
+    images: WireArray
+    labels: WireArray
+    render_s: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.0
+
+
 class NoJob(Message):
     """Nothing to do now (`wait`: ask again after `retry_after_s`) or ever (`done`)."""
 
@@ -197,8 +223,10 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
     VisionWeights,
     JobRequest,
     RolloutJob,
+    ImageJob,
     NoJob,
     TrajectoryBatch,
+    ImageBatch,
     JobRelease,
     Ack,
     StatusRequest,
@@ -210,7 +238,7 @@ ENDPOINTS: dict[str, tuple[type[Message], ...]] = {
     "hello": (WorkerHello,),
     "policy": (PolicyRequest,),
     "jobs": (JobRequest,),
-    "results": (TrajectoryBatch,),
+    "results": (TrajectoryBatch, ImageBatch),
     "release": (JobRelease,),
     "status": (StatusRequest,),
     "vision": (VisionRequest,),

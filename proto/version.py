@@ -2,5 +2,6 @@
 
 # 2: RolloutJob.noise_smoothing; 3: RunInfo.time_input; 4: JobRelease;
 # 5: RolloutJob carries the PI² round and no longer the (unread) lease_s; Status.warning;
-#    RunInfo.vision_digest and the vision endpoint (VisionRequest, VisionWeights)
+#    RunInfo.vision_digest and the vision endpoint (VisionRequest, VisionWeights); ImageJob
+#    and ImageBatch (pre-training images rendered by the workers)
 PROTOCOL_VERSION = 5

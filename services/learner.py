@@ -27,6 +27,7 @@ from proto.messages import (
     ENDPOINTS,
     Ack,
     ErrorReply,
+    ImageBatch,
     JobRelease,
     JobRequest,
     NoJob,
@@ -238,6 +239,8 @@ class Learner:
                 return encode(self._accept(msg))
             if isinstance(msg, JobRelease):
                 return encode(self._give_back(msg))
+            if isinstance(msg, ImageBatch):  # a pre-training collector's, not a run's
+                return self._reject(endpoint, "unexpected_kind", msg.kind, payload)
             if isinstance(msg, VisionRequest):
                 if not self.vision_digest or msg.digest != self.vision_digest:
                     return self._reject(endpoint, "unknown_vision", msg.digest[:16], payload)

@@ -1,7 +1,7 @@
-"""Pre-training a run's vision layers (paper IV-D): labelled camera images, rendered in
-parallel processes and cached by what makes them, then the paper's CNN fitted to the
-object's and the hand's poses; the weights, the per-epoch held-out error and a figure
-go to RUN_DIR/pretrain/.
+"""Pre-training a run's vision layers (paper IV-D): labelled camera images, rendered by
+the workers as image jobs (services.collect) and cached by what makes them, then the
+paper's CNN fitted to the object's and the hand's poses; the weights, the per-epoch
+held-out error and a figure go to RUN_DIR/pretrain/.
 """
 
 from __future__ import annotations
@@ -9,19 +9,18 @@ from __future__ import annotations
 import csv
 import hashlib
 import json
-import multiprocessing
 import os
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
 from safetensors.numpy import load_file, save_file
 
 from pigps.mdgps import derive_seed
+from services.collect import collect_with_workers
 from services.config import RunConfig
 
-BATCH = 100  # images rendered per process task
+BATCH = 100  # images per image job (1.5 MB at 64x80)
 _KIND_STREAM = {"objects": 21, "task": 22}
 
 
@@ -54,7 +53,7 @@ def dataset_dir(data_root: Path, key: dict) -> Path:
 
 
 def _render(job: tuple) -> tuple[np.ndarray, np.ndarray]:
-    """One process task: `count` images of `kind` (runs in a spawned process)."""
+    """One job's images rendered here, as a worker renders them (the reference)."""
     from workers.camera import Camera
     from workers.pose_data import render_batch
     from workers.tasks import make_simulator, read_options, state_only
@@ -66,7 +65,8 @@ def _render(job: tuple) -> tuple[np.ndarray, np.ndarray]:
 
 
 def render_jobs(key: dict) -> list[tuple]:
-    """The process tasks that make the dataset of `key`, each a deterministic batch."""
+    """The image jobs that make the dataset of `key`, each a deterministic batch:
+    (task, options, kind, seed, count, height, width)."""
     jobs = []
     for kind, total in (("objects", key["object_images"]), ("task", key["task_images"])):
         for i, start in enumerate(range(0, total, BATCH)):
@@ -87,8 +87,9 @@ def load_or_collect(
     """The labelled images of `config` -> ({images [N, H, W, 3] uint8, labels [N, 18],
     kind [N] (0 objects, 1 task)}, the dataset's directory, whether it was reused).
 
-    Rendered by `workers` spawned processes unless DATA_ROOT holds the same dataset;
-    on_batch(done, total) after each batch."""
+    Rendered by `workers` worker processes as image jobs over Zenoh
+    (`services.collect`) unless DATA_ROOT holds the same dataset; on_batch(done, total)
+    as batches arrive."""
     key = dataset_key(config)
     where = dataset_dir(data_root, key)
     if (where / "key.json").exists() and json.loads((where / "key.json").read_text()) == key:
@@ -96,22 +97,17 @@ def load_or_collect(
     jobs = render_jobs(key)
     if not jobs:
         raise ValueError("vision.object_images and vision.task_images are both 0: no images")
-    images, labels, kinds = [], [], []
-    ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(workers, mp_context=ctx) as pool:
-        batches = zip(jobs, pool.map(_render, jobs), strict=True)
-        for done, (job, (im, lab)) in enumerate(batches, start=1):
-            images.append(im)
-            labels.append(lab)
-            kinds.append(np.full(len(im), 0 if job[2] == "objects" else 1, np.uint8))
-            if on_batch is not None:
-                on_batch(done, len(jobs))
+    where.mkdir(parents=True, exist_ok=True)
+    images, labels = collect_with_workers(config, jobs, workers, where, on_batch)
+    kinds = [
+        np.full(len(im), 0 if job[2] == "objects" else 1, np.uint8)
+        for job, im in zip(jobs, images, strict=True)
+    ]
     data = {
         "images": np.concatenate(images),
         "labels": np.concatenate(labels),
         "kind": np.concatenate(kinds),
     }
-    where.mkdir(parents=True, exist_ok=True)
     save_file(data, str(where / "images.safetensors"))
     counts = {"objects": int((data["kind"] == 0).sum()), "task": int((data["kind"] == 1).sum())}
     (where / "key.json").write_text(json.dumps(key, indent=1))

@@ -21,6 +21,8 @@ from proto.codec import DecodeError, decode, encode
 from proto.messages import (
     Ack,
     ErrorReply,
+    ImageBatch,
+    ImageJob,
     JobRelease,
     JobRequest,
     NoJob,
@@ -54,6 +56,7 @@ class WorkerStats:
     retries: int = 0
     refused: int = 0  # jobs that did not fit the task
     given_back: int = 0  # jobs returned to the learner unrun (refused, policy unavailable)
+    images: int = 0  # labelled pre-training images rendered (image jobs)
 
 
 # While the learner stays unreachable, a worker retries every retry_s but warns this often.
@@ -81,7 +84,8 @@ class Worker:
         self.info: RunInfo | None = None
         self.policy: GlobalPolicy | None = None
         self.policy_version = -1
-        self._outbox: queue.Queue[TrajectoryBatch | None] = queue.Queue(maxsize=pipeline)
+        self._camera = None  # the pre-training images' camera, made at the first image job
+        self._outbox: queue.Queue[TrajectoryBatch | ImageBatch | None] = queue.Queue(pipeline)
 
     # -- plumbing -------------------------------------------------------------------
     def _call(self, endpoint: str, message, expect: tuple, stop: threading.Event):
@@ -227,9 +231,9 @@ class Worker:
         finally:
             self._outbox.put(None)  # finish the pending submits first: nothing is dropped
             submitter.join()
-            eyes = getattr(self.sim, "eyes", None)
-            if eyes is not None:  # a GL context is closed by the thread that made it
-                eyes.close()
+            for gl in (getattr(self.sim, "eyes", None), self._camera):
+                if gl is not None:  # a GL context is closed by the thread that made it
+                    gl.close()
         return self.stats
 
     def _pull(self, stop: threading.Event, max_jobs: int | None) -> None:
@@ -238,7 +242,7 @@ class Worker:
             reply = self._call(
                 "jobs",
                 JobRequest(run_id=self.run_id, worker_id=self.worker_id),
-                (RolloutJob, NoJob),
+                (RolloutJob, ImageJob, NoJob),
                 stop,
             )
             if reply is None:
@@ -251,7 +255,10 @@ class Worker:
                     break
                 stop.wait(reply.retry_after_s)
                 continue
-            self._serve(reply, stop)
+            if isinstance(reply, ImageJob):
+                self._serve_images(reply)
+            else:
+                self._serve(reply, stop)
             started += 1
 
     def _serve(self, job: RolloutJob, stop: threading.Event) -> None:
@@ -288,6 +295,28 @@ class Worker:
         )
         self._outbox.put(message)  # blocks while `pipeline` submits are still in flight
 
+    def _serve_images(self, job: ImageJob) -> None:
+        """Render one job's labelled pre-training images with this worker's camera."""
+        from workers.camera import Camera
+        from workers.pose_data import render_batch
+
+        size = (job.height, job.width)
+        if self._camera is None or (self._camera.height, self._camera.width) != size:
+            if self._camera is not None:
+                self._camera.close()
+            self._camera = Camera(self.sim.model, *size)
+        start = time.perf_counter()
+        images, labels = render_batch(self.sim, self._camera, job.image_kind, job.seed, job.count)
+        message = ImageBatch(
+            run_id=self.run_id,
+            job_id=job.job_id,
+            worker_id=self.worker_id,
+            images=WireArray.of(images),
+            labels=WireArray.of(labels),
+            render_s=time.perf_counter() - start,
+        )
+        self._outbox.put(message)
+
     def _give_back(self, job: RolloutJob, reason: str, stop: threading.Event) -> None:
         """Return a job unrun, so that it is re-queued now rather than at its lease's end;
         then pause a retry interval, so that another worker may take it first."""
@@ -313,11 +342,15 @@ class Worker:
             if ack is not None:
                 self._record(message, ack)
 
-    def _record(self, message: TrajectoryBatch, ack: Ack) -> None:
+    def _record(self, message: TrajectoryBatch | ImageBatch, ack: Ack) -> None:
         self.stats.jobs += 1
-        self.stats.samples += message.costs.shape[0]
-        self.stats.env_steps += message.env_steps
-        self.stats.rollout_s += message.rollout_s
+        if isinstance(message, ImageBatch):
+            self.stats.images += message.images.shape[0]
+            self.stats.rollout_s += message.render_s
+        else:
+            self.stats.samples += message.costs.shape[0]
+            self.stats.env_steps += message.env_steps
+            self.stats.rollout_s += message.rollout_s
         if ack.status == "duplicate":
             self.stats.duplicates += 1
         elif ack.status == "rejected":

@@ -1,0 +1,225 @@
+"""Pre-training images collected by the workers: image jobs through the same leased,
+acked, idempotent pipeline as rollouts (paper IV-D's data, rendered where the
+simulators are). `ImageCollector` is the server side, in the shape of a `Learner` for
+`services.transport.LearnerServer`; `collect_with_workers` runs it with N worker
+processes on this machine.
+"""
+
+from __future__ import annotations
+
+import logging
+import subprocess
+import sys
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from proto.codec import DecodeError, Limits, decode, encode
+from proto.messages import (
+    ENDPOINTS,
+    Ack,
+    ErrorReply,
+    ImageBatch,
+    ImageJob,
+    JobRelease,
+    JobRequest,
+    NoJob,
+    RunInfo,
+    Status,
+    WorkerHello,
+)
+from services.config import RunConfig, save_config
+from services.jobs import JobBoard, Outcome, job_id
+
+log = logging.getLogger("pigps.collect")
+
+
+class ImageCollector:
+    """Hands out the image jobs `jobs` (services.pretrain.render_jobs), leased, and keeps
+    each job's images once. `handle` never raises on what arrives."""
+
+    def __init__(self, config: RunConfig, jobs: list[tuple], clock=time.monotonic):
+        from workers.tasks import make_simulator, state_only
+
+        self.config = config
+        self.clock = clock
+        self.options = state_only(config.task_options)  # the workers render, not observe
+        spec = make_simulator(config.task, self.options).spec
+        self._info = RunInfo(
+            run_id=config.run_id,
+            task=config.task,
+            task_options=self.options.model_dump(),
+            T=spec.T,
+            dX=spec.dX,
+            dU=spec.dU,
+            dO=spec.dO,
+            hidden=[],
+        )
+        self.jobs = {
+            job_id(0, i): ImageJob(
+                run_id=config.run_id,
+                job_id=job_id(0, i),
+                image_kind=kind,
+                seed=seed,
+                count=count,
+                height=height,
+                width=width,
+            )
+            for i, (_task, _options, kind, seed, count, height, width) in enumerate(jobs)
+        }
+        self.board = JobBoard(0, range(len(jobs)), config.service.lease_s)
+        self.results: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+        self.rejected: Counter[str] = Counter()
+        self.live_workers: set[str] = set()
+        self.done_event = threading.Event()
+        self.on_policy: Callable[[bytes], None] | None = None  # nothing is published
+        mb = int(config.service.max_message_mb * 2**20)
+        self.limits = Limits(max_message_bytes=mb, max_array_bytes=mb)
+        self._lock = threading.Lock()
+
+    def handle(self, endpoint: str, payload: bytes) -> bytes:
+        try:
+            msg = decode(payload, ENDPOINTS[endpoint], self.config.run_id, self.limits)
+        except DecodeError as exc:
+            return self._reject(endpoint, exc.reason)
+        except KeyError:
+            return self._reject(endpoint, "unknown_endpoint")
+        try:
+            if isinstance(msg, WorkerHello):
+                return encode(self._info)
+            if isinstance(msg, JobRequest):
+                return encode(self._next_job(msg.worker_id))
+            if isinstance(msg, ImageBatch):
+                return encode(self._accept(msg))
+            if isinstance(msg, JobRelease):
+                with self._lock:
+                    outcome = self.board.give_back(msg.job_id, msg.worker_id)
+                status = "accepted" if outcome is Outcome.ACCEPTED else "duplicate"
+                return encode(Ack(run_id=self.config.run_id, job_id=msg.job_id, status=status))
+            if endpoint == "status":
+                return encode(self.status())
+            return self._reject(endpoint, "not_collecting")  # policies, vision, rollouts
+        except Exception as exc:  # a bug must not take the service down
+            log.exception("handler %s failed", endpoint)
+            return self._reject(endpoint, f"internal: {type(exc).__name__}")
+
+    def _reject(self, endpoint: str, reason: str) -> bytes:
+        self.rejected[reason.split(":")[0]] += 1
+        log.warning("rejected %s request: %s", endpoint, reason)
+        return encode(ErrorReply(run_id=self.config.run_id, reason=reason[:512]))
+
+    def _next_job(self, worker: str) -> ImageJob | NoJob:
+        with self._lock:
+            self.live_workers.add(worker)
+            if self.board.complete:
+                return NoJob(run_id=self.config.run_id, reason="done")
+            self.board.expire(self.clock())
+            jid = self.board.lease(worker, self.clock())
+            if jid is None:
+                return NoJob(run_id=self.config.run_id, reason="wait", retry_after_s=0.05)
+            return self.jobs[jid]
+
+    def _accept(self, msg: ImageBatch) -> Ack:
+        def ack(status: str, reason: str = "") -> Ack:
+            if status == "rejected":
+                self.rejected[reason.split(":")[0]] += 1
+            return Ack(run_id=self.config.run_id, job_id=msg.job_id, status=status, reason=reason)
+
+        job = self.jobs.get(msg.job_id)
+        if job is None:
+            return ack("rejected", "unknown_job")
+        try:
+            images = msg.images.numpy((job.count, job.height, job.width, 3), "uint8")
+            labels = msg.labels.numpy((job.count, 18), ("float32", "float64"))
+        except ValueError as exc:
+            return ack("rejected", f"bad_arrays: {exc}")
+        with self._lock:
+            outcome = self.board.complete_job(msg.job_id)
+            if outcome is Outcome.DUPLICATE:
+                return ack("duplicate", "already counted")
+            self.results[msg.job_id] = images, labels.astype(np.float32)
+            if self.board.complete:
+                self.done_event.set()
+        return ack("accepted")
+
+    def worker_joined(self, worker: str) -> None:
+        with self._lock:
+            self.live_workers.add(worker)
+
+    def worker_left(self, worker: str) -> None:
+        with self._lock:
+            self.live_workers.discard(worker)
+            lost = self.board.worker_lost(worker)
+        if lost:
+            log.info("worker %s left; re-queued %s", worker, lost)
+
+    def status(self) -> Status:
+        with self._lock:
+            return Status(
+                run_id=self.config.run_id,
+                task=self.config.task,
+                iteration=0,
+                iterations=0,
+                phase="images",
+                done=self.board.complete,
+                jobs_pending=self.board.pending,
+                jobs_in_flight=self.board.in_flight,
+                jobs_done=self.board.done,
+                live_workers=sorted(self.live_workers)[:4096],
+                rejected=dict(self.rejected),
+            )
+
+    def dataset(self) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        """Every job's images and labels, in job order (complete jobs only)."""
+        order = [job_id(0, i) for i in range(len(self.jobs))]
+        return [self.results[j][0] for j in order], [self.results[j][1] for j in order]
+
+
+def collect_with_workers(
+    config: RunConfig,
+    jobs: list[tuple],
+    workers: int,
+    scratch: Path,
+    on_batch: Callable[[int, int], None] | None = None,
+) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Render `jobs` with `workers` `pigps worker` processes over Zenoh on loopback (the
+    collector listening on a free port) -> images and labels per job, in job order."""
+    from services.launcher import free_port, local_config
+    from services.transport import LearnerServer
+
+    config = local_config(config, free_port())
+    config_path = save_config(config, scratch)
+    collector = ImageCollector(config, jobs)
+    server = LearnerServer(collector, config.learner_zenoh)
+    cli = [sys.executable, "-m", "services.cli", "worker", "--config", str(config_path)]
+    log_file = (scratch / "workers.log").open("ab")
+    procs = [
+        subprocess.Popen(
+            [*cli, "--id", f"images-{i}", "--log-level", "WARNING"],
+            stdout=log_file,
+            stderr=subprocess.STDOUT,
+        )
+        for i in range(workers)
+    ]
+    try:
+        while not collector.done_event.wait(0.5):
+            if on_batch is not None:
+                on_batch(collector.board.done, len(jobs))
+            if all(p.poll() is not None for p in procs):
+                raise RuntimeError(f"every image worker exited early: see {scratch}/workers.log")
+        if on_batch is not None:
+            on_batch(len(jobs), len(jobs))
+        time.sleep(config.service.linger_s)  # let the workers hear 'done'
+    finally:
+        for p in procs:
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        server.close()
+        log_file.close()
+    return collector.dataset()
