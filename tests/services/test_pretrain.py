@@ -48,3 +48,24 @@ def test_pretraining_writes_weights_metrics_and_figure_and_reuses_the_images(tmp
     )
     _, other, reused = load_or_collect(taller, tmp_path / "data", 1)
     assert not reused and other != where
+
+
+def test_pretraining_on_rendered_images_locates_the_door_on_held_out_ones():
+    import torch
+
+    from pigps.vision import point_errors, pretrain
+    from services.pretrain import split
+
+    torch.manual_seed(0)
+    config = _config("vision.object_images=400", "vision.task_images=0")
+    rendered = [_render(job) for job in render_jobs(dataset_key(config))]
+    images = np.concatenate([im for im, _ in rendered])
+    labels = np.concatenate([lab for _, lab in rendered])
+    train, held = split(len(images), 0.25, seed=0)
+    guess = point_errors(np.tile(labels[train].mean(axis=0), (len(held), 1)), labels[held])[0]
+    _, report = pretrain(
+        FeatureNet(seed=0), images[train], labels[train], (images[held], labels[held]), epochs=8
+    )
+    assert guess > 0.06  # the door's pose varies by 16 x 8 cm and 60 degrees
+    assert report.object_error[-1] < 0.045  # ~3 cm after 8 epochs on 300 images
+    assert report.object_error[-1] < 0.7 * guess
