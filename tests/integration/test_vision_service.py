@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from PIL import Image
 
 from proto.arrays import WireArray
 from proto.codec import DecodeError, Limits, decode, encode
@@ -13,6 +14,7 @@ from proto.messages import ErrorReply, TrajectoryBatch, VisionRequest
 from proto.settings import ZenohSettings
 from services.checkpoint import load_vision_weights
 from services.config import resolve_config
+from services.evaluate import replay
 from services.learner import Learner
 from services.pretrain import pretrain_run
 from tests.integration.conftest import train_over_zenoh
@@ -55,6 +57,12 @@ def test_a_camera_run_trains_over_zenoh_on_feature_points(camera_run, endpoint):
     assert learner.rejected == {}
     # The fit saw [feature points now, at the first step, state]: 162 numbers a step.
     assert learner.algo.policy.dO == 162
+    # What the network sees: the camera view with its 32 feature points drawn in red.
+    path, _ = replay(run_dir, None, run_dir / "replay.gif", camera="shoulder")
+    with Image.open(path) as gif:
+        frame = np.asarray(gif.convert("RGB"))
+    red = (frame[..., 0] > 200) & (frame[..., 1] < 60) & (frame[..., 2] < 60)
+    assert frame.shape[:2] == (320, 400) and red.sum() > 50
 
 
 def test_a_vision_request_for_other_layers_is_refused_and_counted(camera_run):
