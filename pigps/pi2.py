@@ -20,6 +20,7 @@ _LOG_ETA_TOL = 27.6 / 2**36  # the same resolution where the bracket must be wid
 # Below the bracket's end, eta = (smallest positive cost gap) x e^-40: the next sample's
 # weight is then e^-40 of the best's, as greedy as float64 tells apart.
 _GREEDY_LOGIT = 40.0
+_LOG_ETA_MIN = np.log(1e-300)
 MIN_EPSILON = 1e-10  # below, the bisection's resolution no longer keeps KL <= epsilon
 _FLAT = 64 * np.finfo(np.float64).eps  # cost differences this small relative to the costs
 
@@ -150,7 +151,9 @@ def solve_temperatures(S: np.ndarray, epsilon: float) -> Temperatures:
         sub = d[:, cols]
         gap = np.where(sub > 0, sub, np.inf).min(axis=0)  # the smallest positive gap
         deep = np.log(np.where(np.isfinite(gap), gap, 1.0)) - np.log(_GREEDY_LOGIT)
-        deep = np.minimum(deep, _LOG_ETA_LO)
+        # Not below 1e-300 (in units of the range): 1/eta must stay finite, and gaps
+        # smaller than that are ties in all but name.
+        deep = np.clip(deep, _LOG_ETA_MIN, _LOG_ETA_LO)
         _, kl_deep = _weights_and_kl(sub, deep)
         reachable = kl_deep > epsilon
         if reachable.any():

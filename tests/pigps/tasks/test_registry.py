@@ -84,6 +84,7 @@ def test_options_fill_in_every_default_and_check_the_rest():
         "demo_pauses": False,
         "relative_points": False,
         "observation": "state",
+        "visual_randomisation": False,
         "camera_height": 64,
         "camera_width": 80,
         "finger_gap": 0.10,
