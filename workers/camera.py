@@ -9,6 +9,8 @@ the coarse primitives and no textures to about 0.4 ms.
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 if not os.environ.get("MUJOCO_GL"):  # unset or empty (an empty one is inherited here)
     os.environ["MUJOCO_GL"] = "egl"
@@ -24,6 +26,29 @@ _OFF = (
     mujoco.mjtRndFlag.mjRND_REFLECTION,
     mujoco.mjtRndFlag.mjRND_SHADOW,
 )
+
+
+@contextmanager
+def _render_settings(model: mujoco.MjModel, height: int, width: int) -> Iterator[None]:
+    """The offscreen buffer sized to the image, no multisampling, coarse primitives, while
+    inside; then as they were, for any other renderer of the model."""
+    q = model.vis.quality
+    fields = (
+        (model.vis.global_, "offheight", height),
+        (model.vis.global_, "offwidth", width),
+        (q, "offsamples", 0),
+        (q, "numslices", COARSE[0]),
+        (q, "numstacks", COARSE[1]),
+        (q, "numquads", COARSE[2]),
+    )
+    saved = [getattr(owner, name) for owner, name, _ in fields]
+    for owner, name, value in fields:
+        setattr(owner, name, value)
+    try:
+        yield
+    finally:
+        for (owner, name, _), value in zip(fields, saved, strict=True):
+            setattr(owner, name, value)
 
 
 class Camera:
@@ -46,30 +71,8 @@ class Camera:
         self.model = model
         self.height, self.width = height, width
         self.camera_id = model.camera(name).id
-        # The buffer is made when the renderer is: sized for it, then put back for others.
-        q = model.vis.quality
-        saved = (
-            model.vis.global_.offheight,
-            model.vis.global_.offwidth,
-            q.offsamples,
-            q.numslices,
-            q.numstacks,
-            q.numquads,
-        )
-        model.vis.global_.offheight, model.vis.global_.offwidth = height, width
-        q.offsamples = 0
-        q.numslices, q.numstacks, q.numquads = COARSE
-        try:
+        with _render_settings(model, height, width):  # the buffer is made with the renderer
             self.renderer = mujoco.Renderer(model, height=height, width=width)
-        finally:
-            (
-                model.vis.global_.offheight,
-                model.vis.global_.offwidth,
-                q.offsamples,
-                q.numslices,
-                q.numstacks,
-                q.numquads,
-            ) = saved
         for flag in _OFF:
             self.renderer.scene.flags[flag] = 0
         self._options = mujoco.MjvOption()

@@ -1,10 +1,54 @@
+import contextlib
 import threading
+from collections.abc import Iterator
 
 from proto.settings import ZenohSettings
 from services.learner import Learner
 from services.transport import LearnerServer
 from workers.transport import ZenohLink
 from workers.worker import Worker, WorkerStats
+
+
+@contextlib.contextmanager
+def served_over_zenoh(
+    served,
+    learner_settings: ZenohSettings,
+    worker_settings: ZenohSettings,
+    workers: int = 2,
+    workers_start: threading.Event | None = None,
+) -> Iterator[list[WorkerStats]]:
+    """`served` (a Learner, or anything in its shape) over Zenoh with in-process workers
+    w0, w1, ... serving it while inside; their stats once they are done.
+
+    The workers wait for `workers_start`, if given, before they ask for work; leaving the
+    block waits for them to finish (60 s), then stops them and closes every session.
+    """
+    server = LearnerServer(served, learner_settings)
+    stop = threading.Event()
+    run_id = served.config.run_id
+    links = [ZenohLink(worker_settings, run_id, f"w{i}") for i in range(workers)]
+    pool = [Worker(link, run_id, f"w{i}") for i, link in enumerate(links)]
+    stats: list[WorkerStats] = []
+
+    def serve(worker: Worker) -> None:
+        if workers_start is not None:
+            workers_start.wait(timeout=60)
+        stats.append(worker.run(stop))
+
+    threads = [threading.Thread(target=serve, args=(w,)) for w in pool]
+    try:
+        for t in threads:
+            t.start()
+        yield stats
+        for t in threads:
+            t.join(timeout=60)
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(timeout=10)
+        for link in links:
+            link.close()
+        server.close()
 
 
 def train_over_zenoh(
@@ -20,33 +64,13 @@ def train_over_zenoh(
     `during`, if given, runs in its own thread while training (e.g. an attacker); the
     workers wait for `workers_start`, if given, before they ask for work.
     """
-    server = LearnerServer(learner, learner_settings)
-    stop = threading.Event()
-    run_id = learner.config.run_id
-    links = [ZenohLink(worker_settings, run_id, f"w{i}") for i in range(workers)]
-    pool = [Worker(link, run_id, f"w{i}") for i, link in enumerate(links)]
-    stats: list[WorkerStats] = []
-
-    def serve(worker: Worker) -> None:
-        if workers_start is not None:
-            workers_start.wait(timeout=60)
-        stats.append(worker.run(stop))
-
-    threads = [threading.Thread(target=serve, args=(w,)) for w in pool]
     side = threading.Thread(target=during) if during else None
-    try:
-        for t in threads:
-            t.start()
+    with served_over_zenoh(
+        learner, learner_settings, worker_settings, workers, workers_start
+    ) as stats:
         if side:
             side.start()
-        learner.run(stop)
+        learner.run(threading.Event())  # until done; the workers then hear 'done'
         if side:
             side.join(timeout=60)
-        for t in threads:
-            t.join(timeout=60)
-    finally:
-        stop.set()
-        for link in links:
-            link.close()
-        server.close()
     return stats

@@ -3,8 +3,6 @@ acked once, the same images a worker anywhere would render."""
 
 from __future__ import annotations
 
-import threading
-
 import numpy as np
 
 from proto.arrays import WireArray
@@ -14,9 +12,7 @@ from proto.settings import ZenohSettings
 from services.collect import ImageCollector
 from services.config import resolve_config
 from services.pretrain import _render, dataset_key, render_jobs
-from services.transport import LearnerServer
-from workers.transport import ZenohLink
-from workers.worker import Worker
+from tests.integration.conftest import served_over_zenoh
 
 
 def _config():
@@ -29,23 +25,9 @@ def test_image_jobs_through_two_workers_over_zenoh_give_the_reference_images(end
     jobs = render_jobs(dataset_key(config))
     assert [j[4] for j in jobs] == [100, 50, 60]  # counts per job
     collector = ImageCollector(config, jobs)
-    server = LearnerServer(collector, ZenohSettings(listen=[endpoint]))
-    stop = threading.Event()
-    links = [ZenohLink(ZenohSettings(connect=[endpoint]), config.run_id, f"w{i}") for i in (0, 1)]
-    workers = [Worker(link, config.run_id, f"w{i}") for i, link in enumerate(links)]
-    stats = []
-    threads = [threading.Thread(target=lambda w=w: stats.append(w.run(stop))) for w in workers]
-    try:
-        for t in threads:
-            t.start()
+    settings = ZenohSettings(listen=[endpoint]), ZenohSettings(connect=[endpoint])
+    with served_over_zenoh(collector, *settings) as stats:
         assert collector.done_event.wait(120), "the image jobs did not finish"
-        for t in threads:
-            t.join(timeout=60)
-    finally:
-        stop.set()
-        for link in links:
-            link.close()
-        server.close()
     assert sum(s.images for s in stats) == 210 and sum(s.jobs for s in stats) == 3
     images, labels = collector.dataset()
     for job, im, lab in zip(jobs, images, labels, strict=True):

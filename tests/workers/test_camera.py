@@ -54,6 +54,18 @@ def test_frames_have_the_asked_size_and_show_where_the_bottle_is(height, width):
         assert blue > r + 30 and blue > g
 
 
+def test_the_model_s_own_render_settings_are_put_back_for_other_renderers():
+    from workers.render import FrameRenderer
+
+    task = DoorTask()
+    before = task.model.vis.global_.offwidth, task.model.vis.quality.numslices
+    with Camera(task.model):
+        assert (task.model.vis.global_.offwidth, task.model.vis.quality.numslices) == before
+        overview = FrameRenderer(task)  # 480x360 needs the model's own 640x480 buffer
+        assert overview.frame(_posed(task, task.nominal)).shape == (360, 480, 3)
+        overview.close()
+
+
 def test_the_camera_refuses_an_absurd_size():
     with pytest.raises(ValueError, match="16-2048"):
         Camera(DoorTask().model, 8, 80)
