@@ -30,6 +30,8 @@ COMMANDS = [
     "status",
     "eval",
     "replay",
+    "config",
+    "pretrain",
     "steps",
     "rounds",
     "poses",
@@ -51,6 +53,9 @@ def test_every_command_has_help(command):
     ("args", "message"),
     [
         (["train", "nope"], "no preset"),
+        (["config", "nope"], "no preset"),
+        (["pretrain", "pointmass"], "door or bottle"),
+        (["pretrain", "door", "--set", "vision.epochs=0"], "greater than or equal"),
         (["train", "pointmass", "--set", "algorithm.epsilon=-1"], "greater"),
         (["train", "pointmass", "--set", "algorithm.nope=1"], "Extra inputs"),
         (["worker", "--id", "a/b"], "worker id"),
