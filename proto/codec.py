@@ -20,6 +20,13 @@ class Limits:
     max_array_bytes: int = 64 * 1024 * 1024
     max_string: int = 4096
     max_items: int = 4096
+    # Every map and array decoded, nested ones included: a message has a few dozen, and a
+    # "bomb" of millions of empty containers must stop before it is built (~100 B each).
+    max_containers: int = 100_000
+
+
+class _TooManyContainers(Exception):
+    """Raised inside msgpack's hooks to stop a decode that builds too much."""
 
 
 class DecodeError(ValueError):
@@ -44,6 +51,14 @@ def decode(
     """Decode `data` into one of the `expect`ed message types, or raise DecodeError."""
     if len(data) > limits.max_message_bytes:
         raise DecodeError("oversized", f"{len(data)} bytes > {limits.max_message_bytes}")
+    built = [0]
+
+    def count(container):
+        built[0] += 1
+        if built[0] > limits.max_containers:
+            raise _TooManyContainers
+        return container
+
     try:
         obj = msgpack.unpackb(
             data,
@@ -55,7 +70,11 @@ def decode(
             max_array_len=limits.max_items,
             max_map_len=limits.max_items,
             max_ext_len=0,
+            object_hook=count,
+            list_hook=count,
         )
+    except _TooManyContainers:
+        raise DecodeError("too_many_containers", f"over {limits.max_containers}") from None
     except Exception as exc:  # msgpack raises many types on hostile input
         raise DecodeError("malformed", type(exc).__name__) from None
     if not isinstance(obj, dict):

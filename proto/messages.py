@@ -13,6 +13,7 @@ Name = Annotated[str, Field(pattern=r"^[A-Za-z0-9_-]{1,64}$")]
 JobId = Annotated[str, Field(pattern=r"^[A-Za-z0-9_:-]{1,128}$")]
 Text = Annotated[str, Field(max_length=512)]
 Count = Annotated[int, Field(ge=0)]
+MAX_LISTED_WORKERS = 4096
 ArrayMap = Annotated[dict[Annotated[str, Field(max_length=128)], WireArray], Field(max_length=256)]
 
 
@@ -160,7 +161,7 @@ class TrajectoryBatch(Message):
     O: WireArray
     costs: WireArray
     success: WireArray
-    rollout_s: Annotated[float, Field(ge=0)] = 0.0
+    rollout_s: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.0
     env_steps: Count = 0
 
 
@@ -196,7 +197,8 @@ class Status(Message):
     jobs_pending: Count
     jobs_in_flight: Count
     jobs_done: Count
-    live_workers: list[Name] = Field(max_length=4096)
+    live_workers: list[Name] = Field(max_length=MAX_LISTED_WORKERS)  # the first, sorted
+    workers_total: Count = 0  # all of them
     last_success_rate: float | None = None
     last_mean_cost: float | None = None
     samples_per_s: float = 0.0

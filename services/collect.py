@@ -21,6 +21,7 @@ import numpy as np
 from proto.codec import DecodeError, Limits, decode, encode
 from proto.messages import (
     ENDPOINTS,
+    MAX_LISTED_WORKERS,
     Ack,
     ErrorReply,
     ImageBatch,
@@ -169,7 +170,8 @@ class ImageCollector:
                 jobs_pending=self.board.pending,
                 jobs_in_flight=self.board.in_flight,
                 jobs_done=self.board.done,
-                live_workers=sorted(self.live_workers)[:4096],
+                live_workers=sorted(self.live_workers)[:MAX_LISTED_WORKERS],
+                workers_total=len(self.live_workers),
                 rejected=dict(self.rejected),
             )
 

@@ -25,6 +25,7 @@ from proto.arrays import pack_arrays
 from proto.codec import DecodeError, Limits, decode, encode
 from proto.messages import (
     ENDPOINTS,
+    MAX_LISTED_WORKERS,
     Ack,
     ErrorReply,
     ImageBatch,
@@ -59,6 +60,16 @@ from services.provenance import record_environment
 from workers.wire import job_from_request
 
 log = logging.getLogger("pigps.learner")
+
+
+# Magnitudes no simulated state, action, observation or cost reaches: finite values past
+# them are refused (1e200 actions once passed every check and killed the fit).
+PLAUSIBLE = {"X": 1e9, "U": 1e9, "O": 1e9, "costs": 1e12}
+
+
+def implausible(arrays: dict[str, np.ndarray]) -> list[str]:
+    """The names of the batch arrays with a value beyond PLAUSIBLE."""
+    return [k for k, bound in PLAUSIBLE.items() if np.abs(arrays[k]).max() > bound]
 
 
 def divergence(reports: list[IterationReport], factor: float, iterations: int) -> str | None:
@@ -316,6 +327,9 @@ class Learner:
                 )
             except ValueError as exc:
                 return ack("rejected", f"bad_arrays: {exc}")
+            absurd = implausible(arrays)
+            if absurd:
+                return ack("rejected", f"implausible_values: {absurd}")
             outcome = board.complete_job(msg.job_id)
             if outcome is Outcome.DUPLICATE:
                 return ack("duplicate", "already counted")
@@ -393,7 +407,8 @@ class Learner:
                 jobs_pending=board.pending if board else 0,
                 jobs_in_flight=board.in_flight if board else 0,
                 jobs_done=board.done if board else 0,
-                live_workers=sorted(self.live_workers),
+                live_workers=sorted(self.live_workers)[:MAX_LISTED_WORKERS],
+                workers_total=len(self.live_workers),
                 last_success_rate=last.success_rate if last else None,
                 last_mean_cost=last.mean_cost if last else None,
                 samples_per_s=self.samples_total / elapsed,

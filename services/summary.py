@@ -22,7 +22,9 @@ def status_text(st: Status) -> str:
     return (
         f"run {st.run_id} ({st.task}): iteration {st.iteration}/{st.iterations} [{st.phase}]\n"
         f"jobs: {st.jobs_pending} pending, {st.jobs_in_flight} in flight, {st.jobs_done} done\n"
-        f"workers: {', '.join(st.live_workers) or 'none'}\n"
+        f"workers: {', '.join(st.live_workers[:20]) or 'none'}"
+        + (f" and {st.workers_total - 20} more" if st.workers_total > 20 else "")
+        + "\n"
         f"last success rate: {success}; {st.samples_total} samples, {st.samples_per_s:.1f}/s\n"
         f"rejected messages: {st.rejected or 'none'}"
         + (f"\nwarning: {st.warning}" if st.warning else "")

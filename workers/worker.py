@@ -57,6 +57,7 @@ class WorkerStats:
     refused: int = 0  # jobs that did not fit the task
     given_back: int = 0  # jobs returned to the learner unrun (refused, policy unavailable)
     images: int = 0  # labelled pre-training images rendered (image jobs)
+    refused_policies: int = 0  # policy updates that did not load (the last good one kept)
 
 
 # While the learner stays unreachable, a worker retries every retry_s but warns this often.
@@ -149,8 +150,11 @@ class Worker:
                 update = decode(pushed, (PolicyUpdate,), self.run_id)
             except DecodeError:
                 update = None
-            if update is not None and update.policy_version == version:
-                self._load_policy(update)
+            if (
+                update is not None
+                and update.policy_version == version
+                and self._load_policy(update)
+            ):
                 return True
         reply = self._call(
             "policy",
@@ -158,15 +162,28 @@ class Worker:
             (PolicyUpdate,),
             stop,
         )
-        if not isinstance(reply, PolicyUpdate):
+        if not isinstance(reply, PolicyUpdate) or not self._load_policy(reply):
             return False
-        self._load_policy(reply)
         return self.policy_version == version
 
-    def _load_policy(self, update: PolicyUpdate) -> None:
+    def _load_policy(self, update: PolicyUpdate) -> bool:
+        """Load a policy update; one that does not load (misshapen, non-finite, not
+        positive definite) is refused, and the last good policy kept."""
         assert self.policy is not None
-        self.policy.load_arrays(unpack_arrays(update.arrays))
+        try:
+            self.policy.load_arrays(unpack_arrays(update.arrays))
+        except ValueError as exc:  # GlobalPolicy.load_arrays changes nothing then
+            self.stats.refused_policies += 1
+            log.warning(
+                "%s: refused policy %d (%s); keeping policy %d",
+                self.worker_id,
+                update.policy_version,
+                str(exc)[:200],
+                self.policy_version,
+            )
+            return False
         self.policy_version = update.policy_version
+        return True
 
     # -- the loop -------------------------------------------------------------------
     def connect(self, stop: threading.Event) -> RunInfo | None:

@@ -193,3 +193,27 @@ def test_keys_refuse_wildcards_and_separators():
             Keys(bad)
         with pytest.raises(ValueError):
             keys.worker(bad)
+
+
+def test_a_bomb_of_empty_containers_is_refused_before_it_is_built():
+    """~48 MB of nested empty maps, every container within the per-container limits: it
+    decoded to millions of dicts (4.8 GB for 60 MB) before the schema check saw it."""
+    import subprocess
+    import sys
+
+    code = (
+        "import msgpack, resource\n"
+        "from proto.codec import decode, DecodeError\n"
+        "from proto.messages import TrajectoryBatch\n"
+        "bomb = msgpack.packb([[[{}] * 4096] * 4096] * 3)\n"
+        "before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss\n"
+        "try:\n"
+        "    decode(bomb, (TrajectoryBatch,), 'default')\n"
+        "except DecodeError as exc:\n"
+        "    print(exc.reason, len(bomb))\n"
+        "print((resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) // 1024)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    reason, size, grown = out.stdout.split()
+    assert reason == "too_many_containers" and int(size) > 40 * 2**20
+    assert int(grown) < 100  # MB of peak memory beyond the payload itself

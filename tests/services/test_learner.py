@@ -29,6 +29,7 @@ from services.config import load_config
 from services.inprocess import LocalLink, train_local
 from services.learner import Learner
 from services.presets import preset
+from services.summary import status_text
 from tests.conftest import small_config
 from workers.tasks import make_simulator
 from workers.wire import request_from_job
@@ -357,3 +358,77 @@ def test_a_run_made_to_diverge_is_warned_about_and_stopped_when_asked(tmp_path):
         1,
     )
     assert preset_run.warning == ""
+
+
+def test_absurd_but_finite_values_are_refused_and_the_learner_trains_on(tmp_path):
+    from proto.messages import Ack, TrajectoryBatch
+
+    config = small_config("service.lease_s=1")  # the forger's lease runs out, is redone
+    learner = Learner(config, tmp_path)
+    job = decode(
+        learner.handle("jobs", encode(JobRequest(run_id=config.run_id, worker_id="w0"))),
+        (RolloutJob,),
+        config.run_id,
+    )
+    batch = execute(
+        make_simulator("pointmass", {}), request_from_job(job, learner.spec), learner.algo.policy
+    )
+    arrays = batch.to_arrays()
+    arrays["U"] = np.full_like(arrays["U"], 1e200)  # finite, and no simulator sends it
+    forged = TrajectoryBatch(
+        run_id=config.run_id,
+        policy_version=job.policy_version,
+        job_id=job.job_id,
+        worker_id="w0",
+        iteration=0,
+        instance=job.instance,
+        **{k: WireArray.of(v) for k, v in arrays.items()},
+    )
+    ack = decode(learner.handle("results", encode(forged)), (Ack,), config.run_id)
+    assert ack.status == "rejected" and "implausible_values: ['U']" in ack.reason
+    assert learner.rejected["implausible_values"] == 1
+    stop = threading.Event()
+    honest = threading.Thread(
+        target=Worker(LocalLink(learner), config.run_id, "w1").run, args=(stop,)
+    )
+    honest.start()
+    learner.run(threading.Event())
+    stop.set()
+    honest.join()
+    assert learner.algo.done  # alive, and the job redone by an honest worker
+
+
+def test_a_batch_with_an_infinite_rollout_time_is_refused_at_decoding():
+    from proto.codec import DecodeError
+    from proto.messages import TrajectoryBatch
+
+    z = WireArray.of(np.zeros(1))
+    with pytest.raises(ValueError):
+        TrajectoryBatch(
+            run_id="r",
+            job_id="it0:inst0",
+            worker_id="w",
+            iteration=0,
+            instance=0,
+            X=z,
+            U=z,
+            O=z,
+            costs=z,
+            success=z,
+            rollout_s=float("inf"),
+        )
+    assert issubclass(DecodeError, ValueError)
+
+
+def test_status_survives_more_workers_than_it_lists(tmp_path):
+    config = small_config()
+    learner = Learner(config, tmp_path)
+    for i in range(5000):
+        learner.handle("jobs", encode(JobRequest(run_id=config.run_id, worker_id=f"ghost{i}")))
+    status = decode(
+        learner.handle("status", encode(StatusRequest(run_id=config.run_id))),
+        (Status,),
+        config.run_id,
+    )
+    assert status.workers_total == 5000 and len(status.live_workers) == 4096
+    assert "and 4980 more" in status_text(status)

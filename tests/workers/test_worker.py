@@ -11,7 +11,7 @@ import pytest
 from pigps.lingauss import LinearGaussianController
 from proto.arrays import WireArray, pack_arrays
 from proto.codec import decode, encode
-from proto.messages import NoJob, RolloutJob, WorkerHello
+from proto.messages import NoJob, PolicyUpdate, RolloutJob, WorkerHello
 from proto.settings import ZenohSettings
 from services.inprocess import LocalLink, train_local
 from services.learner import Learner
@@ -187,6 +187,47 @@ def test_a_refused_job_is_given_back_and_redone_long_before_its_lease_ends(tmp_p
     assert learner.algo.done and done, "the given-back job was not redone"
     assert done[0].refused == 1 and done[0].given_back == 1
     assert learner.given_back == 1 and learner.requeued_total == 1
+    clean, _ = train_local(config, tmp_path / "clean", workers=1)
+    o = np.ones((1, learner.spec.dO))
+    np.testing.assert_array_equal(
+        learner.algo.policy.mean_actions(o), clean.algo.policy.mean_actions(o)
+    )
+
+
+class PoisonedPush(LocalLink):
+    """The learner's own handlers, but every policy push a NaN copy of the current one."""
+
+    def __init__(self, learner: Learner):
+        super().__init__(learner)
+        self.learner = learner
+
+    def latest_policy(self) -> bytes | None:
+        arrays = self.learner.algo.policy.to_arrays()
+        arrays["cov"] = np.full_like(arrays["cov"], np.nan)
+        return encode(
+            PolicyUpdate(
+                run_id=self.learner.config.run_id,
+                policy_version=self.learner.algo.policy_version,
+                iteration=self.learner.algo.iteration,
+                arrays=pack_arrays(arrays),
+            )
+        )
+
+
+def test_a_policy_that_does_not_load_is_refused_and_the_worker_trains_on(tmp_path):
+    config = small_config()
+    learner = Learner(config, tmp_path)
+    worker = Worker(PoisonedPush(learner), config.run_id, "w0", retry_s=0.01)
+    stop = threading.Event()
+    done: list = []
+    serving = threading.Thread(target=lambda: done.append(worker.run(stop)))
+    learning = threading.Thread(target=learner.run, args=(stop,))
+    learning.start()
+    serving.start()
+    serving.join(timeout=120)
+    stop.set()
+    learning.join()
+    assert learner.algo.done and done and done[0].refused_policies >= 1
     clean, _ = train_local(config, tmp_path / "clean", workers=1)
     o = np.ones((1, learner.spec.dO))
     np.testing.assert_array_equal(
