@@ -170,11 +170,10 @@ class FirstLeaseGarbled(LocalLink):
         return reply
 
 
-def test_a_refused_job_is_given_back_and_redone_long_before_its_lease_ends(tmp_path):
-    # A lease of an hour: had the job not been given back, the run would wait for it.
-    config = small_config("service.lease_s=3600")
-    learner = Learner(config, tmp_path)
-    worker = Worker(FirstLeaseGarbled(learner), config.run_id, "w0", retry_s=0.01)
+def _train_with(worker: Worker) -> list:
+    """Run the worker's learner to the end with that one worker -> [its stats] (empty if
+    the worker did not finish within 120 s)."""
+    learner = worker.link.handler
     stop = threading.Event()
     done: list = []
     serving = threading.Thread(target=lambda: done.append(worker.run(stop)))
@@ -184,14 +183,26 @@ def test_a_refused_job_is_given_back_and_redone_long_before_its_lease_ends(tmp_p
     serving.join(timeout=120)
     stop.set()
     learning.join()
-    assert learner.algo.done and done, "the given-back job was not redone"
-    assert done[0].refused == 1 and done[0].given_back == 1
-    assert learner.given_back == 1 and learner.requeued_total == 1
-    clean, _ = train_local(config, tmp_path / "clean", workers=1)
+    return done
+
+
+def _assert_same_policy_as_a_clean_run(learner: Learner, run_dir) -> None:
+    clean, _ = train_local(learner.config, run_dir, workers=1)
     o = np.ones((1, learner.spec.dO))
     np.testing.assert_array_equal(
         learner.algo.policy.mean_actions(o), clean.algo.policy.mean_actions(o)
     )
+
+
+def test_a_refused_job_is_given_back_and_redone_long_before_its_lease_ends(tmp_path):
+    # A lease of an hour: had the job not been given back, the run would wait for it.
+    config = small_config("service.lease_s=3600")
+    learner = Learner(config, tmp_path)
+    done = _train_with(Worker(FirstLeaseGarbled(learner), config.run_id, "w0", retry_s=0.01))
+    assert learner.algo.done and done, "the given-back job was not redone"
+    assert done[0].refused == 1 and done[0].given_back == 1
+    assert learner.given_back == 1 and learner.requeued_total == 1
+    _assert_same_policy_as_a_clean_run(learner, tmp_path / "clean")
 
 
 class PoisonedPush(LocalLink):
@@ -217,19 +228,6 @@ class PoisonedPush(LocalLink):
 def test_a_policy_that_does_not_load_is_refused_and_the_worker_trains_on(tmp_path):
     config = small_config()
     learner = Learner(config, tmp_path)
-    worker = Worker(PoisonedPush(learner), config.run_id, "w0", retry_s=0.01)
-    stop = threading.Event()
-    done: list = []
-    serving = threading.Thread(target=lambda: done.append(worker.run(stop)))
-    learning = threading.Thread(target=learner.run, args=(stop,))
-    learning.start()
-    serving.start()
-    serving.join(timeout=120)
-    stop.set()
-    learning.join()
+    done = _train_with(Worker(PoisonedPush(learner), config.run_id, "w0", retry_s=0.01))
     assert learner.algo.done and done and done[0].refused_policies >= 1
-    clean, _ = train_local(config, tmp_path / "clean", workers=1)
-    o = np.ones((1, learner.spec.dO))
-    np.testing.assert_array_equal(
-        learner.algo.policy.mean_actions(o), clean.algo.policy.mean_actions(o)
-    )
+    _assert_same_policy_as_a_clean_run(learner, tmp_path / "clean")
