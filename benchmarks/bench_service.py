@@ -91,6 +91,8 @@ def over_zenoh(config: RunConfig, workers: int) -> float:
                 str(path),
                 "--id",
                 f"bench-{i}",
+                "--learner-key",
+                learner.public_key,
                 "--log-level",
                 "WARNING",
             ],

@@ -75,7 +75,6 @@ def wire_bytes(batch, raw_images: bool, height: int, width: int) -> int:
     message = TrajectoryBatch(
         run_id="bench",
         job_id="it0:inst0",
-        worker_id="w0",
         iteration=0,
         instance=0,
         X=WireArray.of(batch.X),

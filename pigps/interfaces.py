@@ -62,7 +62,8 @@ class WorkerLink(Protocol):
 
     def request(self, endpoint: str, payload: bytes, timeout: float) -> bytes:
         """Send `payload` to the learner's `endpoint` (a key name of `proto.keys.Keys`:
-        hello, policy, jobs, results, release, status) -> the reply's bytes.
+        hello, policy, jobs, results, release, status) -> the reply's bytes. The link
+        is one worker's: its requests carry that worker's id in their key, not the body.
 
         Raises `workers.worker.LinkError` when no reply came within `timeout` seconds
         (the learner is busy, restarting or unreachable): the caller retries.
@@ -78,9 +79,11 @@ class WorkerLink(Protocol):
 class RequestHandler(Protocol):
     """The learner as the transport sees it: one request in, one reply out."""
 
-    def handle(self, endpoint: str, payload: bytes) -> bytes:
+    def handle(self, endpoint: str, payload: bytes, sender: str | None = None) -> bytes:
         """Decode `payload` as one of the messages `proto.messages.ENDPOINTS[endpoint]`
-        accepts, serve it and return the encoded reply.
+        accepts, serve it and return the reply, encoded and signed (`proto.signing`).
+        `sender`: the worker id that the request's key names (the transport's, never
+        the body's), for the endpoints of `proto.keys.WORKER_ENDPOINTS`; else None.
 
         Never raises on what arrives: undecodable, stale, or unserviceable input is
         answered with an encoded `ErrorReply` (or a rejecting `Ack`) and counted, and a

@@ -15,6 +15,13 @@ def check_name(kind: str, value: str) -> str:
     return value
 
 
+# Endpoints whose keys end in the asking worker's id: `pigps/<run>/<endpoint>/<worker_id>`.
+# The learner takes the worker's identity from that key, never from a message body; a
+# router's (or the learner's own) access rules grant each worker's credential its own keys
+# alone (`services.credentials`).
+WORKER_ENDPOINTS = ("hello", "jobs", "results", "release")
+
+
 @dataclass(frozen=True)
 class Keys:
     """Key expressions of one run: `pigps/<run>/...`."""
@@ -63,6 +70,27 @@ class Keys:
     def status(self) -> str:
         """Queryable: iteration, jobs in flight, workers, success, throughput."""
         return f"{self.root}/status"
+
+    def request_key(self, endpoint: str, worker_id: str) -> str:
+        """Where a worker sends a request to `endpoint`."""
+        base = getattr(self, endpoint)
+        if endpoint in WORKER_ENDPOINTS:
+            return f"{base}/{check_name('worker id', worker_id)}"
+        return base
+
+    def serving_key(self, endpoint: str) -> str:
+        """What the learner's queryable for `endpoint` is declared on."""
+        base = getattr(self, endpoint)
+        return f"{base}/*" if endpoint in WORKER_ENDPOINTS else base
+
+    def sender_of(self, endpoint: str, key: str) -> str | None:
+        """The worker id a request's key names; None for an endpoint shared by all, or a
+        key that names none."""
+        if endpoint not in WORKER_ENDPOINTS:
+            return None
+        head = f"{getattr(self, endpoint)}/"
+        rest = key[len(head) :] if key.startswith(head) else ""
+        return rest if _NAME.match(rest) else None
 
     def worker(self, worker_id: str) -> str:
         """Liveliness token of one worker."""

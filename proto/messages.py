@@ -1,4 +1,9 @@
-"""Every message on the wire. Each carries protocol version, run id, kind and policy version."""
+"""Every message on the wire. Each carries protocol version, run id, kind and policy version.
+
+No body names the worker that sends it: the worker's id is the last chunk of the key it
+sends on (`proto.keys.WORKER_ENDPOINTS`), which access control ties to its credential.
+Everything the learner sends is a `Signed` envelope (`proto.signing`).
+"""
 
 from __future__ import annotations
 
@@ -29,7 +34,6 @@ class WorkerHello(Message):
     """A worker introduces itself; the reply is `RunInfo`."""
 
     kind: Literal["hello"] = "hello"
-    worker_id: Name
     host: Text = ""
     pid: Count = 0
 
@@ -56,7 +60,6 @@ class PolicyRequest(Message):
     """Ask for the latest policy (a late joiner, or a worker that missed a publication)."""
 
     kind: Literal["policy_request"] = "policy_request"
-    worker_id: Name
 
 
 class PolicyUpdate(Message):
@@ -71,7 +74,6 @@ class VisionRequest(Message):
     """Ask for the frozen vision layers of `digest` (a camera run's RunInfo names it)."""
 
     kind: Literal["vision_request"] = "vision_request"
-    worker_id: Name
     digest: Annotated[str, Field(pattern=r"^[0-9a-f]{64}$")]
 
 
@@ -86,7 +88,6 @@ class VisionWeights(Message):
 
 class JobRequest(Message):
     kind: Literal["job_request"] = "job_request"
-    worker_id: Name
 
 
 class RolloutJob(Message):
@@ -134,7 +135,6 @@ class ImageBatch(Message):
 
     kind: Literal["images"] = "images"
     job_id: JobId
-    worker_id: Name
     images: WireArray
     labels: WireArray
     render_s: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.0
@@ -153,7 +153,6 @@ class TrajectoryBatch(Message):
 
     kind: Literal["batch"] = "batch"
     job_id: JobId
-    worker_id: Name
     iteration: Count
     instance: Count
     X: WireArray
@@ -171,7 +170,6 @@ class JobRelease(Message):
 
     kind: Literal["job_release"] = "job_release"
     job_id: JobId
-    worker_id: Name
     iteration: Count
     reason: Text = ""
 
@@ -209,6 +207,16 @@ class Status(Message):
     warning: Text = ""  # e.g. the run diverges (services.learner.divergence)
 
 
+class Signed(Message):
+    """One encoded message of the learner's (`body`), with its Ed25519 signature by the
+    run's signing key. Workers open every reply and publication with the learner's public
+    key, which they get from their credentials, never from the wire."""
+
+    kind: Literal["signed"] = "signed"
+    body: bytes
+    signature: Annotated[bytes, Field(min_length=64, max_length=64)]
+
+
 class ErrorReply(Message):
     """The reply to a request that could not be decoded or served."""
 
@@ -233,6 +241,7 @@ ALL_MESSAGES: tuple[type[Message], ...] = (
     Ack,
     StatusRequest,
     Status,
+    Signed,
     ErrorReply,
 )
 # What each of the learner's queryables accepts (the key names of proto.keys.Keys).

@@ -6,6 +6,8 @@ router and `pigps status` all open theirs here, so a setting means the same ever
 
 from __future__ import annotations
 
+import json
+
 import zenoh
 
 from proto.settings import ZenohSettings
@@ -13,13 +15,22 @@ from proto.settings import ZenohSettings
 
 def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
     """The JSON5 file of `settings.config_file` (TLS, users, ACL), if any, with the
-    settings' own fields applied on top."""
+    settings' own fields applied on top, then those of `settings.credentials_file`."""
     if settings.config_file is not None:
         conf = zenoh.Config.from_file(str(settings.config_file))
     else:
         conf = zenoh.Config()
     for key, value in settings.items():
         conf.insert_json5(key, value)
+    if settings.credentials_file is not None:
+        try:
+            overlay = json.loads(settings.credentials_file.read_text())
+        except (OSError, ValueError) as exc:
+            raise ValueError(f"credentials file {settings.credentials_file}: {exc}") from None
+        if not isinstance(overlay, dict):
+            raise ValueError(f"credentials file {settings.credentials_file}: not a JSON map")
+        for key, value in overlay.items():
+            conf.insert_json5(key, json.dumps(value))
     return conf
 
 

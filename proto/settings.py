@@ -33,6 +33,13 @@ class ZenohSettings(BaseModel):
             "the fields above are applied on top of it."
         ),
     )
+    credentials_file: Path | None = Field(
+        None,
+        description=(
+            "A JSON map of Zenoh config paths to values (user and password, the access "
+            "rules) written by `pigps credentials`; applied last."
+        ),
+    )
 
     def items(self) -> list[tuple[str, str]]:
         """(key, JSON5 value) pairs for `zenoh.Config.insert_json5`."""

@@ -4,4 +4,6 @@
 # 5: RolloutJob carries the PI² round and no longer the (unread) lease_s; Status.warning;
 #    RunInfo.vision_digest and the vision endpoint (VisionRequest, VisionWeights); ImageJob
 #    and ImageBatch (pre-training images rendered by the workers)
-PROTOCOL_VERSION = 5
+# 6: no body names its worker (the key does: pigps/<run>/<endpoint>/<worker_id>); the
+#    learner's replies and publications are Signed envelopes
+PROTOCOL_VERSION = 6

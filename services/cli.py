@@ -15,6 +15,7 @@ import typer
 
 from services.cli_support import (
     ConfigOpt,
+    CredentialsOpt,
     LogOpt,
     RunDirArg,
     SetOpt,
@@ -129,6 +130,7 @@ def learner(
         Path, typer.Option(help="Run directory: config, checkpoints, metrics.")
     ] = Path("runs/default"),
     log_file: Annotated[bool, typer.Option(help="Also log to RUN_DIR/learner.log.")] = True,
+    credentials: CredentialsOpt = None,
     log_level: LogOpt = "INFO",
 ) -> None:
     """Serve a run: hand out rollout jobs, run PI² and the global fit, publish policies."""
@@ -140,7 +142,7 @@ def learner(
     cfg = load_run_config(config, set_)
     setup_logging(log_level, run_dir / "learner.log" if log_file else None)
     torch.set_num_threads(cfg.service.fit_threads)
-    learner = serve_learner(cfg, run_dir, stop_event())
+    learner = serve_learner(cfg, run_dir, stop_event(), credentials)
     raise typer.Exit(0 if learner.algo.done else 1)
 
 
@@ -150,11 +152,20 @@ def worker(
     set_: SetOpt = None,
     id_: Annotated[str | None, typer.Option("--id", help="Worker id (default: host-pid).")] = None,
     max_jobs: Annotated[int | None, typer.Option(min=1, help="Exit after this many jobs.")] = None,
+    credentials: CredentialsOpt = None,
+    learner_key: Annotated[
+        str | None,
+        typer.Option(
+            help="The learner's public key (hex, or a file of it: RUN_DIR/learner.pub) "
+            "when there is no credentials bundle."
+        ),
+    ] = None,
     log_level: LogOpt = "INFO",
 ) -> None:
     """Serve rollouts: pull jobs from the learner, simulate, submit until acked."""
     from proto.keys import check_name
     from services.config import named_task
+    from services.credentials import client_side, load_verifier
     from services.logs import setup_logging
     from workers.main import default_worker_id, serve_worker
 
@@ -164,11 +175,27 @@ def worker(
         check_name("worker id", worker_id)
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="--id") from None
+    settings = cfg.worker_zenoh
+    try:
+        if credentials is not None:
+            settings = client_side(settings, credentials, worker_id)
+            verifier = load_verifier(learner_key or str(credentials))
+        elif learner_key is not None:
+            verifier = load_verifier(learner_key)
+        else:
+            raise typer.BadParameter(
+                "a worker verifies everything the learner sends: give --credentials DIR "
+                "(a bundle of `pigps credentials`) or --learner-key (RUN_DIR/learner.pub)",
+                param_hint="--credentials",
+            )
+    except (ValueError, FileNotFoundError) as exc:
+        raise typer.BadParameter(str(exc), param_hint="--credentials") from None
     setup_logging(log_level)
     stats = serve_worker(
-        cfg.worker_zenoh,
+        settings,
         cfg.run_id,
         worker_id,
+        verifier,
         stop_event(),
         timeout=cfg.service.query_timeout_s,
         max_jobs=max_jobs,
@@ -184,10 +211,12 @@ def router(
         Path | None,
         typer.Option(exists=True, dir_okay=False, help="Zenoh JSON5 config: TLS, users, ACL."),
     ] = None,
+    credentials: CredentialsOpt = None,
     log_level: LogOpt = "INFO",
 ) -> None:
     """A Zenoh router for runs across hosts (a zenoh-python session in router mode)."""
     from proto.settings import ZenohSettings
+    from services.credentials import listening_side
     from services.logs import setup_logging
     from services.transport import run_router
 
@@ -195,7 +224,31 @@ def router(
     settings = ZenohSettings(
         mode="router", listen=listen or ["tcp/0.0.0.0:7447"], config_file=zenoh_config
     )
+    if credentials is not None:
+        settings = listening_side(settings, credentials)
     run_router(settings, stop_event())
+
+
+@app.command()
+def credentials(
+    bundle: Annotated[Path, typer.Argument(help="Directory to write (or extend) the bundle in.")],
+    workers: Annotated[
+        str, typer.Option(help="Worker ids (a,b,c) or a count N (worker-0 .. worker-N-1).")
+    ] = "",
+    rotate: Annotated[
+        str, typer.Option(help="Worker ids to give new passwords; no other changes.")
+    ] = "",
+) -> None:
+    """Make per-worker credentials: passwords, the access rules tying each worker to its
+    own keys, and the learner's signing key (mode 600; never commit the directory)."""
+    from services.credentials import make_bundle
+
+    ids = [f"worker-{i}" for i in range(int(workers))] if workers.isdigit() else workers.split(",")
+    try:
+        known = make_bundle(bundle, [w for w in ids if w], [w for w in rotate.split(",") if w])
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc)) from None
+    typer.echo(f"{bundle}: credentials for {len(known)} worker(s): {', '.join(known)}")
 
 
 @app.command()
@@ -204,14 +257,20 @@ def status(
     set_: SetOpt = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the raw status as JSON.")] = False,
     timeout: Annotated[float, typer.Option(min=0.1)] = 5.0,
+    credentials: CredentialsOpt = None,
 ) -> None:
     """Ask a running learner for iteration, phase, jobs, workers, success and throughput."""
+    from services.credentials import client_side, load_verifier
     from services.summary import status_text
     from services.transport import StatusRefused, fetch_status
 
     cfg = load_run_config(config, set_)
+    settings, verifier = cfg.worker_zenoh, None
+    if credentials is not None:  # log in as the monitor, and check the learner's signature
+        settings = client_side(settings, credentials, "monitor")
+        verifier = load_verifier(str(credentials))
     try:
-        st = fetch_status(cfg.worker_zenoh, cfg.run_id, timeout)
+        st = fetch_status(settings, cfg.run_id, timeout, verifier)
     except StatusRefused as exc:
         typer.echo(f"the learner of run {cfg.run_id!r} refused the status request: {exc}", err=True)
         raise typer.Exit(1) from None

@@ -22,6 +22,14 @@ SetOpt = Annotated[
     ),
 ]
 LogOpt = Annotated[str, typer.Option(help="Log level (DEBUG, INFO, WARNING).")]
+CredentialsOpt = Annotated[
+    Path | None,
+    typer.Option(
+        exists=True,
+        file_okay=False,
+        help="A credentials bundle of `pigps credentials`: passwords, access rules, keys.",
+    ),
+]
 
 
 def command_line() -> str:

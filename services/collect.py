@@ -18,7 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from proto.codec import DecodeError, Limits, decode, encode
+from proto.codec import DecodeError, Limits, decode
+from proto.keys import WORKER_ENDPOINTS
 from proto.messages import (
     ENDPOINTS,
     MAX_LISTED_WORKERS,
@@ -33,8 +34,10 @@ from proto.messages import (
     Status,
     WorkerHello,
 )
+from proto.signing import Signer
 from services.config import RunConfig, save_config
 from services.jobs import JobBoard, Outcome, job_id
+from services.logs import RejectionLog
 
 log = logging.getLogger("pigps.collect")
 
@@ -43,11 +46,18 @@ class ImageCollector:
     """Hands out the image jobs `jobs` (services.pretrain.render_jobs), leased, and keeps
     each job's images once. `handle` never raises on what arrives."""
 
-    def __init__(self, config: RunConfig, jobs: list[tuple], clock=time.monotonic):
+    def __init__(
+        self,
+        config: RunConfig,
+        jobs: list[tuple],
+        clock=time.monotonic,
+        signer: Signer | None = None,
+    ):
         from workers.tasks import make_simulator, state_only
 
         self.config = config
         self.clock = clock
+        self.signer = signer or Signer.generate(config.run_id)
         self.options = state_only(config.task_options)  # the workers render, not observe
         spec = make_simulator(config.task, self.options).spec
         self._info = RunInfo(
@@ -75,6 +85,7 @@ class ImageCollector:
         self.board = JobBoard(0, range(len(jobs)), config.service.lease_s)
         self.results: dict[str, tuple[np.ndarray, np.ndarray]] = {}
         self.rejected: Counter[str] = Counter()
+        self.rejections = RejectionLog(log)
         self.live_workers: set[str] = set()
         self.done_event = threading.Event()
         self.on_policy: Callable[[bytes], None] | None = None  # nothing is published
@@ -82,7 +93,13 @@ class ImageCollector:
         self.limits = Limits(max_message_bytes=mb, max_array_bytes=mb)
         self._lock = threading.Lock()
 
-    def handle(self, endpoint: str, payload: bytes) -> bytes:
+    @property
+    def public_key(self) -> str:
+        return self.signer.public_hex
+
+    def handle(self, endpoint: str, payload: bytes, sender: str | None = None) -> bytes:
+        if endpoint in WORKER_ENDPOINTS and sender is None:
+            return self._reject(endpoint, "no_sender")
         try:
             msg = decode(payload, ENDPOINTS[endpoint], self.config.run_id, self.limits)
         except DecodeError as exc:
@@ -90,19 +107,25 @@ class ImageCollector:
         except KeyError:
             return self._reject(endpoint, "unknown_endpoint")
         try:
+            seal = self.signer.seal
             if isinstance(msg, WorkerHello):
-                return encode(self._info)
+                return seal(self._info)
             if isinstance(msg, JobRequest):
-                return encode(self._next_job(msg.worker_id))
+                assert sender is not None
+                return seal(self._next_job(sender))
             if isinstance(msg, ImageBatch):
-                return encode(self._accept(msg))
+                assert sender is not None
+                return seal(self._accept(msg, sender))
             if isinstance(msg, JobRelease):
+                assert sender is not None
                 with self._lock:
-                    outcome = self.board.give_back(msg.job_id, msg.worker_id)
-                status = "accepted" if outcome is Outcome.ACCEPTED else "duplicate"
-                return encode(Ack(run_id=self.config.run_id, job_id=msg.job_id, status=status))
+                    outcome = self.board.give_back(msg.job_id, sender)
+                status = {Outcome.ACCEPTED: "accepted", Outcome.NOT_HOLDER: "rejected"}.get(
+                    outcome, "duplicate"
+                )
+                return seal(Ack(run_id=self.config.run_id, job_id=msg.job_id, status=status))
             if endpoint == "status":
-                return encode(self.status())
+                return seal(self.status())
             return self._reject(endpoint, "not_collecting")  # policies, vision, rollouts
         except Exception as exc:  # a bug must not take the service down
             log.exception("handler %s failed", endpoint)
@@ -110,8 +133,8 @@ class ImageCollector:
 
     def _reject(self, endpoint: str, reason: str) -> bytes:
         self.rejected[reason.split(":")[0]] += 1
-        log.warning("rejected %s request: %s", endpoint, reason)
-        return encode(ErrorReply(run_id=self.config.run_id, reason=reason[:512]))
+        self.rejections.note(f"{endpoint} request", *reason.partition(":")[::2])
+        return self.signer.seal(ErrorReply(run_id=self.config.run_id, reason=reason[:512]))
 
     def _next_job(self, worker: str) -> ImageJob | NoJob:
         with self._lock:
@@ -124,7 +147,7 @@ class ImageCollector:
                 return NoJob(run_id=self.config.run_id, reason="wait", retry_after_s=0.05)
             return self.jobs[jid]
 
-    def _accept(self, msg: ImageBatch) -> Ack:
+    def _accept(self, msg: ImageBatch, worker: str) -> Ack:
         def ack(status: str, reason: str = "") -> Ack:
             if status == "rejected":
                 self.rejected[reason.split(":")[0]] += 1
@@ -139,7 +162,9 @@ class ImageCollector:
         except ValueError as exc:
             return ack("rejected", f"bad_arrays: {exc}")
         with self._lock:
-            outcome = self.board.complete_job(msg.job_id)
+            outcome = self.board.complete_job(msg.job_id, worker)
+            if outcome is Outcome.NOT_HOLDER:
+                return ack("rejected", "not_holder")
             if outcome is Outcome.DUPLICATE:
                 return ack("duplicate", "already counted")
             self.results[msg.job_id] = images, labels.astype(np.float32)
@@ -190,14 +215,19 @@ def collect_with_workers(
 ) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """Render `jobs` with `workers` `pigps worker` processes over Zenoh on loopback (the
     collector listening on a free port) -> images and labels per job, in job order."""
+    from services.credentials import SIGNING_KEY, listening_side, load_signer, make_bundle
     from services.launcher import free_port, local_config
     from services.transport import LearnerServer
 
     config = local_config(config, free_port())
     config_path = save_config(config, scratch)
-    collector = ImageCollector(config, jobs)
-    server = LearnerServer(collector, config.learner_zenoh)
+    bundle = scratch / "credentials"
+    make_bundle(bundle, [f"images-{i}" for i in range(workers)])
+    signer = load_signer(bundle / SIGNING_KEY, config.run_id)
+    collector = ImageCollector(config, jobs, signer=signer)
+    server = LearnerServer(collector, listening_side(config.learner_zenoh, bundle))
     cli = [sys.executable, "-m", "services.cli", "worker", "--config", str(config_path)]
+    cli += ["--credentials", str(bundle)]
     log_file = (scratch / "workers.log").open("ab")
     procs = [
         subprocess.Popen(

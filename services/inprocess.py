@@ -9,19 +9,22 @@ import threading
 from pathlib import Path
 
 from pigps.interfaces import RequestHandler
+from proto.keys import WORKER_ENDPOINTS
 from services.config import RunConfig
 from services.learner import Learner
 from workers.worker import Worker, WorkerStats
 
 
 class LocalLink:
-    """A `WorkerLink` that calls the learner's `handle` directly."""
+    """A `WorkerLink` of worker `worker_id` that calls the learner's `handle` directly."""
 
-    def __init__(self, handler: RequestHandler):
+    def __init__(self, handler: RequestHandler, worker_id: str):
         self.handler = handler
+        self.worker_id = worker_id
 
     def request(self, endpoint: str, payload: bytes, timeout: float) -> bytes:
-        return self.handler.handle(endpoint, payload)
+        sender = self.worker_id if endpoint in WORKER_ENDPOINTS else None
+        return self.handler.handle(endpoint, payload, sender)
 
     def latest_policy(self) -> bytes | None:
         return None
@@ -33,7 +36,8 @@ def train_local(
     """Run a whole training with `workers` worker threads; returns the learner and stats."""
     learner = Learner(config, run_dir)
     stop = threading.Event()
-    pool = [Worker(LocalLink(learner), config.run_id, f"local-{i}") for i in range(workers)]
+    ids = [f"local-{i}" for i in range(workers)]
+    pool = [Worker(LocalLink(learner, w), config.run_id, w, learner.public_key) for w in ids]
     stats: list[WorkerStats] = []
     threads = [threading.Thread(target=lambda w=w: stats.append(w.run(stop))) for w in pool]
     for t in threads:

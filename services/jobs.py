@@ -11,6 +11,7 @@ class Outcome(StrEnum):
     ACCEPTED = "accepted"
     DUPLICATE = "duplicate"
     UNKNOWN = "unknown"
+    NOT_HOLDER = "not_holder"
 
 
 @dataclass
@@ -38,6 +39,7 @@ class JobBoard:
         self._queue = list(self._ids)
         self._leases: dict[str, _Lease] = {}
         self._done: set[str] = set()
+        self._holders: dict[str, set[str]] = {}  # every worker a job was ever leased to
         self.requeued = 0
 
     def instance_of(self, jid: str) -> int | None:
@@ -68,12 +70,21 @@ class JobBoard:
             return None
         jid = self._queue.pop(0)
         self._leases[jid] = _Lease(worker, now + self.lease_s)
+        self._holders.setdefault(jid, set()).add(worker)
         return jid
 
-    def complete_job(self, jid: str) -> Outcome:
-        """Count a submitted job once, whoever submits it first (it is deterministic)."""
+    def held_by(self, jid: str, worker: str) -> bool:
+        """Whether `jid` was ever leased to `worker` (a lease that ran out included: a
+        late result of a deterministic job is as good as the next holder's)."""
+        return worker in self._holders.get(jid, ())
+
+    def complete_job(self, jid: str, worker: str) -> Outcome:
+        """Count a job once, from the first of its holders to submit it; NOT_HOLDER if it
+        was never leased to `worker`."""
         if jid not in self._ids:
             return Outcome.UNKNOWN
+        if not self.held_by(jid, worker):
+            return Outcome.NOT_HOLDER
         if jid in self._done:
             return Outcome.DUPLICATE
         self._leases.pop(jid, None)
@@ -90,10 +101,13 @@ class JobBoard:
             self.requeued += 1
 
     def give_back(self, jid: str, worker: str) -> Outcome:
-        """Re-queue a job its holder could not run: ACCEPTED if `worker` held its lease;
-        DUPLICATE if it is done, queued or leased to another worker; UNKNOWN otherwise."""
+        """Re-queue a job its holder could not run: ACCEPTED if `worker` holds its lease;
+        NOT_HOLDER if it never did; DUPLICATE if it is done, queued or leased to another
+        worker since; UNKNOWN otherwise."""
         if jid not in self._ids:
             return Outcome.UNKNOWN
+        if not self.held_by(jid, worker):
+            return Outcome.NOT_HOLDER
         lease = self._leases.get(jid)
         if lease is None or lease.worker != worker:
             return Outcome.DUPLICATE

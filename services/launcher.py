@@ -29,9 +29,11 @@ from proto.session import open_session
 from proto.settings import ZenohSettings
 from services.checkpoint import DEMOS, VISION
 from services.config import RunConfig, save_config
+from services.credentials import client_side, load_verifier, make_bundle
 from services.transport import StatusRefused, query_status
 
 log = logging.getLogger("pigps.launcher")
+CREDENTIALS = "credentials"  # the run's bundle (services.credentials), in its directory
 _CLI = [sys.executable, "-m", "services.cli"]
 
 
@@ -144,6 +146,11 @@ def launch(
     config = local_config(config, free_port())
     config_path = save_config(config, run_dir)
     common = ["--config", str(config_path), "--log-level", log_level]
+    # Each worker logs in with its own password, and verifies the learner's signature.
+    bundle = run_dir / CREDENTIALS
+    ids = [f"worker-{i}" for i in range(workers)]
+    make_bundle(bundle, ids)
+    secured = ["--credentials", str(bundle)]
 
     procs: list[subprocess.Popen] = []
     with _termination_raises() as deferred:
@@ -163,14 +170,14 @@ def launch(
                 code = _pretrain(config, config_path, run_dir, workers, console)
             if code != 0:
                 return code
-            learner = start(["learner", "--run-dir", str(run_dir), "--no-log-file"], "learner.log")
-            pool = [
-                start(["worker", "--id", f"worker-{i}"], f"worker-{i}.log") for i in range(workers)
-            ]
+            learner = start(
+                ["learner", "--run-dir", str(run_dir), "--no-log-file", *secured], "learner.log"
+            )
+            pool = [start(["worker", "--id", w, *secured], f"{w}.log") for w in ids]
             (run_dir / "processes.json").write_text(
                 json.dumps({"learner": learner.pid, "workers": [p.pid for p in pool]})
             )
-            _watch(config, learner, pool, console)
+            _watch(config, learner, pool, console, bundle)
         except (KeyboardInterrupt, _Terminated) as stop:
             why = "interrupted" if isinstance(stop, KeyboardInterrupt) else f"{stop} received"
             console.print(f"[yellow]{why}: stopping the learner and the workers")
@@ -231,12 +238,19 @@ def _pretrain(
 
 
 def _watch(
-    config: RunConfig, learner: subprocess.Popen, pool: list[subprocess.Popen], console: Console
+    config: RunConfig,
+    learner: subprocess.Popen,
+    pool: list[subprocess.Popen],
+    console: Console,
+    bundle: Path,
 ) -> None:
     """Progress from the learner's status until the learner exits: a bar on a terminal,
     a line per iteration (and phase) in a log, which a bar would cut to its width."""
     keys = Keys(config.run_id)
-    watcher = ZenohSettings(connect=list(config.worker_zenoh.connect))
+    watcher = client_side(
+        ZenohSettings(connect=list(config.worker_zenoh.connect)), bundle, "monitor"
+    )
+    verifier = load_verifier(str(bundle))
     total = config.algorithm.iterations
     with contextlib.ExitStack() as stack:
         session = stack.enter_context(open_session(watcher))
@@ -258,7 +272,7 @@ def _watch(
         while learner.poll() is None:
             if not refused:
                 try:
-                    status = query_status(session, keys, timeout=1.0) or status
+                    status = query_status(session, keys, 1.0, verifier) or status
                 except StatusRefused as exc:  # e.g. the learner runs other pigps code
                     refused = True
                     console.print(

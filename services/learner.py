@@ -22,7 +22,8 @@ from pigps.mdgps import MDGPS, RESUME_ONLY, IterationReport, RolloutRequest
 from pigps.policy import FitInterrupted
 from pigps.samples import SampleBatch
 from proto.arrays import pack_arrays
-from proto.codec import DecodeError, Limits, decode, encode
+from proto.codec import DecodeError, Limits, decode
+from proto.keys import WORKER_ENDPOINTS
 from proto.messages import (
     ENDPOINTS,
     MAX_LISTED_WORKERS,
@@ -43,6 +44,7 @@ from proto.messages import (
     WorkerHello,
     batch_arrays,
 )
+from proto.signing import Signer
 from services.checkpoint import (
     DEMOS,
     append_instances,
@@ -55,7 +57,9 @@ from services.checkpoint import (
     truncate_logs,
 )
 from services.config import RunConfig, save_config
+from services.credentials import run_signer
 from services.jobs import JobBoard, Outcome, job_id
+from services.logs import RejectionLog
 from services.provenance import record_environment
 from workers.wire import job_from_request
 
@@ -114,7 +118,10 @@ class Learner:
         config: RunConfig,
         run_dir: Path,
         clock: Callable[[], float] = time.monotonic,
+        signer: Signer | None = None,
     ):
+        """`signer`: the run's signing key (`services.credentials`); by default the run
+        directory's own, made on the first start."""
         self.config = config
         self.run_dir = run_dir
         self.clock = clock
@@ -134,6 +141,7 @@ class Learner:
                     f"{run_dir / DEMOS} was recorded for other poses than this config's"
                 )
         self.spec = task.spec
+        self.signer = signer or run_signer(run_dir, config.run_id)
         self.vision_digest, self._vision_bytes = self._load_vision(config, run_dir)
         self.algo = MDGPS(alg, task.spec, instances, controllers)
         self.limits = Limits(
@@ -143,6 +151,7 @@ class Learner:
         self._lock = threading.Lock()
         self._inbox: queue.Queue[_Arrival] = queue.Queue()
         self.rejected: Counter[str] = Counter()
+        self.rejections = RejectionLog(log)
         self.live_workers: set[str] = set()
         self.reports: list[IterationReport] = []
         self.samples_total = 0
@@ -166,8 +175,12 @@ class Learner:
         self._open_iteration()
 
     # -- lifecycle -------------------------------------------------------------------
-    @staticmethod
-    def _load_vision(config: RunConfig, run_dir: Path) -> tuple[str, bytes]:
+    @property
+    def public_key(self) -> str:
+        """The run's public key (hex): what workers verify every reply with."""
+        return self.signer.public_hex
+
+    def _load_vision(self, config: RunConfig, run_dir: Path) -> tuple[str, bytes]:
         """A camera run's frozen vision layers (`pigps pretrain`): their digest and the
         encoded message that sends them; ("", b"") for a state-based run."""
         if getattr(config.task_options, "observation", "state") != "vision":
@@ -180,7 +193,7 @@ class Learner:
             )
         arrays, digest = loaded
         message = VisionWeights(run_id=config.run_id, digest=digest, arrays=pack_arrays(arrays))
-        return digest, encode(message)
+        return digest, self.signer.seal(message)
 
     def _resume(self) -> None:
         arrays = load_latest(self.run_dir)
@@ -200,7 +213,7 @@ class Learner:
             iteration=self.algo.iteration,
             arrays=pack_arrays(self.algo.policy.to_arrays()),
         )
-        policy_bytes = encode(policy_msg)
+        policy_bytes = self.signer.seal(policy_msg)
         with self._lock:
             self._policy_bytes = policy_bytes
             self._jobs: dict[str, RolloutJob] = {}
@@ -225,46 +238,55 @@ class Learner:
                 self.algo.round,
             )
             self._jobs = {job_id(r.iteration, r.instance, r.round): self._job(r) for r in plan}
+            self._job_bytes = {jid: self.signer.seal(job) for jid, job in self._jobs.items()}
 
     def _job(self, r: RolloutRequest) -> RolloutJob:
         return job_from_request(r, self.config.run_id, job_id(r.iteration, r.instance, r.round))
 
     # -- request handling (any thread) ---------------------------------------------
-    def handle(self, endpoint: str, payload: bytes) -> bytes:
-        """Serve one request; never raises on bad input: rejects it with a counted reason."""
+    def handle(self, endpoint: str, payload: bytes, sender: str | None = None) -> bytes:
+        """Serve one request from `sender` (the worker id its key names, for the
+        endpoints of `proto.keys.WORKER_ENDPOINTS`); the reply is signed. Never raises on
+        bad input: rejects it with a counted reason."""
+        if endpoint in WORKER_ENDPOINTS and sender is None:
+            return self._reject(endpoint, "no_sender", "the key names no worker", payload)
         try:
             msg = decode(payload, ENDPOINTS[endpoint], self.config.run_id, self.limits)
         except DecodeError as exc:
             return self._reject(endpoint, exc.reason, exc.detail, payload)
         except KeyError:
-            return self._reject(endpoint, "unknown_endpoint", endpoint, payload)
+            return self._reject(endpoint, "unknown_endpoint", "", payload)
         try:
             if isinstance(msg, WorkerHello):
-                return encode(self._run_info())
+                return self.signer.seal(self._run_info())
             if isinstance(msg, PolicyRequest):
                 with self._lock:
                     return self._policy_bytes
             if isinstance(msg, JobRequest):
-                return encode(self._next_job(msg.worker_id))
+                assert sender is not None
+                return self._next_job(sender)
             if isinstance(msg, TrajectoryBatch):
-                return encode(self._accept(msg))
+                assert sender is not None
+                return self.signer.seal(self._accept(msg, sender))
             if isinstance(msg, JobRelease):
-                return encode(self._give_back(msg))
+                assert sender is not None
+                return self.signer.seal(self._give_back(msg, sender))
             if isinstance(msg, ImageBatch):  # a pre-training collector's, not a run's
                 return self._reject(endpoint, "unexpected_kind", msg.kind, payload)
             if isinstance(msg, VisionRequest):
                 if not self.vision_digest or msg.digest != self.vision_digest:
                     return self._reject(endpoint, "unknown_vision", msg.digest[:16], payload)
                 return self._vision_bytes
-            return encode(self.status())
+            return self.signer.seal(self.status())
         except Exception as exc:  # a bug must not take the service down
             log.exception("handler %s failed", endpoint)
             return self._reject(endpoint, "internal", type(exc).__name__, payload)
 
     def _reject(self, endpoint: str, reason: str, detail: str, payload: bytes) -> bytes:
         self.rejected[reason] += 1
-        log.warning("rejected %s request (%d bytes): %s %s", endpoint, len(payload), reason, detail)
-        return encode(ErrorReply(run_id=self.config.run_id, reason=f"{reason}: {detail}"[:512]))
+        self.rejections.note(f"{endpoint} request ({len(payload)} bytes)", reason, detail)
+        reply = ErrorReply(run_id=self.config.run_id, reason=f"{reason}: {detail}"[:512])
+        return self.signer.seal(reply)
 
     def _run_info(self) -> RunInfo:
         s = self.spec
@@ -282,29 +304,31 @@ class Learner:
             vision_digest=self.vision_digest,
         )
 
-    def _next_job(self, worker: str) -> RolloutJob | NoJob:
+    def _next_job(self, worker: str) -> bytes:
+        """The signed next job for `worker`, or a signed NoJob."""
         with self._lock:
             self.live_workers.add(worker)
             if self.board is None or self.diverged:
-                return NoJob(run_id=self.config.run_id, reason="done")
+                return self.signer.seal(NoJob(run_id=self.config.run_id, reason="done"))
             busy = self._training or self.paused
             if not busy:
                 self._expire_leases()
             jid = None if busy else self.board.lease(worker, self.clock())
             if jid is None:
-                return NoJob(run_id=self.config.run_id, reason="wait", retry_after_s=0.05)
+                wait = NoJob(run_id=self.config.run_id, reason="wait", retry_after_s=0.05)
+                return self.signer.seal(wait)
             if self.first_lease_at is None:
                 self.first_lease_at = self.clock()
             log.debug("leased %s to %s", jid, worker)
-            return self._jobs[jid]
+            return self._job_bytes[jid]
 
-    def _accept(self, msg: TrajectoryBatch) -> Ack:
+    def _accept(self, msg: TrajectoryBatch, worker: str) -> Ack:
         def ack(status: str, reason: str = "") -> Ack:
             if status == "duplicate":
                 self.duplicates += 1
             if status == "rejected":
                 self.rejected[reason.split(":")[0]] += 1
-                log.warning("rejected batch %s from %s: %s", msg.job_id, msg.worker_id, reason)
+                self.rejections.note(f"batch from {worker}", *reason.partition(":")[::2])
             return Ack(run_id=self.config.run_id, job_id=msg.job_id, status=status, reason=reason)
 
         with self._lock:
@@ -327,10 +351,12 @@ class Learner:
                 )
             except ValueError as exc:
                 return ack("rejected", f"bad_arrays: {exc}")
+            if not board.held_by(msg.job_id, worker):
+                return ack("rejected", "not_holder: the job was never leased to this worker")
             absurd = implausible(arrays)
             if absurd:
                 return ack("rejected", f"implausible_values: {absurd}")
-            outcome = board.complete_job(msg.job_id)
+            outcome = board.complete_job(msg.job_id, worker)
             if outcome is Outcome.DUPLICATE:
                 return ack("duplicate", "already counted")
             if outcome is not Outcome.ACCEPTED:
@@ -342,7 +368,7 @@ class Learner:
         self._inbox.put(arrival)
         return ack("accepted")
 
-    def _give_back(self, msg: JobRelease) -> Ack:
+    def _give_back(self, msg: JobRelease, worker: str) -> Ack:
         """Re-queue a job its holder returns unrun: `accepted` if it held the lease,
         `duplicate` if the job is done, stale or not leased to it."""
 
@@ -359,16 +385,16 @@ class Learner:
             assert board is not None
             if msg.iteration > board.iteration:
                 return ack("rejected", "future_iteration")
-            outcome = board.give_back(msg.job_id, msg.worker_id)
+            outcome = board.give_back(msg.job_id, worker)
             if outcome is Outcome.UNKNOWN:
                 return ack("rejected", "unknown_job")
+            if outcome is Outcome.NOT_HOLDER:
+                return ack("rejected", "not_holder")
             if outcome is Outcome.DUPLICATE:
                 return ack("duplicate", "not leased to this worker")
             self.given_back += 1
             self.requeued_total += 1
-        log.warning(
-            "worker %s gave back %s unrun; re-queued: %s", msg.worker_id, msg.job_id, msg.reason
-        )
+        log.warning("worker %s gave back %s unrun; re-queued: %r", worker, msg.job_id, msg.reason)
         return ack("accepted")
 
     def _expire_leases(self) -> None:

@@ -8,6 +8,7 @@ import threading
 from pathlib import Path
 
 from services.config import RunConfig
+from services.credentials import SIGNING_KEY, listening_side, load_signer
 from services.learner import Learner
 from services.transport import LearnerServer
 
@@ -25,10 +26,27 @@ def stop_on_signals(stop: threading.Event) -> None:
     signal.signal(signal.SIGTERM, handler)
 
 
-def serve_learner(config: RunConfig, run_dir: Path, stop: threading.Event) -> Learner:
+def serve_learner(
+    config: RunConfig, run_dir: Path, stop: threading.Event, credentials: Path | None = None
+) -> Learner:
+    """Serve `config`'s run from `run_dir` until done or `stop`. `credentials`: a bundle
+    (`services.credentials`) whose signing key and access rules to use; without one the
+    run signs with its own key and anyone who reaches the learner's port may connect."""
     log.info("run %s, resolved configuration: %s", config.run_id, config.model_dump_json())
-    learner = Learner(config, run_dir)
-    server = LearnerServer(learner, config.learner_zenoh)
+    settings = config.learner_zenoh
+    if credentials is None:
+        learner = Learner(config, run_dir)
+        log.warning(
+            "no credentials bundle: any process that reaches %s may connect as any worker "
+            "(see `pigps credentials`)",
+            settings.listen or settings.connect,
+        )
+    else:
+        signer = load_signer(credentials / SIGNING_KEY, config.run_id)
+        learner = Learner(config, run_dir, signer=signer)
+        settings = listening_side(settings, credentials)
+    log.info("policies and replies signed with key %s", learner.public_key)
+    server = LearnerServer(learner, settings)
     try:
         learner.run(stop)
         if learner.algo.done:

@@ -17,9 +17,10 @@ import zenoh
 
 from proto.codec import decode, encode
 from proto.keys import Keys
-from proto.messages import ENDPOINTS, ErrorReply, Status, StatusRequest
+from proto.messages import ENDPOINTS, ErrorReply, Signed, Status, StatusRequest
 from proto.session import open_session
 from proto.settings import ZenohSettings
+from proto.signing import Verifier
 
 if TYPE_CHECKING:  # the router and `pigps status` need no learner (nor torch)
     from services.learner import Learner
@@ -46,7 +47,7 @@ class LearnerServer:
         self._outgoing: queue.Queue[bytes] = queue.Queue()
         self._queryables = [
             self.session.declare_queryable(
-                getattr(self.keys, endpoint), self._enqueue(endpoint), complete=True
+                self.keys.serving_key(endpoint), self._enqueue(endpoint), complete=True
             )
             for endpoint in ENDPOINTS
         ]
@@ -78,8 +79,10 @@ class LearnerServer:
             except queue.Empty:
                 continue
             payload = query.payload.to_bytes() if query.payload is not None else b""
+            # Who asks is the key's last chunk, which access control ties to a credential.
+            sender = self.keys.sender_of(endpoint, str(query.key_expr))
             try:
-                query.reply(query.key_expr, self.learner.handle(endpoint, payload))
+                query.reply(query.key_expr, self.learner.handle(endpoint, payload, sender))
             except zenoh.ZError as exc:  # the asker went away
                 log.warning("could not reply on %s: %s", endpoint, exc)
             finally:
@@ -129,19 +132,32 @@ class StatusRefused(RuntimeError):
     another run): its reason."""
 
 
-def fetch_status(settings: ZenohSettings, run_id: str, timeout: float = 5.0) -> Status | None:
+def fetch_status(
+    settings: ZenohSettings, run_id: str, timeout: float = 5.0, verifier: Verifier | None = None
+) -> Status | None:
     """Ask a running learner for its status; None if no learner answered in time;
     StatusRefused if it answered with an error."""
     keys = Keys(run_id)
     with open_session(settings) as session:
-        return query_status(session, keys, timeout)
+        return query_status(session, keys, timeout, verifier)
 
 
-def query_status(session: zenoh.Session, keys: Keys, timeout: float) -> Status | None:
+def query_status(
+    session: zenoh.Session, keys: Keys, timeout: float, verifier: Verifier | None = None
+) -> Status | None:
+    """The first status reply; checked with `verifier` when given (without one, a
+    status is shown as the learner's unverified: it changes nothing)."""
     payload = encode(StatusRequest(run_id=keys.run_id))
     for reply in session.get(keys.status, payload=payload, timeout=timeout):
         if reply.ok is not None:
-            msg = decode(reply.ok.payload.to_bytes(), (Status, ErrorReply), keys.run_id)
+            data = reply.ok.payload.to_bytes()
+            expect = (Status, ErrorReply)
+            if verifier is not None:
+                msg = verifier.open(data, expect, keys.run_id)
+            else:
+                envelope = decode(data, (Signed,), keys.run_id)
+                assert isinstance(envelope, Signed)
+                msg = decode(envelope.body, expect, keys.run_id)
             if isinstance(msg, ErrorReply):
                 raise StatusRefused(msg.reason)
             assert isinstance(msg, Status)

@@ -30,3 +30,22 @@ def free_endpoint() -> str:
 @pytest.fixture
 def endpoint() -> str:
     return free_endpoint()
+
+
+def ask(handler, endpoint: str, message, expect, sender: str = "w0"):
+    """`message` to `handler` (a Learner or ImageCollector) as worker `sender`; its signed
+    reply, opened with the handler's public key."""
+    from proto.codec import encode
+    from proto.keys import WORKER_ENDPOINTS
+    from proto.signing import Verifier
+
+    who = sender if endpoint in WORKER_ENDPOINTS else None
+    reply = handler.handle(endpoint, encode(message), who)
+    return Verifier(handler.public_key).open(reply, expect, message.run_id)
+
+
+def opened(handler, reply: bytes, expect, run_id: str = "default"):
+    """A signed reply of `handler`, opened."""
+    from proto.signing import Verifier
+
+    return Verifier(handler.public_key).open(reply, expect, run_id)

@@ -7,6 +7,7 @@ import socket
 import threading
 
 from proto.settings import ZenohSettings
+from proto.signing import Verifier
 from workers.transport import ZenohLink
 from workers.worker import Worker, WorkerStats
 
@@ -20,17 +21,21 @@ def serve_worker(
     settings: ZenohSettings,
     run_id: str,
     worker_id: str,
+    learner_key: Verifier,
     stop: threading.Event,
     timeout: float = 30.0,
     max_jobs: int | None = None,
     expected_task: str | None = None,
 ) -> WorkerStats:
     """Serve jobs of run `run_id` until done or `stop`; the task is the learner's, and
-    a different `expected_task` (the worker's own config named one) is warned about."""
+    a different `expected_task` (the worker's own config named one) is warned about.
+    `learner_key`: the learner's public key, which every reply must verify with."""
     import torch
 
     # One worker per core: torch's intra-op threads would only fight the other workers.
     torch.set_num_threads(1)
     with ZenohLink(settings, run_id, worker_id) as link:
-        worker = Worker(link, run_id, worker_id, timeout=timeout, expected_task=expected_task)
+        worker = Worker(
+            link, run_id, worker_id, learner_key, timeout=timeout, expected_task=expected_task
+        )
         return worker.run(stop, max_jobs=max_jobs)

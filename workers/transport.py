@@ -21,6 +21,7 @@ class ZenohLink:
 
     def __init__(self, settings: ZenohSettings, run_id: str, worker_id: str):
         self.keys = Keys(run_id)
+        self.worker_id = worker_id
         self.session = open_session(settings)
         self._latest: bytes | None = None
         self._lock = threading.Lock()
@@ -37,7 +38,7 @@ class ZenohLink:
             return self._latest
 
     def request(self, endpoint: str, payload: bytes, timeout: float) -> bytes:
-        key = getattr(self.keys, endpoint)
+        key = self.keys.request_key(endpoint, self.worker_id)
         started = time.monotonic()
         try:
             for reply in self.session.get(key, payload=payload, timeout=timeout):

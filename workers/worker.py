@@ -17,7 +17,7 @@ from pigps.driver import execute
 from pigps.interfaces import WorkerLink
 from pigps.policy import GlobalPolicy
 from proto.arrays import WireArray, unpack_arrays
-from proto.codec import DecodeError, decode, encode
+from proto.codec import DecodeError, encode
 from proto.messages import (
     Ack,
     ErrorReply,
@@ -35,6 +35,7 @@ from proto.messages import (
     VisionWeights,
     WorkerHello,
 )
+from proto.signing import Verifier
 from workers.tasks import make_simulator
 from workers.wire import request_from_job
 
@@ -70,6 +71,7 @@ class Worker:
         link: WorkerLink,
         run_id: str,
         worker_id: str,
+        learner_key: str | Verifier,
         timeout: float = 30.0,
         retry_s: float = 0.2,
         pipeline: int = 1,
@@ -78,6 +80,9 @@ class Worker:
         self.link = link
         self.run_id = run_id
         self.worker_id = worker_id
+        # The learner's public key, from this worker's credentials: every reply and
+        # policy publication must verify with it.
+        self.verifier = learner_key if isinstance(learner_key, Verifier) else Verifier(learner_key)
         self.timeout = timeout
         self.retry_s = retry_s
         self.expected_task = expected_task
@@ -85,6 +90,7 @@ class Worker:
         self.info: RunInfo | None = None
         self.policy: GlobalPolicy | None = None
         self.policy_version = -1
+        self._refused_push: bytes | None = None
         self._camera = None  # the pre-training images' camera, made at the first image job
         self._outbox: queue.Queue[TrajectoryBatch | ImageBatch | None] = queue.Queue(pipeline)
 
@@ -96,7 +102,7 @@ class Worker:
         while not stop.is_set():
             try:
                 raw = self.link.request(endpoint, payload, self.timeout)
-                reply = decode(raw, (*expect, ErrorReply), self.run_id)
+                reply = self.verifier.open(raw, (*expect, ErrorReply), self.run_id)
             except (LinkError, DecodeError) as exc:
                 self.stats.retries += 1
                 now = time.monotonic()
@@ -147,9 +153,13 @@ class Worker:
         pushed = self.link.latest_policy()  # the newest publication, if one arrived
         if pushed is not None:
             try:
-                update = decode(pushed, (PolicyUpdate,), self.run_id)
-            except DecodeError:
+                update = self.verifier.open(pushed, (PolicyUpdate,), self.run_id)
+            except DecodeError as exc:
                 update = None
+                if pushed is not self._refused_push:  # count each publication once
+                    self._refused_push = pushed
+                    self.stats.refused_policies += 1
+                    log.warning("%s: refused a policy publication: %s", self.worker_id, exc)
             if (
                 update is not None
                 and update.policy_version == version
@@ -158,7 +168,7 @@ class Worker:
                 return True
         reply = self._call(
             "policy",
-            PolicyRequest(run_id=self.run_id, worker_id=self.worker_id),
+            PolicyRequest(run_id=self.run_id),
             (PolicyUpdate,),
             stop,
         )
@@ -187,7 +197,7 @@ class Worker:
 
     # -- the loop -------------------------------------------------------------------
     def connect(self, stop: threading.Event) -> RunInfo | None:
-        hello = WorkerHello(run_id=self.run_id, worker_id=self.worker_id)
+        hello = WorkerHello(run_id=self.run_id)
         info = self._call("hello", hello, (RunInfo,), stop)
         if info is None:
             return None
@@ -221,9 +231,7 @@ class Worker:
         RunInfo names; None if stopped first. RuntimeError if they are not those."""
         from pigps.vision import FeatureNet
 
-        request = VisionRequest(
-            run_id=self.run_id, worker_id=self.worker_id, digest=info.vision_digest
-        )
+        request = VisionRequest(run_id=self.run_id, digest=info.vision_digest)
         reply = self._call("vision", request, (VisionWeights,), stop)
         if not isinstance(reply, VisionWeights):
             return None
@@ -258,7 +266,7 @@ class Worker:
         while not stop.is_set() and (max_jobs is None or started < max_jobs):
             reply = self._call(
                 "jobs",
-                JobRequest(run_id=self.run_id, worker_id=self.worker_id),
+                JobRequest(run_id=self.run_id),
                 (RolloutJob, ImageJob, NoJob),
                 stop,
             )
@@ -303,7 +311,6 @@ class Worker:
             run_id=self.run_id,
             policy_version=job.policy_version,
             job_id=job.job_id,
-            worker_id=self.worker_id,
             iteration=job.iteration,
             instance=job.instance,
             rollout_s=elapsed,
@@ -327,7 +334,6 @@ class Worker:
         message = ImageBatch(
             run_id=self.run_id,
             job_id=job.job_id,
-            worker_id=self.worker_id,
             images=WireArray.of(images),
             labels=WireArray.of(labels),
             render_s=time.perf_counter() - start,
@@ -339,7 +345,6 @@ class Worker:
         then pause a retry interval, so that another worker may take it first."""
         message = JobRelease(
             run_id=self.run_id,
-            worker_id=self.worker_id,
             job_id=job.job_id,
             iteration=job.iteration,
             reason=reason[:512],

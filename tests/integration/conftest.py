@@ -1,6 +1,6 @@
 import contextlib
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 
 from proto.settings import ZenohSettings
 from services.learner import Learner
@@ -13,12 +13,13 @@ from workers.worker import Worker, WorkerStats
 def served_over_zenoh(
     served,
     learner_settings: ZenohSettings,
-    worker_settings: ZenohSettings,
+    worker_settings: ZenohSettings | Callable[[str], ZenohSettings],
     workers: int = 2,
     workers_start: threading.Event | None = None,
 ) -> Iterator[list[WorkerStats]]:
     """`served` (a Learner, or anything in its shape) over Zenoh with in-process workers
     w0, w1, ... serving it while inside; their stats once they are done.
+    `worker_settings`: the same for all, or each worker's by its id (its credentials).
 
     The workers wait for `workers_start`, if given, before they ask for work; leaving the
     block waits for them to finish (60 s), then stops them and closes every session.
@@ -26,8 +27,10 @@ def served_over_zenoh(
     server = LearnerServer(served, learner_settings)
     stop = threading.Event()
     run_id = served.config.run_id
-    links = [ZenohLink(worker_settings, run_id, f"w{i}") for i in range(workers)]
-    pool = [Worker(link, run_id, f"w{i}") for i, link in enumerate(links)]
+    ids = [f"w{i}" for i in range(workers)]
+    settings = worker_settings if callable(worker_settings) else lambda _id: worker_settings
+    links = [ZenohLink(settings(w), run_id, w) for w in ids]
+    pool = [Worker(link, run_id, f"w{i}", served.public_key) for i, link in enumerate(links)]
     stats: list[WorkerStats] = []
 
     def serve(worker: Worker) -> None:
@@ -54,7 +57,7 @@ def served_over_zenoh(
 def train_over_zenoh(
     learner: Learner,
     learner_settings: ZenohSettings,
-    worker_settings: ZenohSettings,
+    worker_settings: ZenohSettings | Callable[[str], ZenohSettings],
     workers: int = 2,
     during=None,
     workers_start: threading.Event | None = None,

@@ -18,6 +18,7 @@ from pigps.mdgps import MDGPS
 from proto.settings import ZenohSettings
 from services.checkpoint import read_metrics
 from services.config import save_config
+from services.credentials import make_bundle
 from services.learner import Learner
 from services.transport import LearnerServer
 from tests.conftest import small_config
@@ -68,9 +69,15 @@ def test_learner_sigkilled_mid_iteration_resumes_and_matches_an_uninterrupted_ru
     run_dir = tmp_path / "run"
     cfg = save_config(config, tmp_path / "cfg")
     log = (tmp_path / "processes.log").open("wb")
-    learner_args = ["learner", "--config", str(cfg), "--run-dir", str(run_dir)]
+    # Each worker with its own password, checked by the learner's own access rules.
+    bundle = tmp_path / "credentials"
+    make_bundle(bundle, ["w0", "w1"])
+    secured = ["--credentials", str(bundle)]
+    learner_args = ["learner", "--config", str(cfg), "--run-dir", str(run_dir), *secured]
     learner = _spawn(learner_args, log)
-    workers = [_spawn(["worker", "--config", str(cfg), "--id", f"w{i}"], log) for i in range(2)]
+    workers = [
+        _spawn(["worker", "--config", str(cfg), "--id", f"w{i}", *secured], log) for i in range(2)
+    ]
     try:
         deadline = time.monotonic() + 120
         while _latest_iteration(run_dir) < 2 and time.monotonic() < deadline:
@@ -109,8 +116,9 @@ def test_frozen_worker_loses_its_lease_and_its_late_submit_is_a_duplicate(tmp_pa
     stop = threading.Event()
     compute = threading.Thread(target=learner.run, args=(stop,))
     log = (tmp_path / "workers.log").open("wb")
-    frozen = _spawn(["worker", "--config", str(cfg), "--id", "frozen"], log)
-    other = _spawn(["worker", "--config", str(cfg), "--id", "other"], log)
+    key = ["--learner-key", learner.public_key]
+    frozen = _spawn(["worker", "--config", str(cfg), "--id", "frozen", *key], log)
+    other = _spawn(["worker", "--config", str(cfg), "--id", "other", *key], log)
     compute.start()
     try:
         deadline = time.monotonic() + 60
@@ -170,7 +178,10 @@ def test_router_stopped_and_restarted_everyone_reconnects_nothing_double_counted
     server = LearnerServer(learner, config.learner_zenoh)
     stop = threading.Event()
     compute = threading.Thread(target=learner.run, args=(stop,))
-    workers = [_spawn(["worker", "--config", str(cfg), "--id", f"w{i}"], log) for i in range(2)]
+    key = ["--learner-key", learner.public_key]
+    workers = [
+        _spawn(["worker", "--config", str(cfg), "--id", f"w{i}", *key], log) for i in range(2)
+    ]
     compute.start()
     try:
         deadline = time.monotonic() + 60
@@ -214,7 +225,10 @@ def test_slow_learner_never_gets_a_worker_link_closed(tmp_path, endpoint):
     )
     server = LearnerServer(learner, config.learner_zenoh)
     log = (tmp_path / "workers.log").open("wb")
-    workers = [_spawn(["worker", "--config", str(cfg), "--id", f"w{i}"], log) for i in range(2)]
+    key = ["--learner-key", learner.public_key]
+    workers = [
+        _spawn(["worker", "--config", str(cfg), "--id", f"w{i}", *key], log) for i in range(2)
+    ]
     stop = threading.Event()
     try:
         started = time.monotonic()

@@ -4,6 +4,7 @@ Everything is rejected with a counted reason, the learner stays up, and the run'
 result equals that of an undisturbed in-process run with the same seeds.
 """
 
+import logging
 import os
 import threading
 import time
@@ -31,7 +32,6 @@ def _batch(run_id: str, **override) -> bytes:
     fields = dict(
         run_id=run_id,
         job_id="it0:inst0",
-        worker_id="mallory",
         iteration=0,
         instance=0,
         X=WireArray.of(rng.normal(size=(8, 100, 4))),
@@ -45,7 +45,7 @@ def _batch(run_id: str, **override) -> bytes:
 
 
 def _garbage(run_id: str) -> list[tuple[str, bytes]]:
-    valid = encode(JobRequest(run_id=run_id, worker_id="mallory"))
+    valid = encode(JobRequest(run_id=run_id))
     nan = np.full((8, 100), np.nan)
     hostile = [
         os.urandom(256),
@@ -55,20 +55,20 @@ def _garbage(run_id: str) -> list[tuple[str, bytes]]:
             {"kind": "batch", "protocol_version": PROTOCOL_VERSION, "run_id": run_id, "x": 1}
         ),
         msgpack.packb({"kind": "rce", "payload": "__import__('os')"}),
-        encode(JobRequest(run_id="another-run", worker_id="mallory")),
+        encode(JobRequest(run_id="another-run")),
         _batch(run_id, X=WireArray.of(np.zeros((8, 100, 5)))),
         _batch(run_id, U=WireArray.of(np.zeros((8, 100, 2), dtype=np.int64))),
         _batch(run_id, costs=WireArray.of(nan)),
         _batch(run_id, iteration=99, job_id="it99:inst0"),
         _batch(run_id, job_id="it0:inst77"),
         _batch(run_id, policy_version=42),
-        encode(JobRelease(run_id=run_id, worker_id="mallory", job_id="it0:inst77", iteration=0)),
+        encode(JobRelease(run_id=run_id, job_id="it0:inst77", iteration=0)),
     ]
     keys = list(ENDPOINTS)
     return [(k, h) for h in hostile for k in keys]
 
 
-def test_hostile_client_is_rejected_and_changes_nothing(tmp_path, endpoint):
+def test_hostile_client_is_rejected_and_changes_nothing(tmp_path, endpoint, caplog):
     # Short leases: the flooder's leased jobs are never run and must time out quickly.
     config = small_config(
         "service.max_message_mb=1", "service.lease_s=2", "task_options.step_delay_s=0.003"
@@ -85,16 +85,17 @@ def test_hostile_client_is_rejected_and_changes_nothing(tmp_path, endpoint):
             # While paused, iteration 0 cannot finish: its job ids stay current, so a
             # malformed batch is judged on its arrays, not waved off as stale.
             for endpoint_name, payload in garbage:
-                key = getattr(keys, endpoint_name)
+                key = keys.request_key(endpoint_name, "mallory")
                 replies.extend(attacker.get(key, payload=payload, timeout=10.0))
             learner.paused = False
-            flood = encode(JobRequest(run_id=config.run_id, worker_id="flooder"))
+            flood = encode(JobRequest(run_id=config.run_id))
             # The flooder grabs a job before the workers start, so its lease must expire.
-            floods.extend(attacker.get(keys.jobs, payload=flood, timeout=10.0))
+            flooder = keys.request_key("jobs", "flooder")
+            floods.extend(attacker.get(flooder, payload=flood, timeout=10.0))
             workers_start.set()
             while learner.algo.iteration < 2 and len(floods) < 5000:
                 # Grabs a job whenever one is free and never runs it: its lease must expire.
-                floods.extend(attacker.get(keys.jobs, payload=flood, timeout=10.0))
+                floods.extend(attacker.get(flooder, payload=flood, timeout=10.0))
                 time.sleep(0.002)
             replies.extend(floods)
             ask = encode(StatusRequest(run_id=config.run_id))
@@ -102,13 +103,18 @@ def test_hostile_client_is_rejected_and_changes_nothing(tmp_path, endpoint):
 
     learner.paused = True
     workers_start = threading.Event()
-    train_over_zenoh(
-        learner,
-        ZenohSettings(listen=[endpoint]),
-        ZenohSettings(connect=[endpoint]),
-        during=attack,
-        workers_start=workers_start,
-    )
+    with caplog.at_level(logging.INFO, logger="pigps"):
+        train_over_zenoh(
+            learner,
+            ZenohSettings(listen=[endpoint]),
+            ZenohSettings(connect=[endpoint]),
+            during=attack,
+            workers_start=workers_start,
+        )
+    # Rejections are logged once per reason per 10 s: a few lines, not one per request.
+    rejections = [r for r in caplog.records if r.getMessage().startswith("rejected")]
+    assert len(rejections) < 5 * len(set(learner.rejected)), len(rejections)
+    assert sum(len(r.getMessage()) for r in caplog.records) < 2**20
 
     assert learner.algo.done
     assert learner.requeued_total >= 1, "the flood overlapped training: its leases expired"

@@ -6,12 +6,12 @@ from __future__ import annotations
 import numpy as np
 
 from proto.arrays import WireArray
-from proto.codec import decode, encode
-from proto.messages import Ack, ImageBatch
+from proto.messages import Ack, ImageBatch, ImageJob, JobRequest
 from proto.settings import ZenohSettings
 from services.collect import ImageCollector
 from services.config import resolve_config
 from services.pretrain import _render, dataset_key, render_jobs
+from tests.conftest import ask
 from tests.integration.conftest import served_over_zenoh
 
 
@@ -43,16 +43,17 @@ def test_a_batch_that_is_not_its_job_s_is_refused_and_a_repeat_is_a_duplicate():
     collector = ImageCollector(config, jobs)
     job = collector.jobs["it0:inst2"]
     images, labels = _render(jobs[2])
+    for _ in range(3):  # lease every job to w0, the third one last
+        ask(collector, "jobs", JobRequest(run_id=config.run_id), (ImageJob,), "w0")
 
     def submit(images: np.ndarray, labels: np.ndarray) -> Ack:
         batch = ImageBatch(
             run_id=config.run_id,
             job_id=job.job_id,
-            worker_id="w0",
             images=WireArray.of(images),
             labels=WireArray.of(labels),
         )
-        return decode(collector.handle("results", encode(batch)), (Ack,), config.run_id)
+        return ask(collector, "results", batch, (Ack,), "w0")
 
     assert submit(images[:-1], labels[:-1]).status == "rejected"  # one image short
     assert submit(images.astype(np.float32), labels).status == "rejected"  # not pixels

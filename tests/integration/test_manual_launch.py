@@ -1,7 +1,8 @@
 """Starting a run by hand, as the README's recipe does, gives the run `pigps train` gives.
 
-The recipe: a minimal run.toml (task and run id), `pigps learner`, two `pigps worker`
-processes and `pigps status`, each a process of its own over Zenoh. The file here also
+The recipe: a minimal run.toml (task and run id), `pigps credentials` for two workers,
+`pigps learner`, two `pigps worker` processes and `pigps status`, each a process of its
+own over Zenoh, each logging in with its own credentials. The file here also
 names the endpoints (a free port: the suite may share the machine) and fewer
 iterations, so that the test is short; `pigps train pointmass` gets the same file.
 """
@@ -42,8 +43,14 @@ def _run_toml(path: Path, endpoint: str) -> Path:
 def test_the_manual_recipe_ends_with_the_checkpoint_of_pigps_train(tmp_path, endpoint):
     config = _run_toml(tmp_path / "run.toml", endpoint)
     manual = tmp_path / "manual"
+    creds = tmp_path / "creds"
+    made = subprocess.run(
+        [*CLI, "credentials", str(creds), "--workers", "w1,w2"], cwd=ROOT, capture_output=True
+    )
+    assert made.returncode == 0, made.stderr
+    secured = ["--credentials", str(creds)]
     learner = subprocess.Popen(
-        [*CLI, "learner", "--config", str(config), "--run-dir", str(manual)],
+        [*CLI, "learner", "--config", str(config), "--run-dir", str(manual), *secured],
         cwd=ROOT,
         stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT,
@@ -51,7 +58,7 @@ def test_the_manual_recipe_ends_with_the_checkpoint_of_pigps_train(tmp_path, end
     )
     workers = [
         subprocess.Popen(
-            [*CLI, "worker", "--config", str(config), "--id", f"w{i}"],
+            [*CLI, "worker", "--config", str(config), "--id", f"w{i}", *secured],
             cwd=ROOT,
             stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE,
@@ -63,7 +70,7 @@ def test_the_manual_recipe_ends_with_the_checkpoint_of_pigps_train(tmp_path, end
         status = None
         for _ in range(60):  # until the learner answers (it may already be done)
             status = subprocess.run(
-                [*CLI, "status", "--config", str(config), "--timeout", "2"],
+                [*CLI, "status", "--config", str(config), "--timeout", "2", *secured],
                 cwd=ROOT,
                 capture_output=True,
                 text=True,
@@ -102,7 +109,9 @@ def test_the_manual_recipe_ends_with_the_checkpoint_of_pigps_train(tmp_path, end
 
 def test_a_worker_whose_file_names_another_task_says_so_and_serves_the_learner_s(tmp_path, caplog):
     config = load_config(overrides=["algorithm.iterations=1", "algorithm.init_iterations=1"])
-    worker = Worker(LocalLink(Learner(config, tmp_path)), config.run_id, "w0", expected_task="door")
+    learner = Learner(config, tmp_path)
+    link = LocalLink(learner, "w0")
+    worker = Worker(link, config.run_id, "w0", learner.public_key, expected_task="door")
     with caplog.at_level(logging.WARNING, logger="pigps.worker"):
         info = worker.connect(threading.Event())
     assert info is not None and info.task == "pointmass"

@@ -17,6 +17,7 @@ from services.config import resolve_config
 from services.evaluate import replay
 from services.learner import Learner
 from services.pretrain import pretrain_run
+from tests.conftest import ask
 from tests.integration.conftest import train_over_zenoh
 from workers.demos import record_run_demos
 
@@ -68,8 +69,8 @@ def test_a_camera_run_trains_over_zenoh_on_feature_points(camera_run, endpoint):
 def test_a_vision_request_for_other_layers_is_refused_and_counted(camera_run):
     config, run_dir = camera_run
     learner = Learner(config, run_dir)
-    request = VisionRequest(run_id=config.run_id, worker_id="w0", digest="0" * 64)
-    reply = decode(learner.handle("vision", encode(request)), (ErrorReply,), config.run_id)
+    request = VisionRequest(run_id=config.run_id, digest="0" * 64)
+    reply = ask(learner, "vision", request, (ErrorReply,))
     assert "unknown_vision" in reply.reason and learner.rejected["unknown_vision"] == 1
 
 
@@ -80,7 +81,6 @@ def test_a_trajectory_carrying_images_is_refused_by_the_size_limit(camera_run):
     batch = TrajectoryBatch(
         run_id=config.run_id,
         job_id="it0:inst0",
-        worker_id="w0",
         iteration=0,
         instance=0,
         X=WireArray.of(np.zeros((n, T, 34))),

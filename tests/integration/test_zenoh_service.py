@@ -64,7 +64,7 @@ def test_training_over_zenoh_equals_the_in_process_driver(tmp_path, endpoint, ro
         np.testing.assert_array_equal(ours[name], theirs[name], err_msg=name)
 
 
-def _worker_process(config_path, worker_id, log):
+def _worker_process(config_path, worker_id, log, learner_key: str):
     return subprocess.Popen(
         [
             sys.executable,
@@ -75,6 +75,8 @@ def _worker_process(config_path, worker_id, log):
             str(config_path),
             "--id",
             worker_id,
+            "--learner-key",
+            learner_key,
         ],
         cwd=ROOT,
         stdout=log,
@@ -96,8 +98,8 @@ def test_sigkilled_worker_mid_iteration_loses_nothing_and_counts_once(tmp_path, 
     compute = threading.Thread(target=learner.run, args=(stop,))
     compute.start()
     log = (tmp_path / "workers.log").open("wb")
-    victim = _worker_process(config_path, "victim", log)
-    survivor = _worker_process(config_path, "survivor", log)
+    victim = _worker_process(config_path, "victim", log, learner.public_key)
+    survivor = _worker_process(config_path, "survivor", log, learner.public_key)
     try:
         deadline = time.monotonic() + 60
         while time.monotonic() < deadline:

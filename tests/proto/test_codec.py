@@ -34,7 +34,6 @@ def _batch(n=3, T=4, **override):
     return TrajectoryBatch(
         run_id=RUN,
         job_id="it0:inst1",
-        worker_id="w0",
         iteration=0,
         instance=1,
         **{k: WireArray.of(v) for k, v in arrays.items()},
@@ -181,7 +180,7 @@ def test_wrong_shapes_and_dtypes_are_refused(override, match):
 
 def test_message_construction_validates_too():
     with pytest.raises(ValueError):
-        JobRequest(run_id="bad run id", worker_id="w")
+        JobRequest(run_id="bad run id")
 
 
 def test_keys_refuse_wildcards_and_separators():

@@ -9,10 +9,11 @@ def test_leases_expire_and_are_requeued():
     assert board.lease("w3", now=2.0) is None
     assert board.expire(now=10.5) == [a]
     assert board.lease("w3", now=10.5) == a
-    assert board.complete_job(a) is Outcome.ACCEPTED
-    assert board.complete_job(a) is Outcome.DUPLICATE  # the late first holder
+    assert board.complete_job(a, "w3") is Outcome.ACCEPTED
+    assert board.complete_job(a, "w1") is Outcome.DUPLICATE  # the late first holder
+    assert board.complete_job(b, "w1") is Outcome.NOT_HOLDER  # never leased to w1
     assert not board.complete
-    assert board.complete_job(b) is Outcome.ACCEPTED
+    assert board.complete_job(b, "w2") is Outcome.ACCEPTED
     assert board.complete and board.done == 2
 
 
@@ -27,14 +28,14 @@ def test_lost_worker_gives_its_jobs_back():
 
 def test_unknown_and_other_iterations_jobs():
     board = JobBoard(1, [0], lease_s=1.0)
-    assert board.complete_job(job_id(0, 0)) is Outcome.UNKNOWN
-    assert board.complete_job("nonsense") is Outcome.UNKNOWN
+    assert board.complete_job(job_id(0, 0), "w") is Outcome.UNKNOWN
+    assert board.complete_job("nonsense", "w") is Outcome.UNKNOWN
 
 
 def test_a_job_done_before_its_lease_expiry_is_not_requeued():
     board = JobBoard(0, [0], lease_s=1.0)
     jid = board.lease("w", 0.0)
-    board.complete_job(jid)
+    board.complete_job(jid, "w")
     assert board.expire(5.0) == []
     assert board.lease("w", 5.0) is None
 
@@ -42,7 +43,7 @@ def test_a_job_done_before_its_lease_expiry_is_not_requeued():
 def test_reopen_redoes_an_unusable_submission():
     board = JobBoard(0, [0], lease_s=1.0)
     jid = board.lease("w", 0.0)
-    board.complete_job(jid)
+    board.complete_job(jid, "w")
     board.reopen(jid)
     assert not board.complete and board.lease("w", 0.0) == jid
 
@@ -50,10 +51,11 @@ def test_reopen_redoes_an_unusable_submission():
 def test_only_the_holder_gives_a_job_back_and_it_is_queued_first():
     board = JobBoard(0, [0, 1], lease_s=100.0)
     a = board.lease("w1", 0.0)
-    assert board.give_back(a, "w2") is Outcome.DUPLICATE
+    assert board.give_back(a, "w2") is Outcome.NOT_HOLDER
     assert board.give_back("it0:inst9", "w1") is Outcome.UNKNOWN
     assert board.give_back(a, "w1") is Outcome.ACCEPTED
     assert board.give_back(a, "w1") is Outcome.DUPLICATE  # queued, no longer leased
     assert board.lease("w2", 1.0) == a and board.requeued == 1
-    board.complete_job(a)
+    board.complete_job(a, "w2")
     assert board.give_back(a, "w2") is Outcome.DUPLICATE
+    assert board.give_back(a, "w1") is Outcome.DUPLICATE  # an earlier holder, now done

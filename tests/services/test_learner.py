@@ -8,7 +8,7 @@ import pytest
 
 from pigps.driver import execute
 from proto.arrays import WireArray
-from proto.codec import decode, encode
+from proto.codec import encode
 from proto.messages import (
     Ack,
     ErrorReply,
@@ -30,7 +30,7 @@ from services.inprocess import LocalLink, train_local
 from services.learner import Learner
 from services.presets import preset
 from services.summary import status_text
-from tests.conftest import small_config
+from tests.conftest import ask, opened, small_config
 from workers.tasks import make_simulator
 from workers.wire import request_from_job
 from workers.worker import Worker
@@ -51,12 +51,8 @@ def learner(tmp_path):
     return Learner(small_config(), tmp_path, clock=Clock())
 
 
-def ask(learner, endpoint, msg, expect):
-    return decode(learner.handle(endpoint, encode(msg)), expect, RUN)
-
-
 def lease(learner, worker="w0") -> RolloutJob:
-    job = ask(learner, "jobs", JobRequest(run_id=RUN, worker_id=worker), (RolloutJob, NoJob))
+    job = ask(learner, "jobs", JobRequest(run_id=RUN), (RolloutJob, NoJob), worker)
     assert isinstance(job, RolloutJob)
     return job
 
@@ -70,7 +66,6 @@ def rollout(learner, job: RolloutJob, **override) -> TrajectoryBatch:
         run_id=RUN,
         policy_version=job.policy_version,
         job_id=job.job_id,
-        worker_id="w0",
         iteration=job.iteration,
         instance=job.instance,
         **arrays,
@@ -79,14 +74,14 @@ def rollout(learner, job: RolloutJob, **override) -> TrajectoryBatch:
     return TrajectoryBatch(**fields)
 
 
-def submit(learner, batch) -> Ack:
-    return ask(learner, "results", batch, (Ack,))
+def submit(learner, batch, worker="w0") -> Ack:
+    return ask(learner, "results", batch, (Ack,), worker)
 
 
 def test_hello_policy_and_status(learner):
-    info = ask(learner, "hello", WorkerHello(run_id=RUN, worker_id="w0"), (RunInfo,))
+    info = ask(learner, "hello", WorkerHello(run_id=RUN), (RunInfo,))
     assert (info.task, info.T, info.dX, info.dU, info.dO) == ("pointmass", 100, 4, 2, 6)
-    pol = ask(learner, "policy", PolicyRequest(run_id=RUN, worker_id="w0"), (PolicyUpdate,))
+    pol = ask(learner, "policy", PolicyRequest(run_id=RUN), (PolicyUpdate,))
     assert pol.policy_version == 0 and "cov" in pol.arrays
     st = ask(learner, "status", StatusRequest(run_id=RUN), (Status,))
     assert st.iteration == 0 and st.jobs_pending == 2 and not st.done
@@ -108,43 +103,44 @@ def test_expired_lease_is_redone_and_the_late_submit_is_a_duplicate(learner):
     learner.step(timeout=0.0)  # expires leases
     again = lease(learner, "fast")
     assert again.job_id == first.job_id
-    assert submit(learner, rollout(learner, again)).status == "accepted"
-    assert submit(learner, rollout(learner, first)).status == "duplicate"
+    assert submit(learner, rollout(learner, again), "fast").status == "accepted"
+    assert submit(learner, rollout(learner, first), "slow").status == "duplicate"
+    assert submit(learner, rollout(learner, first), "other").reason.startswith("not_holder")
 
 
 def give_back(learner, job: RolloutJob, worker="w0", **override) -> Ack:
     fields = dict(
         run_id=RUN,
         job_id=job.job_id,
-        worker_id=worker,
         iteration=job.iteration,
         reason="policy unavailable",
     )
     fields.update(override)
-    return ask(learner, "release", JobRelease(**fields), (Ack,))
+    return ask(learner, "release", JobRelease(**fields), (Ack,), worker)
 
 
 def test_a_job_given_back_is_leased_again_at_once_and_only_by_its_holder(learner):
     first = lease(learner, "w0")
     second = lease(learner, "w1")
-    assert give_back(learner, first, "w1").status == "duplicate"  # not w1's lease
-    no_job = ask(learner, "jobs", JobRequest(run_id=RUN, worker_id="w2"), (RolloutJob, NoJob))
+    assert give_back(learner, first, "w1").reason == "not_holder"  # never w1's lease
+    no_job = ask(learner, "jobs", JobRequest(run_id=RUN), (RolloutJob, NoJob))
     assert isinstance(no_job, NoJob)  # both jobs still leased
     assert give_back(learner, first, "w0").status == "accepted"
     assert give_back(learner, first, "w0").status == "duplicate"  # queued again, not leased
     again = lease(learner, "w2")  # long before the lease would have run out
     assert again.job_id == first.job_id
     assert learner.given_back == 1 and learner.requeued_total == 1
-    assert submit(learner, rollout(learner, second)).status == "accepted"
+    assert submit(learner, rollout(learner, second), "w1").status == "accepted"
     assert give_back(learner, second, "w1").status == "duplicate"  # done
     assert give_back(learner, first, "w2", iteration=3).reason == "future_iteration"
     assert give_back(learner, first, "w2", job_id="it0:inst99").reason == "unknown_job"
     assert learner.rejected["unknown_job"] == 1 and learner.rejected["future_iteration"] == 1
+    assert learner.rejected["not_holder"] == 1
 
 
 def test_flood_of_job_requests_gets_wait_once_all_are_leased(learner):
     replies = [
-        ask(learner, "jobs", JobRequest(run_id=RUN, worker_id=f"w{i}"), (RolloutJob, NoJob))
+        ask(learner, "jobs", JobRequest(run_id=RUN), (RolloutJob, NoJob), f"w{i}")
         for i in range(200)
     ]
     assert sum(isinstance(r, RolloutJob) for r in replies) == 2
@@ -180,14 +176,14 @@ def test_bad_batches_are_rejected_with_counted_reasons(learner, override, reason
 )
 @pytest.mark.parametrize("endpoint", ["hello", "policy", "jobs", "results", "release", "status"])
 def test_garbage_gets_an_error_reply_not_a_crash(learner, endpoint, payload):
-    reply = decode(learner.handle(endpoint, payload), (ErrorReply,), RUN)
+    reply = opened(learner, learner.handle(endpoint, payload, "w0"), (ErrorReply,))
     assert reply.reason
     assert sum(learner.rejected.values()) == 1
 
 
 def test_other_runs_messages_are_rejected(learner):
-    reply = learner.handle("jobs", encode(JobRequest(run_id="other", worker_id="w")))
-    assert isinstance(decode(reply, (ErrorReply,), RUN), ErrorReply)
+    reply = learner.handle("jobs", encode(JobRequest(run_id="other")), "w0")
+    assert isinstance(opened(learner, reply, (ErrorReply,)), ErrorReply)
     assert learner.rejected["run_id"] == 1
 
 
@@ -195,8 +191,8 @@ def test_stale_iteration_submit_is_a_duplicate_after_training(tmp_path):
     learner = Learner(small_config(), tmp_path, clock=Clock())
     jobs = [lease(learner, f"w{i}") for i in range(2)]
     batches = [rollout(learner, j) for j in jobs]
-    for b in batches:
-        assert submit(learner, b).status == "accepted"
+    for i, b in enumerate(batches):
+        assert submit(learner, b, f"w{i}").status == "accepted"
     while learner.algo.iteration == 0:
         learner.step(timeout=0.1)
     assert submit(learner, batches[0]).status == "duplicate"
@@ -244,7 +240,7 @@ def test_local_wiring_trains_and_resumes_from_checkpoints(tmp_path):
 def test_a_time_input_policy_reaches_the_workers_and_trains(tmp_path):
     config = small_config("algorithm.policy.time_input=true")
     learner = Learner(config, tmp_path / "probe")
-    worker = Worker(LocalLink(learner), config.run_id, "probe")
+    worker = Worker(LocalLink(learner, "probe"), config.run_id, "probe", learner.public_key)
     info = worker.connect(threading.Event())
     assert info is not None and info.time_input
     assert worker.policy.horizon == learner.spec.T == learner.algo.policy.horizon
@@ -256,8 +252,8 @@ def test_a_stop_during_the_fit_ends_it_without_a_checkpoint_or_metrics_row(tmp_p
     learner = Learner(small_config(), tmp_path, clock=Clock())
     stop = threading.Event()
     learner._stop = stop  # what run(stop) installs
-    for j in [lease(learner, f"w{i}") for i in range(2)]:
-        assert submit(learner, rollout(learner, j)).status == "accepted"
+    for i, j in enumerate([lease(learner, f"w{i}") for i in range(2)]):
+        assert submit(learner, rollout(learner, j), f"w{i}").status == "accepted"
     stop.set()
     while learner._inbox.qsize():
         assert learner.step(timeout=0.1) is None
@@ -270,15 +266,15 @@ def test_a_stop_during_the_fit_ends_it_without_a_checkpoint_or_metrics_row(tmp_p
 
 def test_pi2_rounds_lease_a_second_round_before_the_fit(tmp_path):
     learner = Learner(small_config("algorithm.pi2_rounds=2"), tmp_path, clock=Clock())
-    for job in [lease(learner, f"w{i}") for i in range(2)]:  # initialisation: one round
-        assert submit(learner, rollout(learner, job)).status == "accepted"
+    for i, job in enumerate([lease(learner, f"w{i}") for i in range(2)]):  # one round
+        assert submit(learner, rollout(learner, job), f"w{i}").status == "accepted"
     while learner.algo.iteration == 0:
         learner.step(timeout=0.1)
     first = [lease(learner, f"w{i}") for i in range(3)]
     assert [j.job_id for j in first] == ["it1:inst0", "it1:inst1", "it1:inst2"]
     batches = [rollout(learner, j) for j in first]
-    for b in batches:
-        assert submit(learner, b).status == "accepted"
+    for i, b in enumerate(batches):
+        assert submit(learner, b, f"w{i}").status == "accepted"
     while learner.algo.round == 0:
         learner.step(timeout=0.1)
     second = [lease(learner, f"w{i}") for i in range(3)]
@@ -287,8 +283,8 @@ def test_pi2_rounds_lease_a_second_round_before_the_fit(tmp_path):
     assert second[0].seed != first[0].seed and second[0].controller is not None
     late = submit(learner, batches[0])  # a redone first-round job arriving late
     assert (late.status, learner.algo.iteration) == ("duplicate", 1)
-    for j in second:
-        assert submit(learner, rollout(learner, j)).status == "accepted"
+    for i, j in enumerate(second):
+        assert submit(learner, rollout(learner, j), f"w{i}").status == "accepted"
     while learner.algo.iteration == 1:
         learner.step(timeout=0.1)
     assert [r.samples for r in learner.reports] == [2 * 8, 2 * 3 * 8]
@@ -365,11 +361,7 @@ def test_absurd_but_finite_values_are_refused_and_the_learner_trains_on(tmp_path
 
     config = small_config("service.lease_s=1")  # the forger's lease runs out, is redone
     learner = Learner(config, tmp_path)
-    job = decode(
-        learner.handle("jobs", encode(JobRequest(run_id=config.run_id, worker_id="w0"))),
-        (RolloutJob,),
-        config.run_id,
-    )
+    job = ask(learner, "jobs", JobRequest(run_id=config.run_id), (RolloutJob,), "mallory")
     batch = execute(
         make_simulator("pointmass", {}), request_from_job(job, learner.spec), learner.algo.policy
     )
@@ -379,17 +371,17 @@ def test_absurd_but_finite_values_are_refused_and_the_learner_trains_on(tmp_path
         run_id=config.run_id,
         policy_version=job.policy_version,
         job_id=job.job_id,
-        worker_id="w0",
         iteration=0,
         instance=job.instance,
         **{k: WireArray.of(v) for k, v in arrays.items()},
     )
-    ack = decode(learner.handle("results", encode(forged)), (Ack,), config.run_id)
+    ack = ask(learner, "results", forged, (Ack,), "mallory")
     assert ack.status == "rejected" and "implausible_values: ['U']" in ack.reason
     assert learner.rejected["implausible_values"] == 1
     stop = threading.Event()
     honest = threading.Thread(
-        target=Worker(LocalLink(learner), config.run_id, "w1").run, args=(stop,)
+        target=Worker(LocalLink(learner, "w1"), config.run_id, "w1", learner.public_key).run,
+        args=(stop,),
     )
     honest.start()
     learner.run(threading.Event())
@@ -407,7 +399,6 @@ def test_a_batch_with_an_infinite_rollout_time_is_refused_at_decoding():
         TrajectoryBatch(
             run_id="r",
             job_id="it0:inst0",
-            worker_id="w",
             iteration=0,
             instance=0,
             X=z,
@@ -424,11 +415,7 @@ def test_status_survives_more_workers_than_it_lists(tmp_path):
     config = small_config()
     learner = Learner(config, tmp_path)
     for i in range(5000):
-        learner.handle("jobs", encode(JobRequest(run_id=config.run_id, worker_id=f"ghost{i}")))
-    status = decode(
-        learner.handle("status", encode(StatusRequest(run_id=config.run_id))),
-        (Status,),
-        config.run_id,
-    )
+        learner.handle("jobs", encode(JobRequest(run_id=config.run_id)), f"ghost{i}")
+    status = ask(learner, "status", StatusRequest(run_id=config.run_id), (Status,))
     assert status.workers_total == 5000 and len(status.live_workers) == 4096
     assert "and 4980 more" in status_text(status)

@@ -10,12 +10,13 @@ import pytest
 
 from pigps.lingauss import LinearGaussianController
 from proto.arrays import WireArray, pack_arrays
-from proto.codec import decode, encode
+from proto.codec import encode
 from proto.messages import NoJob, PolicyUpdate, RolloutJob, WorkerHello
 from proto.settings import ZenohSettings
+from proto.signing import Signer
 from services.inprocess import LocalLink, train_local
 from services.learner import Learner
-from tests.conftest import small_config
+from tests.conftest import opened, small_config
 from workers import worker as worker_module
 from workers.tasks import make_simulator
 from workers.transport import ZenohLink
@@ -27,7 +28,7 @@ class LateLearner(LocalLink):
     """The learner's own handlers, unreachable for the first `failures` requests."""
 
     def __init__(self, learner: Learner, failures: int):
-        super().__init__(learner)
+        super().__init__(learner, "w0")
         self.failures = failures
 
     def request(self, endpoint: str, payload: bytes, timeout: float) -> bytes:
@@ -39,8 +40,9 @@ class LateLearner(LocalLink):
 
 def _connect(tmp_path, failures: int, caplog) -> tuple[Worker, list[logging.LogRecord]]:
     config = small_config()
+    learner = Learner(config, tmp_path)
     worker = Worker(
-        LateLearner(Learner(config, tmp_path), failures), config.run_id, "w0", retry_s=0.001
+        LateLearner(learner, failures), config.run_id, "w0", learner.public_key, retry_s=0.001
     )
     with caplog.at_level(logging.INFO, logger="pigps.worker"):
         assert worker.connect(threading.Event()) is not None
@@ -65,7 +67,7 @@ def test_a_learner_down_for_long_is_warned_about_again(tmp_path, caplog, monkeyp
 def test_a_query_nobody_answers_says_so_over_real_zenoh(endpoint):
     link = ZenohLink(ZenohSettings(listen=[endpoint]), "nobody", "w0")
     try:
-        hello = encode(WorkerHello(run_id="nobody", worker_id="w0"))
+        hello = encode(WorkerHello(run_id="nobody"))
         with pytest.raises(LinkError, match="nothing answers on pigps/nobody/hello"):
             link.request("hello", hello, timeout=20.0)
     finally:
@@ -112,16 +114,17 @@ def test_a_job_that_does_not_fit_the_task_is_refused_with_the_reason():
 
 
 class OneBadJobFirst(LocalLink):
-    """The learner's own handlers, but the first job handed out does not fit the task."""
+    """The learner's own handlers, but the first job handed out (signed by the learner:
+    a learner's bug, not a forgery) does not fit the task."""
 
     def __init__(self, learner: Learner, bad: RolloutJob):
-        super().__init__(learner)
+        super().__init__(learner, "w0")
         self.bad: RolloutJob | None = bad
 
     def request(self, endpoint: str, payload: bytes, timeout: float) -> bytes:
         if endpoint == "jobs" and self.bad is not None:
             bad, self.bad = self.bad, None
-            return encode(bad)
+            return self.handler.signer.seal(bad)
         return super().request(endpoint, payload, timeout)
 
 
@@ -129,7 +132,7 @@ def test_a_worker_refuses_a_malformed_job_and_the_run_still_completes(tmp_path, 
     config = small_config()
     learner = Learner(config, tmp_path)
     bad = _job(run_id=config.run_id, params=WireArray.of(np.zeros(7)))
-    worker = Worker(OneBadJobFirst(learner, bad), config.run_id, "w0")
+    worker = Worker(OneBadJobFirst(learner, bad), config.run_id, "w0", learner.public_key)
     stop = threading.Event()
     done: list = []
     serving = threading.Thread(target=lambda: done.append(worker.run(stop)))
@@ -156,17 +159,18 @@ class FirstLeaseGarbled(LocalLink):
     not fit the task (its id and lease are the learner's own)."""
 
     def __init__(self, learner: Learner):
-        super().__init__(learner)
+        super().__init__(learner, "w0")
         self.run_id = learner.config.run_id
         self.garbled = False
 
     def request(self, endpoint: str, payload: bytes, timeout: float) -> bytes:
         reply = super().request(endpoint, payload, timeout)
         if endpoint == "jobs" and not self.garbled:
-            job = decode(reply, (RolloutJob, NoJob), self.run_id)
+            job = opened(self.handler, reply, (RolloutJob, NoJob), self.run_id)
             if isinstance(job, RolloutJob):
                 self.garbled = True
-                return encode(job.model_copy(update={"params": WireArray.of(np.zeros(7))}))
+                garbled = job.model_copy(update={"params": WireArray.of(np.zeros(7))})
+                return self.handler.signer.seal(garbled)
         return reply
 
 
@@ -198,7 +202,8 @@ def test_a_refused_job_is_given_back_and_redone_long_before_its_lease_ends(tmp_p
     # A lease of an hour: had the job not been given back, the run would wait for it.
     config = small_config("service.lease_s=3600")
     learner = Learner(config, tmp_path)
-    done = _train_with(Worker(FirstLeaseGarbled(learner), config.run_id, "w0", retry_s=0.01))
+    link = FirstLeaseGarbled(learner)
+    done = _train_with(Worker(link, config.run_id, "w0", learner.public_key, retry_s=0.01))
     assert learner.algo.done and done, "the given-back job was not redone"
     assert done[0].refused == 1 and done[0].given_back == 1
     assert learner.given_back == 1 and learner.requeued_total == 1
@@ -206,28 +211,39 @@ def test_a_refused_job_is_given_back_and_redone_long_before_its_lease_ends(tmp_p
 
 
 class PoisonedPush(LocalLink):
-    """The learner's own handlers, but every policy push a NaN copy of the current one."""
+    """The learner's own handlers, but every policy push a poisoned copy of the current
+    one: with NaN noise, signed by the learner's key (a learner's bug); or with every bias
+    +3, unsigned, or signed by another key (a forger's)."""
 
-    def __init__(self, learner: Learner):
-        super().__init__(learner)
+    def __init__(self, learner: Learner, poison: str):
+        super().__init__(learner, "w0")
         self.learner = learner
+        self.poison = poison
 
     def latest_policy(self) -> bytes | None:
         arrays = self.learner.algo.policy.to_arrays()
-        arrays["cov"] = np.full_like(arrays["cov"], np.nan)
-        return encode(
-            PolicyUpdate(
-                run_id=self.learner.config.run_id,
-                policy_version=self.learner.algo.policy_version,
-                iteration=self.learner.algo.iteration,
-                arrays=pack_arrays(arrays),
-            )
+        if self.poison == "nan":
+            arrays["cov"] = np.full_like(arrays["cov"], np.nan)
+        else:
+            arrays = {k: v + 3 if ".bias" in k else v for k, v in arrays.items()}
+        update = PolicyUpdate(
+            run_id=self.learner.config.run_id,
+            policy_version=self.learner.algo.policy_version,
+            iteration=self.learner.algo.iteration,
+            arrays=pack_arrays(arrays),
         )
+        if self.poison == "unsigned":
+            return encode(update)
+        if self.poison == "other_key":
+            return Signer.generate(update.run_id).seal(update)
+        return self.learner.signer.seal(update)
 
 
-def test_a_policy_that_does_not_load_is_refused_and_the_worker_trains_on(tmp_path):
+@pytest.mark.parametrize("poison", ["nan", "unsigned", "other_key"])
+def test_a_poisoned_policy_push_is_refused_and_the_worker_trains_on(tmp_path, poison):
     config = small_config()
     learner = Learner(config, tmp_path)
-    done = _train_with(Worker(PoisonedPush(learner), config.run_id, "w0", retry_s=0.01))
+    link = PoisonedPush(learner, poison)
+    done = _train_with(Worker(link, config.run_id, "w0", learner.public_key, retry_s=0.01))
     assert learner.algo.done and done and done[0].refused_policies >= 1
     _assert_same_policy_as_a_clean_run(learner, tmp_path / "clean")
