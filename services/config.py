@@ -52,6 +52,14 @@ class ServiceConfig(BaseModel):
     stop_on_divergence: bool = Field(
         False, description="Stop the run (the learner exits 1) when it diverges, not only warn."
     )
+    requests_per_s: float = Field(
+        200.0,
+        gt=0,
+        description=(
+            "Requests a second one worker may make (bursts of twice that); more are refused "
+            "unread. An honest worker polls for jobs at 20 a second."
+        ),
+    )
     fit_threads: int = Field(
         1,
         ge=1,

@@ -61,6 +61,8 @@ from services.credentials import run_signer
 from services.jobs import JobBoard, Outcome, job_id
 from services.logs import RejectionLog
 from services.provenance import record_environment
+from services.ratelimit import RateLimiter
+from workers.tasks import physics_of
 from workers.wire import job_from_request
 
 log = logging.getLogger("pigps.learner")
@@ -141,6 +143,8 @@ class Learner:
                     f"{run_dir / DEMOS} was recorded for other poses than this config's"
                 )
         self.spec = task.spec
+        # What the task's physics allows, to judge what workers claim (`_accept`).
+        self.physics = physics_of(config.task, config.task_options)
         self.signer = signer or run_signer(run_dir, config.run_id)
         self.vision_digest, self._vision_bytes = self._load_vision(config, run_dir)
         self.algo = MDGPS(alg, task.spec, instances, controllers)
@@ -152,7 +156,12 @@ class Learner:
         self._inbox: queue.Queue[_Arrival] = queue.Queue()
         self.rejected: Counter[str] = Counter()
         self.rejections = RejectionLog(log)
-        self.live_workers: set[str] = set()
+        service = config.service
+        self._rate = RateLimiter(service.requests_per_s, 2 * service.requests_per_s, clock)
+        # Workers holding a liveliness token, and when each worker last asked: status
+        # lists those with a token or a request within a lease (`live_workers`).
+        self._tokens: set[str] = set()
+        self._seen: dict[str, float] = {}
         self.reports: list[IterationReport] = []
         self.samples_total = 0
         self.requeued_total = 0
@@ -250,6 +259,11 @@ class Learner:
         bad input: rejects it with a counted reason."""
         if endpoint in WORKER_ENDPOINTS and sender is None:
             return self._reject(endpoint, "no_sender", "the key names no worker", payload)
+        if sender is not None:
+            with self._lock:
+                allowed = self._rate.allow(sender)
+            if not allowed:
+                return self._reject(endpoint, "rate_limited", sender, payload)
         try:
             msg = decode(payload, ENDPOINTS[endpoint], self.config.run_id, self.limits)
         except DecodeError as exc:
@@ -307,7 +321,7 @@ class Learner:
     def _next_job(self, worker: str) -> bytes:
         """The signed next job for `worker`, or a signed NoJob."""
         with self._lock:
-            self.live_workers.add(worker)
+            self._seen[worker] = self.clock()
             if self.board is None or self.diverged:
                 return self.signer.seal(NoJob(run_id=self.config.run_id, reason="done"))
             busy = self._training or self.paused
@@ -356,6 +370,12 @@ class Learner:
             absurd = implausible(arrays)
             if absurd:
                 return ack("rejected", f"implausible_values: {absurd}")
+            params = job.params.numpy().astype(np.float64)
+            impossible = self.physics.implausible(
+                params, arrays["X"], arrays["U"], arrays["costs"], arrays["success"]
+            )
+            if impossible:
+                return ack("rejected", f"impossible: {'; '.join(impossible)}")
             outcome = board.complete_job(msg.job_id, worker)
             if outcome is Outcome.DUPLICATE:
                 return ack("duplicate", "already counted")
@@ -405,14 +425,29 @@ class Learner:
             self.requeued_total += 1
             log.warning("lease of %s expired; re-queued", jid)
 
+    @property
+    def live_workers(self) -> set[str]:
+        """Workers with a liveliness token, or that asked for a job within a lease (a
+        link without liveliness); an id that only ever asked once is forgotten then."""
+        with self._lock:
+            return self._live()
+
+    def _live(self) -> set[str]:
+        """`live_workers`, with the lock held."""
+        recent = self.clock() - self.config.service.lease_s
+        for worker in [w for w, at in self._seen.items() if at < recent]:
+            del self._seen[worker]
+        return self._tokens | set(self._seen)
+
     def worker_joined(self, worker: str) -> None:
         with self._lock:
-            self.live_workers.add(worker)
+            self._tokens.add(worker)
         log.info("worker %s joined", worker)
 
     def worker_left(self, worker: str) -> None:
         with self._lock:
-            self.live_workers.discard(worker)
+            self._tokens.discard(worker)
+            self._seen.pop(worker, None)
             lost = self.board.worker_lost(worker) if self.board else []
             self.requeued_total += len(lost)
         log.info("worker %s left; re-queued %s", worker, lost)
@@ -422,6 +457,7 @@ class Learner:
             board = self.board
             last = self.reports[-1] if self.reports else None
             elapsed = max(self.clock() - self._started, 1e-9)
+            live = self._live()
             return Status(
                 run_id=self.config.run_id,
                 policy_version=self.algo.policy_version,
@@ -433,8 +469,8 @@ class Learner:
                 jobs_pending=board.pending if board else 0,
                 jobs_in_flight=board.in_flight if board else 0,
                 jobs_done=board.done if board else 0,
-                live_workers=sorted(self.live_workers)[:MAX_LISTED_WORKERS],
-                workers_total=len(self.live_workers),
+                live_workers=sorted(live)[:MAX_LISTED_WORKERS],
+                workers_total=len(live),
                 last_success_rate=last.success_rate if last else None,
                 last_mean_cost=last.mean_cost if last else None,
                 samples_per_s=self.samples_total / elapsed,

@@ -29,6 +29,12 @@ if TYPE_CHECKING:
     from workers.eyes import Eyes
 
 # Joint-space PD gains of the demonstration controllers (the fixed feedback K).
+# Bounds of a plausible batch (`ArmTask.implausible`); honest door and bottle jobs stay
+# under 0.4x the actuator limits, 5 rad/s and 0.8 m.
+ACTION_SLACK = 10.0
+MAX_JOINT_SPEED = 50.0  # rad/s
+MAX_REACH = 2.0  # m, any hand point's coordinate from the base
+
 KP = np.array([300.0, 300.0, 160.0, 160.0, 60.0, 30.0, 10.0, 30.0])
 KD = np.array([10.0, 10.0, 6.0, 6.0, 2.0, 1.0, 0.3, 0.5])
 # Hand 0.35 m in front of the base, 0.55 m up, pointing down.
@@ -152,6 +158,37 @@ class ArmTask(ABC):
     @abstractmethod
     def costs(self, readings: np.ndarray, t: int, U: np.ndarray, params: np.ndarray) -> np.ndarray:
         """l(x_t, u_t) of N samples at once.  readings: [N, R], U: [N, dU] -> [N]."""
+
+    def implausible(
+        self, params: np.ndarray, X: np.ndarray, U: np.ndarray, costs: np.ndarray, success
+    ) -> list[str]:
+        """What of a batch claimed for this task no rollout of it produces (the learner's
+        check of a worker's batch; empty if nothing). X: [N, T, dX], U: [N, T, dU],
+        costs: [N, T]. Without the simulator's readings (the door's IMU, the bottle's
+        pose) the costs are checked against their lower bound, which the state and the
+        actions give exactly: l_t >= w_vel |qd_t+1|^2 + w_u |u_t / scale|^2 (the bottle's
+        is that, but at its last step); nor is success checked. What is left only a rerun
+        of the job shows (docs/reliability.md#threat-model)."""
+        why = []
+        limits = np.maximum(np.abs(self.ctrl_lo), np.abs(self.ctrl_hi))
+        # The actor's actions are recorded before the clip to the actuator limits, so
+        # exploration may exceed them; by ten times, no Gaussian of a sane run does.
+        if (np.abs(U) > ACTION_SLACK * limits).any():
+            why.append(f"actions over {ACTION_SLACK:g}x the actuator limits")
+        q_range = self.model.jnt_range[[self.model.joint(j).id for j in ARM_JOINTS]]
+        q = X[..., :7]
+        if ((q < q_range[:, 0] - 0.1) | (q > q_range[:, 1] + 0.1)).any():
+            why.append("joint angles beyond the joints' range")
+        if (np.abs(X[..., 7:14]) > MAX_JOINT_SPEED).any():
+            why.append(f"joint speeds over {MAX_JOINT_SPEED:g} rad/s")
+        if (np.abs(X[..., HAND_POINTS]) > MAX_REACH).any():
+            why.append(f"hand points over {MAX_REACH:g} m from the base")
+        _, w_vel, w_u = self.weights
+        floor = w_vel * np.sum(X[:, 1:, 7:14] ** 2, axis=2)
+        floor += w_u * np.sum((U[:, :-1] / self.torque_scale) ** 2, axis=2)
+        if (costs < 0).any() or (costs[:, :-1] < floor * (1 - 1e-9) - 1e-12).any():
+            why.append("costs below what the states and actions cost")
+        return why
 
     def step_cost(self, data: mujoco.MjData, t: int, u: np.ndarray, params: np.ndarray) -> float:
         """l(x_t, u_t) of one sample after the step taken at time t."""

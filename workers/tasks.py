@@ -79,3 +79,12 @@ def state_only(options: TaskOptions) -> TaskOptions:
     if getattr(options, "observation", "state") == "state":
         return options
     return options.model_copy(update={"observation": "state"})
+
+
+def physics_of(task: str, options: Mapping | TaskOptions) -> Simulator:
+    """The task's simulator as a judge of batches (`implausible`): observing the state,
+    without the pauses that emulate a slow system."""
+    judge = state_only(read_options(task, options))
+    if getattr(judge, "step_delay_s", 0.0):
+        judge = judge.model_copy(update={"step_delay_s": 0.0})
+    return make_simulator(task, judge)

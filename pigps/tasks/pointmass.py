@@ -77,6 +77,23 @@ class PointMass:
         costs[:, -1] += cfg.terminal_weight * (final_dist**2 + np.sum(x[:, 2:] ** 2, axis=1))
         return SampleBatch(X=X, U=U, O=O, costs=costs, success=final_dist < cfg.success_distance)
 
+    def implausible(
+        self, goal: np.ndarray, X: np.ndarray, U: np.ndarray, costs: np.ndarray, success
+    ) -> list[str]:
+        """What of a batch claimed for `goal` these dynamics do not give (empty if
+        nothing): the states, costs and successes are recomputed from the actions.
+        X: [N, T, 4], U: [N, T, 2], costs: [N, T], success: [N]."""
+        replayed = self.rollout(goal, _Replay(U), np.zeros_like(U))
+        why = []
+        for name, claimed, true in (
+            ("states", X, replayed.X),
+            ("costs", costs, replayed.costs),
+            ("successes", success, replayed.success),
+        ):
+            if not np.allclose(claimed, true, rtol=1e-9, atol=1e-12):
+                why.append(f"{name} are not what the actions give")
+        return why
+
     def final_distance(self, batch: SampleBatch, goal: np.ndarray) -> np.ndarray:
         """Distance to the goal after the last action.  -> [N]"""
         x = batch.X[:, -1]
@@ -87,3 +104,13 @@ class PointMass:
     def initial_controller(self, variance: float) -> LinearGaussianController:
         """No demonstration exists for the point mass: zero feedforward, isotropic noise."""
         return LinearGaussianController.constant(self.spec.T, self.spec.dX, self.spec.dU, variance)
+
+
+class _Replay:
+    """An actor that plays back recorded actions U: [N, T, dU]."""
+
+    def __init__(self, U: np.ndarray):
+        self.U = U
+
+    def __call__(self, t: int, X_t: np.ndarray, O_t: np.ndarray, noise_t: np.ndarray) -> np.ndarray:
+        return self.U[:, t]

@@ -132,6 +132,7 @@ def test_hostile_client_is_rejected_and_changes_nothing(tmp_path, endpoint, capl
         "future_iteration",
         "unknown_job",
         "policy_version",
+        "not_holder",
     ):
         assert learner.rejected[reason] > 0, reason
     # The stranger's noise changed nothing: same results as an undisturbed run.

@@ -419,3 +419,45 @@ def test_status_survives_more_workers_than_it_lists(tmp_path):
     status = ask(learner, "status", StatusRequest(run_id=config.run_id), (Status,))
     assert status.workers_total == 5000 and len(status.live_workers) == 4096
     assert "and 4980 more" in status_text(status)
+
+
+def test_a_batch_its_task_cannot_give_is_refused_though_its_sender_holds_the_job(learner):
+    job = lease(learner, "w0")
+    honest = rollout(learner, job)
+    forged = honest.model_copy(
+        update={
+            "costs": WireArray.of(np.zeros((8, 100))),  # every sample free and a success
+            "success": WireArray.of(np.ones(8, dtype=bool)),
+        }
+    )
+    ack = submit(learner, forged, "w0")
+    assert ack.status == "rejected" and ack.reason.startswith("impossible")
+    assert "costs are not what the actions give" in ack.reason
+    assert learner.rejected["impossible"] == 1 and learner._inbox.qsize() == 0
+    assert submit(learner, honest, "w0").status == "accepted"
+
+
+def test_ids_that_only_asked_once_are_forgotten_after_a_lease(learner):
+    for i in range(300):
+        ask(learner, "jobs", JobRequest(run_id=RUN), (RolloutJob, NoJob), f"ghost{i}")
+    learner.worker_joined("token-holder")
+    assert len(learner.live_workers) == 301
+    learner.clock.now += learner.config.service.lease_s + 1
+    status = ask(learner, "status", StatusRequest(run_id=RUN), (Status,))
+    assert status.live_workers == ["token-holder"] and status.workers_total == 1
+
+
+def test_a_worker_asking_too_fast_is_refused_unread_and_others_are_not(learner):
+    burst = 2 * learner.config.service.requests_per_s
+    replies = [
+        ask(learner, "jobs", JobRequest(run_id=RUN), (RolloutJob, NoJob, ErrorReply), "flooder")
+        for _ in range(int(burst) + 50)
+    ]
+    refused = [r for r in replies if isinstance(r, ErrorReply)]
+    assert len(refused) == 50 and all(r.reason.startswith("rate_limited") for r in refused)
+    calm = ask(learner, "jobs", JobRequest(run_id=RUN), (RolloutJob, NoJob), "calm")
+    assert isinstance(calm, NoJob) and calm.reason == "wait"  # the flooder holds both jobs
+    learner.clock.now += 1.0  # a second later the flooder may ask again
+    assert isinstance(
+        ask(learner, "jobs", JobRequest(run_id=RUN), (RolloutJob, NoJob), "flooder"), NoJob
+    )
