@@ -57,7 +57,13 @@ class Simulator(Protocol):
         ...
 
     def implausible(
-        self, params: np.ndarray, X: np.ndarray, U: np.ndarray, costs: np.ndarray, success
+        self,
+        params: np.ndarray,
+        X: np.ndarray,
+        U: np.ndarray,
+        costs: np.ndarray,
+        success,
+        O: np.ndarray | None = None,
     ) -> list[str]:
         """Why a batch claimed for instance `params` cannot be a rollout of this task (the
         learner's check of what a worker sends); empty if it may be."""

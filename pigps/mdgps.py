@@ -94,6 +94,7 @@ class _Accepted:
     covariance: np.ndarray  # [T, dU, dU]
     feedforward: np.ndarray | None = None  # [T, dU]: a global-mode step's k
     residual: LinearGaussianController | None = None  # what a global-mode round samples next
+    replaced: LinearGaussianController | None = None  # a local step's controller before it
 
 
 def _replayed(
@@ -272,9 +273,20 @@ class MDGPS:
             raise ValueError(f"instance {instance} of iteration {self.iteration} already submitted")
         request = plan[instance]
         batch.check(self.spec, request.n_samples)
+        before = self.local[request.instance] if request.mode == "local" else None
         accepted = self._pi2(request, batch)
+        accepted.replaced = before
         self._accepted[instance] = accepted
         return accepted.update
+
+    def retract(self, instance: int) -> None:
+        """Undo this round's `submit` of `instance` (its batch turned out to be a lie): it
+        is pending again, a local step's controller is the one before it."""
+        accepted = self._accepted.pop(instance, None)
+        if accepted is None:
+            raise ValueError(f"instance {instance} of round {self.round} was not submitted")
+        if accepted.replaced is not None:
+            self.local[accepted.update.instance] = accepted.replaced
 
     def _kl_penalty(self, batch: SampleBatch) -> np.ndarray:
         """nu * (-log pi(u|o)) up to a constant, per sample and step: [N, T]."""

@@ -205,6 +205,8 @@ class Status(Message):
         default_factory=dict, max_length=64
     )
     warning: Text = ""  # e.g. the run diverges (services.learner.divergence)
+    # Workers an audit proved wrong (services.audit): they get no more jobs.
+    quarantined: list[Name] = Field(default_factory=list, max_length=MAX_LISTED_WORKERS)
 
 
 class Signed(Message):

@@ -52,6 +52,15 @@ class ServiceConfig(BaseModel):
     stop_on_divergence: bool = Field(
         False, description="Stop the run (the learner exits 1) when it diverges, not only warn."
     )
+    audit_fraction: float = Field(
+        0.05,
+        ge=0,
+        le=1,
+        description=(
+            "Jobs run again by another worker and compared bit for bit (0: no audits); "
+            "a worker whose batch differs from the learner's own run is quarantined."
+        ),
+    )
     requests_per_s: float = Field(
         200.0,
         gt=0,

@@ -242,15 +242,16 @@ def _watch(
     learner: subprocess.Popen,
     pool: list[subprocess.Popen],
     console: Console,
-    bundle: Path,
+    bundle: Path | None = None,
 ) -> None:
     """Progress from the learner's status until the learner exits: a bar on a terminal,
     a line per iteration (and phase) in a log, which a bar would cut to its width."""
     keys = Keys(config.run_id)
-    watcher = client_side(
-        ZenohSettings(connect=list(config.worker_zenoh.connect)), bundle, "monitor"
-    )
-    verifier = load_verifier(str(bundle))
+    watcher = ZenohSettings(connect=list(config.worker_zenoh.connect))
+    verifier = None
+    if bundle is not None:  # log in as the monitor; check the learner's signature
+        watcher = client_side(watcher, bundle, "monitor")
+        verifier = load_verifier(str(bundle))
     total = config.algorithm.iterations
     with contextlib.ExitStack() as stack:
         session = stack.enter_context(open_session(watcher))

@@ -45,6 +45,7 @@ from proto.messages import (
     batch_arrays,
 )
 from proto.signing import Signer
+from services.audit import Audit, Audits, audit_id, audited_id, choose, same_batch
 from services.checkpoint import (
     DEMOS,
     append_instances,
@@ -103,6 +104,16 @@ class _Arrival:
     batch: SampleBatch
     env_steps: int
     rollout_s: float
+    worker: str = ""
+
+
+@dataclass
+class _Dispute:
+    """An audit whose batch differs from the held one: the compute loop settles it."""
+
+    audit: Audit
+    auditor: str | None  # None: no other worker could run it; the learner alone decides
+    arrays: dict[str, np.ndarray] | None
 
 
 @dataclass
@@ -162,6 +173,9 @@ class Learner:
         # lists those with a token or a request within a lease (`live_workers`).
         self._tokens: set[str] = set()
         self._seen: dict[str, float] = {}
+        self.audits = Audits(service.lease_s)
+        self.quarantined: set[str] = set()  # workers whose batches an audit proved wrong
+        self._referee = None  # the learner's own simulator, made at the first dispute
         self.reports: list[IterationReport] = []
         self.samples_total = 0
         self.requeued_total = 0
@@ -248,6 +262,11 @@ class Learner:
             )
             self._jobs = {job_id(r.iteration, r.instance, r.round): self._job(r) for r in plan}
             self._job_bytes = {jid: self.signer.seal(job) for jid, job in self._jobs.items()}
+            seed = (self.config.algorithm.seed, self.algo.iteration, self.algo.round)
+            self._to_audit = choose(self._jobs, self.config.service.audit_fraction, seed)
+            self._sources: dict[str, str] = {}  # accepted job id -> the worker that ran it
+            self._submitted: dict[str, int] = {}  # PI²-stepped job id -> its samples
+            self.audits.clear()
 
     def _job(self, r: RolloutRequest) -> RolloutJob:
         return job_from_request(r, self.config.run_id, job_id(r.iteration, r.instance, r.round))
@@ -322,11 +341,14 @@ class Learner:
         """The signed next job for `worker`, or a signed NoJob."""
         with self._lock:
             self._seen[worker] = self.clock()
-            if self.board is None or self.diverged:
+            if self.board is None or self.diverged or worker in self.quarantined:
                 return self.signer.seal(NoJob(run_id=self.config.run_id, reason="done"))
             busy = self._training or self.paused
             if not busy:
                 self._expire_leases()
+                audit = self.audits.lease(worker, self.clock())
+                if audit is not None:
+                    return audit
             jid = None if busy else self.board.lease(worker, self.clock())
             if jid is None:
                 wait = NoJob(run_id=self.config.run_id, reason="wait", retry_after_s=0.05)
@@ -347,14 +369,18 @@ class Learner:
 
         with self._lock:
             board = self.board
+            if worker in self.quarantined:
+                return ack("rejected", "quarantined: an audit found this worker's batches wrong")
             if board is None or msg.iteration < board.iteration:
                 return ack("duplicate", "stale: iteration already trained")
             if msg.iteration > board.iteration:
                 return ack("rejected", "future_iteration")
-            if msg.job_id in self._earlier_rounds:
+            audited = audited_id(msg.job_id)
+            jid = audited or msg.job_id
+            if jid in self._earlier_rounds:
                 return ack("duplicate", "stale: PI² round already done")
-            instance = board.instance_of(msg.job_id)
-            job = self._jobs.get(msg.job_id)
+            instance = board.instance_of(jid)
+            job = self._jobs.get(jid)
             if instance is None or job is None or instance != msg.instance:
                 return ack("rejected", "unknown_job")
             if msg.policy_version != job.policy_version:
@@ -365,27 +391,53 @@ class Learner:
                 )
             except ValueError as exc:
                 return ack("rejected", f"bad_arrays: {exc}")
-            if not board.held_by(msg.job_id, worker):
+            audit = self.audits.get(jid) if audited else None
+            if audited and audit is None:
+                return ack("duplicate", "stale: audit already settled")
+            if audit is not None and audit.holder != worker:
+                return ack("rejected", "not_holder: the audit is leased to another worker")
+            if not audited and not board.held_by(jid, worker):
                 return ack("rejected", "not_holder: the job was never leased to this worker")
             absurd = implausible(arrays)
             if absurd:
                 return ack("rejected", f"implausible_values: {absurd}")
             params = job.params.numpy().astype(np.float64)
             impossible = self.physics.implausible(
-                params, arrays["X"], arrays["U"], arrays["costs"], arrays["success"]
+                params, arrays["X"], arrays["U"], arrays["costs"], arrays["success"], arrays["O"]
             )
             if impossible:
                 return ack("rejected", f"impossible: {'; '.join(impossible)}")
-            outcome = board.complete_job(msg.job_id, worker)
+            if audit is not None:  # the same job run again: it must be the same batch
+                self.audits.close(jid)
+                self.audits.run += 1
+                if same_batch(arrays, audit.arrays):
+                    self._inbox.put(audit.held)
+                else:
+                    self._inbox.put(_Dispute(audit, worker, arrays))
+                return ack("accepted")
+            outcome = board.complete_job(jid, worker)
             if outcome is Outcome.DUPLICATE:
                 return ack("duplicate", "already counted")
             if outcome is not Outcome.ACCEPTED:
                 return ack("rejected", "unknown_job")
+            self._sources[jid] = worker
+            arrival = _Arrival(
+                instance,
+                jid,
+                SampleBatch.from_arrays(arrays),
+                msg.env_steps,
+                msg.rollout_s,
+                worker,
+            )
+            if jid in self._to_audit:  # held back until another worker's run agrees
+                audit_job = job.model_copy(update={"job_id": audit_id(jid)})
+                held = Audit(
+                    jid, self.signer.seal(audit_job), worker, arrival, arrays, self.clock()
+                )
+                self.audits.hold(held)
+            else:
+                self._inbox.put(arrival)
         self.last_accept_at = self.clock()
-        arrival = _Arrival(
-            instance, msg.job_id, SampleBatch.from_arrays(arrays), msg.env_steps, msg.rollout_s
-        )
-        self._inbox.put(arrival)
         return ack("accepted")
 
     def _give_back(self, msg: JobRelease, worker: str) -> Ack:
@@ -449,6 +501,7 @@ class Learner:
             self._tokens.discard(worker)
             self._seen.pop(worker, None)
             lost = self.board.worker_lost(worker) if self.board else []
+            self.audits.worker_lost(worker)
             self.requeued_total += len(lost)
         log.info("worker %s left; re-queued %s", worker, lost)
 
@@ -477,6 +530,7 @@ class Learner:
                 samples_total=self.samples_total,
                 rejected=dict(self.rejected),
                 warning=self.warning,
+                quarantined=sorted(self.quarantined)[:MAX_LISTED_WORKERS],
             )
 
     # -- compute loop (one thread) --------------------------------------------------
@@ -484,10 +538,24 @@ class Learner:
         """Take one arrived batch (PI² step); train when the iteration is complete."""
         with self._lock:
             self._expire_leases()
+            now = self.clock()
+            alone = self.audits.unattended(now, self._live(), self.config.service.lease_s)
+            for audit in alone:  # no other worker to run it: the learner does
+                self.audits.close(audit.jid)
+        for audit in alone:
+            self._inbox.put(_Dispute(audit, None, None))
         try:
-            arrival = self._inbox.get(timeout=timeout)
+            item = self._inbox.get(timeout=timeout)
         except queue.Empty:
             return None
+        if isinstance(item, _Dispute):
+            arrival = self._settle(item)
+            if arrival is None:
+                return None
+        elif item.worker in self.quarantined:
+            return None  # its job was re-queued when the worker was quarantined
+        else:
+            arrival = item
         started = self.clock()
         try:
             self.algo.submit(arrival.instance, arrival.batch)
@@ -497,6 +565,7 @@ class Learner:
                 if self.board is not None:
                     self.board.reopen(arrival.jid)
             return None
+        self._submitted[arrival.jid] = arrival.batch.n
         self.samples_total += arrival.batch.n
         self._timing.pi2_s += self.clock() - started
         self._timing.rollout_s += arrival.rollout_s
@@ -570,6 +639,68 @@ class Learner:
         if self.algo.done:
             self.done_event.set()
         return report
+
+    # -- audits (compute thread) ----------------------------------------------------
+    def _settle(self, dispute: _Dispute) -> _Arrival | None:
+        """Run the disputed job here and quarantine whoever disagrees with this run ->
+        the held batch if it was right; None if not (the job is redone by another)."""
+        audit = dispute.audit
+        truth = self._rerun(audit.jid)
+        self.audits.refereed += 1
+        wrong = [] if same_batch(audit.arrays, truth) else [audit.original]
+        if dispute.auditor is not None and not same_batch(dispute.arrays or {}, truth):
+            wrong.append(dispute.auditor)
+        for worker in wrong:
+            self._quarantine(worker, audit.jid)
+        return None if audit.original in wrong else audit.held
+
+    def _rerun(self, jid: str) -> dict[str, np.ndarray]:
+        """Job `jid` rolled out here as a worker would: its simulator, the policy as
+        published (the arrays the workers load), its seed."""
+        from pigps.driver import execute
+        from pigps.policy import GlobalPolicy
+        from workers.tasks import make_simulator
+        from workers.wire import request_from_job
+
+        if self._referee is None:
+            options = self.config.task_options
+            if getattr(options, "step_delay_s", 0.0):  # a pause changes no sample
+                options = options.model_copy(update={"step_delay_s": 0.0})
+            vision = load_vision_weights(self.run_dir) if self.vision_digest else None
+            self._referee = make_simulator(self.config.task, options, vision and vision[0])
+        pol = self.config.algorithm.policy
+        policy = GlobalPolicy.for_task(self._referee.spec, pol.hidden, pol.time_input)
+        policy.load_arrays(self.algo.policy.to_arrays())
+        job = self._jobs[jid]
+        return execute(self._referee, request_from_job(job, self._referee.spec), policy).to_arrays()
+
+    def _quarantine(self, worker: str, jid: str) -> None:
+        """Give `worker` no more jobs, and redo every job of this round it ran."""
+        with self._lock:
+            self.quarantined.add(worker)
+            board = self.board
+            if board is not None:
+                board.worker_lost(worker)
+            self.audits.worker_lost(worker)
+            theirs = [j for j, w in self._sources.items() if w == worker]
+            for j in theirs:
+                del self._sources[j]
+                if self.audits.get(j) is not None:
+                    self.audits.close(j)
+        for j in theirs:
+            if j in self._submitted:
+                self.algo.retract(self._jobs[j].instance)
+                self.samples_total -= self._submitted.pop(j)
+            with self._lock:
+                if self.board is not None:
+                    self.board.reopen(j)
+        log.error(
+            "worker %s quarantined: its batch of %s differs from the learner's own run of the "
+            "job; it gets no more jobs, and its %d job(s) of this round are redone",
+            worker,
+            jid,
+            len(theirs),
+        )
 
     def _check_divergence(self) -> None:
         service = self.config.service

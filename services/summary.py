@@ -28,6 +28,11 @@ def status_text(st: Status) -> str:
         f"last success rate: {success}; {st.samples_total} samples, {st.samples_per_s:.1f}/s\n"
         f"rejected messages: {st.rejected or 'none'}"
         + (f"\nwarning: {st.warning}" if st.warning else "")
+        + (
+            f"\nquarantined (an audit proved them wrong): {', '.join(st.quarantined)}"
+            if st.quarantined
+            else ""
+        )
     )
 
 

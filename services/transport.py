@@ -145,8 +145,9 @@ def fetch_status(
 def query_status(
     session: zenoh.Session, keys: Keys, timeout: float, verifier: Verifier | None = None
 ) -> Status | None:
-    """The first status reply; checked with `verifier` when given (without one, a
-    status is shown as the learner's unverified: it changes nothing)."""
+    """The first status reply; checked with `verifier` when given. Without one it is
+    shown unverified, signed or not (it changes nothing): `pigps status` without
+    credentials, or a learner of another version refusing the request."""
     payload = encode(StatusRequest(run_id=keys.run_id))
     for reply in session.get(keys.status, payload=payload, timeout=timeout):
         if reply.ok is not None:
@@ -155,9 +156,9 @@ def query_status(
             if verifier is not None:
                 msg = verifier.open(data, expect, keys.run_id)
             else:
-                envelope = decode(data, (Signed,), keys.run_id)
-                assert isinstance(envelope, Signed)
-                msg = decode(envelope.body, expect, keys.run_id)
+                msg = decode(data, (*expect, Signed), keys.run_id)
+                if isinstance(msg, Signed):
+                    msg = decode(msg.body, expect, keys.run_id)
             if isinstance(msg, ErrorReply):
                 raise StatusRefused(msg.reason)
             assert isinstance(msg, Status)

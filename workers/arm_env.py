@@ -160,7 +160,13 @@ class ArmTask(ABC):
         """l(x_t, u_t) of N samples at once.  readings: [N, R], U: [N, dU] -> [N]."""
 
     def implausible(
-        self, params: np.ndarray, X: np.ndarray, U: np.ndarray, costs: np.ndarray, success
+        self,
+        params: np.ndarray,
+        X: np.ndarray,
+        U: np.ndarray,
+        costs: np.ndarray,
+        success,
+        O: np.ndarray | None = None,
     ) -> list[str]:
         """What of a batch claimed for this task no rollout of it produces (the learner's
         check of a worker's batch; empty if nothing). X: [N, T, dX], U: [N, T, dU],

@@ -78,15 +78,23 @@ class PointMass:
         return SampleBatch(X=X, U=U, O=O, costs=costs, success=final_dist < cfg.success_distance)
 
     def implausible(
-        self, goal: np.ndarray, X: np.ndarray, U: np.ndarray, costs: np.ndarray, success
+        self,
+        goal: np.ndarray,
+        X: np.ndarray,
+        U: np.ndarray,
+        costs: np.ndarray,
+        success,
+        O: np.ndarray | None = None,
     ) -> list[str]:
         """What of a batch claimed for `goal` these dynamics do not give (empty if
-        nothing): the states, costs and successes are recomputed from the actions.
-        X: [N, T, 4], U: [N, T, 2], costs: [N, T], success: [N]."""
+        nothing): the states, observations, costs and successes are recomputed from the
+        actions. X: [N, T, 4], U: [N, T, 2], costs: [N, T], success: [N], O: [N, T, 6]."""
         replayed = self.rollout(goal, _Replay(U), np.zeros_like(U))
+        O = replayed.O if O is None else O
         why = []
         for name, claimed, true in (
             ("states", X, replayed.X),
+            ("observations", O, replayed.O),
             ("costs", costs, replayed.costs),
             ("successes", success, replayed.success),
         ):

@@ -1,0 +1,105 @@
+"""Audited rollouts: a worker that sends batches of the wrong noise (physically
+consistent, so no plausibility check sees it) is caught by another worker's run of the
+same job, settled by the learner's own run, quarantined, and its jobs redone."""
+
+import threading
+
+import numpy as np
+
+from services.audit import Audit, Audits, audit_id, audited_id, choose, same_batch
+from services.inprocess import LocalLink, train_local
+from services.learner import Learner
+from tests.conftest import small_config
+from workers.worker import Worker
+
+
+class WrongNoise(Worker):
+    """A test build of the worker with a fault: it rolls out every job with the next
+    seed's noise, and submits it as the job's."""
+
+    def _serve(self, job, stop):
+        super()._serve(job.model_copy(update={"seed": job.seed + 1}), stop)
+
+
+def _train(learner: Learner, workers: list[Worker]) -> None:
+    stop = threading.Event()
+    threads = [threading.Thread(target=w.run, args=(stop,)) for w in workers]
+    for t in threads:
+        t.start()
+    try:
+        learner.run(threading.Event())
+    finally:
+        stop.set()
+        for t in threads:
+            t.join(timeout=60)
+
+
+def test_a_worker_with_wrong_batches_is_quarantined_and_the_run_equals_a_clean_one(tmp_path):
+    config = small_config("service.audit_fraction=1")
+    learner = Learner(config, tmp_path / "audited")
+    key = learner.public_key
+    pool = [Worker(LocalLink(learner, w), config.run_id, w, key) for w in ("w0", "w1")]
+    pool.append(WrongNoise(LocalLink(learner, "liar"), config.run_id, "liar", key))
+    _train(learner, pool)
+    assert learner.algo.done
+    assert learner.quarantined == {"liar"}
+    assert learner.audits.refereed >= 1 and learner.audits.run >= 1
+    assert "liar" in learner.status().quarantined
+    clean, _ = train_local(small_config("service.audit_fraction=0"), tmp_path / "clean")
+    assert learner.samples_total == clean.samples_total
+    assert [r.mean_cost for r in learner.reports] == [r.mean_cost for r in clean.reports]
+    ours, theirs = learner.algo.policy.to_arrays(), clean.algo.policy.to_arrays()
+    for name in theirs:
+        np.testing.assert_array_equal(ours[name], theirs[name], err_msg=name)
+
+
+def test_honest_workers_agree_with_each_other_and_with_the_learner(tmp_path):
+    config = small_config("service.audit_fraction=1")
+    learner = Learner(config, tmp_path)
+    key = learner.public_key
+    _train(learner, [Worker(LocalLink(learner, w), config.run_id, w, key) for w in ("a", "b")])
+    assert learner.algo.done and learner.quarantined == set()
+    assert learner.audits.run == sum(r.samples for r in learner.reports) // 8
+    assert learner.audits.refereed == 0
+
+
+def test_a_lone_worker_is_audited_by_the_learner_itself(tmp_path):
+    config = small_config("service.audit_fraction=1")
+    learner = Learner(config, tmp_path)
+    liar = WrongNoise(LocalLink(learner, "liar"), config.run_id, "liar", learner.public_key)
+    stop = threading.Event()
+    serving = threading.Thread(target=liar.run, args=(stop,))
+    serving.start()
+    try:
+        while "liar" not in learner.quarantined:
+            learner.step(timeout=0.1)
+    finally:
+        stop.set()
+        serving.join(timeout=60)
+    assert learner.audits.refereed == 1 and learner.audits.run == 0
+    assert learner.samples_total == 0  # nothing of its was used
+
+
+def test_the_audited_jobs_are_drawn_from_the_seed():
+    jids = [f"it0:inst{i}" for i in range(1000)]
+    drawn = choose(jids, 0.05, (0, 3, 0))
+    assert drawn == choose(list(reversed(jids)), 0.05, (0, 3, 0))
+    assert 20 < len(drawn) < 80 and drawn != choose(jids, 0.05, (0, 4, 0))
+    assert choose(jids, 0.0, (0, 0, 0)) == set() and choose(jids, 1.0, (0, 0, 0)) == set(jids)
+    assert audited_id(audit_id("it1:r1:inst2")) == "it1:r1:inst2" and audited_id("it1") is None
+
+
+def test_batches_are_compared_bit_for_bit_and_an_audit_goes_to_another_worker():
+    a = {"X": np.zeros((2, 3)), "success": np.zeros(2, bool)}
+    assert same_batch(a, {k: v.copy() for k, v in a.items()})
+    assert not same_batch(a, {"X": a["X"] + 1e-300, "success": a["success"]})
+    assert not same_batch(a, {"X": np.zeros((3, 2)), "success": a["success"]})
+    audits = Audits(lease_s=10)
+    audits.hold(Audit("it0:inst0", b"job", "w0", None, a, queued_at=0.0))
+    assert audits.lease("w0", 1.0) is None  # never its own batch's
+    assert audits.lease("w1", 1.0) == b"job" and audits.lease("w2", 2.0) is None
+    assert audits.lease("w2", 11.5) == b"job"  # w1's lease ran out
+    assert audits.unattended(12.0, {"w0"}, wait_s=60) == []  # leased to w2
+    audits.worker_lost("w2")
+    assert [x.jid for x in audits.unattended(12.0, {"w0"}, wait_s=60)] == ["it0:inst0"]
+    assert audits.unattended(12.0, {"w0", "w3"}, wait_s=60) == []  # w3 may take it
