@@ -1,6 +1,6 @@
 """The whole state-based door run through the service: wall-clock and where it went.
 
-Run: python -m benchmarks.bench_door_run [--workers 2]
+Run: python -m benchmarks.bench_door_run [--workers 2] [--audits 0,0.05,0.2]
 
 `pigps train door --workers 2` in a fresh run directory: 2 initialisation + 5 global
 iterations of 5 poses x 10 samples (the paper's 350-rollout budget). Reported: the
@@ -10,6 +10,10 @@ and its split into rollouts (worker time / workers), PI² steps, supervised fits
 learner waiting. Target: <= 60 s on a 2-core machine. Absolute times depend on the
 host, so it also prints the host's raw `mj_step` speed on the door (the development
 machine's quiet reference: ~4,400 control steps/s), measured before the run.
+
+`--audits F1,F2,...` runs it once per `service.audit_fraction` (same seed, one after the
+other) and prints each run's audit rollouts and wall-clock against the first's: the cost
+of audited rollouts (docs/reliability.md#threat-model).
 """
 
 from __future__ import annotations
@@ -34,26 +38,16 @@ def _host_speed() -> float:
     return max(raw_steps_per_s(task, U) for _ in range(3))
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--workers", type=int, default=2)
-    args = parser.parse_args()
-    host = _host_speed()
+def _train(workers: int, *settings: str) -> tuple[list[dict], float]:
+    """`pigps train door` in a fresh directory -> its metrics rows and the whole time."""
     run_dir = Path(tempfile.mkdtemp()) / "door"
     start = time.perf_counter()
+    overrides = [arg for setting in settings for arg in ("--set", setting)]
     subprocess.run(
         [
-            sys.executable,
-            "-m",
-            "services.cli",
-            "train",
-            "door",
-            "--workers",
-            str(args.workers),
-            "--run-dir",
-            str(run_dir),
-            "--log-level",
-            "WARNING",
+            *(sys.executable, "-m", "services.cli", "train", "door", "--no-evaluate"),
+            *("--workers", str(workers), "--run-dir", str(run_dir), "--log-level", "WARNING"),
+            *overrides,
         ],
         check=True,
         stdout=subprocess.DEVNULL,
@@ -61,7 +55,32 @@ def main() -> None:
     )
     total = time.perf_counter() - start
     with (run_dir / "metrics.csv").open() as fh:
-        rows = list(csv.DictReader(fh))
+        return list(csv.DictReader(fh)), total
+
+
+def compare_audits(fractions: list[float], workers: int) -> None:
+    base = None
+    for fraction in fractions:
+        rows, _ = _train(workers, f"service.audit_fraction={fraction}")
+        jobs = sum(int(float(r["samples"])) for r in rows) // 10  # 10 samples a job
+        audits = sum(int(float(r["audit_jobs"])) + int(float(r["audit_settled"])) for r in rows)
+        wall = sum(float(r["wall_s"]) for r in rows)
+        base = base or wall
+        print(
+            f"audit_fraction {fraction:g}: {jobs} jobs + {audits} audit rollouts "
+            f"({audits / jobs:.1%} more), training wall-clock {wall:.1f} s ({wall / base:.2f}x)"
+        )
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--audits", type=str, default="", help="audit fractions, e.g. 0,0.05")
+    args = parser.parse_args()
+    if args.audits:
+        return compare_audits([float(f) for f in args.audits.split(",")], args.workers)
+    host = _host_speed()
+    rows, total = _train(args.workers)
 
     def col(name: str) -> float:
         return sum(float(r[name]) for r in rows)

@@ -30,6 +30,10 @@ def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
         if not isinstance(overlay, dict):
             raise ValueError(f"credentials file {settings.credentials_file}: not a JSON map")
         for key, value in overlay.items():
+            auth = value if key == "transport/auth/usrpwd" and isinstance(value, dict) else {}
+            if "dictionary_file" in auth:  # relative to the file: a bundle may be moved
+                path = settings.credentials_file.parent / str(auth["dictionary_file"])
+                value = {**auth, "dictionary_file": str(path.resolve())}
             conf.insert_json5(key, json.dumps(value))
     return conf
 

@@ -202,7 +202,7 @@ def make_bundle(out: Path, workers: Iterable[str], rotate: Iterable[str] = ()) -
         if worker in workers or worker in rotate or not (out / f"worker-{worker}.json").exists():
             _write_private(out / f"worker-{worker}.json", client(worker))
     access = {
-        "transport/auth/usrpwd": {"dictionary_file": str((out / USERS).resolve())},
+        "transport/auth/usrpwd": {"dictionary_file": USERS},  # beside this file
         "access_control": _rules(known),
     }
     _write_private(out / ACCESS, json.dumps(access, indent=2).encode())

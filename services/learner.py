@@ -123,6 +123,8 @@ class _Timing:
     started: float
     pi2_s: float = 0.0
     rollout_s: float = 0.0  # summed over workers, as they report it
+    audits_run: int = 0  # the counts of `Audits` when the iteration opened
+    audits_refereed: int = 0
 
 
 class Learner:
@@ -229,7 +231,8 @@ class Learner:
 
     def _open_iteration(self) -> None:
         """Encode this iteration's policy once; open its first round."""
-        self._timing = _Timing(started=self.clock())
+        self._timing = _Timing(self.clock(), audits_run=self.audits.run)
+        self._timing.audits_refereed = self.audits.refereed
         policy_msg = PolicyUpdate(
             run_id=self.config.run_id,
             policy_version=self.algo.policy_version,
@@ -618,6 +621,9 @@ class Learner:
                 "learner_idle_s": wall - timing.pi2_s - (now - fit_started),
                 # PI²'s covariance steps shrink the exploration iteration by iteration.
                 "noise_std": noise_std,
+                # Rollouts spent on audits (services.audit): by workers, by the learner.
+                "audit_jobs": self.audits.run - timing.audits_run,
+                "audit_settled": self.audits.refereed - timing.audits_refereed,
             },
         )
         append_instances(self.run_dir, instances)

@@ -62,6 +62,7 @@ def _garbage(run_id: str) -> list[tuple[str, bytes]]:
         _batch(run_id, iteration=99, job_id="it99:inst0"),
         _batch(run_id, job_id="it0:inst77"),
         _batch(run_id, policy_version=42),
+        _batch(run_id),  # well-formed, for a real job that was never leased to mallory
         encode(JobRelease(run_id=run_id, job_id="it0:inst77", iteration=0)),
     ]
     keys = list(ENDPOINTS)
@@ -134,7 +135,7 @@ def test_hostile_client_is_rejected_and_changes_nothing(tmp_path, endpoint, capl
         "policy_version",
         "not_holder",
     ):
-        assert learner.rejected[reason] > 0, reason
+        assert learner.rejected[reason] > 0, (reason, learner.rejected)
     # The stranger's noise changed nothing: same results as an undisturbed run.
     alg = config.algorithm
     task = config.task_definition()
