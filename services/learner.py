@@ -161,6 +161,8 @@ class Learner:
         self.signer = signer or run_signer(run_dir, config.run_id)
         self.vision_digest, self._vision_bytes = self._load_vision(config, run_dir)
         self.algo = MDGPS(alg, task.spec, instances, controllers)
+        self._start = (instances, controllers)  # what a redone first iteration starts from
+        self.failed_fits = 0  # fits that raised in a row (`_redo_iteration`)
         self.limits = Limits(
             max_message_bytes=int(config.service.max_message_mb * 1024 * 1024),
             max_array_bytes=int(config.service.max_message_mb * 1024 * 1024),
@@ -604,6 +606,11 @@ class Learner:
             with self._lock:
                 self._training = False
             return None
+        except Exception:  # no batch may end the learner: redo the iteration instead
+            log.exception("the fit of iteration %d failed", self.algo.iteration)
+            self._redo_iteration()
+            return None
+        self.failed_fits = 0
         now = self.clock()
         self.reports.append(report)
         timing = self._timing
@@ -707,6 +714,26 @@ class Learner:
             jid,
             len(theirs),
         )
+
+    def _redo_iteration(self, give_up_after: int = 3) -> None:
+        """Start the iteration over from the last checkpoint (its jobs are leased again);
+        after `give_up_after` failed fits in a row, stop the run."""
+        self.failed_fits += 1
+        if self.failed_fits >= give_up_after:
+            self.warning = f"the fit failed {self.failed_fits} times in a row: run stopped"
+            log.error("run %s: %s", self.config.run_id, self.warning)
+            self.diverged = True
+            return
+        alg, spec = self.config.algorithm, self.spec
+        self.algo = MDGPS(alg, spec, *self._start)
+        arrays = load_latest(self.run_dir)
+        if arrays is not None:
+            self.algo.load_state_arrays(arrays)
+        log.warning("iteration %d is redone from its start", self.algo.iteration)
+        self._round_rows = []
+        self._open_iteration()
+        with self._lock:
+            self._training = False
 
     def _check_divergence(self) -> None:
         service = self.config.service

@@ -461,3 +461,39 @@ def test_a_worker_asking_too_fast_is_refused_unread_and_others_are_not(learner):
     assert isinstance(
         ask(learner, "jobs", JobRequest(run_id=RUN), (RolloutJob, NoJob), "flooder"), NoJob
     )
+
+
+def test_a_fit_that_fails_is_redone_and_the_run_equals_a_clean_one(tmp_path):
+    config = small_config()
+    learner = Learner(config, tmp_path / "failing")
+    real = learner.algo.finish_iteration
+    calls = []
+
+    def fails_once(**kwargs):
+        calls.append(1)
+        if len(calls) == 1:
+            raise ValueError("fit: precision has non-finite values")  # what 1e200 once did
+        return real(**kwargs)
+
+    learner.algo.finish_iteration = fails_once  # the first fit only: then a new MDGPS
+    stop = threading.Event()
+    worker = Worker(LocalLink(learner, "w0"), config.run_id, "w0", learner.public_key)
+    serving = threading.Thread(target=worker.run, args=(stop,))
+    serving.start()
+    learner.run(stop)
+    stop.set()
+    serving.join()
+    assert learner.algo.done and len(calls) == 1 and learner.failed_fits == 0
+    clean, _ = train_local(config, tmp_path / "clean", workers=1)
+    assert [r.mean_cost for r in learner.reports] == [r.mean_cost for r in clean.reports]
+
+
+def test_a_fit_that_always_fails_stops_the_run_after_three_tries(tmp_path, monkeypatch):
+    from pigps.mdgps import MDGPS
+
+    def broken(self, **kwargs):
+        raise ValueError("fit: precision has non-finite values")
+
+    monkeypatch.setattr(MDGPS, "finish_iteration", broken)
+    learner, _ = train_local(small_config(), tmp_path, workers=1)
+    assert learner.diverged and learner.failed_fits == 3 and "fit failed 3 times" in learner.warning
