@@ -22,8 +22,8 @@ class RejectionLog:
     were not logged. A flood of forged requests leaves a few lines a minute, not one each.
 
     What a line shows is ours or validated (reasons are our codes, worker ids come from
-    key chunks checked by `proto.keys`); details are cut to 120 characters and written
-    with repr, so no sender's bytes reach the log as they are."""
+    key chunks checked by `proto.keys`); details are cut to 120 characters of plain
+    ASCII (`_plain`)."""
 
     def __init__(self, logger: logging.Logger, interval_s: float = 10.0, clock=None):
         import time
@@ -43,4 +43,13 @@ class RejectionLog:
         self._last[reason] = now
         skipped = self._unlogged.pop(reason, 0)
         more = f" (and {skipped} more since the last line)" if skipped else ""
-        self.logger.warning("rejected %s: %s %r%s", what, reason, detail.strip()[:120], more)
+        self.logger.warning("rejected %s: %s %r%s", what, reason, _plain(detail), more)
+
+
+def _plain(text: str, limit: int = 120) -> str:
+    """`text` cut to `limit` characters, all but letters, digits and plain punctuation
+    replaced by '?': a sender's bytes never reach the log as they are."""
+    return "".join(
+        c if c.isascii() and (c.isalnum() or c in " _-.:,=()[]'<>!/") else "?"
+        for c in text.strip()[:limit]
+    )

@@ -14,12 +14,20 @@ import numpy as np
 
 from pigps.driver import train_in_process
 from pigps.mdgps import MDGPS
-from proto.arrays import WireArray
+from proto.arrays import WireArray, pack_arrays
 from proto.codec import encode
 from proto.keys import Keys
-from proto.messages import ENDPOINTS, JobRelease, JobRequest, StatusRequest, TrajectoryBatch
+from proto.messages import (
+    ENDPOINTS,
+    JobRelease,
+    JobRequest,
+    PolicyUpdate,
+    StatusRequest,
+    TrajectoryBatch,
+)
 from proto.session import open_session
 from proto.settings import ZenohSettings
+from proto.signing import Signer
 from proto.version import PROTOCOL_VERSION
 from services.learner import Learner
 from tests.conftest import small_config
@@ -143,3 +151,33 @@ def test_hostile_client_is_rejected_and_changes_nothing(tmp_path, endpoint, capl
     expected = train_in_process(reference, make_simulator(config.task, {}))
     assert [r.mean_cost for r in learner.reports] == [r.mean_cost for r in expected]
     assert learner.samples_total == sum(r.samples for r in expected)
+
+
+def test_forged_policies_on_the_policy_key_are_refused_and_training_goes_on(tmp_path, endpoint):
+    config = small_config()
+    learner = Learner(config, tmp_path)
+    poisoned = {k: v + 3 if ".bias" in k else v for k, v in learner.algo.policy.to_arrays().items()}
+    impostor = Signer.generate(config.run_id)
+
+    def forge() -> None:  # an unsigned and a wrongly signed copy of each version, +3 biases
+        with open_session(ZenohSettings(connect=[endpoint])) as attacker:
+            publisher = attacker.declare_publisher(Keys(config.run_id).policy)
+            while not learner.algo.done:
+                update = PolicyUpdate(
+                    run_id=config.run_id,
+                    policy_version=learner.algo.policy_version,
+                    iteration=learner.algo.iteration,
+                    arrays=pack_arrays(poisoned),
+                )
+                publisher.put(encode(update))
+                publisher.put(impostor.seal(update))
+                time.sleep(0.005)
+
+    stats = train_over_zenoh(
+        learner, ZenohSettings(listen=[endpoint]), ZenohSettings(connect=[endpoint]), during=forge
+    )
+    assert sum(s.refused_policies for s in stats) > 0
+    alg, task = config.algorithm, config.task_definition()
+    reference = MDGPS(alg, task.spec, task.fixed_instances, task.initial_controllers)
+    expected = train_in_process(reference, make_simulator(config.task, {}))
+    assert [r.mean_cost for r in learner.reports] == [r.mean_cost for r in expected]

@@ -497,3 +497,21 @@ def test_a_fit_that_always_fails_stops_the_run_after_three_tries(tmp_path, monke
     monkeypatch.setattr(MDGPS, "finish_iteration", broken)
     learner, _ = train_local(small_config(), tmp_path, workers=1)
     assert learner.diverged and learner.failed_fits == 3 and "fit failed 3 times" in learner.warning
+
+
+def test_rejections_are_logged_once_per_reason_per_interval_in_plain_text(caplog):
+    import logging
+
+    from services.logs import RejectionLog
+
+    clock = Clock()
+    rejections = RejectionLog(logging.getLogger("pigps.test"), interval_s=10, clock=clock)
+    with caplog.at_level(logging.WARNING, logger="pigps.test"):
+        for i in range(1000):
+            rejections.note("jobs request", "unknown_kind", f"'evil\n\x1b[31m{i}'")
+            clock.now += 0.05  # 50 s in all
+        rejections.note("jobs request", "schema", "x")
+    lines = [r.getMessage() for r in caplog.records]
+    assert len(lines) == 6 and sum("unknown_kind" in line for line in lines) == 5
+    assert "(and 199 more since the last line)" in lines[1]
+    assert all("\x1b" not in line and "\n" not in line for line in lines)
