@@ -390,12 +390,6 @@ class Learner:
                 return ack("rejected", "unknown_job")
             if msg.policy_version != job.policy_version:
                 return ack("rejected", "policy_version")
-            try:
-                arrays = batch_arrays(
-                    msg, job.n_samples, self.spec.T, self.spec.dX, self.spec.dU, self.spec.dO
-                )
-            except ValueError as exc:
-                return ack("rejected", f"bad_arrays: {exc}")
             audit = self.audits.get(jid) if audited else None
             if audited and audit is None:
                 return ack("duplicate", "stale: audit already settled")
@@ -403,15 +397,9 @@ class Learner:
                 return ack("rejected", "not_holder: the audit is leased to another worker")
             if not audited and not board.held_by(jid, worker):
                 return ack("rejected", "not_holder: the job was never leased to this worker")
-            absurd = implausible(arrays)
-            if absurd:
-                return ack("rejected", f"implausible_values: {absurd}")
-            params = job.params.numpy().astype(np.float64)
-            impossible = self.physics.implausible(
-                params, arrays["X"], arrays["U"], arrays["costs"], arrays["success"], arrays["O"]
-            )
-            if impossible:
-                return ack("rejected", f"impossible: {'; '.join(impossible)}")
+            arrays, why = self._judge(msg, job)
+            if arrays is None:
+                return ack("rejected", why)
             if audit is not None:  # the same job run again: it must be the same batch
                 self.audits.close(jid)
                 self.audits.run += 1
@@ -444,6 +432,24 @@ class Learner:
                 self._inbox.put(arrival)
         self.last_accept_at = self.clock()
         return ack("accepted")
+
+    def _judge(self, msg: TrajectoryBatch, job: RolloutJob) -> tuple[dict | None, str]:
+        """The batch's arrays if they may be a rollout of `job`; else None and why."""
+        try:
+            arrays = batch_arrays(
+                msg, job.n_samples, self.spec.T, self.spec.dX, self.spec.dU, self.spec.dO
+            )
+        except ValueError as exc:
+            return None, f"bad_arrays: {exc}"
+        absurd = implausible(arrays)
+        if absurd:
+            return None, f"implausible_values: {absurd}"
+        X, U, O, costs, success = (arrays[k] for k in ("X", "U", "O", "costs", "success"))
+        params = job.params.numpy().astype(np.float64)
+        impossible = self.physics.implausible(params, X, U, costs, success, O)
+        if impossible:
+            return None, f"impossible: {'; '.join(impossible)}"
+        return arrays, ""
 
     def _give_back(self, msg: JobRelease, worker: str) -> Ack:
         """Re-queue a job its holder returns unrun: `accepted` if it held the lease,

@@ -137,11 +137,10 @@ def test_hostile_client_is_rejected_and_changes_nothing(tmp_path, endpoint, capl
         "run_id",
         "schema",
         "unexpected_kind",
-        "bad_arrays",
         "future_iteration",
         "unknown_job",
         "policy_version",
-        "not_holder",
+        "not_holder",  # its misshapen batches too: who sends is checked before what
     ):
         assert learner.rejected[reason] > 0, (reason, learner.rejected)
     # The stranger's noise changed nothing: same results as an undisturbed run.
