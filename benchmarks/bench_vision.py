@@ -1,13 +1,15 @@
 """A camera job against a state job: one 10-sample door job (100 steps) on one core.
 
-Run: python -m benchmarks.bench_vision [--samples 10 --repeats 3 --height 64 --width 80]
+Run: python -m benchmarks.bench_vision [--samples 10 --repeats 7 --height 64 --width 80]
 
 Both jobs roll out the same noisy global policy (the door preset's 2 x 128 network) on
 the same pose; the camera job renders the 10 samples every control step and runs the
 vision layers on the batch (pigps.vision, random weights: the speed does not depend on
-them). Printed: the seconds of each job (the mean of the repeats, after one to warm
-up), the camera job's split into physics, rendering, the vision layers and the policy,
-the ratio camera / state; labelled pre-training images rendered per second on one
+them). Printed: the seconds of each job (the median of the repeats, the two jobs run
+alternately, after one of each to warm up), the camera job's split into physics,
+rendering, the vision layers and the policy, the ratio camera / state, with the vision
+layers in float32 (the default) and, where the processor has it natively, in bfloat16
+(task option `vision_precision`); labelled pre-training images rendered per second on one
 core; the bytes of one job on the wire with the feature points (as sent) against raw
 images.
 """
@@ -15,6 +17,7 @@ images.
 from __future__ import annotations
 
 import argparse
+import statistics
 import time
 
 import numpy as np
@@ -23,7 +26,7 @@ import torch
 import workers  # noqa: F401 - the GL backend, before mujoco
 from pigps.actors import policy_actor
 from pigps.policy import GlobalPolicy
-from pigps.vision import FeatureNet
+from pigps.vision import FeatureNet, inference_dtype
 from proto.arrays import WireArray
 from proto.codec import encode
 from proto.messages import TrajectoryBatch
@@ -89,22 +92,44 @@ def wire_bytes(batch, raw_images: bool, height: int, width: int) -> int:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--samples", type=int, default=10)
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--height", type=int, default=64)
     parser.add_argument("--width", type=int, default=80)
     args = parser.parse_args()
     torch.set_num_threads(1)  # as a worker runs it: one core
 
     state_task = DoorTask()
-    state_s, _ = job_seconds(state_task, args.samples, args.repeats)
-    camera_task = DoorTask()
-    camera_task.use_vision(Eyes(camera_task, FeatureNet(), args.height, args.width))
-    camera_s, camera = job_seconds(camera_task, args.samples, args.repeats)
-    print(f"{args.samples}-sample door job, {args.height}x{args.width}, one core:")
-    print(f"  state-based  {state_s:6.2f} s")
-    print(f"  camera       {camera_s:6.2f} s  ({camera_s / state_s:.1f}x)")
-    for part, seconds in camera["split"].items():
-        print(f"    {part:<22} {seconds:6.2f} s")
+    precisions = ["float32"]
+    if inference_dtype("auto") == torch.bfloat16:
+        precisions.append("bfloat16")
+    camera_tasks = {}
+    for precision in precisions:
+        camera_tasks[precision] = task = DoorTask()
+        task.use_vision(Eyes(task, FeatureNet(), args.height, args.width, precision=precision))
+    # The jobs alternate, `repeats` times: this machine's speed drifts by tens of per
+    # cent over a minute, which a ratio of jobs run far apart would carry.
+    state_runs, camera_runs = [], {p: [] for p in precisions}
+    for _ in range(args.repeats):
+        state_runs.append(job_seconds(state_task, args.samples, 1))
+        for precision, task in camera_tasks.items():
+            camera_runs[precision].append(job_seconds(task, args.samples, 1))
+    state_s = statistics.median(r[0] for r in state_runs)
+    print(
+        f"{args.samples}-sample door job, {args.height}x{args.width}, one core "
+        f"(medians of {args.repeats}):"
+    )
+    print(f"  state-based          {state_s:6.2f} s")
+    for precision, runs in camera_runs.items():
+        camera_s = statistics.median(r[0] for r in runs)
+        ratios = [c[0] / st[0] for st, c in zip(state_runs, runs, strict=True)]
+        print(
+            f"  camera, {precision:<9}    {camera_s:6.2f} s  ({camera_s / state_s:.1f}x; "
+            f"{min(ratios):.1f}x-{max(ratios):.1f}x pair by pair)"
+        )
+        for part in runs[0][1]["split"]:
+            seconds = statistics.median(r[1]["split"][part] for r in runs)
+            print(f"    {part:<22} {seconds:6.2f} s")
+    camera = camera_runs["float32"][-1][1]
 
     with Camera(state_task.model, args.height, args.width) as cam:
         start = time.perf_counter()

@@ -76,11 +76,15 @@ class FeatureNet(nn.Module):
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         return spatial_soft_argmax(self.maps(images), self.log_temperature.exp())
 
-    def freeze(self) -> FeatureNet:
-        """No more gradients into the vision layers (the paper's frozen conv layers)."""
+    def freeze(self, precision: str = "float32") -> FeatureNet:
+        """No more gradients into the vision layers (the paper's frozen conv layers); the
+        weights channels-last, as `to_tensor`'s images are (the same numbers, ~20% faster
+        a forward on one core), in `precision` (`inference_dtype`): nets frozen alike
+        compute the same features."""
         for p in self.parameters():
             p.requires_grad_(False)
-        return self.eval()
+        dtype = inference_dtype(precision)
+        return self.to(dtype=dtype, memory_format=torch.channels_last).eval()
 
     def digest(self) -> str:
         """A content hash of the weights (sha256 of their bytes in a fixed order): the
@@ -92,7 +96,9 @@ class FeatureNet(nn.Module):
         return h.hexdigest()
 
     def to_arrays(self) -> dict[str, np.ndarray]:
-        return {k: v.detach().cpu().numpy().copy() for k, v in self.state_dict().items()}
+        return {
+            k: v.detach().cpu().contiguous().numpy().copy() for k, v in self.state_dict().items()
+        }
 
     def load_arrays(self, arrays: dict[str, np.ndarray]) -> None:
         """Load `to_arrays` output; ValueError on a missing, extra, misshapen or non-finite
@@ -125,6 +131,25 @@ def to_tensor(frames: np.ndarray, device: torch.device | str = "cpu") -> torch.T
     return t.contiguous(memory_format=torch.channels_last)
 
 
+def inference_dtype(precision: str, device: torch.device | None = None) -> torch.dtype:
+    """float32 or bfloat16 for `precision` (auto: bfloat16 where `device`, the default
+    one if None, computes it natively: a CPU with AVX512-BF16/AMX, a recent GPU)."""
+    if precision == "float32":
+        return torch.float32
+    if precision == "bfloat16":
+        return torch.bfloat16
+    if precision != "auto":
+        raise ValueError(f"precision is auto, float32 or bfloat16, not {precision!r}")
+    device = device or default_device()
+    if device.type == "cuda":
+        native = torch.cuda.is_bf16_supported()
+    else:
+        native = (
+            torch.backends.mkldnn.is_available() and torch.ops.mkldnn._is_mkldnn_bf16_supported()
+        )
+    return torch.bfloat16 if native else torch.float32
+
+
 def default_device() -> torch.device:
     """CUDA when present; everything works on the CPU."""
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -133,9 +158,10 @@ def default_device() -> torch.device:
 @torch.inference_mode()
 def features(net: FeatureNet, frames: np.ndarray, batch: int = 64) -> np.ndarray:
     """The frozen net's feature points of frames [B, H, W, 3] uint8 -> [B, 64] float32."""
-    device = next(net.parameters()).device
+    weights = next(net.parameters())
     out = [
-        net(to_tensor(frames[i : i + batch], device)).cpu() for i in range(0, len(frames), batch)
+        net(to_tensor(frames[i : i + batch], weights.device).to(weights.dtype)).float().cpu()
+        for i in range(0, len(frames), batch)
     ]
     return torch.cat(out).numpy() if out else np.zeros((0, 2 * FEATURE_MAPS), np.float32)
 

@@ -14,6 +14,7 @@ from contextlib import contextmanager
 
 if not os.environ.get("MUJOCO_GL"):  # unset or empty (an empty one is inherited here)
     os.environ["MUJOCO_GL"] = "egl"
+os.environ.setdefault("LP_NUM_THREADS", "0")  # as workers/__init__.py says why
 
 import mujoco
 import numpy as np

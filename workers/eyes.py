@@ -38,6 +38,7 @@ class Eyes:
 
     head: the pose head of pre-training ([64] -> [18], metres), needed only with
     relative points. The first image's features are taken at t = 0 of each rollout.
+    precision: the vision layers' number format (`pigps.vision.inference_dtype`).
     """
 
     def __init__(
@@ -47,11 +48,13 @@ class Eyes:
         height: int,
         width: int,
         head: torch.nn.Linear | None = None,
+        precision: str = "float32",
     ):
         if task.relative_points and head is None:
             raise ValueError("relative points from the camera need the pose head")
         self.task = task
-        self.net = net.freeze().to(default_device())  # the batched CNN on CUDA when present
+        # The batched CNN on CUDA when present, in the run's precision (bfloat16 where native).
+        self.net = net.to(default_device()).freeze(precision)
         self.head = head
         self.camera = Camera(task.model, height, width)
         self.timing = EyesTiming()

@@ -69,7 +69,8 @@ def make_simulator(
         from workers.eyes import Eyes, load_vision
 
         net, head = load_vision(dict(vision))
-        sim.use_vision(Eyes(sim, net, chosen.camera_height, chosen.camera_width, head))
+        size = (chosen.camera_height, chosen.camera_width)
+        sim.use_vision(Eyes(sim, net, *size, head, precision=chosen.vision_precision))
     return sim
 
 

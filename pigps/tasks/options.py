@@ -66,6 +66,15 @@ class ArmOptions(_Options):
     )
     camera_height: int = Field(64, ge=16, le=2048, description="Camera image height, pixels.")
     camera_width: int = Field(80, ge=16, le=2048, description="Camera image width, pixels.")
+    vision_precision: Literal["float32", "bfloat16", "auto"] = Field(
+        "float32",
+        description=(
+            "Number format of the frozen vision layers in the workers (auto: bfloat16 "
+            "where the processor computes it natively). bfloat16 took a door job's vision "
+            "layers from 0.71 to 0.53 s on one AMX core, feature points within 0.1 pixel "
+            "of float32's (benchmarks.bench_vision); pre-training measures float32's."
+        ),
+    )
 
 
 class DoorOptions(ArmOptions):

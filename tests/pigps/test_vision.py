@@ -77,3 +77,22 @@ def test_frozen_vision_layers_are_bit_unchanged_by_training_on_top_of_them():
         loss.backward()
         opt.step()
     assert net.digest() == before
+
+
+def test_bfloat16_vision_layers_place_the_points_within_a_fifth_of_a_pixel_of_float32():
+    import copy
+
+    from pigps.vision import features, inference_dtype
+
+    net = FeatureNet()
+    images = (np.random.default_rng(3).random((6, 64, 80, 3)) * 255).astype(np.uint8)
+    exact = features(copy.deepcopy(net).freeze("float32"), images)
+    fast = features(copy.deepcopy(net).freeze("bfloat16"), images)
+    assert fast.dtype == np.float32 and fast.shape == exact.shape
+    # Coordinates span [-1, 1] over 80 pixels: a fifth of a pixel is 0.005.
+    assert 0 < np.abs(fast - exact).max() < 0.005
+    np.testing.assert_array_equal(fast, features(copy.deepcopy(net).freeze("bfloat16"), images))
+    assert inference_dtype("float32") == torch.float32
+    assert inference_dtype("auto") in (torch.float32, torch.bfloat16)
+    with pytest.raises(ValueError, match="precision"):
+        inference_dtype("float16")
