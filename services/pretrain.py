@@ -34,10 +34,12 @@ def dataset_key(config: RunConfig) -> dict:
     cam = model.camera("shoulder").id
     camera = np.concatenate([model.cam_pos[cam], model.cam_quat[cam], [model.cam_fovy[cam]]])
     v = config.vision
+    options = state_only(config.task_options).model_dump()
+    options.pop("vision_precision", None)  # how features are computed, not the images
     return {
         "format": 1,
         "task": config.task,
-        "task_options": state_only(config.task_options).model_dump(),
+        "task_options": options,
         "camera": [round(float(c), 9) for c in camera],
         "height": config.task_options.camera_height,
         "width": config.task_options.camera_width,
@@ -134,16 +136,29 @@ def pretrain_run(
     (the network and the pose head; the network's digest in its metadata), metrics.csv
     (per epoch: training loss, held-out mean error of the object's and the hand's three
     points, metres) and heldout.png -> a summary."""
+    import shutil
+
     import torch
 
     from pigps.vision import FeatureNet, default_device, pretrain
 
     data, where, reused = load_or_collect(config, data_root, workers, on_batch)
     v = config.vision
+    out = run_dir / "pretrain"
+    # The same images and settings give the same layers: a later run copies them.
+    trained = where / ("trained-" + hashlib.sha256(v.model_dump_json().encode()).hexdigest()[:16])
+    if (trained / "summary.json").exists():
+        shutil.copytree(trained, out, dirs_exist_ok=True)
+        summary = json.loads((trained / "summary.json").read_text())
+        return {
+            **summary,
+            "reused_layers": True,
+            "figure": str(out / "heldout.png"),
+            "metrics": str(out / "metrics.csv"),
+        }
     train_idx, held_idx = split(len(data["images"]), v.held_out, v.seed)
     torch.set_num_threads(max(1, os.cpu_count() or 1))  # alone on the host while it trains
     net = FeatureNet(seed=v.seed).to(default_device())
-    out = run_dir / "pretrain"
     out.mkdir(parents=True, exist_ok=True)
     metrics = out / "metrics.csv"
     with metrics.open("w", newline="") as fh:
@@ -179,7 +194,7 @@ def pretrain_run(
     import matplotlib.pyplot as plt
 
     plt.close(figure)
-    return {
+    summary = {
         "images": len(data["images"]),
         "held_out": len(held_idx),
         "dataset": str(where),
@@ -187,9 +202,10 @@ def pretrain_run(
         "object_error_m": report.object_error[-1],
         "hand_error_m": report.hand_error[-1],
         "digest": net.digest(),
-        "figure": str(figure_path),
-        "metrics": str(metrics),
     }
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    shutil.copytree(out, trained, dirs_exist_ok=True)
+    return {**summary, "reused_layers": False, "figure": str(figure_path), "metrics": str(metrics)}
 
 
 def plot_held_out(config: RunConfig, net, head, images: np.ndarray, labels: np.ndarray, n: int = 6):

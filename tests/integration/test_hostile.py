@@ -12,27 +12,32 @@ import time
 import msgpack
 import numpy as np
 
-from pigps.driver import train_in_process
+from pigps.driver import execute, train_in_process
 from pigps.mdgps import MDGPS
 from proto.arrays import WireArray, pack_arrays
 from proto.codec import encode
 from proto.keys import Keys
 from proto.messages import (
     ENDPOINTS,
+    Ack,
     JobRelease,
     JobRequest,
     PolicyUpdate,
+    RolloutJob,
+    Status,
     StatusRequest,
     TrajectoryBatch,
 )
 from proto.session import open_session
 from proto.settings import ZenohSettings
-from proto.signing import Signer
+from proto.signing import Signer, Verifier
 from proto.version import PROTOCOL_VERSION
 from services.learner import Learner
+from services.transport import LearnerServer
 from tests.conftest import small_config
 from tests.integration.conftest import train_over_zenoh
 from workers.tasks import make_simulator
+from workers.wire import request_from_job
 
 
 def _batch(run_id: str, **override) -> bytes:
@@ -170,13 +175,65 @@ def test_forged_policies_on_the_policy_key_are_refused_and_training_goes_on(tmp_
                 )
                 publisher.put(encode(update))
                 publisher.put(impostor.seal(update))
+                forging.set()  # the workers start once the forgeries flow
                 time.sleep(0.005)
 
+    forging = threading.Event()
     stats = train_over_zenoh(
-        learner, ZenohSettings(listen=[endpoint]), ZenohSettings(connect=[endpoint]), during=forge
+        learner,
+        ZenohSettings(listen=[endpoint]),
+        ZenohSettings(connect=[endpoint]),
+        during=forge,
+        workers_start=forging,
     )
     assert sum(s.refused_policies for s in stats) > 0
     alg, task = config.algorithm, config.task_definition()
     reference = MDGPS(alg, task.spec, task.fixed_instances, task.initial_controllers)
     expected = train_in_process(reference, make_simulator(config.task, {}))
     assert [r.mean_cost for r in learner.reports] == [r.mean_cost for r in expected]
+
+
+def test_well_formed_lies_over_zenoh_are_refused_and_the_learner_trains_on(tmp_path, endpoint):
+    config = small_config()
+    learner = Learner(config, tmp_path)
+    keys = Keys(config.run_id)
+    verifier = Verifier(learner.public_key)
+    server = LearnerServer(learner, ZenohSettings(listen=[endpoint]))
+    try:
+        with open_session(ZenohSettings(connect=[endpoint])) as liar:
+
+            def ask(endpoint_name: str, sender: str, message, expect):
+                key = keys.request_key(endpoint_name, sender)
+                reply = next(iter(liar.get(key, payload=encode(message), timeout=10.0)))
+                return verifier.open(reply.ok.payload.to_bytes(), expect, config.run_id)
+
+            job = ask("jobs", "w0", JobRequest(run_id=config.run_id), (RolloutJob,))
+            release = JobRelease(run_id=config.run_id, job_id=job.job_id, iteration=0)
+            assert ask("release", "mallory", release, (Ack,)).reason == "not_holder"
+            batch = execute(
+                make_simulator("pointmass", {}),
+                request_from_job(job, learner.spec),
+                learner.algo.policy,
+            ).to_arrays()
+            batch["U"] = np.full_like(batch["U"], 1e200)
+            absurd = TrajectoryBatch(
+                run_id=config.run_id,
+                job_id=job.job_id,
+                iteration=0,
+                instance=job.instance,
+                **{k: WireArray.of(v) for k, v in batch.items()},
+            )
+            ack = ask("results", "w0", absurd, (Ack,))
+            assert ack.status == "rejected" and ack.reason.startswith("implausible_values")
+            flood = encode(JobRequest(run_id=config.run_id))
+            learner.paused = True  # the ghosts are answered 'wait': none holds a job
+            for i in range(5000):
+                list(liar.get(keys.request_key("jobs", f"ghost{i}"), payload=flood, timeout=10))
+            status = ask("status", "", StatusRequest(run_id=config.run_id), (Status,))
+            assert status.workers_total == 5001 and len(status.live_workers) == 4096
+            assert ask("release", "w0", release, (Ack,)).status == "accepted"  # redone now
+            learner.paused = False
+    finally:
+        server.close()
+    train_over_zenoh(learner, ZenohSettings(listen=[endpoint]), ZenohSettings(connect=[endpoint]))
+    assert learner.algo.done  # alive, and every job redone by honest workers

@@ -42,6 +42,14 @@ def test_pretraining_writes_weights_metrics_and_figure_and_reuses_the_images(tmp
     assert data["images"].shape == (200, 64, 80, 3) and data["labels"].shape == (200, 18)
     assert reused and where == Path(summary["dataset"])
     assert json.loads((where / "counts.json").read_text()) == {"objects": 150, "task": 50}
+    # Another run with the same images and settings copies the trained layers.
+    again = pretrain_run(config, tmp_path / "again", tmp_path / "data", workers=1)
+    assert again["reused_layers"] and not summary["reused_layers"]
+    assert again["digest"] == summary["digest"]
+    copied = tmp_path / "again" / "pretrain" / "vision.safetensors"
+    assert copied.read_bytes() == (out / "vision.safetensors").read_bytes()
+    other = pretrain_run(_config("vision.lr=0.02"), tmp_path / "lr", tmp_path / "data", 1)
+    assert not other["reused_layers"] and other["reused"]  # the images are, the layers not
     # Another camera size is other images.
     taller = _config(
         "vision.object_images=100", "vision.task_images=0", "task_options.camera_height=72"
