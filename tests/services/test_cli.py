@@ -31,6 +31,7 @@ COMMANDS = [
     "eval",
     "replay",
     "config",
+    "credentials",
     "pretrain",
     "steps",
     "rounds",
@@ -59,6 +60,10 @@ def test_every_command_has_help(command):
         (["train", "pointmass", "--set", "algorithm.epsilon=-1"], "greater"),
         (["train", "pointmass", "--set", "algorithm.nope=1"], "Extra inputs"),
         (["worker", "--id", "a/b"], "worker id"),
+        (["worker", "--id", "w1"], "a worker verifies everything the learner sends"),
+        (["worker", "--id", "w1", "--learner-key", "00ff"], "neither a file"),
+        (["credentials", "/tmp/pigps-never", "--workers", "learner"], "reserved"),
+        (["credentials", "/tmp/pigps-never", "--workers", "a/b"], "worker id"),
         (["learner", "--set", "task=nope"], "unknown task"),
         (["experiment", "single", "--cases", "nope"], "unknown cases"),
         (["experiment", "pointmass", "--seeds", "1,x"], "comma-separated"),
@@ -121,3 +126,29 @@ def test_a_config_that_names_another_task_than_train_is_refused(tmp_path):
     result = runner.invoke(app, ["train", "pointmass", "--config", str(path)])
     assert result.exit_code == 2
     assert "names task 'door', the command 'pointmass'" in _text(result.output)
+
+
+def test_credentials_are_private_and_a_rotation_changes_one_worker_s_only(tmp_path):
+    bundle = tmp_path / "creds"
+    assert runner.invoke(app, ["credentials", str(bundle), "--workers", "2"]).exit_code == 0
+    files = sorted(p.name for p in bundle.iterdir())
+    assert files == [
+        "access.json",
+        "learner-signing.pem",
+        "learner.json",
+        "learner.pub",
+        "monitor.json",
+        "users.txt",
+        "worker-worker-0.json",
+        "worker-worker-1.json",
+    ]
+    private = [p for p in bundle.iterdir() if p.name != "learner.pub"]
+    assert all(p.stat().st_mode & 0o077 == 0 for p in private)
+    before = {p.name: p.read_bytes() for p in bundle.iterdir()}
+    result = runner.invoke(app, ["credentials", str(bundle), "--rotate", "worker-1"])
+    assert result.exit_code == 0 and "2 worker(s)" in result.output
+    after = {p.name: p.read_bytes() for p in bundle.iterdir()}
+    changed = sorted(name for name in after if after[name] != before[name])
+    assert changed == ["users.txt", "worker-worker-1.json"]
+    refused = runner.invoke(app, ["credentials", str(bundle), "--rotate", "worker-9"])
+    assert refused.exit_code == 2 and "no credentials to rotate" in _text(refused.output)
