@@ -275,8 +275,14 @@ def status(
         typer.echo(f"the learner of run {cfg.run_id!r} refused the status request: {exc}", err=True)
         raise typer.Exit(1) from None
     if st is None:
+        hint = (
+            ""
+            if credentials
+            else " (a run of `pigps train` wants --credentials RUN_DIR/credentials)"
+        )
         typer.echo(
-            f"no learner of run {cfg.run_id!r} answered at {cfg.worker_zenoh.connect}", err=True
+            f"no learner of run {cfg.run_id!r} answered at {cfg.worker_zenoh.connect}{hint}",
+            err=True,
         )
         raise typer.Exit(1)
     if as_json:
