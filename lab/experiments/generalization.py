@@ -254,6 +254,7 @@ def report_data(result: dict, command: str, name: str) -> dict:
         "final_poses": result.get("final_poses", 0),
         "final_seed": result.get("final_seed"),
         "overrides": result.get("overrides") or [],
+        "camera": "task_options.observation=vision" in (result.get("overrides") or []),
         "columns": columns,
         "variants": variants,
         "figures": {"training": f"{name}_training.png", "eval": f"{name}_eval.png"},
