@@ -233,8 +233,8 @@ class Learner:
 
     def _open_iteration(self) -> None:
         """Encode this iteration's policy once; open its first round."""
-        self._timing = _Timing(self.clock(), audits_run=self.audits.run)
-        self._timing.audits_refereed = self.audits.refereed
+        audits = self.audits
+        self._timing = _Timing(self.clock(), audits_run=audits.run, audits_refereed=audits.refereed)
         policy_msg = PolicyUpdate(
             run_id=self.config.run_id,
             policy_version=self.algo.policy_version,
