@@ -7,6 +7,6 @@ import os
 if not os.environ.get("MUJOCO_GL"):  # unset or empty (an empty one is inherited here)
     os.environ["MUJOCO_GL"] = "egl"
 # Software GL (Mesa llvmpipe) rasterizes in the calling thread: one worker per core, so
-# its own raster threads only wait on the others (0.83 -> 0.36 ms a 64x80 frame here,
-# the same pixels; docs/vision.md). A GPU's EGL driver ignores it.
+# its own raster threads only wait on the others (a door job's rendering 0.74 -> 0.40 s,
+# the same pixels; docs/vision.md#cost). A GPU's EGL driver ignores it.
 os.environ.setdefault("LP_NUM_THREADS", "0")

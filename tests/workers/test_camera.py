@@ -69,3 +69,36 @@ def test_the_model_s_own_render_settings_are_put_back_for_other_renderers():
 def test_the_camera_refuses_an_absurd_size():
     with pytest.raises(ValueError, match="16-2048"):
         Camera(DoorTask().model, 8, 80)
+
+
+def test_the_rasterizer_s_thread_count_changes_no_pixel(tmp_path):
+    """workers/ has Mesa rasterize in the worker's thread (LP_NUM_THREADS=0): the frames
+    are those of its default raster threads, bit for bit."""
+    import os
+    import subprocess
+    import sys
+
+    script = (
+        "import hashlib, mujoco, numpy as np, workers\n"
+        "from workers.door import DoorTask\n"
+        "from workers.camera import Camera\n"
+        "task = DoorTask(); task.apply_instance(task.nominal)\n"
+        "cam, h = Camera(task.model), hashlib.sha256()\n"
+        "for i in range(8):\n"
+        "    d = task.new_data(task.nominal)\n"
+        "    d.qpos[:7] += np.random.default_rng(i).normal(0, 0.3, 7)\n"
+        "    mujoco.mj_forward(task.model, d)\n"
+        "    h.update(cam.frame(d).tobytes())\n"
+        "print(h.hexdigest())\n"
+    )
+    digests = {
+        threads: subprocess.run(
+            [sys.executable, "-c", script],
+            env={**os.environ, "LP_NUM_THREADS": threads},
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.strip()
+        for threads in ("0", "2")
+    }
+    assert len(digests["0"]) == 64 and digests["0"] == digests["2"]
