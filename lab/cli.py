@@ -190,9 +190,17 @@ def experiment_generalization(
     ] = 100,
     final_seed: Annotated[int, typer.Option(min=0, help="Seed of those poses.")] = FINAL_SEED,
     workers: Annotated[int, typer.Option(min=1, help="Worker processes per run.")] = 2,
+    observation: Annotated[
+        str,
+        typer.Option(
+            help="state, or vision: the policy sees the camera's feature points "
+            "(task_options.observation; the vision layers are pre-trained first)."
+        ),
+    ] = "state",
     set_: SetOpt = None,
     name: Annotated[
-        str | None, typer.Option(help="Report name (default generalization_TASK).")
+        str | None,
+        typer.Option(help="Report name (default generalization_TASK, _vision from the camera)."),
     ] = None,
     out: Annotated[Path, typer.Option(help="Where the runs go.")] = Path("runs/generalization"),
     docs: Annotated[Path, typer.Option(help="Where the table and figures go.")] = Path("docs"),
@@ -202,7 +210,13 @@ def experiment_generalization(
 
     if task not in ("door", "bottle"):
         raise typer.BadParameter(f"task must be door or bottle, got {task!r}", param_hint="TASK")
-    name = name or f"generalization_{task}"
+    if observation not in ("state", "vision"):
+        raise typer.BadParameter(
+            f"observation is state or vision, got {observation!r}", param_hint="--observation"
+        )
+    if observation == "vision":
+        set_ = ["task_options.observation=vision", *(set_ or [])]
+    name = name or f"generalization_{task}" + ("_vision" if observation == "vision" else "")
     runs_dir = out / name  # finished runs here are reused, so each report has its own
     try:
         generalization.check_final_seed(final_poses, final_seed, eval_seed)

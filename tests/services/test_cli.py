@@ -69,6 +69,7 @@ def test_every_command_has_help(command):
         (["experiment", "pointmass", "--seeds", "1,x"], "comma-separated"),
         (["experiment", "generalization", "pointmass"], "door or bottle"),
         (["experiment", "generalization", "door", "--final-seed", "2017"], "must differ"),
+        (["experiment", "generalization", "door", "--observation", "pixels"], "state or vision"),
         (["experiment", "imitation", "pointmass"], "door or bottle"),
         (["experiment", "imitation", "door", "--train-poses", "0"], "each >= 1"),
         (["experiment", "imitation", "door", "--set", "algorithm.nope=1"], "Extra inputs"),
