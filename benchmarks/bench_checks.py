@@ -11,24 +11,13 @@ bit for bit as an audit does. Times are medians of repeats, in the same run.
 
 from __future__ import annotations
 
-import statistics
-import time
-
 import numpy as np
 
 import workers  # noqa: F401 - picks the GL backend before mujoco loads
+from benchmarks.timing import median_seconds
 from pigps.actors import controller_actor
 from services.audit import same_batch
 from workers.tasks import make_simulator, physics_of
-
-
-def _median_s(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return statistics.median(times)
 
 
 def _pd(goal: np.ndarray):
@@ -47,12 +36,14 @@ def measure(task: str, rng: np.random.Generator) -> str:
     else:
         params = sim.nominal
         actor = controller_actor(sim.demonstration(params, variance=1.0))
-    rollout_s = _median_s(lambda: sim.rollout(params, actor, noise), 3)
+    rollout_s = median_seconds(lambda: sim.rollout(params, actor, noise), 3)
     b = sim.rollout(params, actor, noise)
-    check_s = _median_s(lambda: judge.implausible(params, b.X, b.U, b.costs, b.success, b.O), 20)
+    check_s = median_seconds(
+        lambda: judge.implausible(params, b.X, b.U, b.costs, b.success, b.O), 20
+    )
     arrays = b.to_arrays()
     copy = {k: v.copy() for k, v in arrays.items()}
-    compare_s = _median_s(lambda: same_batch(arrays, copy), 20)
+    compare_s = median_seconds(lambda: same_batch(arrays, copy), 20)
     return (
         f"{task:9s}: rollout {1e3 * rollout_s:8.1f} ms, plausibility check "
         f"{1e3 * check_s:6.2f} ms ({check_s / rollout_s:.1%}), bit-for-bit compare "

@@ -7,12 +7,12 @@ Prints the median time of each and their ratio, measured in the same run.
 from __future__ import annotations
 
 import argparse
-import time
 
 import numpy as np
 from scipy.optimize import minimize_scalar
 from scipy.special import logsumexp
 
+from benchmarks.timing import median_seconds
 from pigps.pi2 import cost_to_go, pi2_step, weighted_moments
 
 
@@ -34,15 +34,6 @@ def scipy_pi2_step(kbar: np.ndarray, costs: np.ndarray, epsilon: float, floor: f
     return weighted_moments(kbar, weights, floor)
 
 
-def _median_time(fn, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return float(np.median(times))
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--repeats", type=int, default=20)
@@ -51,8 +42,8 @@ def main() -> None:
     N, T, dU = 10, 100, 7
     kbar = rng.normal(size=(N, T, dU))
     costs = rng.uniform(0.0, 10.0, size=(N, T))
-    ours = _median_time(lambda: pi2_step(kbar, costs, 1.0, 1e-6), args.repeats)
-    base = _median_time(lambda: scipy_pi2_step(kbar, costs, 1.0, 1e-6), args.repeats)
+    ours = median_seconds(lambda: pi2_step(kbar, costs, 1.0, 1e-6), args.repeats)
+    base = median_seconds(lambda: scipy_pi2_step(kbar, costs, 1.0, 1e-6), args.repeats)
     k_ours = pi2_step(kbar, costs, 1.0, 1e-6).k
     k_base, _ = scipy_pi2_step(kbar, costs, 1.0, 1e-6)
     print(f"vectorised PI² step: {ours * 1e3:.2f} ms (median of {args.repeats})")

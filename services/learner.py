@@ -18,8 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
+from pigps.driver import execute
 from pigps.mdgps import MDGPS, RESUME_ONLY, IterationReport, RolloutRequest
-from pigps.policy import FitInterrupted
+from pigps.policy import FitInterrupted, GlobalPolicy
 from pigps.samples import SampleBatch
 from proto.arrays import pack_arrays
 from proto.codec import DecodeError, Limits, decode
@@ -63,8 +64,8 @@ from services.jobs import JobBoard, Outcome, job_id
 from services.logs import RejectionLog
 from services.provenance import record_environment
 from services.ratelimit import RateLimiter
-from workers.tasks import physics_of
-from workers.wire import job_from_request
+from workers.tasks import make_simulator, physics_of
+from workers.wire import job_from_request, request_from_job
 
 log = logging.getLogger("pigps.learner")
 
@@ -676,11 +677,6 @@ class Learner:
     def _rerun(self, jid: str) -> dict[str, np.ndarray]:
         """Job `jid` rolled out here as a worker would: its simulator, the policy as
         published (the arrays the workers load), its seed."""
-        from pigps.driver import execute
-        from pigps.policy import GlobalPolicy
-        from workers.tasks import make_simulator
-        from workers.wire import request_from_job
-
         if self._referee is None:
             options = self.config.task_options
             if getattr(options, "step_delay_s", 0.0):  # a pause changes no sample

@@ -29,8 +29,9 @@ if TYPE_CHECKING:
     from workers.eyes import Eyes
 
 # Joint-space PD gains of the demonstration controllers (the fixed feedback K).
-# Bounds of a plausible batch (`ArmTask.implausible`); honest door and bottle jobs stay
-# under 0.4x the actuator limits, 5 rad/s and 0.8 m.
+# Bounds of a plausible batch (`ArmTask.implausible`): far past what honest door and
+# bottle jobs reach (tests/workers/test_plausibility.py passes them) and short of what
+# breaks the fit.
 ACTION_SLACK = 10.0
 MAX_JOINT_SPEED = 50.0  # rad/s
 MAX_REACH = 2.0  # m, any hand point's coordinate from the base
