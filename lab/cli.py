@@ -13,7 +13,7 @@ from typing import Annotated
 import typer
 
 from services.cli_support import RunDirArg, SetOpt, command_line, load_run_config
-from services.eval_defaults import EVAL_POSES, EVAL_SEED, FINAL_SEED
+from services.eval_defaults import EVAL_POSES, EVAL_SEED, FINAL_SEED, check_report_seed
 from services.summary import counts_text
 
 PANEL = "Lab: the paper's experiments and diagnostics"
@@ -219,9 +219,11 @@ def experiment_generalization(
     name = name or f"generalization_{task}" + ("_vision" if observation == "vision" else "")
     runs_dir = out / name  # finished runs here are reused, so each report has its own
     try:
+        check_report_seed(eval_seed)
         generalization.check_final_seed(final_poses, final_seed, eval_seed)
+        check_report_seed(final_seed, "the other poses")
     except ValueError as exc:
-        raise typer.BadParameter(str(exc), param_hint="--final-seed") from None
+        raise typer.BadParameter(str(exc), param_hint="--eval-seed/--final-seed") from None
     result = generalization.run(
         task,
         parse_seeds(seeds),
@@ -236,6 +238,42 @@ def experiment_generalization(
     (runs_dir / "result.json").write_text(json.dumps(result))
     report = generalization.write_report(result, docs, command_line(), name, runs_dir)
     typer.echo(f"wrote {report}")
+
+
+@experiment.command("variants")
+def experiment_variants(
+    task: Annotated[str, typer.Argument(help="door or bottle.")],
+    variant: Annotated[
+        list[str],
+        typer.Option(help="'NAME: KEY=VALUE ...', repeated: the preset with these overrides."),
+    ],
+    seeds: Annotated[str, typer.Option(help="Comma-separated training seeds.")] = "0,1",
+    workers: Annotated[int, typer.Option(min=1, help="Worker processes per run.")] = 2,
+    set_: SetOpt = None,
+    name: Annotated[str | None, typer.Option(help="Report name (default variants_TASK).")] = None,
+    out: Annotated[Path, typer.Option(help="Where the runs go.")] = Path("runs/variants"),
+    docs: Annotated[Path, typer.Option(help="Where the report goes.")] = Path("docs"),
+) -> None:
+    """Variants of the preset: chosen on validation poses, reported on the test poses."""
+    from lab.experiments import variants
+
+    if task not in ("door", "bottle"):
+        raise typer.BadParameter(f"task must be door or bottle, got {task!r}", param_hint="TASK")
+    try:
+        parsed = [variants.parse_variant(v) for v in variant]
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--variant") from None
+    for v in [None, *parsed]:  # bad overrides fail here, not hours into the runs
+        load_run_config(None, [*(set_ or []), *(v.overrides if v else ())], task)
+    name = name or f"variants_{task}"
+    runs_dir = out / name
+    try:
+        result = variants.run(task, parsed, parse_seeds(seeds), runs_dir, workers, set_ or [])
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--variant") from None
+    (runs_dir / "result.json").write_text(json.dumps(result))
+    report = variants.write_report(result, docs, command_line(), name, runs_dir)
+    typer.echo(f"chose {variants.choose(result)} on the validation poses; wrote {report}")
 
 
 @experiment.command("imitation")
@@ -259,6 +297,10 @@ def experiment_imitation(
 
     if task not in ("door", "bottle"):
         raise typer.BadParameter(f"task must be door or bottle, got {task!r}", param_hint="TASK")
+    try:
+        check_report_seed(eval_seed)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--eval-seed") from None
     sizes = parse_ints(train_poses, "train poses", minimum=1)
     load_run_config(None, set_, task)  # bad overrides fail here, not in a worker process
     specs = [

@@ -23,7 +23,7 @@ from services.cli_support import (
     load_run_config,
     stop_event,
 )
-from services.eval_defaults import EVAL_POSES, EVAL_SEED
+from services.eval_defaults import EVAL_POSES, SPLITS, split_of
 
 app = typer.Typer(
     help="Path Integral Guided Policy Search as a distributed rollout service.",
@@ -308,8 +308,17 @@ def config_(
 @app.command("eval")
 def eval_(
     run_dir: RunDirArg,
-    poses: Annotated[int, typer.Option(min=1, help="Random poses of the full range.")] = EVAL_POSES,
-    seed: Annotated[int, typer.Option(min=0, help="Seed of the test poses.")] = EVAL_SEED,
+    split: Annotated[
+        str | None,
+        typer.Option(
+            help="validation: the poses that choose settings (never reported); test: the 30 "
+            "report poses (the default); others: 100 more report poses. Sets --seed."
+        ),
+    ] = None,
+    poses: Annotated[
+        int | None, typer.Option(min=1, help="Random poses of the full range (the split's).")
+    ] = None,
+    seed: Annotated[int | None, typer.Option(min=0, help="Seed of the poses, not --split.")] = None,
     iteration: Annotated[int | None, typer.Option(help="Checkpoint (default: the latest).")] = None,
     demonstrated: Annotated[bool, typer.Option(help="On the demonstrated poses instead.")] = False,
 ) -> None:
@@ -317,13 +326,22 @@ def eval_(
     from services.evaluate import evaluate
     from services.summary import eval_file_name, evaluation_text
 
+    if split is not None and seed is not None:
+        raise typer.BadParameter("give --split or --seed, not both", param_hint="--split")
+    if split is not None and split not in SPLITS:
+        raise typer.BadParameter(f"unknown split {split!r}; known: {', '.join(SPLITS)}")
+    chosen = SPLITS[split or "test"] if seed is None else None
+    seed = chosen.seed if chosen else seed
+    poses = poses or (chosen.poses if chosen else EVAL_POSES)
     try:
         result = evaluate(run_dir, poses, seed, iteration, demonstrated)
     except (FileNotFoundError, ValueError) as exc:
         raise typer.BadParameter(str(exc), param_hint="RUN_DIR") from None
+    result["split"] = None if demonstrated else split_of(seed)
     path = run_dir / eval_file_name(poses, seed, iteration, demonstrated)
     path.write_text(json.dumps(result, indent=2))
-    where = "demonstrated poses" if demonstrated else f"poses (seed {seed})"
+    name = result["split"]
+    where = "demonstrated poses" if demonstrated else f"{name or 'random'} poses (seed {seed})"
     typer.echo(evaluation_text(result, where, path, by_parameter=not demonstrated))
 
 

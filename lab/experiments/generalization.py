@@ -123,38 +123,45 @@ def train_runs(
     task: str, seeds: list[int], out: Path, workers: int, overrides: list[str]
 ) -> dict[str, list[dict]]:
     """Each variant's run per seed, trained through the service unless finished in `out`
-    -> {variant: [{run_dir, seed, metrics}]}.
-
-    A run in `out` is reused only if it was trained with this configuration and these
-    demonstrations; a stale one is deleted and trained again.
-    """
+    -> {variant: [{run_dir, seed, metrics}]} (see `train_run`)."""
     console = Console(stderr=True)
     runs: dict[str, list[dict]] = {v: [] for v in VARIANTS}
     for seed in seeds:
         for variant in VARIANTS:
             run_dir = out / f"{task}-{variant}-seed{seed}"
-            config = load_config(
-                overrides=[
-                    f"run_id={task}-{variant}-{seed}",
-                    f"algorithm.seed={seed}",
-                    f"algorithm.after_init={variant}",
-                    *overrides,
-                ],
-                base=preset(task),
-            )
-            reason = _stale(run_dir, config)
-            if reason is not None:
-                console.print(f"[yellow]retraining {run_dir}: {reason}")
-                shutil.rmtree(run_dir)
-            if not _finished(run_dir, config):
-                console.print(f"[bold]training {task}, {VARIANTS[variant]}, seed {seed}")
-                code = launch(config, run_dir, workers, log_level="WARNING", console=console)
-                if code != 0:
-                    raise RuntimeError(f"training {run_dir} failed with exit code {code}")
-            with (run_dir / "metrics.csv").open() as fh:
-                metrics = list(csv.DictReader(fh))
+            overrides_of_run = [
+                f"run_id={task}-{variant}-{seed}",
+                f"algorithm.seed={seed}",
+                f"algorithm.after_init={variant}",
+                *overrides,
+            ]
+            what = f"{task}, {VARIANTS[variant]}, seed {seed}"
+            metrics = train_run(task, run_dir, overrides_of_run, workers, console, what)
             runs[variant].append({"run_dir": str(run_dir), "seed": seed, "metrics": metrics})
     return runs
+
+
+def train_run(
+    task: str, run_dir: Path, overrides: list[str], workers: int, console: Console, what: str
+) -> list[dict]:
+    """Train the task's preset with `overrides` into run_dir through the service, unless a
+    finished run of this configuration is there -> its metrics.csv rows.
+
+    A run in run_dir is reused only if it was trained with this configuration and these
+    demonstrations; a stale one is deleted and trained again.
+    """
+    config = load_config(overrides=overrides, base=preset(task))
+    reason = _stale(run_dir, config)
+    if reason is not None:
+        console.print(f"[yellow]retraining {run_dir}: {reason}")
+        shutil.rmtree(run_dir)
+    if not _finished(run_dir, config):
+        console.print(f"[bold]training {what}")
+        code = launch(config, run_dir, workers, log_level="WARNING", console=console)
+        if code != 0:
+            raise RuntimeError(f"training {run_dir} failed with exit code {code}")
+    with (run_dir / "metrics.csv").open() as fh:
+        return list(csv.DictReader(fh))
 
 
 def evaluate_runs(

@@ -40,6 +40,7 @@ COMMANDS = [
     "experiment single",
     "experiment generalization",
     "experiment imitation",
+    "experiment variants",
 ]
 
 
@@ -70,7 +71,15 @@ def test_every_command_has_help(command):
         (["experiment", "generalization", "pointmass"], "door or bottle"),
         (["experiment", "generalization", "door", "--final-seed", "2017"], "must differ"),
         (["experiment", "generalization", "door", "--observation", "pixels"], "state or vision"),
+        (["experiment", "generalization", "door", "--eval-seed", "1000"], "never reported"),
+        (["experiment", "generalization", "door", "--final-seed", "1000"], "never reported"),
         (["experiment", "imitation", "pointmass"], "door or bottle"),
+        (["experiment", "imitation", "door", "--eval-seed", "1000"], "never reported"),
+        (["experiment", "variants", "door", "--variant", "preset: algorithm.epsilon=2"], "NAME"),
+        (["experiment", "variants", "door", "--variant", "a:"], "KEY=VALUE overrides"),
+        (["experiment", "variants", "door", "--variant", "a: algorithm.nope=1"], "Extra inputs"),
+        (["eval", ".", "--split", "validation", "--seed", "3"], "--split or --seed, not both"),
+        (["eval", ".", "--split", "train"], "known: validation, test, others"),
         (["experiment", "imitation", "door", "--train-poses", "0"], "each >= 1"),
         (["experiment", "imitation", "door", "--set", "algorithm.nope=1"], "Extra inputs"),
     ],
@@ -101,6 +110,12 @@ def test_eval_on_random_and_on_demonstrated_poses(tmp_path):
     other = json.loads((tmp_path / "eval_3poses_seed5.json").read_text())
     assert other["seed"] == 5 and other["instances"] != random["instances"]
     assert json.loads((tmp_path / "eval_3poses_seed2017.json").read_text()) == random
+    assert (random["split"], other["split"]) == ("test", None)
+    result = runner.invoke(app, ["eval", str(tmp_path), "--poses", "3", "--split", "validation"])
+    assert result.exit_code == 0, result.output
+    assert "validation poses (seed 1000)" in _text(result.output)
+    valid = json.loads((tmp_path / "eval_3poses_seed1000.json").read_text())
+    assert valid["split"] == "validation" and valid["instances"] != random["instances"]
     result = runner.invoke(app, ["eval", str(tmp_path), "--demonstrated", "--iteration", "1"])
     assert result.exit_code == 0, result.output
     assert "demonstrated poses" in result.output

@@ -1,0 +1,148 @@
+"""Variants of a preset, chosen on validation poses and reported on test poses.
+
+The convention of `services/eval_defaults.py` as an experiment: each variant (the preset
+with a few overrides) is trained on each seed through the service; every final policy is
+evaluated without noise on the validation poses, which alone choose, and on the two test
+sets, which only report. The preset wins ties: a change is adopted only if it beats the
+preset on the validation poses.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import re
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from rich.console import Console
+from rich.progress import Progress
+
+from lab import reports
+from lab.experiments.generalization import _evaluate, train_run
+from services.eval_defaults import SPLITS
+
+BASE = "preset"
+_NAME = re.compile(r"[a-z0-9][a-z0-9_.-]*")
+
+
+@dataclass(frozen=True)
+class Variant:
+    name: str
+    overrides: tuple[str, ...]
+
+
+def parse_variant(text: str) -> Variant:
+    """'NAME: KEY=VALUE [KEY=VALUE ...]' -> Variant; ValueError on anything else."""
+    name, colon, rest = text.partition(":")
+    name, overrides = name.strip(), tuple(rest.split())
+    if not colon or not _NAME.fullmatch(name) or name == BASE:
+        raise ValueError(
+            f"a variant is 'NAME: KEY=VALUE ...' with NAME in [a-z0-9_.-] and not "
+            f"{BASE!r}, got {text!r}"
+        )
+    if not overrides or any("=" not in o for o in overrides):
+        raise ValueError(f"variant {name!r} needs KEY=VALUE overrides, got {rest.strip()!r}")
+    return Variant(name, overrides)
+
+
+def run(
+    task: str,
+    variants: list[Variant],
+    seeds: list[int],
+    out: Path,
+    workers: int,
+    common: list[str],
+) -> dict:
+    """Train the preset and each variant on each seed (finished runs in `out` are
+    reused) and evaluate every final policy on each split of SPLITS.
+
+    -> {"task", "seeds", "common", "splits": {split: [poses, seed]},
+        "variants": [{"name", "overrides", "runs": [{"seed", "run_dir", "wall_s",
+        SPLIT: success rate, ...}]}]}, the preset first.
+    """
+    names = [v.name for v in variants]
+    if len(set(names)) != len(names):
+        raise ValueError(f"variant names must differ, got {names}")
+    console = Console(stderr=True)
+    everything = [Variant(BASE, ()), *variants]
+    rows = []
+    for v in everything:
+        runs = []
+        for seed in seeds:
+            run_dir = out / f"{v.name}-seed{seed}"
+            overrides = [f"run_id={task}-{v.name}-{seed}", f"algorithm.seed={seed}"]
+            overrides += [*common, *v.overrides]
+            what = f"{task} {v.name}, seed {seed}"
+            metrics = train_run(task, run_dir, overrides, workers, console, what)
+            wall = sum(float(m["wall_s"]) for m in metrics)
+            runs.append({"seed": seed, "run_dir": str(run_dir), "wall_s": wall})
+        rows.append({"name": v.name, "overrides": list(v.overrides), "runs": runs})
+    _evaluate_finals([r for row in rows for r in row["runs"]], workers, console)
+    return {
+        "task": task,
+        "seeds": seeds,
+        "common": common,
+        "splits": {k: [s.poses, s.seed] for k, s in SPLITS.items()},
+        "variants": rows,
+    }
+
+
+def _evaluate_finals(runs: list[dict], workers: int, console: Console) -> None:
+    jobs = [(r["run_dir"], None, s.poses, s.seed) for r in runs for s in SPLITS.values()]
+    console.print(f"evaluating {len(runs)} final policies on {', '.join(SPLITS)} poses")
+    ctx = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(workers, mp_context=ctx) as pool, Progress(console=console) as bar:
+        task_bar = bar.add_task("evaluations", total=len(jobs))
+        results = []
+        for e in pool.map(_evaluate, jobs):
+            results.append(e["success_rate"])
+            bar.advance(task_bar)
+    per_run = iter(results)
+    for r in runs:
+        r.update({split: next(per_run) for split in SPLITS})
+
+
+def choose(result: dict) -> str:
+    """The variant with the highest mean validation success; the preset wins ties."""
+    best, best_rate = BASE, -1.0
+    for row in result["variants"]:
+        rate = float(np.mean([r["validation"] for r in row["runs"]]))
+        if rate > best_rate + 1e-12:
+            best, best_rate = row["name"], rate
+    return best
+
+
+def report_data(result: dict, command: str) -> dict:
+    """The report's numbers: each variant's mean per split, its validation difference to
+    the preset with the binomial standard error of that difference, and the choice."""
+    poses = result["splits"]["validation"][0] * len(result["seeds"])
+    chosen = choose(result)
+    base = None
+    rows = []
+    for row in result["variants"]:
+        means = {k: float(np.mean([r[k] for r in row["runs"]])) for k in result["splits"]}
+        if base is None:
+            base = means["validation"]
+        p, q = means["validation"], base
+        se = float(np.sqrt((p * (1 - p) + q * (1 - q)) / poses))
+        rows.append(
+            {
+                **row,
+                "means": means,
+                "per_seed": {k: [r[k] for r in row["runs"]] for k in result["splits"]},
+                "difference": p - q,
+                "standard_error": se,
+                "chosen": row["name"] == chosen,
+                "wall_s": float(np.mean([r["wall_s"] for r in row["runs"]])),
+            }
+        )
+    return {**result, "command": command, "rows": rows, "chosen": chosen, "pooled": poses}
+
+
+def write_report(result: dict, docs: Path, command: str, name: str, data_dir: Path) -> Path:
+    """docs/NAME.md rendered from `report_data` (saved in DATA_DIR)."""
+    return reports.write_report(
+        "variants.md.j2", report_data(result, command), docs, name, data_dir
+    )

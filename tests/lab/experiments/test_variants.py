@@ -1,0 +1,71 @@
+"""Variants are chosen on validation poses only, and reported on the test poses."""
+
+import pytest
+
+from lab.experiments.variants import (
+    Variant,
+    _evaluate_finals,
+    choose,
+    parse_variant,
+    write_report,
+)
+from tests.lab.experiments.test_generalization import _pointmass_run
+
+
+def test_a_variant_is_a_name_and_overrides():
+    assert parse_variant("eps1: algorithm.epsilon=1 task_options.demo_spread=0.6") == Variant(
+        "eps1", ("algorithm.epsilon=1", "task_options.demo_spread=0.6")
+    )
+    for bad in ("algorithm.epsilon=1", "preset: algorithm.epsilon=1", "A B: x=1", "a: nothing"):
+        with pytest.raises(ValueError):
+            parse_variant(bad)
+
+
+def _result(rates: dict[str, tuple[float, float, float]]) -> dict:
+    """Each variant's (validation, test, others) success on two seeds."""
+    return {
+        "task": "bottle",
+        "seeds": [0, 1],
+        "common": [],
+        "splits": {"validation": [100, 1000], "test": [30, 2017], "others": [100, 4242]},
+        "variants": [
+            {
+                "name": name,
+                "overrides": [] if name == "preset" else [f"algorithm.x={name}"],
+                "runs": [
+                    {"seed": s, "run_dir": f"r/{name}{s}", "wall_s": 300.0}
+                    | dict(zip(("validation", "test", "others"), rate, strict=True))
+                    for s in (0, 1)
+                ],
+            }
+            for name, rate in rates.items()
+        ],
+    }
+
+
+def test_the_choice_reads_the_validation_poses_only_and_the_preset_wins_ties():
+    # 'b' is best on both test sets but not on validation: it is not chosen.
+    result = _result({"preset": (0.8, 0.8, 0.8), "a": (0.85, 0.5, 0.5), "b": (0.7, 1.0, 1.0)})
+    assert choose(result) == "a"
+    assert choose(_result({"preset": (0.8, 0.7, 0.7), "a": (0.8, 0.9, 0.9)})) == "preset"
+
+
+def test_the_report_marks_the_choice_and_gives_the_difference_with_its_error(tmp_path):
+    result = _result({"preset": (0.8, 0.7, 0.75), "a": (0.85, 0.6, 0.7)})
+    text = write_report(result, tmp_path, "cmd", "v", tmp_path).read_text()
+    chosen = next(line for line in text.splitlines() if line.startswith("| **a** (chosen)"))
+    assert "| 85.0% |" in chosen and "+5.0 ± 3.8 points" in chosen  # 200 evaluations each
+    assert "| 60.0% |" in chosen  # its test success is reported, whatever it is
+    assert "Chosen on the validation poses: **a**" in text
+    assert (tmp_path / "v.report.json").exists()
+
+
+def test_every_final_policy_is_evaluated_on_each_split(tmp_path):
+    runs = [_pointmass_run(tmp_path / "a", 1), _pointmass_run(tmp_path / "b", 2)]
+    from rich.console import Console
+
+    _evaluate_finals(runs, workers=1, console=Console(stderr=True))
+    for r in runs:
+        assert {"validation", "test", "others"} <= set(r)
+        assert r["test"] in {i / 30 for i in range(31)}
+        assert all(0.0 <= r[k] <= 1.0 for k in ("validation", "others"))
