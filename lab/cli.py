@@ -138,16 +138,43 @@ def experiment_pointmass(
     iterations: Annotated[int, typer.Option(min=2, help="Iterations per run.")] = 50,
     samples: Annotated[int, typer.Option(min=2, help="Samples per iteration.")] = 30,
     fit_steps: Annotated[int, typer.Option(min=1, help="Gradient steps per fit.")] = 200,
+    policies: Annotated[
+        str, typer.Option(help="Comma-separated: network (2 x 40 ReLU), linear (the control).")
+    ] = "network,linear",
+    noise_smoothing: Annotated[
+        float,
+        typer.Option(
+            min=0, max=50, help="Exploration noise's Gaussian filter, in steps (0: white)."
+        ),
+    ] = 3.0,
+    covariance_damping: Annotated[
+        float, typer.Option(min=0, help="PI² covariance damping (0: none).")
+    ] = 2.0,
     workers: Annotated[int, typer.Option(min=1, help="Parallel processes.")] = 2,
+    name: Annotated[str, typer.Option(help="Report name under docs/.")] = "pointmass",
     out: Annotated[Path, typer.Option(help="Where raw results go.")] = Path("runs/pointmass"),
     docs: Annotated[Path, typer.Option(help="Where the table and figures go.")] = Path("docs"),
 ) -> None:
     """PI-GPS vs PI-GPS-W vs REPS on the point mass (paper V-B), with a grid search."""
     from lab.experiments import pointmass
 
-    specs = pointmass.grid(parse_seeds(seeds), iterations, samples, fit_steps)
+    kinds = [p.strip() for p in policies.split(",") if p.strip()]
+    if not kinds or set(kinds) - set(pointmass.POLICIES):
+        raise typer.BadParameter(
+            f"policies are {', '.join(pointmass.POLICIES)}, got {policies!r}",
+            param_hint="--policies",
+        )
+    specs = pointmass.grid(
+        parse_seeds(seeds),
+        iterations,
+        samples,
+        fit_steps,
+        kinds,
+        noise_smoothing,
+        covariance_damping,
+    )
     results = pointmass.run_grid(specs, workers)
-    report = pointmass.write_report(results, out, docs, command_line())
+    report = pointmass.write_report(results, out, docs, command_line(), name)
     typer.echo(f"wrote {report}")
 
 

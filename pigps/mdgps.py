@@ -82,6 +82,8 @@ class IterationReport:
     fit_final_loss: float
     # The last PI² round's samples (with pi2_rounds 1 the same as success_rate).
     refined_success_rate: float = float("nan")
+    # The share of the fit's objective (distance to its targets) the fit removed.
+    fit_closed: float = float("nan")
 
 
 @dataclass
@@ -413,6 +415,7 @@ class MDGPS:
             fit_initial_loss=fit.initial_loss,
             fit_final_loss=fit.final_loss,
             refined_success_rate=float(np.mean([a.update.success_rate for a in accepted])),
+            fit_closed=fit.closed,
         )
         if cfg.replay_iterations > 0:
             self._replay = [*self._replay, accepted][-cfg.replay_iterations :]

@@ -32,11 +32,14 @@ def build_mlp(d_in: int, d_out: int, hidden: Sequence[int]) -> nn.Sequential:
 
 @dataclass(frozen=True)
 class FitReport:
-    """Losses of the first and last 10% of gradient steps (mean), and the step count."""
+    """Losses of the first and last 10% of gradient steps (mean), the step count, and
+    the share of the objective on the whole data that the fit removed (1: the targets are
+    reached; 0: nothing gained; NaN without data that the old network missed)."""
 
     initial_loss: float
     final_loss: float
     steps: int
+    closed: float = float("nan")
 
 
 class GlobalPolicy:
@@ -158,6 +161,12 @@ class GlobalPolicy:
         lam = torch.from_numpy((precision / scale).astype(np.float32))
         w = torch.from_numpy(weights.astype(np.float32))
 
+        def objective() -> float:
+            with torch.no_grad():
+                err = y - self.net(z)
+                return float((w * torch.einsum("bu,buv,bv->b", err, lam, err)).mean())
+
+        before = objective()
         gen = torch.Generator().manual_seed(seed)
         opt = torch.optim.Adam(self.net.parameters(), lr=lr)
         losses = []
@@ -177,6 +186,7 @@ class GlobalPolicy:
             initial_loss=float(np.mean(losses[:tenth])) if losses else 0.0,
             final_loss=float(np.mean(losses[-tenth:])) if losses else 0.0,
             steps=steps,
+            closed=1.0 - objective() / before if before > 0 else float("nan"),
         )
 
     # -- flat named arrays ----------------------------------------------------------

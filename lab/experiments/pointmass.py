@@ -27,6 +27,12 @@ from pigps.tasks.pointmass import PointMass
 METHODS = {"pigps": "PI-GPS", "pigps_w": "PI-GPS-W", "reps": "REPS"}
 EPSILONS = (0.5, 1.0, 2.0)
 LEARNING_RATES = (1e-3, 3e-3)
+# The paper's 2 x 40 ReLU network, and its control: a linear policy (no hidden layer).
+POLICIES = {"network": (40, 40), "linear": ()}
+# The reference implementation's point-mass PI-GPS example (cbfinn/gps): exploration noise
+# smoothed over time with a Gaussian filter of 3 steps, the PI² covariance damped by 2.
+NOISE_SMOOTHING = 3.0
+COVARIANCE_DAMPING = 2.0
 
 
 @dataclass(frozen=True)
@@ -38,6 +44,9 @@ class RunSpec:
     iterations: int
     samples: int
     fit_steps: int
+    policy: str = "network"
+    noise_smoothing: float = NOISE_SMOOTHING
+    covariance_damping: float = COVARIANCE_DAMPING
 
 
 def _config(spec: RunSpec) -> AlgorithmConfig:
@@ -49,12 +58,15 @@ def _config(spec: RunSpec) -> AlgorithmConfig:
         iterations=spec.iterations,
         after_init="global_fixed",
         seed=spec.seed,
-        policy=PolicyConfig(steps=spec.fit_steps, lr_global=spec.lr),
+        noise_smoothing=spec.noise_smoothing,
+        covariance_damping=spec.covariance_damping,
+        policy=PolicyConfig(hidden=POLICIES[spec.policy], steps=spec.fit_steps, lr_global=spec.lr),
     )
 
 
 def run_one(spec: RunSpec) -> dict:
-    """One training run; per iteration the mean sample cost and the noiseless policy's cost."""
+    """One training run; per iteration the mean sample cost, the noiseless policy's cost
+    and the share of the distance to its targets that the fit closed."""
     import torch
 
     torch.set_num_threads(1)
@@ -72,12 +84,23 @@ def run_one(spec: RunSpec) -> dict:
         "sample_cost": [r.mean_cost for r in reports],
         "policy_cost": policy_costs,
         "success": [r.success_rate for r in reports],
+        "fit_closed": [r.fit_closed for r in reports],
     }
 
 
-def grid(seeds: list[int], iterations: int, samples: int, fit_steps: int) -> list[RunSpec]:
+def grid(
+    seeds: list[int],
+    iterations: int,
+    samples: int,
+    fit_steps: int,
+    policies: list[str] | None = None,
+    noise_smoothing: float = NOISE_SMOOTHING,
+    covariance_damping: float = COVARIANCE_DAMPING,
+) -> list[RunSpec]:
+    """Every method x KL bound x learning rate x seed, for each policy of POLICIES."""
     return [
-        RunSpec(m, e, lr, s, iterations, samples, fit_steps)
+        RunSpec(m, e, lr, s, iterations, samples, fit_steps, p, noise_smoothing, covariance_damping)
+        for p in policies or list(POLICIES)
         for m, e, lr, s in itertools.product(METHODS, EPSILONS, LEARNING_RATES, seeds)
     ]
 
@@ -93,93 +116,120 @@ def run_grid(specs: list[RunSpec], workers: int) -> list[dict]:
     return results
 
 
-def select(results: list[dict]) -> dict[str, dict[str, dict]]:
-    """Per method and criterion, the grid point chosen and its [seeds, iterations] curves."""
+def select(results: list[dict]) -> dict[str, dict[str, dict[str, dict]]]:
+    """Per policy, method and criterion, the grid point chosen and its [seeds, iterations]
+    curves: {policy: {method: {criterion: {"epsilon", "lr", "sample_cost", ...}}}}."""
     by_point: dict[tuple, list[dict]] = {}
     for r in results:
         s = r["spec"]
-        by_point.setdefault((s["method"], s["epsilon"], s["lr"]), []).append(r)
-    chosen: dict[str, dict[str, dict]] = {}
-    for method in METHODS:
-        points = {k: v for k, v in by_point.items() if k[0] == method}
-        stats = {
-            k: {
-                "sample_cost": np.array([r["sample_cost"] for r in v]),
-                "policy_cost": np.array([r["policy_cost"] for r in v]),
+        key = (s.get("policy", "network"), s["method"], s["epsilon"], s["lr"])
+        by_point.setdefault(key, []).append(r)
+    criteria = {
+        "final": lambda st: st["sample_cost"][:, -1].mean(),
+        "all": lambda st: st["sample_cost"].mean(),
+    }
+    chosen: dict[str, dict[str, dict[str, dict]]] = {}
+    for policy in dict.fromkeys(k[0] for k in by_point):
+        chosen[policy] = {}
+        for method in METHODS:
+            points = {k: v for k, v in by_point.items() if k[:2] == (policy, method)}
+            if not points:
+                continue
+            stats = {
+                k: {
+                    name: np.array([r[name] for r in v], dtype=np.float64)
+                    for name in ("sample_cost", "policy_cost", "fit_closed")
+                }
+                for k, v in points.items()
             }
-            for k, v in points.items()
-        }
-        criteria = {
-            "final": lambda st: st["sample_cost"][:, -1].mean(),
-            "all": lambda st: st["sample_cost"].mean(),
-        }
-        chosen[method] = {}
-        for name, score in criteria.items():
-            best = min(stats, key=lambda k, score=score: score(stats[k]))
-            chosen[method][name] = {"epsilon": best[1], "lr": best[2], **stats[best]}
+            chosen[policy][method] = {}
+            for name, score in criteria.items():
+                best = min(stats, key=lambda k, score=score: score(stats[k]))
+                chosen[policy][method][name] = {"epsilon": best[2], "lr": best[3], **stats[best]}
     return chosen
 
 
 TITLES = {
-    "final": "Runs chosen by lowest mean cost at the last iteration",
-    "all": "Runs chosen by lowest mean cost over all iterations",
+    "final": "chosen by lowest mean cost at the last iteration",
+    "all": "chosen by lowest mean cost over all iterations",
 }
+POLICY_TITLES = {"network": "2 x 40 ReLU network", "linear": "Linear policy"}
 
 
-def report_data(results: list[dict], command: str, raw: Path) -> dict:
-    """The numbers of the report: per method and criterion, the chosen grid point's costs."""
+def report_data(results: list[dict], command: str, raw: Path, name: str) -> dict:
+    """The numbers of the report: per policy, method and criterion, the chosen grid
+    point's costs, cost jumps and how much of the way to its targets each fit went."""
     chosen = select(results)
-    rows = []
-    for m in METHODS:
-        for criterion in TITLES:
-            c = chosen[m][criterion]
-            sc, pc = c["sample_cost"], c["policy_cost"]
-            rows.append(
-                {
-                    "method": METHODS[m],
-                    "criterion": criterion,
-                    "epsilon": c["epsilon"],
-                    "lr": c["lr"],
-                    "sample_cost_last": float(sc[:, -1].mean()),
-                    "sample_cost_last_std": float(sc[:, -1].std()),
-                    "sample_cost_mean": float(sc.mean()),
-                    "policy_cost_last": float(pc[:, -1].mean()),
-                    "policy_cost_last_std": float(pc[:, -1].std()),
-                    "jumps": int(np.sum(np.diff(sc, axis=1) > 0.5 * sc[:, 1:])),
-                }
-            )
+    spec = results[0]["spec"]
+    tables = []
+    for policy, methods in chosen.items():
+        rows = []
+        for m, by_criterion in methods.items():
+            for criterion in TITLES:
+                c = by_criterion[criterion]
+                sc, pc = c["sample_cost"], c["policy_cost"]
+                rows.append(
+                    {
+                        "method": METHODS[m],
+                        "criterion": criterion,
+                        "epsilon": c["epsilon"],
+                        "lr": c["lr"],
+                        "sample_cost_last": float(sc[:, -1].mean()),
+                        "sample_cost_last_std": float(sc[:, -1].std()),
+                        "sample_cost_mean": float(sc.mean()),
+                        "policy_cost_last": float(pc[:, -1].mean()),
+                        "policy_cost_last_std": float(pc[:, -1].std()),
+                        "jumps": int(np.sum(np.diff(sc, axis=1) > 0.5 * sc[:, :-1])),
+                        "fit_closed": float(np.nanmedian(c["fit_closed"])),
+                    }
+                )
+        tables.append(
+            {
+                "policy": policy,
+                "title": POLICY_TITLES[policy],
+                "rows": rows,
+                "figures": {k: f"{name}_{policy}_{k}.png" for k in TITLES},
+            }
+        )
     return {
         "command": command,
         "seeds": sorted({r["spec"]["seed"] for r in results}),
-        "iterations": results[0]["spec"]["iterations"],
-        "samples": results[0]["spec"]["samples"],
+        "iterations": spec["iterations"],
+        "samples": spec["samples"],
+        "fit_steps": spec["fit_steps"],
+        "noise_smoothing": spec.get("noise_smoothing", 0.0),
+        "covariance_damping": spec.get("covariance_damping", 0.0),
         "epsilons": list(EPSILONS),
         "learning_rates": [f"{lr:g}" for lr in LEARNING_RATES],
-        "chosen": rows,
+        "tables": tables,
         "raw": str(raw),
     }
 
 
-def write_report(results: list[dict], out: Path, docs: Path, command: str) -> Path:
-    """Every run's curves in OUT, the figures and docs/pointmass.md (data in OUT too)."""
+def write_report(
+    results: list[dict], out: Path, docs: Path, command: str, name: str = "pointmass"
+) -> Path:
+    """Every run's curves in OUT, the figures and docs/NAME.md (data in OUT too)."""
     from lab.plots import plot_curves
 
     out.mkdir(parents=True, exist_ok=True)
-    raw = out / "pointmass_runs.json"
+    raw = out / f"{name}_runs.json"
     raw.write_text(json.dumps(results))
+    data = report_data(results, command, raw, name)
     chosen = select(results)
-    samples = results[0]["spec"]["samples"]
-    for criterion, title in TITLES.items():
-        curves = {METHODS[m]: chosen[m][criterion]["sample_cost"] for m in METHODS}
-        n_iter = next(iter(curves.values())).shape[1]
-        plot_curves(
-            docs / "figures" / f"pointmass_{criterion}.png",
-            curves,
-            x=np.arange(1, n_iter + 1) * samples,
-            title=title,
-            xlabel="samples",
-            ylabel="mean trajectory cost",
-            logy=True,
-        )
-    data = report_data(results, command, raw)
-    return reports.write_report("pointmass.md.j2", data, docs, "pointmass", out)
+    samples = data["samples"]
+    for table in data["tables"]:
+        methods = chosen[table["policy"]]
+        for criterion, title in TITLES.items():
+            curves = {METHODS[m]: methods[m][criterion]["sample_cost"] for m in methods}
+            n_iter = next(iter(curves.values())).shape[1]
+            plot_curves(
+                docs / "figures" / table["figures"][criterion],
+                curves,
+                x=np.arange(1, n_iter + 1) * samples,
+                title=f"{table['title']}, {title}",
+                xlabel="samples",
+                ylabel="mean trajectory cost",
+                logy=True,
+            )
+    return reports.write_report("pointmass.md.j2", data, docs, name, out)
