@@ -186,6 +186,10 @@ def experiment_single(
     optimisers: Annotated[str, typer.Option(help="Comma-separated: pi2, lqr.")] = "pi2",
     seeds: Annotated[str, typer.Option(help="Comma-separated seeds.")] = "0,1,2,3,4",
     epsilon: Annotated[float, typer.Option(min=1e-6, help="KL bound per step.")] = 1.0,
+    variance: Annotated[
+        list[str] | None,
+        typer.Option(help="CASE=V, repeated: that case's initial noise variance (Nm^2)."),
+    ] = None,
     workers: Annotated[int, typer.Option(min=1, help="Parallel processes.")] = 2,
     name: Annotated[str, typer.Option(help="Report name under docs/.")] = "single_instance",
     out: Annotated[Path, typer.Option(help="Where raw results go.")] = Path("runs/single"),
@@ -201,7 +205,21 @@ def experiment_single(
     opts = [o.strip() for o in optimisers.split(",") if o.strip()]
     if not opts or set(opts) - {"pi2", "lqr"}:
         raise typer.BadParameter(f"optimisers must be pi2 and/or lqr, got {optimisers!r}")
-    calibrations, results = single.run_all(chosen, opts, parse_seeds(seeds), epsilon, workers)
+    variances = {}
+    for item in variance or []:
+        case, _, value = item.partition("=")
+        try:
+            variances[case.strip()] = float(value)
+        except ValueError:
+            raise typer.BadParameter(f"CASE=V with V a number, got {item!r}") from None
+        if case.strip() not in chosen or not variances[case.strip()] > 0:
+            raise typer.BadParameter(
+                f"{item!r}: the case must be one of --cases ({', '.join(chosen)}), V > 0",
+                param_hint="--variance",
+            )
+    calibrations, results = single.run_all(
+        chosen, opts, parse_seeds(seeds), epsilon, workers, variances
+    )
     report = single.write_report(calibrations, results, out, docs, command_line(), name)
     typer.echo(f"wrote {report}")
 

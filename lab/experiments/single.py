@@ -153,8 +153,15 @@ def run_one(run: Run) -> dict:
 
 
 def run_all(
-    cases: list[str], optimisers: list[str], seeds: list[int], epsilon: float, workers: int
+    cases: list[str],
+    optimisers: list[str],
+    seeds: list[int],
+    epsilon: float,
+    workers: int,
+    variances: dict[str, float] | None = None,
 ) -> tuple[list[dict], list[dict]]:
+    """Calibrate each case's noise, then run every case x optimiser x seed; `variances`
+    replaces a case's initial noise variance (case key -> Nm^2)."""
     ctx = multiprocessing.get_context("spawn")
     with Progress() as progress, ProcessPoolExecutor(workers, mp_context=ctx) as pool:
         cal_task = progress.add_task("calibrating the initial noise", total=len(cases))
@@ -162,7 +169,9 @@ def run_all(
         for c in pool.map(calibrate, cases):
             calibrations.append(c)
             progress.advance(cal_task)
-        variance = {c["case"]: c["variance"] for c in calibrations}
+        variance = {c["case"]: c["variance"] for c in calibrations} | (variances or {})
+        for c in calibrations:
+            c["variance"] = variance[c["case"]]
         runs = [
             Run(c, o, s, variance[c], epsilon) for c in cases for o in optimisers for s in seeds
         ]
