@@ -186,6 +186,23 @@ def run_all(
 LABELS = {"pi2": "PI²", "lqr": "LQR"}
 
 
+def first_at(success: np.ndarray, level: float) -> int | None:
+    """The first iteration (from 1) whose success reaches `level`; None if none does."""
+    return next((i + 1 for i, m in enumerate(success) if m >= level - 1e-9), None)
+
+
+def held_from(success: np.ndarray, level: float) -> int | None:
+    """The iteration (from 1) from which every later one reaches `level`; None if the
+    last does not."""
+    start = None
+    for i, m in enumerate(success):
+        if m < level - 1e-9:
+            start = None
+        elif start is None:
+            start = i + 1
+    return start
+
+
 def report_data(calibrations: list[dict], results: list[dict], command: str, raw: Path) -> dict:
     """The numbers of the report: calibration, success and cost per case and optimiser,
     and what the LQR optimiser's model predicted."""
@@ -228,14 +245,17 @@ def report_data(calibrations: list[dict], results: list[dict], command: str, raw
         )
     success_rows = []
     for (case_key, opt), values in success.items():
-        mean = np.array(values).mean(axis=0)
+        per_seed = np.array(values)
+        mean = per_seed.mean(axis=0)
         success_rows.append(
             {
                 "case": CASES[case_key].name,
                 "optimiser": LABELS[opt],
                 "seeds": len(values),
                 "per_iteration": mean.tolist(),
-                "first_full": next((i + 1 for i, m in enumerate(mean) if m >= 0.999), None),
+                "first_full": first_at(mean, 1.0),
+                "first_full_per_seed": [first_at(s, 1.0) for s in per_seed],
+                "held_90_per_seed": [held_from(s, 0.9) for s in per_seed],
             }
         )
     cases_by_task = {CASES[r["run"]["case"]].task: CASES[r["run"]["case"]] for r in results}
