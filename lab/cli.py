@@ -132,6 +132,17 @@ def parse_seeds(text: str) -> list[int]:
     return parse_ints(text)
 
 
+def parse_floats(text: str, what: str) -> list[float]:
+    """'1,2.5' -> [1.0, 2.5], each > 0; BadParameter otherwise."""
+    try:
+        values = [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise typer.BadParameter(f"{what}: comma-separated numbers, got {text!r}") from None
+    if not values or not all(v > 0 for v in values):
+        raise typer.BadParameter(f"{what}: at least one, each > 0, got {text!r}")
+    return values
+
+
 @experiment.command("pointmass")
 def experiment_pointmass(
     seeds: Annotated[str, typer.Option(help="Comma-separated seeds per grid point.")] = "0,1,2",
@@ -185,7 +196,16 @@ def experiment_single(
     ),
     optimisers: Annotated[str, typer.Option(help="Comma-separated: pi2, lqr.")] = "pi2",
     seeds: Annotated[str, typer.Option(help="Comma-separated seeds.")] = "0,1,2,3,4",
-    epsilon: Annotated[float, typer.Option(min=1e-6, help="KL bound per step.")] = 1.0,
+    epsilon: Annotated[
+        str,
+        typer.Option(
+            help="KL bound per step; several (comma-separated): each case's is chosen on "
+            "--validation-seeds."
+        ),
+    ] = "1",
+    validation_seeds: Annotated[
+        str, typer.Option(help="Seeds that choose among several KL bounds (never reported).")
+    ] = "100,101,102",
     variance: Annotated[
         list[str] | None,
         typer.Option(help="CASE=V, repeated: that case's initial noise variance (Nm^2)."),
@@ -217,10 +237,20 @@ def experiment_single(
                 f"{item!r}: the case must be one of --cases ({', '.join(chosen)}), V > 0",
                 param_hint="--variance",
             )
-    calibrations, results = single.run_all(
-        chosen, opts, parse_seeds(seeds), epsilon, workers, variances
-    )
-    report = single.write_report(calibrations, results, out, docs, command_line(), name)
+    epsilons = parse_floats(epsilon, "--epsilon")
+    try:
+        calibrations, results, tuning = single.run_all(
+            chosen,
+            opts,
+            parse_seeds(seeds),
+            epsilons,
+            workers,
+            variances,
+            parse_seeds(validation_seeds),
+        )
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--validation-seeds") from None
+    report = single.write_report(calibrations, results, out, docs, command_line(), name, tuning)
     typer.echo(f"wrote {report}")
 
 

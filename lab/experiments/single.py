@@ -152,16 +152,29 @@ def run_one(run: Run) -> dict:
     }
 
 
+VALIDATION_SEEDS = (100, 101, 102)  # choose the KL bound; the report's seeds only report
+
+
 def run_all(
     cases: list[str],
     optimisers: list[str],
     seeds: list[int],
-    epsilon: float,
+    epsilons: list[float],
     workers: int,
     variances: dict[str, float] | None = None,
-) -> tuple[list[dict], list[dict]]:
-    """Calibrate each case's noise, then run every case x optimiser x seed; `variances`
-    replaces a case's initial noise variance (case key -> Nm^2)."""
+    validation_seeds: list[int] | None = None,
+) -> tuple[list[dict], list[dict], list[dict]]:
+    """Calibrate each case's noise; with several `epsilons`, run each on the validation
+    seeds and choose, per case and optimiser, the one with the highest mean success over
+    the iterations (the smaller wins ties); then run every case x optimiser x seed with
+    its KL bound. `variances` replaces a case's initial noise variance (case -> Nm^2).
+    -> (calibrations, results, tuning); ValueError if the seed sets overlap."""
+    validation = list(validation_seeds or VALIDATION_SEEDS) if len(epsilons) > 1 else []
+    if set(validation) & set(seeds):
+        raise ValueError(
+            f"validation seeds {validation} and report seeds {seeds} must differ: the "
+            "seeds that choose the KL bound are not reported"
+        )
     ctx = multiprocessing.get_context("spawn")
     with Progress() as progress, ProcessPoolExecutor(workers, mp_context=ctx) as pool:
         cal_task = progress.add_task("calibrating the initial noise", total=len(cases))
@@ -172,15 +185,65 @@ def run_all(
         variance = {c["case"]: c["variance"] for c in calibrations} | (variances or {})
         for c in calibrations:
             c["variance"] = variance[c["case"]]
+
+        def run_many(runs: list[Run], what: str) -> list[dict]:
+            bar = progress.add_task(what, total=len(runs))
+            done = []
+            for r in pool.map(run_one, runs):
+                done.append(r)
+                progress.advance(bar)
+            return done
+
+        tuning: list[dict] = []
+        chosen = {(c, o): epsilons[0] for c in cases for o in optimisers}
+        if validation:
+            trials = [
+                Run(c, o, s, variance[c], e)
+                for c in cases
+                for o in optimisers
+                for e in sorted(epsilons)
+                for s in validation
+            ]
+            tuning = _choose(run_many(trials, "KL bounds on the validation seeds"))
+            chosen = {(t["case"], t["optimiser"]): t["epsilon"] for t in tuning if t["chosen"]}
         runs = [
-            Run(c, o, s, variance[c], epsilon) for c in cases for o in optimisers for s in seeds
+            Run(c, o, s, variance[c], chosen[(c, o)])
+            for c in cases
+            for o in optimisers
+            for s in seeds
         ]
-        run_task = progress.add_task("single-instance runs", total=len(runs))
-        results = []
-        for r in pool.map(run_one, runs):
-            results.append(r)
-            progress.advance(run_task)
-    return calibrations, results
+        results = run_many(runs, "single-instance runs")
+    return calibrations, results, tuning
+
+
+def _choose(trials: list[dict]) -> list[dict]:
+    """One row per case, optimiser and KL bound: its mean success over the iterations
+    and seeds, and whether it is the chosen one of its case and optimiser."""
+    by_key: dict[tuple, list[list[float]]] = {}
+    seeds: dict[tuple, list[int]] = {}
+    for t in trials:
+        run = t["run"]
+        key = (run["case"], run["optimiser"], run["epsilon"])
+        by_key.setdefault(key, []).append(t["success"])
+        seeds.setdefault(key, []).append(run["seed"])
+    rows = [
+        {
+            "case": c,
+            "optimiser": o,
+            "epsilon": e,
+            "seeds": sorted(seeds[(c, o, e)]),
+            "mean_success": float(np.mean(v)),
+            "per_iteration": np.mean(v, axis=0).tolist(),
+            "chosen": False,
+        }
+        for (c, o, e), v in by_key.items()
+    ]
+    for c, o in {(r["case"], r["optimiser"]) for r in rows}:
+        mine = sorted(
+            (r for r in rows if (r["case"], r["optimiser"]) == (c, o)), key=lambda r: r["epsilon"]
+        )
+        max(mine, key=lambda r: r["mean_success"] - 1e-9 * r["epsilon"])["chosen"] = True
+    return rows
 
 
 LABELS = {"pi2": "PI²", "lqr": "LQR"}
@@ -203,7 +266,13 @@ def held_from(success: np.ndarray, level: float) -> int | None:
     return start
 
 
-def report_data(calibrations: list[dict], results: list[dict], command: str, raw: Path) -> dict:
+def report_data(
+    calibrations: list[dict],
+    results: list[dict],
+    command: str,
+    raw: Path,
+    tuning: list[dict] | None = None,
+) -> dict:
     """The numbers of the report: calibration, success and cost per case and optimiser,
     and what the LQR optimiser's model predicted."""
     success: dict[tuple[str, str], list] = {}
@@ -243,6 +312,7 @@ def report_data(calibrations: list[dict], results: list[dict], command: str, raw
                 "multiplier": float(np.mean([run[-1]["multiplier"] for run in runs])),
             }
         )
+    epsilon_of = {(r["run"]["case"], r["run"]["optimiser"]): r["run"]["epsilon"] for r in results}
     success_rows = []
     for (case_key, opt), values in success.items():
         per_seed = np.array(values)
@@ -251,6 +321,7 @@ def report_data(calibrations: list[dict], results: list[dict], command: str, raw
             {
                 "case": CASES[case_key].name,
                 "optimiser": LABELS[opt],
+                "epsilon": epsilon_of[(case_key, opt)],
                 "seeds": len(values),
                 "per_iteration": mean.tolist(),
                 "first_full": first_at(mean, 1.0),
@@ -269,7 +340,11 @@ def report_data(calibrations: list[dict], results: list[dict], command: str, raw
     return {
         "command": command,
         "seeds": sorted({r["run"]["seed"] for r in results}),
-        "epsilon": results[0]["run"]["epsilon"],
+        "epsilons": sorted(set(epsilon_of.values())),
+        "tuning": [
+            {**t, "case": CASES[t["case"]].name, "optimiser": LABELS[t["optimiser"]]}
+            for t in sorted(tuning or [], key=lambda t: (t["case"], t["optimiser"], t["epsilon"]))
+        ],
         "exploration": exploration,
         "calibration_samples": CALIBRATION_SAMPLES,
         "calibration_seed": CALIBRATION_SEED,
@@ -298,14 +373,15 @@ def write_report(
     docs: Path,
     command: str,
     name: str = "single_instance",
+    tuning: list[dict] | None = None,
 ) -> Path:
     """The raw results in OUT, a figure per case and docs/NAME.md (data in OUT too)."""
     from lab.plots import plot_curves
 
     out.mkdir(parents=True, exist_ok=True)
     raw = out / f"{name}.json"
-    raw.write_text(json.dumps({"calibrations": calibrations, "runs": results}))
-    data = report_data(calibrations, results, command, raw)
+    raw.write_text(json.dumps({"calibrations": calibrations, "runs": results, "tuning": tuning}))
+    data = report_data(calibrations, results, command, raw, tuning)
     by_case: dict[str, dict[str, list]] = {}
     for r in results:
         run = r["run"]

@@ -11,3 +11,23 @@ def test_the_first_full_iteration_and_the_iteration_from_which_success_holds():
     assert held_from(success, 0.9) == 5  # the dip at iteration 4 restarts the count
     assert first_at(np.array([0.2, 0.5]), 1.0) is None
     assert held_from(np.array([0.9, 0.5]), 0.9) is None
+
+
+def test_several_kl_bounds_are_chosen_on_validation_seeds_and_reported_on_others(tmp_path):
+    import pytest
+
+    from lab.experiments.single import run_all, write_report
+
+    with pytest.raises(ValueError, match="must differ"):
+        run_all(["pointmass"], ["pi2"], [0, 5], [0.5, 2.0], 1, validation_seeds=[5])
+    calibrations, results, tuning = run_all(
+        ["pointmass"], ["pi2"], [0], [0.5, 2.0], 1, validation_seeds=[5]
+    )
+    assert sorted(t["epsilon"] for t in tuning) == [0.5, 2.0]
+    assert all(t["seeds"] == [5] for t in tuning)
+    (best,) = [t for t in tuning if t["chosen"]]
+    assert best["mean_success"] == max(t["mean_success"] for t in tuning)
+    assert [r["run"]["epsilon"] for r in results] == [best["epsilon"]]
+    assert [r["run"]["seed"] for r in results] == [0]
+    text = write_report(calibrations, results, tmp_path, tmp_path, "cmd", "s", tuning).read_text()
+    assert "chosen on validation seeds" in text and "(chosen)" in text
