@@ -26,14 +26,19 @@ def plot_curves(
     x: np.ndarray | None = None,
     logy: bool = False,
     dashed: Mapping[str, float] | None = None,
+    each_row: bool = False,
 ) -> None:
-    """One line per label, mean over rows of [seeds, iterations] with a min-max band."""
+    """One line per label, mean over rows of [seeds, iterations] with a min-max band;
+    `each_row` also draws every row (seed) as a thin line."""
     fig, ax = plt.subplots(figsize=(5.5, 3.8), dpi=120)
     for label, values in curves.items():
         values = np.atleast_2d(values)
         xs = np.arange(1, values.shape[1] + 1) if x is None else x
         (line,) = ax.plot(xs, values.mean(axis=0), label=label)
-        if values.shape[0] > 1:
+        if values.shape[0] > 1 and each_row:
+            for row in values:
+                ax.plot(xs, row, color=line.get_color(), alpha=0.35, linewidth=0.8)
+        elif values.shape[0] > 1:
             ax.fill_between(
                 xs, values.min(axis=0), values.max(axis=0), alpha=0.2, color=line.get_color()
             )

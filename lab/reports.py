@@ -45,11 +45,22 @@ def render(template: str, data: dict) -> str:
     return _env.get_template(template).render(**data)
 
 
+NOTES = Path(__file__).parent / "notes"
+
+
 def write_report(template: str, data: dict, docs: Path, name: str, data_dir: Path) -> Path:
-    """Save `data` as DATA_DIR/NAME.report.json and the rendered page as DOCS/NAME.md."""
+    """Save `data` as DATA_DIR/NAME.report.json and the rendered page as DOCS/NAME.md.
+
+    A page's reading of its numbers, where someone wrote one, is `lab/notes/NAME.md`: it
+    is appended as written (it quotes the numbers of the run it was written for, which a
+    rerun on the same machine repeats)."""
     data_dir.mkdir(parents=True, exist_ok=True)
     (data_dir / f"{name}.report.json").write_text(json.dumps(data, indent=1))
     docs.mkdir(parents=True, exist_ok=True)
     report = docs / f"{name}.md"
-    report.write_text(render(template, data))
+    page = render(template, data)
+    notes = NOTES / f"{name}.md"
+    if notes.exists():
+        page = page.rstrip("\n") + "\n\n" + notes.read_text()
+    report.write_text(page)
     return report

@@ -150,8 +150,8 @@ def select(results: list[dict]) -> dict[str, dict[str, dict[str, dict]]]:
 
 
 TITLES = {
-    "final": "chosen by lowest mean cost at the last iteration",
-    "all": "chosen by lowest mean cost over all iterations",
+    "final": "chosen by the last iteration's cost",
+    "all": "chosen by the mean cost over iterations",
 }
 POLICY_TITLES = {"network": "2 x 40 ReLU network", "linear": "Linear policy"}
 
@@ -183,11 +183,20 @@ def report_data(results: list[dict], command: str, raw: Path, name: str) -> dict
                         "fit_closed": float(np.nanmedian(c["fit_closed"])),
                     }
                 )
+        final = [r for r in rows if r["criterion"] == "final"]
+        every = [r for r in rows if r["criterion"] == "all"]
         tables.append(
             {
                 "policy": policy,
                 "title": POLICY_TITLES[policy],
                 "rows": rows,
+                # The two panels' questions: who ends lowest, who is lowest on the way.
+                "order_final": [
+                    r["method"] for r in sorted(final, key=lambda r: r["sample_cost_last"])
+                ],
+                "order_all": [
+                    r["method"] for r in sorted(every, key=lambda r: r["sample_cost_mean"])
+                ],
                 "figures": {k: f"{name}_{policy}_{k}.png" for k in TITLES},
             }
         )

@@ -397,6 +397,7 @@ def write_report(
             xlabel="iteration",
             ylabel="success rate of the iteration's samples",
             x=np.arange(1, case.iterations + 1),
+            each_row=True,  # the mean, and each seed's curve
         )
         data["figures"].append({"case": case.name, "file": fig.name})
     return reports.write_report("single_instance.md.j2", data, docs, name, out)

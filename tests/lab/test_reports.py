@@ -38,3 +38,19 @@ def test_a_report_is_its_data_rendered_and_the_data_is_saved(tmp_path):
 def test_a_missing_field_is_an_error_not_an_empty_cell():
     with pytest.raises(jinja2.UndefinedError):
         reports.render("imitation.md.j2", {"command": "pigps x"})
+
+
+def test_a_page_s_notes_are_appended_where_someone_wrote_them(tmp_path, monkeypatch):
+    notes = tmp_path / "notes"
+    notes.mkdir()
+    (notes / "with.md").write_text("## What it says\n\nThe reading.\n")
+    monkeypatch.setattr(reports, "NOTES", notes)
+    data = {"rows": [{"name": "a", "overrides": [], "runs": []}]}
+    template = "variants.md.j2"
+    with pytest.raises(jinja2.UndefinedError):  # a template still needs all of its data
+        reports.write_report(template, data, tmp_path / "docs", "with", tmp_path)
+    monkeypatch.setattr(reports, "render", lambda _t, _d: "# Page\n")
+    page = reports.write_report(template, data, tmp_path / "docs", "with", tmp_path)
+    assert page.read_text() == "# Page\n\n## What it says\n\nThe reading.\n"
+    plain = reports.write_report(template, data, tmp_path / "docs", "without", tmp_path)
+    assert plain.read_text() == "# Page\n"
