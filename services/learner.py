@@ -180,6 +180,8 @@ class Learner:
         self._seen: dict[str, float] = {}
         self.audits = Audits(service.lease_s)
         self.quarantined: set[str] = set()  # workers whose batches an audit proved wrong
+        # Per job, the batches the physics check refused: job id -> [(worker, arrays)].
+        self._refused: dict[str, list[tuple[str, dict[str, np.ndarray]]]] = {}
         self._referee = None  # the learner's own simulator, made at the first dispute
         self.reports: list[IterationReport] = []
         self.samples_total = 0
@@ -247,6 +249,7 @@ class Learner:
             self._policy_bytes = policy_bytes
             self._jobs: dict[str, RolloutJob] = {}
             self._earlier_rounds: set[str] = set()  # job ids whose round is done
+            self._refused = {}
         self._open_round()
         if self.on_policy is not None:
             self.on_policy(policy_bytes)
@@ -399,7 +402,9 @@ class Learner:
             if not audited and not board.held_by(jid, worker):
                 return ack("rejected", "not_holder: the job was never leased to this worker")
             arrays, why = self._judge(msg, job)
-            if arrays is None:
+            if why:
+                if arrays is not None:  # it broke no rule of the wire, only of physics
+                    self._refused_again(jid, worker, arrays, why)
                 return ack("rejected", why)
             if audit is not None:  # the same job run again: it must be the same batch
                 self.audits.close(jid)
@@ -449,8 +454,26 @@ class Learner:
         params = job.params.numpy().astype(np.float64)
         impossible = self.physics.implausible(params, X, U, costs, success, O)
         if impossible:
-            return None, f"impossible: {'; '.join(impossible)}"
+            return arrays, f"impossible: {'; '.join(impossible)}"
         return arrays, ""
+
+    def _refused_again(self, jid: str, worker: str, arrays: dict, why: str) -> None:
+        """Note a batch the physics check refused; stop the run once the refusal cannot be
+        a lie: the same batch from two workers (a rollout repeats exactly), or three times
+        from one. Re-queuing such a job would stall the run for good."""
+        refused = self._refused.setdefault(jid, [])
+        same = [w for w, a in refused if same_batch(a, arrays)]
+        refused.append((worker, arrays))
+        if len({*same, worker}) < 2 and len(same) < 2:
+            return
+        senders = ", ".join(sorted({*same, worker}))
+        self.warning = (
+            f"job {jid}: {len(same) + 1} identical batches from {senders} "
+            f"fail the plausibility check ({why}); the check refuses what this simulation "
+            "produces: run stopped (please report it)"
+        )
+        log.error("run %s: %s", self.config.run_id, self.warning)
+        self.diverged = True
 
     def _give_back(self, msg: JobRelease, worker: str) -> Ack:
         """Re-queue a job its holder returns unrun: `accepted` if it held the lease,

@@ -33,7 +33,11 @@ if TYPE_CHECKING:
 # bottle jobs reach (tests/workers/test_plausibility.py passes them) and short of what
 # breaks the fit.
 ACTION_SLACK = 10.0
-MAX_JOINT_SPEED = 50.0  # rad/s
+# What the simulation can reach, with a margin: bang-bang torques at the actuator limits
+# (the most violent input the clip lets through) drive the joints up to 0.33 rad past
+# their soft limits and up to 50 rad/s (tests/workers/test_plausibility.py measures it).
+JOINT_RANGE_SLACK = 1.0  # rad beyond a joint's range
+MAX_JOINT_SPEED = 150.0  # rad/s
 MAX_REACH = 2.0  # m, any hand point's coordinate from the base
 
 KP = np.array([300.0, 300.0, 160.0, 160.0, 60.0, 30.0, 10.0, 30.0])
@@ -184,8 +188,9 @@ class ArmTask(ABC):
             why.append(f"actions over {ACTION_SLACK:g}x the actuator limits")
         q_range = self.model.jnt_range[[self.model.joint(j).id for j in ARM_JOINTS]]
         q = X[..., :7]
-        if ((q < q_range[:, 0] - 0.1) | (q > q_range[:, 1] + 0.1)).any():
-            why.append("joint angles beyond the joints' range")
+        slack = JOINT_RANGE_SLACK
+        if ((q < q_range[:, 0] - slack) | (q > q_range[:, 1] + slack)).any():
+            why.append(f"joint angles over {slack:g} rad beyond the joints' range")
         if (np.abs(X[..., 7:14]) > MAX_JOINT_SPEED).any():
             why.append(f"joint speeds over {MAX_JOINT_SPEED:g} rad/s")
         if (np.abs(X[..., HAND_POINTS]) > MAX_REACH).any():

@@ -437,6 +437,30 @@ def test_a_batch_its_task_cannot_give_is_refused_though_its_sender_holds_the_job
     assert submit(learner, honest, "w0").status == "accepted"
 
 
+def test_a_batch_refused_from_two_workers_alike_stops_the_run_instead_of_stalling(learner):
+    # A rollout repeats exactly: two workers sending the same refused batch means the
+    # check refuses what the simulation produces, and re-queuing the job would never end.
+    first = lease(learner, "w0")
+    forged = rollout(learner, first).model_copy(update={"costs": WireArray.of(np.zeros((8, 100)))})
+    assert submit(learner, forged, "w0").reason.startswith("impossible")
+    assert not learner.diverged
+    lease(learner, "w2")  # the other job
+    learner.clock.now += learner.config.service.lease_s + 1
+    learner.step(timeout=0.0)  # expires both leases
+    again = lease(learner, "w1")
+    if again.job_id != first.job_id:
+        again = lease(learner, "w1")
+    assert again.job_id == first.job_id
+    other = forged.model_copy(update={"costs": WireArray.of(np.zeros((8, 100)) + 1e-3)})
+    assert submit(learner, other, "w1").reason.startswith("impossible")
+    assert not learner.diverged  # another lie is not the same batch
+    assert submit(learner, forged, "w1").reason.startswith("impossible")
+    assert learner.diverged
+    assert f"job {first.job_id}: 2 identical batches from w0, w1" in learner.warning
+    status = ask(learner, "status", StatusRequest(run_id=RUN), (Status,))
+    assert "run stopped" in status.warning
+
+
 def test_ids_that_only_asked_once_are_forgotten_after_a_lease(learner):
     for i in range(300):
         ask(learner, "jobs", JobRequest(run_id=RUN), (RolloutJob, NoJob), f"ghost{i}")
