@@ -88,6 +88,38 @@ def run_one(spec: RunSpec) -> dict:
     }
 
 
+def optimal_cost() -> tuple[float, np.ndarray]:
+    """The point mass's lowest total cost and the actions that reach it, U: [T, 2].
+
+    From rest the state is linear in the actions and every cost term is quadratic, so
+    the optimum is a least-squares problem: each residual row is one weighted term."""
+    sim = PointMass()
+    cfg, T, goal = sim.config, sim.spec.T, sim.spec.instances.center
+    dt = cfg.dt
+    # position after step t = dt^2 * sum_{s<=t} (t - s + 1) u_s; velocity = dt * sum u_s
+    lag = np.arange(T)[:, None] - np.arange(T)[None, :]
+    pos = np.where(lag >= 0, dt**2 * (lag + 1), 0.0)  # [T, T]
+    vel = np.full(T, dt)
+    rows, rhs = [], []
+    for d in range(2):  # the two axes are independent
+        e = np.zeros((T, 2 * T))
+        e[:, d::2] = pos
+        rows.append(np.sqrt(dt * cfg.distance_weight) * e)
+        rhs.append(np.sqrt(dt * cfg.distance_weight) * np.full(T, goal[d]))
+        end = np.zeros((2, 2 * T))
+        end[0, d::2], end[1, d::2] = pos[-1], vel
+        rows.append(np.sqrt(cfg.terminal_weight) * end)
+        rhs.append(np.sqrt(cfg.terminal_weight) * np.array([goal[d], 0.0]))
+    rows.append(np.sqrt(dt * cfg.control_weight) * np.eye(2 * T))
+    rhs.append(np.zeros(2 * T))
+    u, *_ = np.linalg.lstsq(np.vstack(rows), np.concatenate(rhs), rcond=None)
+    U = u.reshape(T, 2)
+    batch = sim.rollout(
+        goal, lambda t, x, o, e: np.broadcast_to(U[t], x[:, :2].shape), np.zeros((1, T, 2))
+    )
+    return float(batch.costs.sum()), U
+
+
 def grid(
     seeds: list[int],
     iterations: int,
@@ -211,6 +243,7 @@ def report_data(results: list[dict], command: str, raw: Path, name: str) -> dict
         "epsilons": list(EPSILONS),
         "learning_rates": [f"{lr:g}" for lr in LEARNING_RATES],
         "tables": tables,
+        "optimum": optimal_cost()[0],
         "raw": str(raw),
     }
 

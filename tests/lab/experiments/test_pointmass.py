@@ -24,6 +24,18 @@ def test_a_cut_down_grid_reports_both_policies_and_both_panels(tmp_path):
         assert (tmp_path / "figures" / name).stat().st_size > 0
 
 
+def test_the_optimum_is_what_its_actions_cost_and_no_perturbation_beats_it():
+    from lab.experiments.pointmass import optimal_cost
+    from pigps.tasks.pointmass import PointMass
+
+    best, U = optimal_cost()
+    sim = PointMass()
+    goal = sim.spec.instances.center
+    noise = np.random.default_rng(0).standard_normal((20, sim.spec.T, 2))
+    batch = sim.rollout(goal, lambda t, x, o, e: U[t] + 0.05 * e, noise)
+    assert 0 < best < batch.costs.sum(axis=1).min()  # a quadratic's minimum
+
+
 def test_the_grid_point_with_the_lowest_cost_is_chosen_per_criterion():
     def result(eps: float, costs: list[float]) -> dict:
         spec = {"policy": "network", "method": "pigps", "epsilon": eps, "lr": 1e-3, "seed": 0}
