@@ -203,9 +203,17 @@ def experiment_single(
             "--validation-seeds."
         ),
     ] = "1",
+    cov_floor: Annotated[
+        str,
+        typer.Option(help="Least noise variance a PI² step leaves (Nm^2); several: chosen too."),
+    ] = "1e-4",
     validation_seeds: Annotated[
-        str, typer.Option(help="Seeds that choose among several KL bounds (never reported).")
+        str, typer.Option(help="Seeds that choose among several settings (never reported).")
     ] = "100,101,102",
+    choose_by: Annotated[
+        str,
+        typer.Option(help="mean: mean success; held: seeds holding 90%, then mean success."),
+    ] = "mean",
     variance: Annotated[
         list[str] | None,
         typer.Option(help="CASE=V, repeated: that case's initial noise variance (Nm^2)."),

@@ -65,6 +65,7 @@ class Run:
     seed: int
     variance: float
     epsilon: float
+    cov_floor: float = 1e-4
 
 
 def _setup(case: Case):
@@ -123,7 +124,7 @@ def run_one(run: Run) -> dict:
     task, target, demo = _setup(case)
     trace: list[dict] = []
     if run.optimiser == "pi2":
-        optimiser = pi2_optimiser(run.epsilon, 1e-4, case.covariance_damping)
+        optimiser = pi2_optimiser(run.epsilon, run.cov_floor, case.covariance_damping)
     elif run.optimiser == "lqr":
         from pigps.lqr import lqr_optimiser
 
@@ -163,13 +164,17 @@ def run_all(
     workers: int,
     variances: dict[str, float] | None = None,
     validation_seeds: list[int] | None = None,
+    cov_floors: list[float] | None = None,
+    choose_by: str = "mean",
 ) -> tuple[list[dict], list[dict], list[dict]]:
-    """Calibrate each case's noise; with several `epsilons`, run each on the validation
-    seeds and choose, per case and optimiser, the one with the highest mean success over
-    the iterations (the smaller wins ties); then run every case x optimiser x seed with
-    its KL bound. `variances` replaces a case's initial noise variance (case -> Nm^2).
+    """Calibrate each case's noise; with several `epsilons` or `cov_floors`, run each
+    pair on the validation seeds and choose one per case and optimiser (`_choose`, by
+    `choose_by`); then run every case x optimiser x seed with its choice. `variances`
+    replaces a case's initial noise variance (case -> Nm^2).
     -> (calibrations, results, tuning); ValueError if the seed sets overlap."""
-    validation = list(validation_seeds or VALIDATION_SEEDS) if len(epsilons) > 1 else []
+    floors = list(cov_floors or [1e-4])
+    settings = [(e, f) for e in sorted(epsilons) for f in sorted(floors)]
+    validation = list(validation_seeds or VALIDATION_SEEDS) if len(settings) > 1 else []
     if set(validation) & set(seeds):
         raise ValueError(
             f"validation seeds {validation} and report seeds {seeds} must differ: the "
@@ -195,19 +200,23 @@ def run_all(
             return done
 
         tuning: list[dict] = []
-        chosen = {(c, o): epsilons[0] for c in cases for o in optimisers}
+        chosen = {(c, o): settings[0] for c in cases for o in optimisers}
         if validation:
             trials = [
-                Run(c, o, s, variance[c], e)
+                Run(c, o, s, variance[c], e, f)
                 for c in cases
                 for o in optimisers
-                for e in sorted(epsilons)
+                for e, f in settings
                 for s in validation
             ]
-            tuning = _choose(run_many(trials, "KL bounds on the validation seeds"))
-            chosen = {(t["case"], t["optimiser"]): t["epsilon"] for t in tuning if t["chosen"]}
+            tuning = _choose(run_many(trials, "settings on the validation seeds"), choose_by)
+            chosen = {
+                (t["case"], t["optimiser"]): (t["epsilon"], t["cov_floor"])
+                for t in tuning
+                if t["chosen"]
+            }
         runs = [
-            Run(c, o, s, variance[c], chosen[(c, o)])
+            Run(c, o, s, variance[c], *chosen[(c, o)])
             for c in cases
             for o in optimisers
             for s in seeds
@@ -216,14 +225,31 @@ def run_all(
     return calibrations, results, tuning
 
 
-def _choose(trials: list[dict]) -> list[dict]:
-    """One row per case, optimiser and KL bound: its mean success over the iterations
-    and seeds, and whether it is the chosen one of its case and optimiser."""
+CRITERIA = {
+    "mean": "the highest mean success over all iterations and those seeds",
+    "held": (
+        "the most seeds at 90% or more in every one of the last half of the iterations, "
+        "then the highest mean success (a seed stuck at 0% is not averaged away)"
+    ),
+}
+
+
+def _held(success: list[float]) -> bool:
+    """Whether every iteration of the last half succeeds on at least 90%."""
+    return bool(np.all(np.asarray(success[len(success) // 2 :]) >= 0.9 - 1e-9))
+
+
+def _choose(trials: list[dict], choose_by: str = "mean") -> list[dict]:
+    """One row per case, optimiser, KL bound and covariance floor: its mean success over
+    the iterations and seeds, its seeds that held 90%, and whether it is the one chosen
+    for its case and optimiser by CRITERIA[choose_by] (the smaller setting on a tie)."""
+    if choose_by not in CRITERIA:
+        raise ValueError(f"choose_by is one of {sorted(CRITERIA)}, got {choose_by!r}")
     by_key: dict[tuple, list[list[float]]] = {}
     seeds: dict[tuple, list[int]] = {}
     for t in trials:
         run = t["run"]
-        key = (run["case"], run["optimiser"], run["epsilon"])
+        key = (run["case"], run["optimiser"], run["epsilon"], run.get("cov_floor", 1e-4))
         by_key.setdefault(key, []).append(t["success"])
         seeds.setdefault(key, []).append(run["seed"])
     rows = [
@@ -231,18 +257,26 @@ def _choose(trials: list[dict]) -> list[dict]:
             "case": c,
             "optimiser": o,
             "epsilon": e,
-            "seeds": sorted(seeds[(c, o, e)]),
+            "cov_floor": f,
+            "seeds": sorted(seeds[(c, o, e, f)]),
             "mean_success": float(np.mean(v)),
+            "held": sum(_held(x) for x in v),
             "per_iteration": np.mean(v, axis=0).tolist(),
             "chosen": False,
+            "criterion": CRITERIA[choose_by],
         }
-        for (c, o, e), v in by_key.items()
+        for (c, o, e, f), v in by_key.items()
     ]
+
+    def score(r: dict) -> tuple:
+        tie = (-r["epsilon"], -r["cov_floor"])
+        if choose_by == "held":
+            return (r["held"], round(r["mean_success"], 9), *tie)
+        return (round(r["mean_success"], 9), *tie)
+
     for c, o in {(r["case"], r["optimiser"]) for r in rows}:
-        mine = sorted(
-            (r for r in rows if (r["case"], r["optimiser"]) == (c, o)), key=lambda r: r["epsilon"]
-        )
-        max(mine, key=lambda r: r["mean_success"] - 1e-9 * r["epsilon"])["chosen"] = True
+        mine = [r for r in rows if (r["case"], r["optimiser"]) == (c, o)]
+        max(mine, key=score)["chosen"] = True
     return rows
 
 
@@ -313,6 +347,9 @@ def report_data(
             }
         )
     epsilon_of = {(r["run"]["case"], r["run"]["optimiser"]): r["run"]["epsilon"] for r in results}
+    floor_of = {
+        (r["run"]["case"], r["run"]["optimiser"]): r["run"].get("cov_floor", 1e-4) for r in results
+    }
     success_rows = []
     for (case_key, opt), values in success.items():
         per_seed = np.array(values)
@@ -322,6 +359,7 @@ def report_data(
                 "case": CASES[case_key].name,
                 "optimiser": LABELS[opt],
                 "epsilon": epsilon_of[(case_key, opt)],
+                "cov_floor": floor_of[(case_key, opt)],
                 "seeds": len(values),
                 "per_iteration": mean.tolist(),
                 "first_full": first_at(mean, 1.0),
@@ -343,7 +381,10 @@ def report_data(
         "epsilons": sorted(set(epsilon_of.values())),
         "tuning": [
             {**t, "case": CASES[t["case"]].name, "optimiser": LABELS[t["optimiser"]]}
-            for t in sorted(tuning or [], key=lambda t: (t["case"], t["optimiser"], t["epsilon"]))
+            for t in sorted(
+                tuning or [],
+                key=lambda t: (t["case"], t["optimiser"], t["epsilon"], t["cov_floor"]),
+            )
         ],
         "exploration": exploration,
         "calibration_samples": CALIBRATION_SAMPLES,

@@ -31,3 +31,24 @@ def test_several_kl_bounds_are_chosen_on_validation_seeds_and_reported_on_others
     assert [r["run"]["seed"] for r in results] == [0]
     text = write_report(calibrations, results, tmp_path, tmp_path, "cmd", "s", tuning).read_text()
     assert "chosen on validation seeds" in text and "(chosen)" in text
+
+
+def test_the_held_criterion_does_not_average_a_stuck_seed_away():
+    from lab.experiments.single import _choose
+
+    def trial(eps: float, seed: int, success: list[float]) -> dict:
+        run = {"case": "bottle", "optimiser": "pi2", "epsilon": eps, "seed": seed}
+        return {"run": run | {"cov_floor": 1e-4}, "success": success}
+
+    fast_but_stuck = [
+        trial(3.0, 0, [0.2] + [1.0] * 5),
+        trial(3.0, 1, [0.1, 0.8, 0.8, 0.0, 0.0, 0.0]),
+    ]
+    slow_and_sure = [
+        trial(2.0, 0, [0.0, 0.0, 0.1, 0.9, 0.9, 0.9]),
+        trial(2.0, 1, [0.0, 0.1, 0.2, 0.9, 0.9, 0.9]),
+    ]
+    trials = fast_but_stuck + slow_and_sure
+    by_mean = {t["epsilon"] for t in _choose(trials, "mean") if t["chosen"]}
+    by_held = {t["epsilon"] for t in _choose(trials, "held") if t["chosen"]}
+    assert by_mean == {3.0} and by_held == {2.0}
