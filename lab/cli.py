@@ -246,6 +246,11 @@ def experiment_single(
                 param_hint="--variance",
             )
     epsilons = parse_floats(epsilon, "--epsilon")
+    floors = parse_floats(cov_floor, "--cov-floor")
+    if choose_by not in single.CRITERIA:
+        raise typer.BadParameter(
+            f"--choose-by is one of {', '.join(single.CRITERIA)}, got {choose_by!r}"
+        )
     try:
         calibrations, results, tuning = single.run_all(
             chosen,
@@ -255,6 +260,8 @@ def experiment_single(
             workers,
             variances,
             parse_seeds(validation_seeds),
+            floors,
+            choose_by,
         )
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="--validation-seeds") from None

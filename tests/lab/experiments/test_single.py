@@ -52,3 +52,23 @@ def test_the_held_criterion_does_not_average_a_stuck_seed_away():
     by_mean = {t["epsilon"] for t in _choose(trials, "mean") if t["chosen"]}
     by_held = {t["epsilon"] for t in _choose(trials, "held") if t["chosen"]}
     assert by_mean == {3.0} and by_held == {2.0}
+
+
+def test_the_command_passes_every_setting_to_choose_from(tmp_path):
+    from typer.testing import CliRunner
+
+    from services.cli import app
+    from services.cli_support import load_plugins
+
+    load_plugins(app)
+    args = ["experiment", "single", "--cases", "pointmass", "--seeds", "0", "--workers", "1"]
+    args += ["--epsilon", "0.5,2", "--cov-floor", "1e-4,0.1", "--validation-seeds", "5"]
+    args += ["--choose-by", "held", "--out", str(tmp_path), "--docs", str(tmp_path)]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    text = (tmp_path / "single_instance.md").read_text()
+    rows = [line for line in text.splitlines() if line.startswith("| point mass")]
+    tuning = [row for row in rows if "| 0 of 1 |" in row or "| 1 of 1 |" in row]
+    assert len(tuning) == 4  # 2 bounds x 2 floors, on the one validation seed
+    assert sum("| 0.1 |" in row for row in tuning) == 2
+    assert "the most seeds at 90% or more" in text
