@@ -54,7 +54,7 @@ PRESETS: dict[str, dict] = {
         # "eps1").
         # The demonstrations span 75% of each pose parameter's range, not 60%: every run
         # failed the poses nearest the robot, beyond the demonstrations (docs/bottle.md);
-        # 67.8% -> 82.2% on the 30 test poses, 77.7% -> 79.7% on 100 others (3 seeds).
+        # on validation poses 85.5% against 78.5% of 100 (seeds 0-1, docs/variants_bottle.md).
         "task_options": {
             "demos": 5,
             "demo_spread": 0.75,
@@ -67,10 +67,10 @@ PRESETS: dict[str, dict] = {
             "iterations": 22,
             "after_init": "global",
             "instances_per_iteration": 5,
-            # A more cautious PI² step keeps the exploration noise up (std 0.28 against
-            # 0.08 after 22 iterations with epsilon 1): 58.3% -> 69.2% on the 30 test
-            # poses and 71.5% -> 79.5% on 100 others, seeds 0-3 (docs/bottle_variants.md).
-            "epsilon": 0.5,
+            # Epsilon 0.5 was adopted for beating 1 on the test poses; on validation poses
+            # 1 is as good (87.5% against 85.5% of 100, seeds 0-1, +2.0 +- 3.4 points;
+            # docs/variants_bottle.md), so the convention keeps the default.
+            "epsilon": 1.0,
             "initial_variance": 1.0,
             "noise_smoothing": 2.0,
             "covariance_damping": 2.0,
@@ -78,8 +78,8 @@ PRESETS: dict[str, dict] = {
             # The sampled area starts at the demonstrated span (75% of the range) and
             # grows to the full range, as in the paper: started at 30% about the centre,
             # inside the demonstrations, the poses beyond them came only in the last few
-            # iterations. 82.5% -> 87.5% on the 30 test poses and 80.8% -> 85.0% on 100
-            # others, seeds 0-3 (docs/bottle_variants.md).
+            # iterations. On validation poses 85.5% against 83.5% of 100 (seeds 0-1,
+            # docs/variants_bottle.md).
             "continuation_start": 0.75,
             "replay_iterations": 4,
             # 200 steps with grasp and release: the network needs more capacity and a
