@@ -2,11 +2,37 @@ import contextlib
 import threading
 from collections.abc import Callable, Iterator
 
+from pigps.driver import train_in_process
+from pigps.mdgps import MDGPS
 from proto.settings import ZenohSettings
+from services.config import RunConfig
 from services.learner import Learner
 from services.transport import LearnerServer
+from workers.tasks import make_simulator
 from workers.transport import ZenohLink
 from workers.worker import Worker, WorkerStats
+
+
+def reference_run(config: RunConfig):
+    """The run of `config` in process, with no transport: (its MDGPS, its reports)."""
+    task = config.task_definition()
+    algo = MDGPS(config.algorithm, task.spec, task.fixed_instances, task.initial_controllers)
+    return algo, train_in_process(algo, make_simulator(config.task, {}))
+
+
+def assert_like_an_undisturbed_run(learner: Learner, config: RunConfig) -> None:
+    """Every sample counted once and every iteration's cost that of the reference run."""
+    _, reports = reference_run(config)
+    assert learner.samples_total == sum(r.samples for r in reports)
+    assert [r.mean_cost for r in learner.reports] == [r.mean_cost for r in reports]
+
+
+def kill_all(processes) -> None:
+    """Kill whichever of `processes` (subprocess.Popen) still run, and reap them."""
+    for p in processes:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
 
 
 @contextlib.contextmanager

@@ -13,8 +13,6 @@ import numpy as np
 import pytest
 from safetensors.numpy import load_file
 
-from pigps.driver import train_in_process
-from pigps.mdgps import MDGPS
 from proto.settings import ZenohSettings
 from services.checkpoint import read_metrics
 from services.config import save_config
@@ -22,18 +20,10 @@ from services.credentials import make_bundle
 from services.learner import Learner
 from services.transport import LearnerServer
 from tests.conftest import small_config
-from workers.tasks import make_simulator
+from tests.integration.conftest import assert_like_an_undisturbed_run, kill_all, reference_run
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 CLI = [sys.executable, "-m", "services.cli"]
-
-
-def _reference(config):
-    alg = config.algorithm
-    task = config.task_definition()
-    algo = MDGPS(alg, task.spec, task.fixed_instances, task.initial_controllers)
-    reports = train_in_process(algo, make_simulator(config.task, {}))
-    return algo, reports
 
 
 def _spawn(args, log):
@@ -94,7 +84,7 @@ def test_learner_sigkilled_mid_iteration_resumes_and_matches_an_uninterrupted_ru
         for p in [learner, *workers]:
             if p.poll() is None:
                 p.kill()
-    reference, _ = _reference(config)
+    reference, _ = reference_run(config)
     final = load_file(str(run_dir / "checkpoints" / "iter_0004.safetensors"))
     for name, value in reference.policy.to_arrays().items():
         np.testing.assert_array_equal(final[f"policy/{name}"], value, err_msg=name)
@@ -152,7 +142,7 @@ def test_frozen_worker_loses_its_lease_and_its_late_submit_is_a_duplicate(tmp_pa
             if p.poll() is None:
                 p.kill()
         server.close()
-    _, reports = _reference(config)
+    _, reports = reference_run(config)
     assert learner.samples_total == sum(r.samples for r in reports)
     assert [r.mean_cost for r in learner.reports] == [r.mean_cost for r in reports]
     assert learner.duplicates >= 1, "the late submission must be acked as a duplicate"
@@ -199,12 +189,8 @@ def test_router_stopped_and_restarted_everyone_reconnects_nothing_double_counted
     finally:
         stop.set()
         server.close()
-        for p in [router, *workers]:
-            if p.poll() is None:
-                p.kill()
-    _, reports = _reference(config)
-    assert learner.samples_total == sum(r.samples for r in reports)
-    assert [r.mean_cost for r in learner.reports] == [r.mean_cost for r in reports]
+        kill_all([router, *workers])
+    assert_like_an_undisturbed_run(learner, config)
 
 
 def test_slow_learner_never_gets_a_worker_link_closed(tmp_path, endpoint):
@@ -245,5 +231,5 @@ def test_slow_learner_never_gets_a_worker_link_closed(tmp_path, endpoint):
     fit_s = sum(float(row["fit_s"]) for row in read_metrics(tmp_path / "run"))
     assert fit_s > 3 * lease_ms / 1000, f"fits took only {fit_s:.1f} s of {elapsed:.1f} s"
     assert all(done for _, done in departures), f"a worker was dropped mid-run: {departures}"
-    _, reports = _reference(config)
+    _, reports = reference_run(config)
     assert learner.samples_total == sum(r.samples for r in reports)

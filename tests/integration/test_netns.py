@@ -27,7 +27,7 @@ from services.credentials import SIGNING_KEY, load_signer, make_bundle
 from services.learner import Learner
 from services.transport import LearnerServer
 from tests.conftest import small_config
-from tests.integration.test_faults import _reference
+from tests.integration.conftest import assert_like_an_undisturbed_run, kill_all
 
 ROOT = Path(__file__).resolve().parents[2]
 ROUTER_IP, LEARNER_IP, WORKERS_IP = "10.77.0.1", "10.77.0.2", "10.77.0.3"
@@ -200,12 +200,7 @@ def test_a_partition_across_namespaces_loses_and_double_counts_nothing(tmp_path,
     finally:
         stop.set()
         server.close()
-        for p in [router, *workers]:
-            if p.poll() is None:
-                p.kill()
-                p.wait()
+        kill_all([router, *workers])
     assert learner.requeued_total >= 1  # the workers' leases ran out while cut off
-    _, reports = _reference(config)
-    assert learner.samples_total == sum(r.samples for r in reports)
-    assert [r.mean_cost for r in learner.reports] == [r.mean_cost for r in reports]
+    assert_like_an_undisturbed_run(learner, config)
     assert learner.rejected == {}
