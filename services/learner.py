@@ -458,22 +458,28 @@ class Learner:
         return arrays, ""
 
     def _refused_again(self, jid: str, worker: str, arrays: dict, why: str) -> None:
-        """Note a batch the physics check refused; stop the run once the refusal cannot be
-        a lie: the same batch from two workers (a rollout repeats exactly), or three times
-        from one. Re-queuing such a job would stall the run for good."""
+        """Note a batch the physics check refused. The same batch from two workers cannot
+        be a lie (a rollout repeats exactly, liars would have to agree): the check refuses
+        what this simulation produces, and re-queuing the job would stall the run for
+        good, so the run stops. From one worker alone it may be a lie, and one credential
+        must not stop a run: after three, a warning only."""
         refused = self._refused.setdefault(jid, [])
-        same = [w for w, a in refused if same_batch(a, arrays)]
+        matches = [w for w, a in refused if same_batch(a, arrays)]
+        senders, repeats = sorted({*matches, worker}), len(matches) + 1
         refused.append((worker, arrays))
-        if len({*same, worker}) < 2 and len(same) < 2:
+        if len(senders) < 2 and repeats < 3:
             return
-        senders = ", ".join(sorted({*same, worker}))
         self.warning = (
-            f"job {jid}: {len(same) + 1} identical batches from {senders} "
-            f"fail the plausibility check ({why}); the check refuses what this simulation "
-            "produces: run stopped (please report it)"
+            f"job {jid}: {repeats} identical batches from {', '.join(senders)} fail the "
+            f"plausibility check ({why})"
         )
-        log.error("run %s: %s", self.config.run_id, self.warning)
-        self.diverged = True
+        if len(senders) >= 2:
+            self.warning += "; the check refuses what this simulation produces: run stopped"
+            self.diverged = True
+            log.error("run %s: %s (please report it)", self.config.run_id, self.warning)
+        else:
+            self.warning += "; if no other worker runs it, the run cannot go on"
+            log.warning("run %s: %s", self.config.run_id, self.warning)
 
     def _give_back(self, msg: JobRelease, worker: str) -> Ack:
         """Re-queue a job its holder returns unrun: `accepted` if it held the lease,

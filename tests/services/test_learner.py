@@ -442,8 +442,9 @@ def test_a_batch_refused_from_two_workers_alike_stops_the_run_instead_of_stallin
     # check refuses what the simulation produces, and re-queuing the job would never end.
     first = lease(learner, "w0")
     forged = rollout(learner, first).model_copy(update={"costs": WireArray.of(np.zeros((8, 100)))})
-    assert submit(learner, forged, "w0").reason.startswith("impossible")
-    assert not learner.diverged
+    for _ in range(3):  # one worker alone may lie: one credential must not stop a run
+        assert submit(learner, forged, "w0").reason.startswith("impossible")
+    assert not learner.diverged and "3 identical batches from w0" in learner.warning
     lease(learner, "w2")  # the other job
     learner.clock.now += learner.config.service.lease_s + 1
     learner.step(timeout=0.0)  # expires both leases
@@ -456,7 +457,7 @@ def test_a_batch_refused_from_two_workers_alike_stops_the_run_instead_of_stallin
     assert not learner.diverged  # another lie is not the same batch
     assert submit(learner, forged, "w1").reason.startswith("impossible")
     assert learner.diverged
-    assert f"job {first.job_id}: 2 identical batches from w0, w1" in learner.warning
+    assert f"job {first.job_id}: 4 identical batches from w0, w1" in learner.warning
     status = ask(learner, "status", StatusRequest(run_id=RUN), (Status,))
     assert "run stopped" in status.warning
 
