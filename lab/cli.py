@@ -13,7 +13,13 @@ from typing import Annotated
 import typer
 
 from services.cli_support import RunDirArg, SetOpt, command_line, load_run_config
-from services.eval_defaults import EVAL_POSES, EVAL_SEED, FINAL_SEED, check_report_seed
+from services.eval_defaults import (
+    EVAL_POSES,
+    EVAL_SEED,
+    FINAL_POSES,
+    FINAL_SEED,
+    check_report_seed,
+)
 from services.summary import counts_text
 
 PANEL = "Lab: the paper's experiments and diagnostics"
@@ -277,7 +283,7 @@ def experiment_generalization(
     eval_seed: Annotated[int, typer.Option(min=0, help="Seed of the test poses.")] = EVAL_SEED,
     final_poses: Annotated[
         int, typer.Option(min=0, help="Other test poses for each final policy (0: none).")
-    ] = 100,
+    ] = FINAL_POSES,
     final_seed: Annotated[int, typer.Option(min=0, help="Seed of those poses.")] = FINAL_SEED,
     workers: Annotated[int, typer.Option(min=1, help="Worker processes per run.")] = 2,
     observation: Annotated[

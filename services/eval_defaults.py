@@ -38,9 +38,10 @@ def split_of(seed: int) -> str | None:
 
 
 def check_report_seed(seed: int, what: str = "the test poses") -> None:
-    """A report quotes test poses only: ValueError if `seed` is the validation poses'."""
-    if seed == VALIDATION_SEED:
+    """A report quotes test poses only: ValueError if `seed` draws a split that only chooses."""
+    split = split_of(seed)
+    if split is not None and not SPLITS[split].reports:
         raise ValueError(
-            f"seed {seed} draws the validation poses, which choose settings and are never "
+            f"seed {seed} draws the {split} poses, which choose settings and are never "
             f"reported; give {what} another seed"
         )
