@@ -195,6 +195,41 @@ def experiment_pointmass(
     typer.echo(f"wrote {report}")
 
 
+@experiment.command("gym")
+def experiment_gym(
+    env: Annotated[str, typer.Argument(help="A Gymnasium id: Reacher-v5, Pusher-v5...")],
+    methods: Annotated[str, typer.Option(help="Comma-separated: pigps, sac, ppo.")] = (
+        "pigps,sac,ppo"
+    ),
+    seeds: Annotated[str, typer.Option(help="Comma-separated seeds.")] = "0,1,2",
+    budget: Annotated[
+        int | None,
+        typer.Option(min=1, help="Environment steps per run (Reacher 100k, Pusher 300k)."),
+    ] = None,
+    workers: Annotated[int, typer.Option(min=1, help="Workers / parallel SB3 runs.")] = 2,
+    set_: SetOpt = None,
+    name: Annotated[str | None, typer.Option(help="Report name (default gym_ENV).")] = None,
+    out: Annotated[Path, typer.Option(help="Where raw results go.")] = Path("runs/gym"),
+    docs: Annotated[Path, typer.Option(help="Where the table and figures go.")] = Path("docs"),
+) -> None:
+    """PI-GPS on a Gymnasium MuJoCo env against SB3's SAC and PPO at equal environment steps."""
+    from lab.experiments import gymnasium
+
+    chosen = [m.strip() for m in methods.split(",") if m.strip()]
+    if not chosen or set(chosen) - set(gymnasium.METHODS):
+        raise typer.BadParameter(
+            f"methods are {', '.join(gymnasium.METHODS)}, got {methods!r}", param_hint="--methods"
+        )
+    load_run_config(None, set_, f"gym:{env}")  # an unknown env or bad override fails here
+    budget = budget or gymnasium.BUDGETS.get(env)
+    if budget is None:
+        raise typer.BadParameter(f"no default budget for {env}: give --budget")
+    result = gymnasium.run(env, chosen, parse_seeds(seeds), budget, out, workers, set_ or [])
+    slug = env.split("-v")[0].lower()
+    report = gymnasium.write_report(result, out, docs, command_line(), name or f"gym_{slug}")
+    typer.echo(f"wrote {report}")
+
+
 @experiment.command("single")
 def experiment_single(
     cases: Annotated[str, typer.Option(help="Comma-separated: door-along, door-away, bottle.")] = (

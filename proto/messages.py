@@ -15,6 +15,8 @@ from proto.arrays import WireArray
 from proto.version import PROTOCOL_VERSION
 
 Name = Annotated[str, Field(pattern=r"^[A-Za-z0-9_-]{1,64}$")]
+# A task plugin's name: `door`, or a family's `gym:Reacher-v5` (never part of a key).
+TaskName = Annotated[str, Field(pattern=r"^[A-Za-z0-9_.:/-]{1,128}$")]
 JobId = Annotated[str, Field(pattern=r"^[A-Za-z0-9_:-]{1,128}$")]
 Text = Annotated[str, Field(max_length=512)]
 Count = Annotated[int, Field(ge=0)]
@@ -42,9 +44,10 @@ class RunInfo(Message):
     """What a worker must know to serve a run: the task and its options."""
 
     kind: Literal["run_info"] = "run_info"
-    task: Name
-    task_options: dict[Annotated[str, Field(max_length=64)], float | int | str | bool] = Field(
-        default_factory=dict, max_length=64
+    task: TaskName
+    # None: an option left unset (a gym task's horizon: the env's own).
+    task_options: dict[Annotated[str, Field(max_length=64)], float | int | str | bool | None] = (
+        Field(default_factory=dict, max_length=64)
     )
     T: Count
     dX: Count
@@ -187,7 +190,7 @@ class StatusRequest(Message):
 
 class Status(Message):
     kind: Literal["status"] = "status"
-    task: Name
+    task: TaskName
     iteration: Count
     iterations: Count
     phase: Text

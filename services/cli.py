@@ -7,6 +7,7 @@ entry point group (the lab's experiments and diagnostics: `lab.cli.register`).
 from __future__ import annotations
 
 import json
+import re
 import time
 from pathlib import Path
 from typing import Annotated
@@ -19,6 +20,7 @@ from services.cli_support import (
     LogOpt,
     RunDirArg,
     SetOpt,
+    check_task,
     load_plugins,
     load_run_config,
     stop_event,
@@ -34,7 +36,7 @@ app = typer.Typer(
 
 @app.command()
 def train(
-    task: Annotated[str, typer.Argument(help="door, bottle or pointmass.")],
+    task: Annotated[str, typer.Argument(help="A task of `pigps tasks`: door, gym:Reacher-v5...")],
     workers: Annotated[int, typer.Option("--workers", "-w", min=1, max=256)] = 2,
     config: ConfigOpt = None,
     set_: SetOpt = None,
@@ -44,12 +46,11 @@ def train(
 ) -> None:
     """Train locally: the learner and N worker processes, Zenoh peers on loopback."""
     from services.launcher import launch
-    from services.presets import PRESETS
 
-    if task not in PRESETS:
-        raise typer.BadParameter(f"no preset for task {task!r}; known: {sorted(PRESETS)}")
+    check_task(task)
     stamp = time.strftime("%Y%m%d-%H%M%S")
-    cfg = load_run_config(config, [f"run_id={task}-{stamp}", *(set_ or [])], task)
+    run_id = re.sub(r"[^A-Za-z0-9_-]+", "-", task)  # gym:Reacher-v5 -> gym-Reacher-v5
+    cfg = load_run_config(config, [f"run_id={run_id}-{stamp}", *(set_ or [])], task)
     run_dir = run_dir or Path("runs") / cfg.run_id
     code = launch(cfg, run_dir, workers, log_level=log_level)
     if code == 0 and evaluate:
@@ -291,6 +292,21 @@ def status(
     typer.echo(status_text(st))
 
 
+@app.command("tasks")
+def tasks_() -> None:
+    """List the installed tasks (entry points `pigps.tasks`) and what each counts as success."""
+    from pigps.tasks.plugin import TaskPlugin
+    from pigps.tasks.registry import HOW_TO_ADD, installed
+
+    for plugin in installed():
+        if isinstance(plugin, TaskPlugin):
+            success = f" Success: {plugin.success}." if plugin.success else ""
+            typer.echo(f"{plugin.name:12s} {plugin.summary}{success}")
+        else:
+            typer.echo(f"{plugin.prefix + ':<id>':12s} {plugin.summary}")
+    typer.echo(f"({HOW_TO_ADD})")
+
+
 @app.command("config")
 def config_(
     task: Annotated[str, typer.Argument(help="door, bottle or pointmass.")],
@@ -298,10 +314,8 @@ def config_(
 ) -> None:
     """Print the task's effective preset as a TOML run config, every setting described."""
     from services.config import describe
-    from services.presets import PRESETS
 
-    if task not in PRESETS:
-        raise typer.BadParameter(f"no preset for task {task!r}; known: {sorted(PRESETS)}")
+    check_task(task)
     typer.echo(describe(load_run_config(None, set_, task)))
 
 

@@ -50,6 +50,16 @@ def load_run_config(config: Path | None, overrides: list[str] | None, task: str 
         raise typer.BadParameter(str(exc), param_hint="--config/--set") from None
 
 
+def check_task(task: str) -> None:
+    """An installed task (`pigps tasks`), or the command line's error naming those that are."""
+    from pigps.tasks.registry import task_plugin
+
+    try:
+        task_plugin(task)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="TASK") from None
+
+
 def stop_event() -> threading.Event:
     from services.serve import stop_on_signals
 

@@ -13,14 +13,15 @@ from pydantic import (
     BaseModel,
     ConfigDict,
     Field,
+    SerializeAsAny,
     ValidationError,
     field_validator,
     model_validator,
 )
 
 from pigps.config import AlgorithmConfig
-from pigps.tasks.options import PointMassOptions, TaskOptions, read_options
-from pigps.tasks.registry import TaskDefinition, task_definition
+from pigps.tasks.options import PointMassOptions
+from pigps.tasks.registry import TaskDefinition, preset, read_options, task_definition
 from proto.keys import check_name
 from proto.settings import DEFAULT_ENDPOINT, ZenohSettings
 
@@ -69,6 +70,13 @@ class ServiceConfig(BaseModel):
             "unread. An honest worker polls for jobs at 20 a second."
         ),
     )
+    tensorboard: bool = Field(
+        False,
+        description=(
+            "Also write the per-iteration metrics as TensorBoard events in RUN_DIR/"
+            "tensorboard, at the environment steps sampled so far (needs .[tensorboard])."
+        ),
+    )
     fit_threads: int = Field(
         1,
         ge=1,
@@ -111,8 +119,9 @@ class RunConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     run_id: str = Field("default", description="Names the run's keys: pigps/<run_id>/...")
-    task: str = Field("pointmass", description="Task name (pointmass, door, bottle).")
-    task_options: TaskOptions = Field(
+    task: str = Field("pointmass", description="Task name (`pigps tasks` lists them).")
+    # SerializeAsAny: saved with the task's own fields, not those of BaseModel (none).
+    task_options: SerializeAsAny[BaseModel] = Field(
         default_factory=PointMassOptions,
         description="The task's options (pigps.tasks.options; `pigps config TASK` lists them).",
     )
@@ -136,8 +145,7 @@ class RunConfig(BaseModel):
     @model_validator(mode="before")
     @classmethod
     def _typed_task_options(cls, data: Any) -> Any:
-        """task_options as the task's own model (the union alone cannot tell a door's
-        options from a bottle's)."""
+        """task_options as the task plugin's own model."""
         if isinstance(data, dict):
             task = data.get("task", cls.model_fields["task"].default)
             data = {**data, "task_options": read_options(task, data.get("task_options", {}))}
@@ -215,14 +223,12 @@ def resolve_config(
     The task is `task` (`pigps train TASK`) or else the one the file or the overrides
     name (default: pointmass); ValueError if they name another than `task`.
     """
-    from services.presets import PRESETS
-
     tree = _user_tree(path, overrides)
     named = tree.get("task")
     if task is not None and named is not None and named != task:
         raise ValueError(f"the config names task {named!r}, the command {task!r}")
     task = task or named or RunConfig.model_fields["task"].default
-    base = json.loads(json.dumps(PRESETS.get(task, {"task": task})))
+    base = preset(task)  # ValueError naming the installed tasks
     _merge(base, tree)
     return RunConfig.model_validate(base)
 

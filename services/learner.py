@@ -13,7 +13,7 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -64,6 +64,7 @@ from services.jobs import JobBoard, Outcome, job_id
 from services.logs import RejectionLog
 from services.provenance import record_environment
 from services.ratelimit import RateLimiter
+from services.tensorboard import TensorBoardScalars
 from workers.tasks import make_simulator, physics_of
 from workers.wire import job_from_request, request_from_job
 
@@ -184,6 +185,7 @@ class Learner:
         self._refused: dict[str, list[tuple[str, dict[str, np.ndarray]]]] = {}
         self._referee = None  # the learner's own simulator, made at the first dispute
         self.reports: list[IterationReport] = []
+        self._scalars = TensorBoardScalars(run_dir) if config.service.tensorboard else None
         self.samples_total = 0
         self.requeued_total = 0
         self.given_back = 0  # jobs workers returned unrun (JobRelease), re-queued at once
@@ -652,23 +654,23 @@ class Learner:
         timing = self._timing
         wall = now - timing.started
         noise_std = self._noise_std()
-        append_metrics(
-            self.run_dir,
-            report,
-            {
-                "samples_per_s": report.samples / max(wall, 1e-9),
-                "wall_s": wall,
-                "rollout_s": timing.rollout_s,
-                "pi2_s": timing.pi2_s,
-                "fit_s": now - fit_started,
-                "learner_idle_s": wall - timing.pi2_s - (now - fit_started),
-                # PI²'s covariance steps shrink the exploration iteration by iteration.
-                "noise_std": noise_std,
-                # Rollouts spent on audits (services.audit): by workers, by the learner.
-                "audit_jobs": self.audits.run - timing.audits_run,
-                "audit_settled": self.audits.refereed - timing.audits_refereed,
-            },
-        )
+        extra = {
+            "samples_per_s": report.samples / max(wall, 1e-9),
+            "wall_s": wall,
+            "rollout_s": timing.rollout_s,
+            "pi2_s": timing.pi2_s,
+            "fit_s": now - fit_started,
+            "learner_idle_s": wall - timing.pi2_s - (now - fit_started),
+            # PI²'s covariance steps shrink the exploration iteration by iteration.
+            "noise_std": noise_std,
+            # Rollouts spent on audits (services.audit): by workers, by the learner.
+            "audit_jobs": self.audits.run - timing.audits_run,
+            "audit_settled": self.audits.refereed - timing.audits_refereed,
+        }
+        append_metrics(self.run_dir, report, extra)
+        if self._scalars is not None:
+            steps = sum(r.samples for r in self.reports) * self.spec.T
+            self._scalars.write({**asdict(report), **extra}, steps)
         append_instances(self.run_dir, instances)
         self._round_rows = []
         save_checkpoint(self.run_dir, self.algo.state_arrays(), self.algo.iteration, RESUME_ONLY)
@@ -789,3 +791,5 @@ class Learner:
             self.done_event.set()
         while not stop.is_set() and not self.algo.done and not self.diverged:
             self.step()
+        if self._scalars is not None:
+            self._scalars.close()

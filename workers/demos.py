@@ -9,10 +9,10 @@ from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
+from pydantic import BaseModel
 from safetensors.numpy import save_file
 
 from pigps.lingauss import LinearGaussianController, controllers_to_arrays
-from pigps.tasks.options import TaskOptions
 from pigps.tasks.registry import task_definition
 from workers.tasks import make_simulator, read_options, state_only
 
@@ -20,7 +20,7 @@ DEMOS_FILE = "demos.safetensors"
 
 
 def record_demos(
-    task: str, options: Mapping | TaskOptions, variance: float
+    task: str, options: Mapping | BaseModel, variance: float
 ) -> tuple[np.ndarray, list[LinearGaussianController], np.ndarray]:
     """The task's demonstrated poses, their controllers, and whether each demo succeeds.
 

@@ -1,20 +1,20 @@
-"""Simulators by task name, as the workers run them."""
+"""The built-in tasks' plugins (entry points `pigps.tasks` in pyproject.toml), and
+simulators by task name as the workers run them."""
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 
 import numpy as np
+from pydantic import BaseModel
 
 from pigps.interfaces import Simulator
-from pigps.tasks.options import (
-    BottleOptions,
-    DoorOptions,
-    PointMassOptions,
-    TaskOptions,
-    read_options,
-)
+from pigps.tasks.builtin import bottle_definition, door_definition, pointmass_definition
+from pigps.tasks.options import BottleOptions, DoorOptions, PointMassOptions
+from pigps.tasks.plugin import TaskPlugin
 from pigps.tasks.pointmass import PointMass, PointMassConfig
+from pigps.tasks.presets import PRESETS
+from pigps.tasks.registry import read_options, task_plugin
 
 __all__ = ["make_simulator", "read_options", "state_only"]
 
@@ -41,15 +41,37 @@ def _bottle(options: BottleOptions) -> Simulator:
     )
 
 
-SIMULATORS: dict[str, Callable] = {
-    "pointmass": _pointmass,
-    "door": _door,
-    "bottle": _bottle,
-}
+POINTMASS = TaskPlugin(
+    name="pointmass",
+    summary="The paper's 2-D point mass: reach a random goal and stop there (T 100).",
+    options=PointMassOptions,
+    define=pointmass_definition,
+    simulator=_pointmass,
+    preset=PRESETS["pointmass"],
+    success="ends within 10 cm of the goal",
+)
+DOOR = TaskPlugin(
+    name="door",
+    summary="7-DoF arm opens a door by its handle, door pose randomised (T 100, 20 Hz).",
+    options=DoorOptions,
+    define=door_definition,
+    simulator=_door,
+    preset=PRESETS["door"],
+    success="the door open past 0.3 rad (17 degrees) at the end",
+)
+BOTTLE = TaskPlugin(
+    name="bottle",
+    summary="7-DoF arm picks a bottle up and places it on the target (T 200, 20 Hz).",
+    options=BottleOptions,
+    define=bottle_definition,
+    simulator=_bottle,
+    preset=PRESETS["bottle"],
+    success="the bottle upright (tilt < 15 degrees) within 4 cm of the goal, released",
+)
 
 
 def make_simulator(
-    task: str, options: Mapping | TaskOptions, vision: Mapping[str, np.ndarray] | None = None
+    task: str, options: Mapping | BaseModel, vision: Mapping[str, np.ndarray] | None = None
 ) -> Simulator:
     """Task `task`'s simulator set up with `options` (validated here too: they may come
     from the wire); ValueError on a task this worker cannot simulate or a bad option.
@@ -58,10 +80,9 @@ def make_simulator(
     layers `vision` (the arrays of `services.pretrain`'s vision.safetensors), which it
     then needs; `state_only` of its options gives the same simulator without them.
     """
-    if task not in SIMULATORS:
-        raise ValueError(f"this worker cannot simulate task {task!r}; known: {sorted(SIMULATORS)}")
+    plugin = task_plugin(task)  # ValueError naming the installed tasks
     chosen = read_options(task, options)
-    sim = SIMULATORS[task](chosen)
+    sim = plugin.simulator(chosen)
     sim.visual_randomisation = getattr(chosen, "visual_randomisation", False)
     if getattr(chosen, "observation", "state") == "vision":
         if vision is None:
@@ -74,7 +95,7 @@ def make_simulator(
     return sim
 
 
-def state_only(options: TaskOptions) -> TaskOptions:
+def state_only(options: BaseModel) -> BaseModel:
     """`options` observing the state: the simulator needs no vision layers (demonstrations,
     pre-training images)."""
     if getattr(options, "observation", "state") == "state":
@@ -82,7 +103,7 @@ def state_only(options: TaskOptions) -> TaskOptions:
     return options.model_copy(update={"observation": "state"})
 
 
-def physics_of(task: str, options: Mapping | TaskOptions) -> Simulator:
+def physics_of(task: str, options: Mapping | BaseModel) -> Simulator:
     """The task's simulator as a judge of batches (`implausible`): observing the state,
     without the pauses that emulate a slow system."""
     judge = state_only(read_options(task, options))

@@ -20,7 +20,7 @@ import numpy as np
 from rich.progress import Progress
 
 from lab import reports
-from services.presets import PRESETS
+from services.presets import preset
 
 VARIANCES = (1.0, 3.0, 5.0, 10.0)  # candidates shown in the calibration table
 CALIBRATION_SEED = 10_000
@@ -41,12 +41,12 @@ class Case:
     @property
     def noise_smoothing(self) -> float:
         """The task preset's (services/presets.py says why); 0 (white noise) without one."""
-        return float(PRESETS[self.task]["algorithm"].get("noise_smoothing", 0.0))
+        return float(preset(self.task)["algorithm"].get("noise_smoothing", 0.0))
 
     @property
     def covariance_damping(self) -> float:
         """The task preset's damping of PI² covariance updates; 0 without one."""
-        return float(PRESETS[self.task]["algorithm"].get("covariance_damping", 0.0))
+        return float(preset(self.task)["algorithm"].get("covariance_damping", 0.0))
 
 
 CASES = {

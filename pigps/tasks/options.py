@@ -1,26 +1,20 @@
 """Each task's options as a typed model: validated once, where a config is read.
 
-`RunConfig.task_options` is one of these (chosen by `task`); the learner sends its
-fields in `RunInfo`, and a worker validates them again with the same model.
+`RunConfig.task_options` is the task plugin's model (`pigps.tasks.registry.read_options`);
+the learner sends its fields in `RunInfo`, and a worker validates them again with it.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import Field
 
 from pigps.tasks.arm import DEMO_SPREAD, FINGER_GAP, FINGER_GAP_RANGE
+from pigps.tasks.plugin import TaskOptionsModel
 
 
-class _Options(BaseModel):
-    # strict: `--set task_options.relative_points=no` arrives as the string "no", and a
-    # bool must not pass for a number.
-    model_config = ConfigDict(extra="forbid", frozen=True, strict=True)
-
-
-class PointMassOptions(_Options):
+class PointMassOptions(TaskOptionsModel):
     fixed_instances: int = Field(
         1, ge=1, description="Fixed instances (goals) of local sampling, spread on a circle."
     )
@@ -29,7 +23,7 @@ class PointMassOptions(_Options):
     )
 
 
-class ArmOptions(_Options):
+class ArmOptions(TaskOptionsModel):
     demos: int = Field(5, ge=1, le=9, description="How many demonstrated poses.")
     demo_spread: float = Field(
         DEMO_SPREAD,
@@ -96,34 +90,5 @@ class BottleOptions(ArmOptions):
     )
 
 
+# The built-in tasks' options (a plugin's are its own `TaskOptionsModel`).
 TaskOptions = PointMassOptions | DoorOptions | BottleOptions
-OPTIONS: dict[str, type[TaskOptions]] = {
-    "pointmass": PointMassOptions,
-    "door": DoorOptions,
-    "bottle": BottleOptions,
-}
-
-
-def read_options(task: str, options: Mapping | TaskOptions) -> TaskOptions:
-    """Task `task`'s options, validated, every one left out at its default: two option
-    sets that set up the same task compare equal. ValueError naming the task and the
-    option on an unknown task, an unknown option or a bad value."""
-    if task not in OPTIONS:
-        raise ValueError(f"unknown task {task!r}; known: {sorted(OPTIONS)}")
-    model = OPTIONS[task]
-    if isinstance(options, model):
-        return options
-    if isinstance(options, BaseModel):
-        options = options.model_dump()
-    known = set(model.model_fields)
-    unknown = set(options) - known
-    if unknown:
-        raise ValueError(f"unknown {task} options {sorted(unknown)}; known: {sorted(known)}")
-    try:
-        return model.model_validate(dict(options))
-    except ValidationError as exc:
-        problems = "; ".join(
-            f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}, got {e['input']!r}"
-            for e in exc.errors()
-        )
-        raise ValueError(f"{task} options: {problems}") from None

@@ -1,71 +1,121 @@
-"""Tasks by name, as the algorithm sees them: spec, fixed instances, initial controllers.
+"""Tasks by name: the plugins installed in the entry-point group `pigps.tasks`.
 
-Tasks whose initial controllers come from demonstrations recorded in a simulator (the
-MuJoCo arm tasks) leave `initial_controllers` to the workers, which record them.
+Every task, the built-in ones included, is found here the same way (pigps.tasks.plugin
+says what a plugin provides). A name `PREFIX:ID` is made by the family registered as
+PREFIX (`gym:Reacher-v5`).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from collections.abc import Mapping
+from functools import cache
+from importlib.metadata import EntryPoint, entry_points
 
-import numpy as np
+from pydantic import BaseModel, ValidationError
 
-from pigps.lingauss import LinearGaussianController
-from pigps.tasks.arm import arm_spec, demo_poses
-from pigps.tasks.options import (
-    OPTIONS,
-    ArmOptions,
-    PointMassOptions,
-    TaskOptions,
-    read_options,
-)
-from pigps.tasks.pointmass import PointMass
-from pigps.tasks.spec import TaskSpec
+from pigps.tasks.plugin import TaskDefinition, TaskFamily, TaskPlugin
+
+GROUP = "pigps.tasks"
+HOW_TO_ADD = "add one with an entry point in group 'pigps.tasks' (docs/own_task.md)"
 
 
-@dataclass(frozen=True)
-class TaskDefinition:
-    spec: TaskSpec
-    fixed_instances: np.ndarray  # [I, dP]
-    initial_controllers: list[LinearGaussianController] | None
+def _entry_points() -> dict[str, EntryPoint]:
+    return {ep.name: ep for ep in entry_points(group=GROUP)}
 
 
-def _pointmass(options: PointMassOptions, initial_variance: float) -> TaskDefinition:
-    n = options.fixed_instances
-    sim = PointMass()
-    space = sim.spec.instances
-    if n == 1:
-        fixed = space.center[None]
-    else:  # evenly spread on a circle inside the goal box
-        angles = 2 * np.pi * np.arange(n) / n
-        fixed = space.center + 0.5 * 0.5 * (space.high - space.low) * np.stack(
-            [np.cos(angles), np.sin(angles)], axis=1
+@cache
+def _load(entry_name: str) -> TaskPlugin | TaskFamily:
+    ep = _entry_points()[entry_name]
+    loaded = ep.load()
+    if not isinstance(loaded, TaskPlugin | TaskFamily):
+        raise TypeError(
+            f"entry point {entry_name} = {ep.value!r} of group {GROUP} is a "
+            f"{type(loaded).__name__}, not a pigps TaskPlugin or TaskFamily"
         )
-    controllers = [sim.initial_controller(initial_variance) for _ in range(n)]
-    return TaskDefinition(sim.spec, fixed, controllers)
+    if isinstance(loaded, TaskPlugin) and loaded.name != entry_name:
+        raise TypeError(f"entry point {entry_name} names task {loaded.name!r}")
+    return loaded
 
 
-def _arm(name: str) -> Callable[[ArmOptions, float], TaskDefinition]:
-    def define(options: ArmOptions, initial_variance: float) -> TaskDefinition:
-        spec = arm_spec(name, options.relative_points, options.observation)
-        # The demonstrations are recorded in the simulator (`pigps demos`), not here.
-        return TaskDefinition(spec, demo_poses(spec, options.demos, options.demo_spread), None)
-
-    return define
+def installed() -> list[TaskPlugin | TaskFamily]:
+    """Every installed task and task family, by name."""
+    return [_load(name) for name in sorted(_entry_points())]
 
 
-TASKS: dict[str, Callable] = {
-    "pointmass": _pointmass,
-    "door": _arm("door"),
-    "bottle": _arm("bottle"),
-}
-assert set(TASKS) == set(OPTIONS)
+def known_names() -> list[str]:
+    """The names `task_plugin` takes: tasks, and `PREFIX:<id>` for each family."""
+    return [p.name if isinstance(p, TaskPlugin) else f"{p.prefix}:<id>" for p in installed()]
+
+
+@cache
+def task_plugin(name: str) -> TaskPlugin:
+    """The installed task `name`; ValueError naming those installed if there is none."""
+    prefix, sep, member = name.partition(":")
+    entry = prefix if sep else name
+    if entry not in _entry_points():
+        raise ValueError(
+            f"unknown task {name!r}; installed: {', '.join(known_names())}; {HOW_TO_ADD}"
+        )
+    loaded = _load(entry)
+    if isinstance(loaded, TaskFamily):
+        if not sep or not member:
+            raise ValueError(f"{entry} is a family of tasks: name one as {entry}:<id>")
+        plugin = loaded.make(member)
+        if plugin.name != name:
+            raise TypeError(f"family {entry} made task {plugin.name!r} for {name!r}")
+        return plugin
+    if sep:
+        raise ValueError(f"unknown task {name!r}: {entry} is one task, not a family")
+    return loaded
+
+
+def read_options(task: str, options: Mapping | BaseModel) -> BaseModel:
+    """Task `task`'s options, validated, every one left out at its default: two option
+    sets that set up the same task compare equal. ValueError naming the task and the
+    option on an unknown task, an unknown option or a bad value."""
+    model = task_plugin(task).options
+    if isinstance(options, model):
+        return options
+    if isinstance(options, BaseModel):
+        options = options.model_dump()
+    known = set(model.model_fields)
+    unknown = set(options) - known
+    if unknown:
+        raise ValueError(f"unknown {task} options {sorted(unknown)}; known: {sorted(known)}")
+    try:
+        return model.model_validate(dict(options))
+    except ValidationError as exc:
+        problems = "; ".join(
+            f"{'.'.join(str(p) for p in e['loc'])}: {e['msg']}, got {e['input']!r}"
+            for e in exc.errors()
+        )
+        raise ValueError(f"{task} options: {problems}") from None
 
 
 def task_definition(
-    name: str, options: Mapping | TaskOptions, initial_variance: float
+    name: str, options: Mapping | BaseModel, initial_variance: float
 ) -> TaskDefinition:
     """Task `name` set up with `options` (validated by `read_options`); ValueError on an
     unknown task or a bad option."""
-    return TASKS[name](read_options(name, options), initial_variance)
+    return task_plugin(name).define(read_options(name, options), initial_variance)
+
+
+def preset(name: str) -> dict:
+    """A copy of the config tree `pigps train NAME` starts from."""
+    import copy
+
+    tree = copy.deepcopy(dict(task_plugin(name).preset))
+    tree.setdefault("task", name)
+    return tree
+
+
+__all__ = [
+    "GROUP",
+    "TaskDefinition",
+    "installed",
+    "known_names",
+    "preset",
+    "read_options",
+    "task_definition",
+    "task_plugin",
+]

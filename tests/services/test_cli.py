@@ -54,8 +54,8 @@ def test_every_command_has_help(command):
 @pytest.mark.parametrize(
     ("args", "message"),
     [
-        (["train", "nope"], "no preset"),
-        (["config", "nope"], "no preset"),
+        (["train", "nope"], "unknown task 'nope'; installed: bottle, door, gym:<id>, pointmass"),
+        (["config", "nope"], "unknown task 'nope'"),
         (["pretrain", "pointmass"], "door or bottle"),
         (["pretrain", "door", "--set", "vision.epochs=0"], "greater than or equal"),
         (["train", "pointmass", "--set", "algorithm.epsilon=-1"], "greater"),

@@ -540,3 +540,21 @@ def test_rejections_are_logged_once_per_reason_per_interval_in_plain_text(caplog
     assert len(lines) == 6 and sum("unknown_kind" in line for line in lines) == 5
     assert "(and 199 more since the last line)" in lines[1]
     assert all("\x1b" not in line and "\n" not in line for line in lines)
+
+
+def test_tensorboard_events_hold_every_iteration_at_its_environment_steps(tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    learner, _ = train_local(small_config("service.tensorboard=true"), tmp_path)
+    events = EventAccumulator(str(tmp_path / "tensorboard"))
+    events.Reload()
+    assert {"pigps/mean_cost", "pigps/return", "pigps/fit_s"} <= set(events.Tags()["scalars"])
+    costs = events.Scalars("pigps/mean_cost")
+    T = learner.spec.T
+    assert [e.step for e in costs] == [8 * 2 * T, 8 * 5 * T, 8 * 8 * T]  # samples so far x T
+    assert [e.value for e in costs] == pytest.approx([r.mean_cost for r in learner.reports])
+    assert [e.value for e in events.Scalars("pigps/return")] == pytest.approx(
+        [-r.mean_cost for r in learner.reports]
+    )
+    train_local(small_config(), tmp_path.parent / "off")
+    assert not (tmp_path.parent / "off" / "tensorboard").exists()

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from pigps.tasks.arm import DO
-from pigps.tasks.options import BottleOptions, read_options
-from pigps.tasks.registry import task_definition
+from pigps.tasks.options import BottleOptions
+from pigps.tasks.registry import read_options, task_definition
 from workers.tasks import make_simulator
 
 
@@ -109,3 +109,34 @@ def test_a_run_config_holds_its_task_s_own_options_model():
     assert load_config(overrides=["task=door"]).task_options == read_options("door", {})
     with pytest.raises(ValueError, match="unknown door options"):
         load_config(overrides=["task=door", "task_options.finger_gap=0.12"])
+
+
+def test_the_built_in_tasks_register_as_entry_points_like_any_plugin():
+    from importlib.metadata import entry_points
+
+    import workers.tasks
+    from pigps.tasks.registry import GROUP, task_plugin
+
+    declared = {ep.name: ep.value for ep in entry_points(group=GROUP)}
+    assert declared["door"] == "workers.tasks:DOOR" and declared["gym"] == "workers.gym_tasks:GYM"
+    assert task_plugin("door") is workers.tasks.DOOR
+    assert task_plugin("bottle").options is BottleOptions
+    with pytest.raises(ValueError, match="one task, not a family"):
+        task_plugin("door:left")
+
+
+def test_an_entry_point_that_is_not_a_task_is_refused_by_name(monkeypatch):
+    from importlib.metadata import EntryPoint
+
+    from pigps.tasks import registry
+
+    fake = EntryPoint(name="broken", value="numpy:pi", group=registry.GROUP)
+    monkeypatch.setattr(registry, "_entry_points", lambda: {"broken": fake})
+    registry._load.cache_clear()
+    registry.task_plugin.cache_clear()
+    try:
+        with pytest.raises(TypeError, match=r"broken = 'numpy:pi'.*not a pigps TaskPlugin"):
+            registry.task_plugin("broken")
+    finally:
+        registry._load.cache_clear()
+        registry.task_plugin.cache_clear()

@@ -1,0 +1,101 @@
+"""The built-in tasks' presets: the config tree `pigps train TASK` starts from, under the
+user's file and overrides (each task plugin carries its own; workers/tasks.py)."""
+
+from __future__ import annotations
+
+PRESETS: dict[str, dict] = {
+    # Global policy sampling from the first iteration: the point mass has no demonstrations.
+    "pointmass": {
+        "task": "pointmass",
+        "task_options": {"fixed_instances": 4},
+        "algorithm": {
+            "n_samples": 20,
+            "init_iterations": 0,
+            "iterations": 20,
+            "after_init": "global",
+            "instances_per_iteration": 4,
+            "epsilon": 2.0,
+            "policy": {"steps": 200, "lr_global": 3e-3},
+        },
+    },
+    # Paper V-C: 2 iterations of local sampling on the 5 demonstrated poses, then global
+    # policy sampling on 5 new random poses x 10 samples per iteration, lower learning rate.
+    "door": {
+        "task": "door",
+        "task_options": {"demos": 5},
+        "algorithm": {
+            "n_samples": 10,
+            "init_iterations": 2,
+            "iterations": 7,
+            "after_init": "global",
+            "instances_per_iteration": 5,
+            "epsilon": 1.0,
+            "initial_variance": 3.0,
+            # Smoothed noise moves the hand coherently (white torque noise at 20 Hz mostly
+            # cancels out); damped covariances keep all 8 torque directions explored.
+            # docs/door.md (variants) measures the run without both.
+            "noise_smoothing": 2.0,
+            "covariance_damping": 2.0,
+            # Paper IV-C: the local steps' cost includes a KL penalty against the global
+            # policy, so the local controllers stay imitable.
+            "kl_penalty": 0.1,
+            # Fit on the last 4 iterations' optimised controls too: with only 5 new poses
+            # per iteration, each fit alone forgets the poses before.
+            "replay_iterations": 4,
+            "policy": {"hidden": [128, 128], "lr_init": 5e-3, "lr_global": 1e-3, "steps": 2000},
+        },
+    },
+    "bottle": {
+        "task": "bottle",
+        # The demonstrated hand keeps one orientation at every bottle yaw (the closing
+        # fingers turn the bottle into line), as the paper's learned policy grasped, and
+        # the network sees the hand's points relative to the grasp (GPS's end-effector
+        # points): 37% -> 53% on the 30 test poses (2 seeds) became 58% -> 77% (3 seeds, an
+        # earlier session's builds; docs/bottle.md, reports of variants: "turning" and
+        # "eps1").
+        # The demonstrations span 75% of each pose parameter's range, not 60%: every run
+        # failed the poses nearest the robot, beyond the demonstrations (docs/bottle.md);
+        # on validation poses 85.5% against 78.5% of 100 (seeds 0-1, docs/variants_bottle.md).
+        "task_options": {
+            "demos": 5,
+            "demo_spread": 0.75,
+            "hand_yaw_follow": 0.0,
+            "relative_points": True,
+        },
+        "algorithm": {
+            "n_samples": 10,
+            "init_iterations": 2,
+            "iterations": 22,
+            "after_init": "global",
+            "instances_per_iteration": 5,
+            # Epsilon 0.5 was adopted for beating 1 on the test poses; on validation poses
+            # 1 is as good (87.5% against 85.5% of 100, seeds 0-1, +2.0 +- 3.4 points;
+            # docs/variants_bottle.md), so the convention keeps the default.
+            "epsilon": 1.0,
+            "initial_variance": 1.0,
+            "noise_smoothing": 2.0,
+            "covariance_damping": 2.0,
+            "continuation_iterations": 15,
+            # The sampled area starts at the demonstrated span (75% of the range) and
+            # grows to the full range, as in the paper: started at 30% about the centre,
+            # inside the demonstrations, the poses beyond them came only in the last few
+            # iterations. On validation poses 85.5% against 83.5% of 100 (seeds 0-1,
+            # docs/variants_bottle.md).
+            "continuation_start": 0.75,
+            "replay_iterations": 4,
+            # 200 steps with grasp and release: the network needs more capacity and a
+            # longer fit than the door's to imitate the local controllers at all, and the
+            # phase of the episode: at the grasp the hand rests while the fingers close
+            # and the lift's target moves on, so a time-invariant policy held the closed
+            # gripper there for good (2 of 5 demonstrated poses placed after initialisation,
+            # 3 and 5 of 5 with it, seeds 0 and 1, before the grasp fix: README).
+            "policy": {
+                "hidden": [256, 256],
+                "lr_init": 5e-3,
+                "lr_global": 1e-4,
+                "steps": 6000,
+                "time_input": True,
+            },
+        },
+    },
+}

@@ -1,0 +1,119 @@
+"""Gymnasium environments as pigps tasks: instances by reset seed, replayable batches."""
+
+import numpy as np
+import pytest
+
+from pigps.actors import controller_actor
+from pigps.tasks.registry import read_options, task_definition, task_plugin
+from workers.gym_tasks import GymOptions, GymSimulator, reset_seed
+from workers.tasks import make_simulator, physics_of
+
+REACHER = "gym:Reacher-v5"
+
+
+def _batch(sim, seed: float, n: int = 4, scale: float = 0.5, rng_seed: int = 0):
+    definition = task_definition(REACHER, {}, scale**2)
+    noise = np.random.default_rng(rng_seed).standard_normal((n, sim.spec.T, sim.spec.dU))
+    actor = controller_actor(definition.initial_controllers[0])
+    return sim.rollout(np.array([seed]), actor, noise)
+
+
+def test_the_task_is_the_env_s_dimensions_and_horizon_on_both_sides():
+    import gymnasium as gym
+
+    env = gym.make("Reacher-v5")
+    spec = task_definition(REACHER, {}, 1.0).spec
+    assert (spec.T, spec.dX, spec.dO, spec.dU) == (50, 10, 10, 2)
+    assert env.spec.max_episode_steps == spec.T
+    assert make_simulator(REACHER, {}).spec == spec
+    assert task_definition(REACHER, {"horizon": 20}, 1.0).spec.T == 20
+    assert isinstance(read_options(REACHER, {}), GymOptions)
+
+
+def test_every_sample_of_a_job_starts_from_its_seed_s_instance():
+    sim = make_simulator(REACHER, {})
+    a, b = _batch(sim, 7.0), _batch(sim, 7.0, rng_seed=1)
+    other = _batch(sim, 8.0)
+    np.testing.assert_array_equal(a.X[:, 0], np.broadcast_to(a.X[0, 0], a.X[:, 0].shape))
+    np.testing.assert_array_equal(a.X[0, 0], b.X[0, 0])  # the instance, not the noise
+    assert not np.allclose(a.X[0, 0], other.X[0, 0])  # another target
+    # Reacher's observation holds the target (4:6), the same all episode long.
+    np.testing.assert_array_equal(a.X[:, :, 4:6], np.broadcast_to(a.X[0, 0, 4:6], (4, 50, 2)))
+    again = _batch(make_simulator(REACHER, {}), 7.0)  # another worker's simulator
+    np.testing.assert_array_equal(again.X, a.X)
+    np.testing.assert_array_equal(again.costs, a.costs)
+
+
+def test_the_batch_records_clipped_actions_and_costs_are_negative_rewards():
+    sim = make_simulator(REACHER, {})
+    batch = _batch(sim, 3.0, scale=5.0)  # noise far beyond the [-1, 1] action box
+    assert np.abs(batch.U).max() == 1.0
+    import gymnasium as gym
+
+    env = gym.make("Reacher-v5").unwrapped
+    env.reset(seed=3)
+    rewards = [env.step(u)[1] for u in batch.U[0]]
+    np.testing.assert_allclose(batch.costs[0], -np.array(rewards))
+
+
+def test_reacher_success_is_the_fingertip_within_2_cm_at_the_end():
+    sim = make_simulator(REACHER, {})
+    assert "2 cm" in task_plugin(REACHER).success
+    batch = _batch(sim, 5.0)
+    gap = np.linalg.norm(batch.X[:, -1, 8:10], axis=1)  # fingertip - target, one step early
+    assert not batch.success[gap > 0.1].any()
+    # A controller that drives the fingertip to the target: a proportional law in joint space
+    # would need the inverse kinematics; instead steer by the observed offset's gradient.
+    env = sim._envs[0]
+    env.reset(seed=5)
+    target = env.get_body_com("target")[:2]
+    for _ in range(400):
+        J = np.zeros((3, env.model.nv))
+        import mujoco
+
+        mujoco.mj_jacBody(env.model, env.data, J, None, env.model.body("fingertip").id)
+        err = target - env.get_body_com("fingertip")[:2]
+        env.data.qpos[:2] += 0.5 * np.linalg.pinv(J[:2, :2]) @ err
+        mujoco.mj_forward(env.model, env.data)
+    reachable = np.linalg.norm(err) < 1e-3
+    from workers.gym_tasks import SUCCESS
+
+    assert SUCCESS["Reacher"][0](env) == reachable
+
+
+def test_the_judge_replays_a_batch_and_names_what_does_not_follow():
+    sim, judge = make_simulator(REACHER, {}), physics_of(REACHER, {})
+    b = _batch(sim, 11.0)
+    seed = np.array([11.0])
+    assert judge.implausible(seed, b.X, b.U, b.costs, b.success, b.O) == []
+    assert "costs are not what the actions give" in judge.implausible(
+        seed, b.X, b.U, b.costs - 1.0, b.success, b.O
+    )
+    assert "states are not what the actions give" in judge.implausible(
+        np.array([12.0]), b.X, b.U, b.costs, b.success, b.O
+    )
+    forged = b.success.copy()
+    forged[0] = True
+    assert judge.implausible(seed, b.X, b.U, b.costs, forged, b.O) == [
+        "successes are not what the actions give"
+    ]
+    assert judge.implausible(seed, b.X, 2 * b.U + 1.5, b.costs, b.success, b.O) == [
+        "actions outside the action space"
+    ]
+    assert "reset seed" in judge.implausible(np.array([-1.0]), b.X, b.U, b.costs, b.success)[0]
+
+
+def test_a_seed_is_an_integer_of_the_seed_space():
+    assert reset_seed(np.array([12.9])) == 12
+    for bad in ([-1.0], [2.0**31], [1.0, 2.0]):
+        with pytest.raises(ValueError, match="reset seed"):
+            reset_seed(np.array(bad))
+
+
+def test_an_env_the_adapter_cannot_take_is_refused_with_the_reason():
+    with pytest.raises(ValueError, match="gym:NoSuchEnv-v0"):
+        task_plugin("gym:NoSuchEnv-v0")
+    with pytest.raises(ValueError, match="1-D Box action"):
+        GymSimulator("CartPole-v1")  # discrete actions
+    with pytest.raises(ValueError, match="family of tasks"):
+        task_plugin("gym")

@@ -1,0 +1,222 @@
+"""Gymnasium MuJoCo environments as pigps tasks: `gym:<id>` (`pigps train gym:Reacher-v5`).
+
+Any registered environment with a 1-D Box observation, a Box action space, a fixed
+horizon (its `max_episode_steps` or the option `horizon`) and a MuJoCo state
+(`env.unwrapped.data`) becomes a task:
+
+- an instance is what `reset(seed=...)` randomises (Reacher's target, Pusher's object
+  and goal): the instance parameter is that seed, so every sample of a job starts from
+  the same state and any worker recreates it;
+- the state x and the observation o are the environment's observation; cost = -reward;
+  actions are clipped to the action space, and the batch records the clipped ones;
+- the local controllers start from zero with the algorithm's initial variance, and the
+  preset samples the global policy on new instances from the first iteration;
+- success is the environment's own test where it defines one (Reacher: the fingertip
+  within 2 cm of the target at the end; `SUCCESS`), else none is counted.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+from pydantic import Field
+
+from pigps.interfaces import Actor
+from pigps.lingauss import LinearGaussianController
+from pigps.samples import SampleBatch
+from pigps.tasks.plugin import TaskDefinition, TaskFamily, TaskOptionsModel, TaskPlugin
+from pigps.tasks.spec import InstanceSpace, TaskSpec
+
+SEED_SPACE = InstanceSpace(("reset_seed",), low=[0.0], high=[2.0**31 - 1])
+
+
+def reset_seed(params: np.ndarray) -> int:
+    """The `reset(seed=...)` an instance parameter [1] stands for."""
+    params = np.asarray(params, dtype=np.float64).reshape(-1)
+    if params.shape != (1,) or not SEED_SPACE.contains(params):
+        raise ValueError(f"a gym instance is one reset seed in [0, 2^31), got {params}")
+    return int(params[0])
+
+
+def _reacher_success(env) -> bool:
+    gap = env.get_body_com("fingertip") - env.get_body_com("target")
+    return bool(np.linalg.norm(gap[:2]) < 0.02)
+
+
+# Environment family (the id before "-v") -> (its success test on the unwrapped env after
+# the last step, what it says).
+SUCCESS: dict[str, tuple[Callable, str]] = {
+    "Reacher": (_reacher_success, "the fingertip within 2 cm of the target at the end"),
+}
+
+
+class GymOptions(TaskOptionsModel):
+    fixed_instances: int = Field(
+        4, ge=1, description="Instances (reset seeds 0..n-1) of local sampling, if used."
+    )
+    horizon: int | None = Field(
+        None, ge=1, description="Steps per rollout (default: the env's max_episode_steps)."
+    )
+
+
+class GymSimulator:
+    """N rollouts of one instance in lockstep, one environment per sample."""
+
+    def __init__(self, env_id: str, horizon: int | None = None):
+        import gymnasium as gym
+        from gymnasium import spaces
+
+        self.env_id = env_id
+        self._make = lambda: gym.make(env_id).unwrapped
+        first = self._make()
+        obs, act = first.observation_space, first.action_space
+        if not isinstance(obs, spaces.Box) or len(obs.shape) != 1:
+            raise ValueError(f"{env_id}: pigps needs a 1-D Box observation, got {obs}")
+        if not isinstance(act, spaces.Box) or len(act.shape) != 1:
+            raise ValueError(f"{env_id}: pigps needs a 1-D Box action space, got {act}")
+        if not hasattr(first, "data"):
+            raise ValueError(f"{env_id} has no MuJoCo state (env.unwrapped.data)")
+        T = horizon or gym.spec(env_id).max_episode_steps
+        if not T:
+            raise ValueError(f"{env_id} has no max_episode_steps: set task_options.horizon")
+        self.low = act.low.astype(np.float64)
+        self.high = act.high.astype(np.float64)
+        self._success = SUCCESS.get(env_id.split("-v")[0], (None, ""))[0]
+        self._envs = [first]
+        self.spec = TaskSpec(
+            name=f"gym:{env_id}",
+            T=T,
+            dX=obs.shape[0],
+            dU=act.shape[0],
+            dO=obs.shape[0],
+            instances=SEED_SPACE,
+        )
+
+    def _envs_for(self, n: int) -> list:
+        while len(self._envs) < n:
+            self._envs.append(self._make())
+        return self._envs[:n]
+
+    def rollout(self, params: np.ndarray, actor: Actor, noise: np.ndarray) -> SampleBatch:
+        """params: [1] the reset seed; noise: [N, T, dU] -> N samples of T steps."""
+        seed, spec = reset_seed(params), self.spec
+        n = noise.shape[0]
+        envs = self._envs_for(n)
+        x = np.stack([env.reset(seed=seed)[0] for env in envs]).astype(np.float64)
+        X = np.empty((n, spec.T, spec.dX))
+        U = np.empty((n, spec.T, spec.dU))
+        costs = np.zeros((n, spec.T))
+        ended = np.zeros(n, dtype=bool)  # terminated: the sample stays where it ended
+        for t in range(spec.T):
+            u = np.clip(actor(t, x, x, noise[:, t]), self.low, self.high)
+            X[:, t], U[:, t] = x, u
+            x = x.copy()
+            for i, env in enumerate(envs):
+                if ended[i]:
+                    continue
+                obs, reward, terminated, _, _ = env.step(u[i])
+                x[i], costs[i, t], ended[i] = obs, -float(reward), terminated
+        if self._success is None:
+            success = np.zeros(n, dtype=bool)
+        else:
+            success = np.array([self._success(env) for env in envs]) & ~ended
+        return SampleBatch(X=X, U=U, O=X.copy(), costs=costs, success=success)
+
+    def implausible(
+        self,
+        params: np.ndarray,
+        X: np.ndarray,
+        U: np.ndarray,
+        costs: np.ndarray,
+        success,
+        O: np.ndarray | None = None,
+    ) -> list[str]:
+        """What of a batch claimed for seed `params` the environment does not give: the
+        actions are replayed and the states, costs and successes compared."""
+        try:
+            reset_seed(params)
+        except ValueError as exc:
+            return [str(exc)]
+        if not np.isfinite(U).all() or (self.low > U).any() or (self.high < U).any():
+            return ["actions outside the action space"]
+        replayed = self.rollout(params, _Replay(U), np.zeros_like(U))
+        why = []
+        for name, claimed, true in (
+            ("states", X, replayed.X),
+            ("observations", X if O is None else O, replayed.O),
+            ("costs", costs, replayed.costs),
+        ):
+            if not np.allclose(claimed, true, rtol=1e-6, atol=1e-9):
+                why.append(f"{name} are not what the actions give")
+        if not np.array_equal(np.asarray(success, dtype=bool), replayed.success):
+            why.append("successes are not what the actions give")
+        return why
+
+
+class _Replay:
+    """An actor that plays back recorded actions U: [N, T, dU]."""
+
+    def __init__(self, U: np.ndarray):
+        self.U = U
+
+    def __call__(self, t: int, X_t: np.ndarray, O_t: np.ndarray, noise_t: np.ndarray) -> np.ndarray:
+        return self.U[:, t]
+
+
+# Global policy sampling from the first iteration, as for the point mass: there are no
+# demonstrations. Settings chosen on Reacher's validation instances (docs/gymnasium.md).
+PRESET = {
+    "task_options": {"fixed_instances": 4},
+    "algorithm": {
+        "n_samples": 10,
+        "init_iterations": 0,
+        "iterations": 20,
+        "after_init": "global",
+        "instances_per_iteration": 10,
+        "epsilon": 1.0,
+        "initial_variance": 0.1,
+        "noise_smoothing": 2.0,
+        "replay_iterations": 4,
+        "policy": {"hidden": [64, 64], "steps": 500, "lr_init": 3e-3, "lr_global": 3e-3},
+    },
+}
+
+
+def gym_task(env_id: str) -> TaskPlugin:
+    """Gymnasium environment `env_id` as a pigps task; ValueError if it is not registered
+    or not of the kind this adapter takes."""
+    import gymnasium as gym
+
+    try:
+        gym.spec(env_id)
+    except gym.error.Error as exc:
+        raise ValueError(f"gym:{env_id}: {exc}") from None
+    probe = GymSimulator(env_id)  # checks the spaces and the MuJoCo state
+
+    def define(options: GymOptions, initial_variance: float) -> TaskDefinition:
+        spec = GymSimulator(env_id, options.horizon).spec
+        fixed = np.arange(options.fixed_instances, dtype=np.float64)[:, None]
+        controllers = [
+            LinearGaussianController.constant(spec.T, spec.dX, spec.dU, initial_variance)
+            for _ in fixed
+        ]
+        return TaskDefinition(spec, fixed, controllers)
+
+    success = SUCCESS.get(env_id.split("-v")[0], (None, ""))[1]
+    return TaskPlugin(
+        name=f"gym:{env_id}",
+        summary=f"Gymnasium's {env_id}, instances by reset seed (T {probe.spec.T}).",
+        options=GymOptions,
+        define=define,
+        simulator=lambda options: GymSimulator(env_id, options.horizon),
+        preset={"task": f"gym:{env_id}", **PRESET},
+        success=success,
+    )
+
+
+GYM = TaskFamily(
+    prefix="gym",
+    summary="Any Gymnasium MuJoCo environment with a fixed horizon: gym:<env id>.",
+    make=gym_task,
+)
