@@ -42,7 +42,12 @@ def _save_arrays(path: Path, arrays: dict[str, np.ndarray]) -> None:
 
 
 def save_checkpoint(
-    run_dir: Path, arrays: dict[str, np.ndarray], iteration: int, resume_only: tuple[str, ...] = ()
+    run_dir: Path,
+    arrays: dict[str, np.ndarray],
+    iteration: int,
+    resume_only: tuple[str, ...] = (),
+    keep_last: int | None = None,
+    keep_every: int = 0,
 ) -> Path:
     """Write checkpoints/iter_NNNN.safetensors, then point latest.json at it (atomically).
 
@@ -50,6 +55,9 @@ def save_checkpoint(
     to resume from the latest checkpoint: once the new one is in place, the previous one
     is rewritten without them, so a run keeps every iteration's policy without storing
     its replay buffer once per iteration.
+
+    Retention: with `keep_last` K, only the K newest checkpoints stay, and those of every
+    `keep_every`-th iteration (0: none); None keeps every one.
     """
     ckpt_dir = run_dir / "checkpoints"
     ckpt_dir.mkdir(parents=True, exist_ok=True)
@@ -63,7 +71,19 @@ def save_checkpoint(
         old = load_file(str(old_path))
         if any(k.startswith(resume_only) for k in old):
             _save_arrays(old_path, {k: v for k, v in old.items() if not k.startswith(resume_only)})
+    if keep_last is not None:
+        _prune(ckpt_dir, keep_last, keep_every)
     return path
+
+
+def _prune(ckpt_dir: Path, keep_last: int, keep_every: int) -> None:
+    """Delete the checkpoints retention does not keep (the newest always stays)."""
+    files = sorted(ckpt_dir.glob("iter_*.safetensors"))
+    newest = {f.name for f in files[-max(keep_last, 1) :]}
+    for f in files:
+        iteration = int(f.stem.removeprefix("iter_"))
+        if f.name not in newest and not (keep_every > 0 and iteration % keep_every == 0):
+            f.unlink()
 
 
 def load_latest(run_dir: Path) -> dict[str, np.ndarray] | None:

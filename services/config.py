@@ -70,6 +70,17 @@ class ServiceConfig(BaseModel):
             "unread. An honest worker polls for jobs at 20 a second."
         ),
     )
+    keep_checkpoints: int | None = Field(
+        None,
+        ge=1,
+        description=(
+            "Keep only this many newest checkpoints (and every keep_every-th); "
+            "None keeps every iteration's (what per-iteration evaluations need)."
+        ),
+    )
+    keep_every: int = Field(
+        0, ge=0, description="With keep_checkpoints: also keep every N-th iteration's (0: none)."
+    )
     tensorboard: bool = Field(
         False,
         description=(
@@ -218,7 +229,7 @@ def resolve_config(
     path: Path | None = None, overrides: list[str] | None = None, task: str | None = None
 ) -> RunConfig:
     """A run's configuration, as every command that starts a run resolves it: the
-    defaults <- the task's preset (services/presets.py) <- the file <- the overrides.
+    defaults <- the task's preset (pigps/tasks/presets.py) <- the file <- the overrides.
 
     The task is `task` (`pigps train TASK`) or else the one the file or the overrides
     name (default: pointmass); ValueError if they name another than `task`.

@@ -673,7 +673,15 @@ class Learner:
             self._scalars.write({**asdict(report), **extra}, steps)
         append_instances(self.run_dir, instances)
         self._round_rows = []
-        save_checkpoint(self.run_dir, self.algo.state_arrays(), self.algo.iteration, RESUME_ONLY)
+        service = self.config.service
+        save_checkpoint(
+            self.run_dir,
+            self.algo.state_arrays(),
+            self.algo.iteration,
+            RESUME_ONLY,
+            service.keep_checkpoints,
+            service.keep_every,
+        )
         log.info(
             "iteration %d (%s): cost %.3f success %.2f kl %.3f noise std %.3f",
             report.iteration,

@@ -40,7 +40,7 @@ class Case:
 
     @property
     def noise_smoothing(self) -> float:
-        """The task preset's (services/presets.py says why); 0 (white noise) without one."""
+        """The task preset's (pigps/tasks/presets.py says why); 0 (white noise) without one."""
         return float(preset(self.task)["algorithm"].get("noise_smoothing", 0.0))
 
     @property

@@ -84,3 +84,29 @@ def test_a_resumed_run_that_logs_a_new_column_keeps_one_readable_table(tmp_path)
         ("2", "3.0", "0.2"),
     ]
     assert [r.iteration for r in truncate_logs(tmp_path, 2)] == [0, 1]
+
+
+def test_retention_keeps_the_newest_and_every_nth_checkpoint(tmp_path):
+    from services.checkpoint import load_latest, save_checkpoint
+
+    for i in range(1, 13):
+        save_checkpoint(tmp_path, {"x": np.full(3, float(i))}, i, keep_last=3, keep_every=5)
+    kept = sorted(p.name for p in (tmp_path / "checkpoints").glob("iter_*.safetensors"))
+    assert kept == [f"iter_{i:04d}.safetensors" for i in (5, 10, 11, 12)]
+    np.testing.assert_array_equal(load_latest(tmp_path)["x"], np.full(3, 12.0))
+    save_checkpoint(tmp_path, {"x": np.zeros(3)}, 13)  # None: keep everything from here
+    assert len(list((tmp_path / "checkpoints").glob("iter_*.safetensors"))) == 5
+
+
+def test_a_run_with_one_checkpoint_kept_still_resumes(tmp_path):
+    from services.inprocess import train_local
+    from services.learner import Learner
+    from tests.conftest import small_config
+
+    config = small_config("service.keep_checkpoints=1")
+    train_local(config, tmp_path)
+    assert [p.name for p in (tmp_path / "checkpoints").glob("iter_*.safetensors")] == [
+        "iter_0003.safetensors"
+    ]
+    again = Learner(config, tmp_path)
+    assert again.algo.done and again.algo.iteration == 3
