@@ -7,12 +7,13 @@ point of pyproject.toml); the product's commands never import this package.
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
-from services.cli_support import RunDirArg, SetOpt, command_line, load_run_config
+from services.cli_support import RunDirArg, SetOpt, check_task, command_line, load_run_config
 from services.eval_defaults import (
     EVAL_POSES,
     EVAL_SEED,
@@ -373,7 +374,7 @@ def experiment_generalization(
 
 @experiment.command("variants")
 def experiment_variants(
-    task: Annotated[str, typer.Argument(help="door or bottle.")],
+    task: Annotated[str, typer.Argument(help="A task of `pigps tasks`: door, gym:Reacher-v5...")],
     variant: Annotated[
         list[str],
         typer.Option(help="'NAME: KEY=VALUE ...', repeated: the preset with these overrides."),
@@ -382,24 +383,30 @@ def experiment_variants(
     workers: Annotated[int, typer.Option(min=1, help="Worker processes per run.")] = 2,
     set_: SetOpt = None,
     name: Annotated[str | None, typer.Option(help="Report name (default variants_TASK).")] = None,
+    choose_by: Annotated[
+        str, typer.Option(help="success (rate) or return (minus the mean cost) chooses.")
+    ] = "success",
     out: Annotated[Path, typer.Option(help="Where the runs go.")] = Path("runs/variants"),
     docs: Annotated[Path, typer.Option(help="Where the report goes.")] = Path("docs"),
 ) -> None:
     """Variants of the preset: chosen on validation poses, reported on the test poses."""
     from lab.experiments import variants
 
-    if task not in ("door", "bottle"):
-        raise typer.BadParameter(f"task must be door or bottle, got {task!r}", param_hint="TASK")
+    if choose_by not in ("success", "return"):
+        raise typer.BadParameter(f"success or return, got {choose_by!r}", param_hint="--choose-by")
+    check_task(task)
     try:
         parsed = [variants.parse_variant(v) for v in variant]
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="--variant") from None
     for v in [None, *parsed]:  # bad overrides fail here, not hours into the runs
         load_run_config(None, [*(set_ or []), *(v.overrides if v else ())], task)
-    name = name or f"variants_{task}"
+    name = name or "variants_" + re.sub(r"[^A-Za-z0-9_-]+", "_", task).lower()
     runs_dir = out / name
     try:
-        result = variants.run(task, parsed, parse_seeds(seeds), runs_dir, workers, set_ or [])
+        result = variants.run(
+            task, parsed, parse_seeds(seeds), runs_dir, workers, set_ or [], choose_by
+        )
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="--variant") from None
     (runs_dir / "result.json").write_text(json.dumps(result))

@@ -146,6 +146,7 @@ def evaluate(
         "success_rate": float(success.mean()),
         "mean_cost": float(cost.mean()),
         "success": success.tolist(),
+        "costs": cost.tolist(),
         "instances": test.tolist(),
         "by_parameter": by_parameter,
         "outcomes": outcomes or None,

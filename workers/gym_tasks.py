@@ -165,7 +165,9 @@ class _Replay:
 
 
 # Global policy sampling from the first iteration, as for the point mass: there are no
-# demonstrations. Settings chosen on Reacher's validation instances (docs/gymnasium.md).
+# demonstrations. 20 iterations of 10 instances x 10 samples: Reacher's 100k steps.
+# Noise and damping chosen on Reacher's validation instances (docs/gymnasium.md): without
+# damping the exploration was gone by iteration 10 (validation return -11.9 against -9.1).
 PRESET = {
     "task_options": {"fixed_instances": 4},
     "algorithm": {
@@ -175,8 +177,9 @@ PRESET = {
         "after_init": "global",
         "instances_per_iteration": 10,
         "epsilon": 1.0,
-        "initial_variance": 0.1,
+        "initial_variance": 0.3,
         "noise_smoothing": 2.0,
+        "covariance_damping": 2.0,
         "replay_iterations": 4,
         "policy": {"hidden": [64, 64], "steps": 500, "lr_init": 3e-3, "lr_global": 3e-3},
     },

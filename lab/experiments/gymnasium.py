@@ -81,12 +81,12 @@ def pigps_run(
     )
     instances = evaluation_instances()
     curve = []
-    for i in range(iterations):
+    for i in range(1, iterations + 1):  # checkpoint i: after i iterations
         config, policy = load_policy(run_dir, i)
         ret, success = _returns(
             run_simulator(run_dir, config), policy_actor(policy, 0.0), instances
         )
-        curve.append({"steps": (i + 1) * per_iteration, "return": ret, "success": success})
+        curve.append({"steps": i * per_iteration, "return": ret, "success": success})
     wall = sum(float(m["wall_s"]) for m in metrics)
     return {
         "method": "pigps",

@@ -54,9 +54,12 @@ def run(
     out: Path,
     workers: int,
     common: list[str],
+    choose_by: str = "success",
 ) -> dict:
     """Train the preset and each variant on each seed (finished runs in `out` are
-    reused) and evaluate every final policy on each split of SPLITS.
+    reused) and evaluate every final policy on each split of SPLITS; `choose_by`
+    success (the success rate) or return (minus the mean cost: tasks whose success
+    says little, or that count none).
 
     -> {"task", "seeds", "common", "splits": {split: [poses, seed]},
         "variants": [{"name", "overrides", "runs": [{"seed", "run_dir", "wall_s",
@@ -72,7 +75,8 @@ def run(
         runs = []
         for seed in seeds:
             run_dir = out / f"{v.name}-seed{seed}"
-            overrides = [f"run_id={task}-{v.name}-{seed}", f"algorithm.seed={seed}"]
+            run_id = re.sub(r"[^A-Za-z0-9_-]+", "-", f"{task}-{v.name}-{seed}")
+            overrides = [f"run_id={run_id}", f"algorithm.seed={seed}"]
             overrides += [*common, *v.overrides]
             what = f"{task} {v.name}, seed {seed}"
             metrics = train_run(task, run_dir, overrides, workers, console, what)
@@ -86,6 +90,7 @@ def run(
         "common": common,
         "splits": {k: [s.poses, s.seed] for k, s in SPLITS.items()},
         "variants": rows,
+        "choose_by": choose_by,
     }
 
 
@@ -97,20 +102,31 @@ def _evaluate_finals(runs: list[dict], workers: int, console: Console) -> None:
         task_bar = bar.add_task("evaluations", total=len(jobs))
         results = []
         for e in pool.map(_evaluate, jobs):
-            results.append(e["success_rate"])
+            results.append(e)
             bar.advance(task_bar)
     per_run = iter(results)
     for r in runs:
-        r.update({split: next(per_run) for split in SPLITS})
+        for split in SPLITS:
+            e = next(per_run)
+            returns = [-c for c in e["costs"]]
+            r.update({split: e["success_rate"], f"{split}_returns": returns})
+            r[f"{split}_return"] = float(np.mean(returns))
+
+
+def _value(run: dict, split: str, by: str) -> float:
+    """A run's score on a split: its success rate, or its mean return (minus the cost)."""
+    return run[split] if by == "success" else run[f"{split}_return"]
 
 
 def choose(result: dict) -> str:
-    """The variant with the highest mean validation success; the preset wins ties."""
-    best, best_rate = BASE, -1.0
+    """The variant with the highest mean validation success (or return, as the result's
+    `choose_by` says); the preset wins ties."""
+    by = result.get("choose_by", "success")
+    best, best_value = BASE, -np.inf
     for row in result["variants"]:
-        rate = float(np.mean([r["validation"] for r in row["runs"]]))
-        if rate > best_rate + 1e-12:
-            best, best_rate = row["name"], rate
+        value = float(np.mean([_value(r, "validation", by) for r in row["runs"]]))
+        if value > best_value + 1e-12:
+            best, best_value = row["name"], value
     return best
 
 
@@ -118,27 +134,41 @@ def report_data(result: dict, command: str) -> dict:
     """The report's numbers: each variant's mean per split, its validation difference to
     the preset with the binomial standard error of that difference, and the choice."""
     poses = result["splits"]["validation"][0] * len(result["seeds"])
+    by = result.get("choose_by", "success")
     chosen = choose(result)
-    base = None
+    base = base_returns = None
     rows = []
     for row in result["variants"]:
-        means = {k: float(np.mean([r[k] for r in row["runs"]])) for k in result["splits"]}
+        means = {
+            k: float(np.mean([_value(r, k, by) for r in row["runs"]])) for k in result["splits"]
+        }
+        returns = [x for r in row["runs"] for x in r.get("validation_returns", [])]
         if base is None:
-            base = means["validation"]
+            base, base_returns = means["validation"], returns
         p, q = means["validation"], base
-        se = float(np.sqrt((p * (1 - p) + q * (1 - q)) / poses))
+        if by == "success":
+            se = float(np.sqrt((p * (1 - p) + q * (1 - q)) / poses))
+        else:  # the standard error of a difference of two means over the pooled poses
+            se = float(np.sqrt((np.var(returns, ddof=1) + np.var(base_returns, ddof=1)) / poses))
         rows.append(
             {
                 **row,
                 "means": means,
-                "per_seed": {k: [r[k] for r in row["runs"]] for k in result["splits"]},
+                "per_seed": {k: [_value(r, k, by) for r in row["runs"]] for k in result["splits"]},
                 "difference": p - q,
                 "standard_error": se,
                 "chosen": row["name"] == chosen,
                 "wall_s": float(np.mean([r["wall_s"] for r in row["runs"]])),
             }
         )
-    return {**result, "command": command, "rows": rows, "chosen": chosen, "pooled": poses}
+    return {
+        **result,
+        "command": command,
+        "rows": rows,
+        "chosen": chosen,
+        "pooled": poses,
+        "by": by,
+    }
 
 
 def write_report(result: dict, docs: Path, command: str, name: str, data_dir: Path) -> Path:

@@ -1,5 +1,6 @@
 """Variants are chosen on validation poses only, and reported on the test poses."""
 
+import numpy as np
 import pytest
 
 from lab.experiments.variants import (
@@ -69,3 +70,36 @@ def test_every_final_policy_is_evaluated_on_each_split(tmp_path):
         assert {"validation", "test", "others"} <= set(r)
         assert r["test"] in {i / 30 for i in range(31)}
         assert all(0.0 <= r[k] <= 1.0 for k in ("validation", "others"))
+        assert len(r["test_returns"]) == 30 and r["test_return"] == np.mean(r["test_returns"])
+        assert all(x < 0 for x in r["validation_returns"])  # minus the point mass's costs
+
+
+SPLIT_NAMES = ("validation", "test", "others")
+
+
+def _by_return(returns: dict[str, tuple[float, float, float]]) -> dict:
+    """Each variant's (validation, test, others) mean return on two seeds, chosen by it;
+    the success rates say the opposite, and must not count."""
+    result = _result({name: (1.0 - r[0] / 100, 0.5, 0.5) for name, r in returns.items()})
+    result["choose_by"] = "return"
+    for row in result["variants"]:
+        for run in row["runs"]:
+            for split, value in zip(SPLIT_NAMES, returns[row["name"]], strict=True):
+                run[f"{split}_return"] = value
+                run[f"{split}_returns"] = [value - 1.0, value + 1.0] * 50
+    return result
+
+
+def test_choosing_by_return_reads_the_validation_returns():
+    result = _by_return({"preset": (-10.0, -9.0, -9.0), "a": (-8.0, -12.0, -12.0)})
+    assert choose(result) == "a"
+    assert choose(_by_return({"preset": (-8.0, 0.0, 0.0), "a": (-8.0, 5.0, 5.0)})) == "preset"
+
+
+def test_the_return_report_gives_the_difference_in_return(tmp_path):
+    result = _by_return({"preset": (-10.0, -9.0, -9.5), "a": (-8.0, -12.0, -11.0)})
+    text = write_report(result, tmp_path, "cmd", "v", tmp_path).read_text()
+    chosen = next(line for line in text.splitlines() if line.startswith("| **a** (chosen)"))
+    # 200 episodes each, every return 1 from its mean: s.e. sqrt(2 / 200) ~ 0.10
+    assert "| -8.00 |" in chosen and "+2.00 ± 0.10" in chosen and "| -12.00 |" in chosen
+    assert "highest mean validation return" in text
