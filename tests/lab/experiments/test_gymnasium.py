@@ -1,0 +1,51 @@
+"""The Gymnasium comparison: PI-GPS through the service, evaluated like the baselines."""
+
+import numpy as np
+import pytest
+
+from lab.experiments import gymnasium
+
+SMALL = [
+    "algorithm.instances_per_iteration=2",
+    "algorithm.n_samples=4",
+    "algorithm.policy.steps=20",
+]
+
+
+def test_pigps_is_evaluated_after_every_iteration_at_its_environment_steps(tmp_path):
+    result = gymnasium.run("Reacher-v5", ["pigps"], [0], 1200, tmp_path, 2, SMALL)
+    (run,) = result["runs"]
+    assert [p["steps"] for p in run["curve"]] == [400, 800, 1200]  # 2 x 4 x 50 a step
+    assert all(p["return"] < 0 and 0 <= p["success"] <= 1 for p in run["curve"])
+    assert len({p["return"] for p in run["curve"]}) == 3  # each checkpoint's own policy
+    page = gymnasium.write_report(result, tmp_path, tmp_path, "cmd", "g").read_text()
+    assert "| PI-GPS | 1 | 1,200 |" in page and "400 environment steps per iteration" in page
+
+
+def test_the_evaluation_instances_are_the_others_split_and_never_validation():
+    from services.evaluate import evaluation_poses
+    from workers.gym_tasks import SEED_SPACE
+
+    seeds = gymnasium.evaluation_instances()
+    assert seeds.shape == (100, 1)
+    validation = evaluation_poses(SEED_SPACE, 100, 1000)
+    assert not set(seeds[:, 0].astype(int)) & set(validation[:, 0].astype(int))
+
+
+def test_the_summary_is_each_method_s_final_point_over_seeds():
+    def run(method, seed, final):
+        curve = [{"steps": 10, "return": -50.0, "success": 0.0}]
+        return {"method": method, "seed": seed, "wall_s": 60.0, "curve": [*curve, final]}
+
+    result = {
+        "runs": [
+            run("pigps", 0, {"steps": 20, "return": -10.0, "success": 0.5}),
+            run("pigps", 1, {"steps": 20, "return": -12.0, "success": 0.3}),
+            run("sac", 0, {"steps": 20, "return": -5.0, "success": 0.9}),
+        ]
+    }
+    rows = {r["method"]: r for r in gymnasium.summarise(result)}
+    assert set(rows) == {"PI-GPS", "SAC"}
+    assert rows["PI-GPS"]["return"] == -11.0
+    assert rows["PI-GPS"]["return_sd"] == pytest.approx(np.std([-10, -12], ddof=1))
+    assert rows["PI-GPS"]["success"] == pytest.approx(0.4) and rows["SAC"]["seeds"] == 1
