@@ -223,9 +223,21 @@ def figure(result: dict, path: Path) -> None:
     plt.close(fig)
 
 
+def zero_actions(env_id: str) -> dict:
+    """The reference of doing nothing: zero actions on the evaluation instances."""
+    from workers.gym_tasks import GymSimulator
+
+    sim = GymSimulator(env_id)
+    ret, success = _returns(
+        sim, lambda t, X, O, e: np.zeros((len(X), sim.spec.dU)), evaluation_instances()
+    )
+    return {"return": ret, "success": success}
+
+
 def write_report(result: dict, out: Path, docs: Path, command: str, name: str) -> Path:
     figure(result, docs / "figures" / f"{name}.png")
     data = {
+        "zero": zero_actions(result["env"]),
         **result,
         "command": command,
         "name": name,
