@@ -135,7 +135,8 @@ def evaluate(
         outcomes.extend(getattr(sim, "last_outcomes", []))
     success = np.concatenate([r[0] for r in results])
     cost = np.concatenate([r[1] for r in results])
-    by_parameter = success_by_parameter(test, success, sim.spec.instances)
+    space = sim.spec.instances
+    by_parameter = success_by_parameter(test, success, space) if space.ordered else None
     failed = [o for o, ok in zip(outcomes, success, strict=False) if not ok]
     return {
         "run_dir": str(run_dir),

@@ -58,7 +58,7 @@ def evaluation_text(result: dict, where: str, path: Path, by_parameter: bool = T
     ]
     if result["failures"]:
         lines.append("failures by outcome: " + counts_text(result["failures"]))
-    if by_parameter:
+    if by_parameter and result["by_parameter"]:  # None: the instances are not poses
         lines.append("success by pose parameter (equal thirds of its range, poses in brackets):")
         lines.append(format_by_parameter(result["by_parameter"]))
     return "\n".join(lines)

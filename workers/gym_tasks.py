@@ -28,7 +28,7 @@ from pigps.samples import SampleBatch
 from pigps.tasks.plugin import TaskDefinition, TaskFamily, TaskOptionsModel, TaskPlugin
 from pigps.tasks.spec import InstanceSpace, TaskSpec
 
-SEED_SPACE = InstanceSpace(("reset_seed",), low=[0.0], high=[2.0**31 - 1])
+SEED_SPACE = InstanceSpace(("reset_seed",), low=[0.0], high=[2.0**31 - 1], ordered=False)
 
 
 def reset_seed(params: np.ndarray) -> int:

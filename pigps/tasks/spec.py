@@ -11,12 +11,15 @@ import numpy as np
 class InstanceSpace:
     """A box of instance parameters (e.g. door pose x, y, yaw), sampled uniformly.
 
-    names: parameter names; low, high: [dP] bounds.
+    names: parameter names; low, high: [dP] bounds; ordered: whether nearby values are
+    alike instances (a pose), or the values only name them (a reset seed: success by
+    parameter range means nothing).
     """
 
     names: tuple[str, ...]
     low: np.ndarray
     high: np.ndarray
+    ordered: bool = True
 
     def __post_init__(self) -> None:
         low = np.asarray(self.low, dtype=np.float64)

@@ -117,3 +117,17 @@ def test_an_env_the_adapter_cannot_take_is_refused_with_the_reason():
         GymSimulator("CartPole-v1")  # discrete actions
     with pytest.raises(ValueError, match="family of tasks"):
         task_plugin("gym")
+
+
+def test_an_evaluation_of_a_gym_run_has_no_success_by_seed_range(tmp_path):
+    from services.config import resolve_config
+    from services.evaluate import evaluate
+    from services.inprocess import train_local
+    from services.summary import evaluation_text
+    from tests.conftest import SMALL
+
+    config = resolve_config(None, [*SMALL[:4], "algorithm.policy.steps=5"], REACHER)
+    train_local(config, tmp_path)
+    result = evaluate(tmp_path, 3, seed=4242)
+    assert result["by_parameter"] is None and len(result["costs"]) == 3
+    assert "by pose parameter" not in evaluation_text(result, "instances", tmp_path)
