@@ -194,8 +194,9 @@ def summarise(result: dict) -> list[dict]:
     return rows
 
 
-def figure(result: dict, path: Path) -> None:
-    """Return vs environment steps, each method's mean over seeds (seeds thin)."""
+def figure(result: dict, path: Path, zero: float | None = None) -> None:
+    """Return vs environment steps, each method's mean over seeds (seeds thin), and
+    the return of zero actions (dotted)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -213,6 +214,8 @@ def figure(result: dict, path: Path) -> None:
         steps = np.mean([[p["steps"] for p in r["curve"][:n]] for r in runs], axis=0)
         mean = np.mean([[p["return"] for p in r["curve"][:n]] for r in runs], axis=0)
         ax.plot(steps, mean, color=colour, lw=2, label=f"{label} ({len(runs)} seeds)")
+    if zero is not None:
+        ax.axhline(zero, color="grey", ls=":", lw=1, label="zero actions")
     ax.set_xlabel("environment steps")
     ax.set_ylabel(f"mean return, {len(evaluation_instances())} evaluation instances")
     ax.set_title(result["env"])
@@ -235,9 +238,10 @@ def zero_actions(env_id: str) -> dict:
 
 
 def write_report(result: dict, out: Path, docs: Path, command: str, name: str) -> Path:
-    figure(result, docs / "figures" / f"{name}.png")
+    zero = zero_actions(result["env"])
+    figure(result, docs / "figures" / f"{name}.png", zero["return"])
     data = {
-        "zero": zero_actions(result["env"]),
+        "zero": zero,
         **result,
         "command": command,
         "name": name,
