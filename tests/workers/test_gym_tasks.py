@@ -57,28 +57,28 @@ def test_the_batch_records_clipped_actions_and_costs_are_negative_rewards():
 
 
 def test_reacher_success_is_the_fingertip_within_2_cm_at_the_end():
-    sim = make_simulator(REACHER, {})
-    assert "2 cm" in task_plugin(REACHER).success
-    batch = _batch(sim, 5.0)
-    gap = np.linalg.norm(batch.X[:, -1, 8:10], axis=1)  # fingertip - target, one step early
-    assert not batch.success[gap > 0.1].any()
-    # A controller that drives the fingertip to the target: a proportional law in joint space
-    # would need the inverse kinematics; instead steer by the observed offset's gradient.
-    env = sim._envs[0]
-    env.reset(seed=5)
-    target = env.get_body_com("target")[:2]
-    for _ in range(400):
-        J = np.zeros((3, env.model.nv))
-        import mujoco
+    import mujoco
 
-        mujoco.mj_jacBody(env.model, env.data, J, None, env.model.body("fingertip").id)
-        err = target - env.get_body_com("fingertip")[:2]
-        env.data.qpos[:2] += 0.5 * np.linalg.pinv(J[:2, :2]) @ err
-        mujoco.mj_forward(env.model, env.data)
-    reachable = np.linalg.norm(err) < 1e-3
     from workers.gym_tasks import SUCCESS
 
-    assert SUCCESS["Reacher"][0](env) == reachable
+    test, words = SUCCESS["Reacher"]
+    assert "2 cm" in words and task_plugin(REACHER).success == words
+    env = make_simulator(REACHER, {})._envs[0]
+    env.reset(seed=5)
+    model, data = env.model, env.data
+    tip = model.body("fingertip").id
+    for _ in range(100):  # Gauss-Newton in the arm's two joints: the fingertip on the target
+        J = np.zeros((3, model.nv))
+        mujoco.mj_jacBody(model, data, J, None, tip)
+        error = env.get_body_com("target")[:2] - env.get_body_com("fingertip")[:2]
+        data.qpos[:2] += np.linalg.lstsq(J[:2, :2], error, rcond=None)[0]
+        mujoco.mj_forward(model, data)
+    assert np.linalg.norm(error) < 1e-6 and test(env)
+    for offset, inside in ((0.015, True), (0.025, False)):
+        data.qpos[2] += offset  # the target's x (qpos[2:4] is the target)
+        mujoco.mj_forward(model, data)
+        assert test(env) == inside
+        data.qpos[2] -= offset
 
 
 def test_the_judge_replays_a_batch_and_names_what_does_not_follow():
