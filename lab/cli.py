@@ -203,6 +203,9 @@ def experiment_gym(
         "pigps,sac,ppo"
     ),
     seeds: Annotated[str, typer.Option(help="Comma-separated seeds.")] = "0,1,2",
+    baseline_seeds: Annotated[
+        str | None, typer.Option(help="The SB3 runs' seeds, if not --seeds.")
+    ] = None,
     budget: Annotated[
         int | None,
         typer.Option(min=1, help="Environment steps per run (Reacher 100k, Pusher 300k)."),
@@ -225,7 +228,10 @@ def experiment_gym(
     budget = budget or gymnasium.BUDGETS.get(env)
     if budget is None:
         raise typer.BadParameter(f"no default budget for {env}: give --budget")
-    result = gymnasium.run(env, chosen, parse_seeds(seeds), budget, out, workers, set_ or [])
+    sb3_seeds = parse_seeds(baseline_seeds) if baseline_seeds else None
+    result = gymnasium.run(
+        env, chosen, parse_seeds(seeds), budget, out, workers, set_ or [], sb3_seeds
+    )
     slug = env.split("-v")[0].lower()
     report = gymnasium.write_report(result, out, docs, command_line(), name or f"gym_{slug}")
     typer.echo(f"wrote {report}")
