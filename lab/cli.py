@@ -204,7 +204,10 @@ def experiment_gym(
     ),
     seeds: Annotated[str, typer.Option(help="Comma-separated seeds.")] = "0,1,2",
     baseline_seeds: Annotated[
-        str | None, typer.Option(help="The SB3 runs' seeds, if not --seeds.")
+        list[str] | None,
+        typer.Option(help="METHOD=SEEDS (sac=0,1), repeated: a baseline's seeds, if not --seeds."),
+            help="METHOD=SEEDS (e.g. sac=0,1), repeated: a baseline's seeds, if not --seeds."
+        ),
     ] = None,
     budget: Annotated[
         int | None,
@@ -228,7 +231,12 @@ def experiment_gym(
     budget = budget or gymnasium.BUDGETS.get(env)
     if budget is None:
         raise typer.BadParameter(f"no default budget for {env}: give --budget")
-    sb3_seeds = parse_seeds(baseline_seeds) if baseline_seeds else None
+    sb3_seeds = {}
+    for item in baseline_seeds or []:
+        method, sep, listed = item.partition("=")
+        if not sep or method not in gymnasium.METHODS or method == "pigps":
+            raise typer.BadParameter(f"METHOD=SEEDS for sac or ppo, got {item!r}")
+        sb3_seeds[method] = parse_seeds(listed)
     result = gymnasium.run(
         env, chosen, parse_seeds(seeds), budget, out, workers, set_ or [], sb3_seeds
     )

@@ -157,17 +157,15 @@ def run(
     out: Path,
     workers: int,
     overrides: list[str],
-    baseline_seeds: list[int] | None = None,
+    baseline_seeds: dict[str, list[int]] | None = None,
 ) -> dict:
-    """Every method on every seed (the SB3 baselines on `baseline_seeds`, default the
+    """Every method on every seed (an SB3 baseline on its `baseline_seeds`, default the
     same) -> {"env", "budget", "seeds", "runs": [...]}."""
     runs = []
     if "pigps" in methods:
         runs += [pigps_run(env_id, s, budget, out, workers, overrides) for s in seeds]
-    baseline_seeds = seeds if baseline_seeds is None else baseline_seeds
-    jobs = [
-        (m, env_id, s, budget, str(out)) for m in methods if m != "pigps" for s in baseline_seeds
-    ]
+    chosen = {m: (baseline_seeds or {}).get(m, seeds) for m in methods if m != "pigps"}
+    jobs = [(m, env_id, s, budget, str(out)) for m, ms in chosen.items() for s in ms]
     if jobs:
         ctx = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=ctx) as pool:

@@ -49,3 +49,27 @@ def test_the_summary_is_each_method_s_final_point_over_seeds():
     assert rows["PI-GPS"]["return"] == -11.0
     assert rows["PI-GPS"]["return_sd"] == pytest.approx(np.std([-10, -12], ddof=1))
     assert rows["PI-GPS"]["success"] == pytest.approx(0.4) and rows["SAC"]["seeds"] == 1
+
+
+def test_a_baseline_can_have_seeds_of_its_own(tmp_path, monkeypatch):
+    asked = []
+    monkeypatch.setattr(gymnasium, "sb3_run", lambda job: asked.append(job[:3]))
+
+    class Inline:  # the pool, in this process (the stand-in above is not picklable)
+        def __init__(self, *args, **kwargs):
+            pass
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            return False
+
+        def map(self, f, jobs):
+            return [f(j) or {"method": j[0]} for j in jobs]
+
+    monkeypatch.setattr(gymnasium, "ProcessPoolExecutor", Inline)
+    gymnasium.run("Reacher-v5", ["sac", "ppo"], [0, 1, 2], 10, tmp_path, 2, [], {"sac": [0, 1]})
+    assert asked == [("sac", "Reacher-v5", 0), ("sac", "Reacher-v5", 1)] + [
+        ("ppo", "Reacher-v5", s) for s in (0, 1, 2)
+    ]
