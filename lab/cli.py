@@ -205,9 +205,7 @@ def experiment_gym(
     seeds: Annotated[str, typer.Option(help="Comma-separated seeds.")] = "0,1,2",
     baseline_seeds: Annotated[
         list[str] | None,
-        typer.Option(help="METHOD=SEEDS (sac=0,1), repeated: a baseline's seeds, if not --seeds."),
-            help="METHOD=SEEDS (e.g. sac=0,1), repeated: a baseline's seeds, if not --seeds."
-        ),
+        typer.Option(help="METHOD=SEEDS (sac=0,1), repeated: a baseline's own seeds."),
     ] = None,
     budget: Annotated[
         int | None,
