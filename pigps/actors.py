@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 
 from pigps.interfaces import Actor
 from pigps.lingauss import LinearGaussianController
-from pigps.policy import GlobalPolicy
+
+if TYPE_CHECKING:  # the point mass replays actions without loading torch
+    from pigps.policy import GlobalPolicy
 
 
 def controller_actor(controller: LinearGaussianController) -> Actor:
@@ -32,5 +36,14 @@ def residual_actor(policy: GlobalPolicy, residual: LinearGaussianController) -> 
 
     def act(t: int, x: np.ndarray, o: np.ndarray, noise: np.ndarray) -> np.ndarray:
         return policy.mean_actions(o, t) + residual.act(t, x, noise)
+
+    return act
+
+
+def replay_actor(U: np.ndarray) -> Actor:
+    """Plays back recorded actions U: [N, T, dU] (a judge's replay of a worker's batch)."""
+
+    def act(t: int, x: np.ndarray, o: np.ndarray, noise: np.ndarray) -> np.ndarray:
+        return U[:, t]
 
     return act

@@ -22,6 +22,7 @@ from collections.abc import Callable
 import numpy as np
 from pydantic import Field
 
+from pigps.actors import replay_actor
 from pigps.interfaces import Actor
 from pigps.lingauss import LinearGaussianController
 from pigps.samples import SampleBatch
@@ -140,7 +141,7 @@ class GymSimulator:
             return [str(exc)]
         if not np.isfinite(U).all() or (self.low > U).any() or (self.high < U).any():
             return ["actions outside the action space"]
-        replayed = self.rollout(params, _Replay(U), np.zeros_like(U))
+        replayed = self.rollout(params, replay_actor(U), np.zeros_like(U))
         why = []
         for name, claimed, true in (
             ("states", X, replayed.X),
@@ -152,16 +153,6 @@ class GymSimulator:
         if not np.array_equal(np.asarray(success, dtype=bool), replayed.success):
             why.append("successes are not what the actions give")
         return why
-
-
-class _Replay:
-    """An actor that plays back recorded actions U: [N, T, dU]."""
-
-    def __init__(self, U: np.ndarray):
-        self.U = U
-
-    def __call__(self, t: int, X_t: np.ndarray, O_t: np.ndarray, noise_t: np.ndarray) -> np.ndarray:
-        return self.U[:, t]
 
 
 # Global policy sampling from the first iteration, as for the point mass: there are no

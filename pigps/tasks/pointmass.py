@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pigps.actors import replay_actor
 from pigps.interfaces import Actor
 from pigps.lingauss import LinearGaussianController
 from pigps.samples import SampleBatch
@@ -89,7 +90,7 @@ class PointMass:
         """What of a batch claimed for `goal` these dynamics do not give (empty if
         nothing): the states, observations, costs and successes are recomputed from the
         actions. X: [N, T, 4], U: [N, T, 2], costs: [N, T], success: [N], O: [N, T, 6]."""
-        replayed = self.rollout(goal, _Replay(U), np.zeros_like(U))
+        replayed = self.rollout(goal, replay_actor(U), np.zeros_like(U))
         O = replayed.O if O is None else O
         why = []
         for name, claimed, true in (
@@ -112,13 +113,3 @@ class PointMass:
     def initial_controller(self, variance: float) -> LinearGaussianController:
         """No demonstration exists for the point mass: zero feedforward, isotropic noise."""
         return LinearGaussianController.constant(self.spec.T, self.spec.dX, self.spec.dU, variance)
-
-
-class _Replay:
-    """An actor that plays back recorded actions U: [N, T, dU]."""
-
-    def __init__(self, U: np.ndarray):
-        self.U = U
-
-    def __call__(self, t: int, X_t: np.ndarray, O_t: np.ndarray, noise_t: np.ndarray) -> np.ndarray:
-        return self.U[:, t]
