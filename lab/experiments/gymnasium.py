@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 from rich.console import Console
+from rich.progress import Progress
 
 from lab import reports
 from services.eval_defaults import SPLITS
@@ -167,9 +168,17 @@ def run(
     chosen = {m: (baseline_seeds or {}).get(m, seeds) for m in methods if m != "pigps"}
     jobs = [(m, env_id, s, budget, str(out)) for m, ms in chosen.items() for s in ms]
     if jobs:
+        console = Console(stderr=True)
+        console.print(f"SB3: {', '.join(f'{m} seed {s}' for m, _, s, _, _ in jobs)}")
         ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(min(workers, len(jobs)), mp_context=ctx) as pool:
-            runs += list(pool.map(sb3_run, jobs))
+        with (
+            ProcessPoolExecutor(min(workers, len(jobs)), mp_context=ctx) as pool,
+            Progress(console=console) as bar,
+        ):
+            done = bar.add_task(f"SB3 runs of {budget:,} steps", total=len(jobs))
+            for r in pool.map(sb3_run, jobs):
+                runs.append(r)
+                bar.advance(done)
     return {"env": env_id, "budget": budget, "seeds": seeds, "overrides": overrides, "runs": runs}
 
 
