@@ -101,6 +101,6 @@ def summarise_run(run_dir: Path, poses: int = EVAL_POSES, seed: int = EVAL_SEED)
             + evaluation_text(result, f"test poses (seed {seed})", path, by_parameter=False),
             f"training curve: {figure}",
             f"per iteration: {run_dir / 'metrics.csv'}; per pose: {run_dir / 'instances.csv'}",
-            f"where it fails, by pose: pigps eval {run_dir}",
+            f"where it fails{', by pose' if result['by_parameter'] else ''}: pigps eval {run_dir}",
         ]
     )
