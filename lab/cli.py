@@ -7,12 +7,12 @@ point of pyproject.toml); the product's commands never import this package.
 from __future__ import annotations
 
 import json
-import re
 from pathlib import Path
 from typing import Annotated
 
 import typer
 
+from proto.keys import name_from
 from services.cli_support import RunDirArg, SetOpt, check_task, command_line, load_run_config
 from services.eval_defaults import (
     EVAL_POSES,
@@ -413,7 +413,7 @@ def experiment_variants(
         raise typer.BadParameter(str(exc), param_hint="--variant") from None
     for v in [None, *parsed]:  # bad overrides fail here, not hours into the runs
         load_run_config(None, [*(set_ or []), *(v.overrides if v else ())], task)
-    name = name or "variants_" + re.sub(r"[^A-Za-z0-9_-]+", "_", task).lower()
+    name = name or "variants_" + name_from(task).replace("-", "_").lower()
     runs_dir = out / name
     try:
         result = variants.run(

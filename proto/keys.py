@@ -8,6 +8,12 @@ from dataclasses import dataclass
 _NAME = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 
 
+def name_from(text: str) -> str:
+    """`text` as a key chunk: every run of other characters a '-' (gym:Reacher-v5 ->
+    gym-Reacher-v5)."""
+    return re.sub(r"[^A-Za-z0-9_-]+", "-", text)
+
+
 def check_name(kind: str, value: str) -> str:
     """Run and worker ids become key chunks: no '/', '*', '$', '?' or '#'."""
     if not _NAME.match(value):

@@ -7,7 +7,6 @@ entry point group (the lab's experiments and diagnostics: `lab.cli.register`).
 from __future__ import annotations
 
 import json
-import re
 import time
 from pathlib import Path
 from typing import Annotated
@@ -49,8 +48,9 @@ def train(
 
     check_task(task)
     stamp = time.strftime("%Y%m%d-%H%M%S")
-    run_id = re.sub(r"[^A-Za-z0-9_-]+", "-", task)  # gym:Reacher-v5 -> gym-Reacher-v5
-    cfg = load_run_config(config, [f"run_id={run_id}-{stamp}", *(set_ or [])], task)
+    from proto.keys import name_from
+
+    cfg = load_run_config(config, [f"run_id={name_from(task)}-{stamp}", *(set_ or [])], task)
     run_dir = run_dir or Path("runs") / cfg.run_id
     code = launch(cfg, run_dir, workers, log_level=log_level)
     if code == 0 and evaluate:

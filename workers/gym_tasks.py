@@ -52,6 +52,10 @@ SUCCESS: dict[str, tuple[Callable, str]] = {
 }
 
 
+def _success_of(env_id: str) -> tuple[Callable | None, str]:
+    return SUCCESS.get(env_id.split("-v")[0], (None, ""))
+
+
 class GymOptions(TaskOptionsModel):
     fixed_instances: int = Field(
         4, ge=1, description="Instances (reset seeds 0..n-1) of local sampling, if used."
@@ -83,7 +87,7 @@ class GymSimulator:
             raise ValueError(f"{env_id} has no max_episode_steps: set task_options.horizon")
         self.low = act.low.astype(np.float64)
         self.high = act.high.astype(np.float64)
-        self._success = SUCCESS.get(env_id.split("-v")[0], (None, ""))[0]
+        self._success = _success_of(env_id)[0]
         self._envs = [first]
         self.spec = TaskSpec(
             name=f"gym:{env_id}",
@@ -197,7 +201,7 @@ def gym_task(env_id: str) -> TaskPlugin:
         ]
         return TaskDefinition(spec, fixed, controllers)
 
-    success = SUCCESS.get(env_id.split("-v")[0], (None, ""))[1]
+    success = _success_of(env_id)[1]
     return TaskPlugin(
         name=f"gym:{env_id}",
         summary=f"Gymnasium's {env_id}, instances by reset seed (T {probe.spec.T}).",

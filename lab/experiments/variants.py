@@ -21,6 +21,7 @@ from rich.progress import Progress
 
 from lab import reports
 from lab.experiments.generalization import _evaluate, train_run
+from proto.keys import name_from
 from services.eval_defaults import SPLITS
 
 BASE = "preset"
@@ -75,7 +76,7 @@ def run(
         runs = []
         for seed in seeds:
             run_dir = out / f"{v.name}-seed{seed}"
-            run_id = re.sub(r"[^A-Za-z0-9_-]+", "-", f"{task}-{v.name}-{seed}")
+            run_id = name_from(f"{task}-{v.name}-{seed}")
             overrides = [f"run_id={run_id}", f"algorithm.seed={seed}"]
             overrides += [*common, *v.overrides]
             what = f"{task} {v.name}, seed {seed}"
