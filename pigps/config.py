@@ -21,6 +21,14 @@ class PolicyConfig(_Strict):
     )
     steps: int = Field(400, ge=0, description="Gradient steps per supervised fit.")
     batch_size: int = Field(64, ge=1, description="Minibatch size of the supervised fit.")
+    patience: int = Field(
+        0,
+        ge=0,
+        description=(
+            "Stop a fit once its held-out loss (a tenth of the rows, scored every 50 steps) "
+            "has not improved this many times in a row; `steps` is then a ceiling. 0: off."
+        ),
+    )
     time_input: bool = Field(
         False,
         description="The network also sees the phase of the episode (pigps.policy.GlobalPolicy).",

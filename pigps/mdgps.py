@@ -450,6 +450,7 @@ class MDGPS:
             batch_size=cfg.policy.batch_size,
             seed=derive_seed(cfg.seed, _FIT_STREAM, self.iteration),
             should_stop=should_stop,
+            patience=cfg.policy.patience,
         )
 
     # -- checkpoints: flat arrays only ---------------------------------------------

@@ -14,10 +14,18 @@ from pigps.tasks.spec import TaskSpec
 _NET_PREFIX = "net."
 _MIN_OBS_STD = 1e-3
 _STOP_CHECK_STEPS = 50  # how often a fit asks whether to stop
+_MIN_IMPROVEMENT = 1e-3  # a held-out score this much below the best counts as progress
 
 
 class FitInterrupted(Exception):
     """A fit stopped on request before its last step (the policy is then half-trained)."""
+
+
+def warm_up_optimiser() -> None:
+    """Pay now what the process's first Adam pays on construction: torch imports its
+    compiler stack (torch._dynamo) then, about a second on one core. A learner calls this
+    while it waits for rollouts, so that its first fit does not."""
+    torch.optim.Adam([torch.zeros(1, requires_grad=True)])
 
 
 def build_mlp(d_in: int, d_out: int, hidden: Sequence[int]) -> nn.Sequential:
@@ -40,6 +48,30 @@ class FitReport:
     final_loss: float
     steps: int
     closed: float = float("nan")
+
+
+class _EarlyStop:
+    """Tracks a fit's held-out score; remembers the network at the best one."""
+
+    def __init__(self, patience: int, net: nn.Module):
+        self.patience, self.net = patience, net
+        self.best, self.best_state, self.misses = np.inf, None, 0
+
+    def done(self, score: float) -> bool:
+        """Record a score -> True once `patience` scores in a row missed the best by 0.1%."""
+        if score < self.best * (1.0 - _MIN_IMPROVEMENT):
+            self.misses = 0
+        else:
+            self.misses += 1
+        if score < self.best:
+            self.best = score
+            self.best_state = {k: v.clone() for k, v in self.net.state_dict().items()}
+        return self.misses >= self.patience
+
+    def restore_best(self, score: float) -> None:
+        """The last network's held-out `score`: keep it unless an earlier one was better."""
+        if score > self.best and self.best_state is not None:
+            self.net.load_state_dict(self.best_state)
 
 
 class GlobalPolicy:
@@ -127,6 +159,7 @@ class GlobalPolicy:
         batch_size: int,
         seed: int,
         should_stop: Callable[[], bool] | None = None,
+        patience: int = 0,
     ) -> FitReport:
         """Minimise mean_m w_m (mu_m - f(o_m))^T Lambda_m (mu_m - f(o_m)) with Adam.
 
@@ -136,6 +169,10 @@ class GlobalPolicy:
         rate means the same whatever the local covariances' magnitude. The observation
         normalisation is frozen at the first call. `should_stop` is asked every
         50 steps; when it says so the fit raises FitInterrupted.
+
+        With `patience` > 0 a random tenth of the rows is held out and scored every 50
+        steps: the fit stops once that many scores in a row fail to improve on the best
+        by 0.1%, and keeps the network of the best score; `steps` is then a ceiling.
         """
         M = O.shape[0]
         if targets.shape != (M, self.dU) or precision.shape != (M, self.dU, self.dU):
@@ -161,31 +198,43 @@ class GlobalPolicy:
         lam = torch.from_numpy((precision / scale).astype(np.float32))
         w = torch.from_numpy(weights.astype(np.float32))
 
-        def objective() -> float:
+        def objective(rows: torch.Tensor | slice = slice(None)) -> float:
             with torch.no_grad():
-                err = y - self.net(z)
-                return float((w * torch.einsum("bu,buv,bv->b", err, lam, err)).mean())
+                err = y[rows] - self.net(z[rows])
+                return float((w[rows] * torch.einsum("bu,buv,bv->b", err, lam[rows], err)).mean())
 
         before = objective()
         gen = torch.Generator().manual_seed(seed)
         opt = torch.optim.Adam(self.net.parameters(), lr=lr)
         losses = []
-        batch = min(batch_size, M)
+        train = held = None
+        if patience > 0 and M >= 10:
+            order = torch.randperm(M, generator=gen)
+            held, train = order[: M // 10], order[M // 10 :]
+        stopper = _EarlyStop(patience, self.net) if held is not None else None
+        batch = min(batch_size, M if train is None else len(train))
         for step in range(steps):
-            if should_stop is not None and step % _STOP_CHECK_STEPS == 0 and should_stop():
-                raise FitInterrupted(f"fit stopped after {step} of {steps} steps")
-            idx = torch.randint(0, M, (batch,), generator=gen)
+            if step % _STOP_CHECK_STEPS == 0:
+                if should_stop is not None and should_stop():
+                    raise FitInterrupted(f"fit stopped after {step} of {steps} steps")
+                if stopper is not None and stopper.done(objective(held)):
+                    break
+            idx = torch.randint(0, M if train is None else len(train), (batch,), generator=gen)
+            if train is not None:
+                idx = train[idx]
             err = y[idx] - self.net(z[idx])
             loss = (w[idx] * torch.einsum("bu,buv,bv->b", err, lam[idx], err)).mean()
             opt.zero_grad()
             loss.backward()
             opt.step()
             losses.append(loss.item())
-        tenth = max(1, steps // 10)
+        if stopper is not None:
+            stopper.restore_best(objective(held))
+        tenth = max(1, len(losses) // 10)
         return FitReport(
             initial_loss=float(np.mean(losses[:tenth])) if losses else 0.0,
             final_loss=float(np.mean(losses[-tenth:])) if losses else 0.0,
-            steps=steps,
+            steps=len(losses),
             closed=1.0 - objective() / before if before > 0 else float("nan"),
         )
 

@@ -23,6 +23,15 @@ class ZenohSettings(BaseModel):
     lease_ms: int = Field(
         10_000, ge=500, description="Link lease: a silent peer is dropped after this long."
     )
+    connect_retry_max_ms: int = Field(
+        1000,
+        ge=100,
+        description=(
+            "Longest wait between two tries to reach a `connect` endpoint that does not "
+            "answer (from 100 ms, doubling): how soon a worker started before its learner, "
+            "or cut off from it, gets through. Zenoh's own default is 4000."
+        ),
+    )
     max_message_bytes: int = Field(
         256 * 1024 * 1024, ge=1024, description="Largest message a link accepts."
     )
@@ -54,4 +63,10 @@ class ZenohSettings(BaseModel):
             pairs.append(("listen/endpoints", json.dumps(self.listen)))
         if self.connect:
             pairs.append(("connect/endpoints", json.dumps(self.connect)))
+            retry = {
+                "period_init_ms": min(100, self.connect_retry_max_ms),
+                "period_max_ms": self.connect_retry_max_ms,
+                "period_increase_factor": 2,
+            }
+            pairs.append(("connect/retry", json.dumps(retry)))
         return pairs

@@ -164,16 +164,24 @@ def launch(
                 procs.append(proc)
             return proc
 
+        def start_workers() -> list[subprocess.Popen]:
+            return [start(["worker", "--id", w, *secured], f"{w}.log") for w in ids]
+
         try:
+            # Workers start up (imports, a simulator) while the demonstrations are recorded
+            # and wait for the learner, so its first iteration does not wait for them;
+            # pre-training runs workers of its own first.
+            pool = [] if _needs_pretrain(config, run_dir) else start_workers()
             code = _record_demos(config, config_path, run_dir, console)
             if code == 0:
                 code = _pretrain(config, config_path, run_dir, workers, console)
             if code != 0:
+                _stop(procs, grace_s=10.0)
                 return code
             learner = start(
                 ["learner", "--run-dir", str(run_dir), "--no-log-file", *secured], "learner.log"
             )
-            pool = [start(["worker", "--id", w, *secured], f"{w}.log") for w in ids]
+            pool = pool or start_workers()
             (run_dir / "processes.json").write_text(
                 json.dumps({"learner": learner.pid, "workers": [p.pid for p in pool]})
             )
@@ -214,13 +222,17 @@ def _record_demos(config: RunConfig, config_path: Path, run_dir: Path, console: 
     return demos.returncode
 
 
+def _needs_pretrain(config: RunConfig, run_dir: Path) -> bool:
+    """A camera run whose run directory has no trained vision layers yet."""
+    vision = getattr(config.task_options, "observation", "state") == "vision"
+    return vision and not (run_dir / VISION).exists()
+
+
 def _pretrain(
     config: RunConfig, config_path: Path, run_dir: Path, workers: int, console: Console
 ) -> int:
     """Pre-train a camera run's vision layers into the run directory unless they are there."""
-    if getattr(config.task_options, "observation", "state") != "vision":
-        return 0
-    if (run_dir / VISION).exists():
+    if not _needs_pretrain(config, run_dir):
         return 0
     console.print(f"pre-training the {config.task} vision layers (pigps pretrain)")
     args = ["pretrain", config.task, "--config", str(config_path), "--run-dir", str(run_dir)]

@@ -20,7 +20,7 @@ import numpy as np
 
 from pigps.driver import execute
 from pigps.mdgps import MDGPS, RESUME_ONLY, IterationReport, RolloutRequest
-from pigps.policy import FitInterrupted, GlobalPolicy
+from pigps.policy import FitInterrupted, GlobalPolicy, warm_up_optimiser
 from pigps.samples import SampleBatch
 from proto.arrays import pack_arrays
 from proto.codec import DecodeError, Limits, decode
@@ -165,6 +165,7 @@ class Learner:
         self.algo = MDGPS(alg, task.spec, instances, controllers)
         self._start = (instances, controllers)  # what a redone first iteration starts from
         self.failed_fits = 0  # fits that raised in a row (`_redo_iteration`)
+        self._optimiser_warm = False  # `warm_up_optimiser` ran (at the first idle moment)
         self.limits = Limits(
             max_message_bytes=int(config.service.max_message_mb * 1024 * 1024),
             max_array_bytes=int(config.service.max_message_mb * 1024 * 1024),
@@ -590,6 +591,9 @@ class Learner:
         try:
             item = self._inbox.get(timeout=timeout)
         except queue.Empty:
+            if not self._optimiser_warm:
+                warm_up_optimiser()
+                self._optimiser_warm = True
             return None
         if isinstance(item, _Dispute):
             arrival = self._settle(item)

@@ -63,7 +63,7 @@ def run(
     says little, or that count none).
 
     -> {"task", "seeds", "common", "splits": {split: [poses, seed]},
-        "variants": [{"name", "overrides", "runs": [{"seed", "run_dir", "wall_s",
+        "variants": [{"name", "overrides", "runs": [{"seed", "run_dir", "wall_s", "fit_s",
         SPLIT: success rate, ...}]}]}, the preset first.
     """
     names = [v.name for v in variants]
@@ -82,7 +82,8 @@ def run(
             what = f"{task} {v.name}, seed {seed}"
             metrics = train_run(task, run_dir, overrides, workers, console, what)
             wall = sum(float(m["wall_s"]) for m in metrics)
-            runs.append({"seed": seed, "run_dir": str(run_dir), "wall_s": wall})
+            fits = sum(float(m["fit_s"]) for m in metrics)
+            runs.append({"seed": seed, "run_dir": str(run_dir), "wall_s": wall, "fit_s": fits})
         rows.append({"name": v.name, "overrides": list(v.overrides), "runs": runs})
     _evaluate_finals([r for row in rows for r in row["runs"]], workers, console)
     return {
@@ -160,6 +161,7 @@ def report_data(result: dict, command: str) -> dict:
                 "standard_error": se,
                 "chosen": row["name"] == chosen,
                 "wall_s": float(np.mean([r["wall_s"] for r in row["runs"]])),
+                "fit_s": float(np.mean([r.get("fit_s", np.nan) for r in row["runs"]])),
             }
         )
     return {
