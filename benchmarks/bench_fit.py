@@ -1,15 +1,23 @@
-"""The learner's supervised fit at 1 and 2 torch threads: Adam steps per second.
+"""The learner's supervised fit at 1 and 2 torch threads, and where a fit's time goes.
 
-Run: python -m benchmarks.bench_fit
+Run: python -m benchmarks.bench_fit [--breakdown]
 
 `GlobalPolicy.fit` with the door and bottle presets' networks and batch sizes on
 random data of a run's shapes (the fit's speed depends on the shapes, not the values),
 alternating thread counts in one process so that host noise hits both alike. The
 learner's thread count is `service.fit_threads` (default 1).
+
+`--breakdown` prints instead, at the door preset's shapes on one thread: the first Adam
+of a fresh process (torch imports its compiler stack then), and per step the minibatch
+forward and backward against Adam's update, at batch sizes 64 and 512, with torch's
+default Adam and its fused one.
 """
 
 from __future__ import annotations
 
+import argparse
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -47,7 +55,59 @@ def steps_per_s(
     return STEPS / (time.perf_counter() - start)
 
 
+def first_adam_s() -> float:
+    """Seconds the first torch.optim.Adam of a fresh process takes to construct."""
+    code = (
+        "import time, torch; p = [torch.zeros(1, requires_grad=True)]; "
+        "t = time.perf_counter(); torch.optim.Adam(p); print(time.perf_counter() - t)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    return float(out.stdout)
+
+
+def step_split(batch: int, fused: bool, steps: int = 400) -> tuple[float, float]:
+    """ms per step of (forward + loss + backward, Adam's update), door preset shapes."""
+    rng = np.random.default_rng(0)
+    dO, rows = observation_size("door"), 20_000
+    policy = GlobalPolicy(dO, DU, (128, 128), 1.0, 0)
+    z = torch.from_numpy(rng.normal(size=(rows, dO)).astype(np.float32))
+    y = torch.from_numpy(rng.normal(size=(rows, DU)).astype(np.float32))
+    lam = torch.eye(DU).expand(rows, DU, DU)
+    opt = torch.optim.Adam(policy.net.parameters(), lr=1e-3, fused=fused)
+    gen = torch.Generator().manual_seed(0)
+    grad_s = update_s = 0.0
+    for _ in range(steps):
+        t0 = time.perf_counter()
+        idx = torch.randint(0, rows, (batch,), generator=gen)
+        err = y[idx] - policy.net(z[idx])
+        loss = torch.einsum("bu,buv,bv->b", err, lam[idx], err).mean()
+        opt.zero_grad()
+        loss.backward()
+        t1 = time.perf_counter()
+        opt.step()
+        grad_s, update_s = grad_s + t1 - t0, update_s + time.perf_counter() - t1
+    return 1e3 * grad_s / steps, 1e3 * update_s / steps
+
+
+def breakdown() -> None:
+    torch.set_num_threads(1)
+    print(f"first Adam of a fresh process: {first_adam_s():.2f} s (torch._dynamo's import)")
+    for batch in (64, 512):
+        for fused in (False, True):
+            step_split(batch, fused, 50)  # warm-up
+            grad, update = min((step_split(batch, fused) for _ in range(ROUNDS)), key=sum)
+            print(
+                f"batch {batch:3d}, {'fused' if fused else 'default'} Adam: "
+                f"{grad + update:.2f} ms a step = forward and backward {grad:.2f} "
+                f"+ Adam's update {update:.2f}"
+            )
+
+
 def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--breakdown", action="store_true", help="where a fit's time goes")
+    if parser.parse_args().breakdown:
+        return breakdown()
     for name, case in CASES.items():
         best = {1: 0.0, 2: 0.0}
         for _ in range(ROUNDS):

@@ -73,9 +73,10 @@ def without_transport(config: RunConfig, workers: int) -> float:
         return steps / (time.perf_counter() - start)
 
 
-def over_zenoh(config: RunConfig, workers: int) -> float:
-    """Env steps/s from the first lease to the last accepted batch, workers over Zenoh."""
-    run_dir = Path(tempfile.mkdtemp())
+def over_zenoh(config: RunConfig, workers: int, run_dir: Path | None = None) -> float:
+    """Env steps/s from the first lease to the last accepted batch, workers over Zenoh;
+    the learner writes into `run_dir` (a fresh one by default)."""
+    run_dir = run_dir or Path(tempfile.mkdtemp())
     path = save_config(config, run_dir / "cfg")
     learner = Learner(config, run_dir)
     learner.paused = True  # start the clock only once every worker is up

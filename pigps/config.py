@@ -154,6 +154,16 @@ class AlgorithmConfig(_Strict):
             "iterations take one step: their controllers keep it for the next."
         ),
     )
+    stale_sampling: bool = Field(
+        False,
+        description=(
+            "Not the paper's algorithm, a measured variant (docs/benchmarks.md): while an "
+            "iteration's fit runs, the workers already sample the next global-sampling "
+            "iteration's new instances with the policy before that fit, and its PI² "
+            "steps are taken about that policy. A resumed run plans its next iteration "
+            "afresh."
+        ),
+    )
     seed: int = Field(0, ge=0, description="Seed of instances, noise and network initialisation.")
     policy: PolicyConfig = Field(default_factory=PolicyConfig)
 
@@ -161,6 +171,8 @@ class AlgorithmConfig(_Strict):
     def _check(self) -> AlgorithmConfig:
         if self.init_iterations > self.iterations:
             raise ValueError("init_iterations cannot exceed iterations")
+        if self.stale_sampling and self.pi2_rounds > 1:
+            raise ValueError("stale_sampling needs pi2_rounds 1: a later round needs the fit")
         if self.pi2_rounds > 1 and self.method == "reps":
             raise ValueError("pi2_rounds > 1 needs a PI² local step: method reps has none")
         return self

@@ -10,7 +10,7 @@ step before the fit. The in-process driver and the learner service drive the sam
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
@@ -159,6 +159,10 @@ class MDGPS:
         self.policy_version = 0
         self.policy_trained = False
         self._plan: list[RolloutRequest] | None = None
+        # stale_sampling: the next iteration's plan and the policy it samples, made before
+        # this fit (`plan_ahead`); then, during that iteration, the policy it samples.
+        self._ahead: tuple[list[RolloutRequest], GlobalPolicy] | None = None
+        self._stale: GlobalPolicy | None = None
         self._accepted: dict[int, _Accepted] = {}
         self._params = self.fixed_instances  # this iteration's instances: [I, dP]
         self._rounds: list[dict[int, _Accepted]] = []  # this iteration's earlier rounds
@@ -182,16 +186,16 @@ class MDGPS:
             return "global"
         return "local"
 
-    def _instances(self, phase: Phase) -> np.ndarray:
+    def _instances(self, phase: Phase, iteration: int) -> np.ndarray:
         if phase != "global":
             return self.fixed_instances
         cfg = self.config
-        g = self.iteration - cfg.init_iterations
+        g = iteration - cfg.init_iterations
         fraction = 1.0
         if cfg.continuation_iterations > 0:
             ramp = min(1.0, g / cfg.continuation_iterations)
             fraction = cfg.continuation_start + (1.0 - cfg.continuation_start) * ramp
-        rng = np.random.default_rng(derive_seed(cfg.seed, _INSTANCE_STREAM, self.iteration))
+        rng = np.random.default_rng(derive_seed(cfg.seed, _INSTANCE_STREAM, iteration))
         space, n = self.spec.instances, cfg.instances_per_iteration
         if cfg.continuation_around == "demonstrated":
             return space.sample_around(rng, self.fixed_instances, n, fraction)
@@ -204,17 +208,47 @@ class MDGPS:
         if self._plan is None:
             mode = self._mode(self.phase())
             if self.round == 0:
-                self._params = self._instances(self.phase())
+                self._params = self._instances(self.phase(), self.iteration)
             self._plan = [self._request(i, p, mode) for i, p in enumerate(self._params)]
         return self._plan
 
-    def _request(self, i: int, params: np.ndarray, mode: Mode) -> RolloutRequest:
-        words = (self.iteration, i) if self.round == 0 else (self.iteration, i, self.round)
+    def plan_ahead(self) -> list[RolloutRequest] | None:
+        """With `stale_sampling`, once this iteration is complete and before its fit: the
+        next iteration's requests, which sample the policy before the fit (their
+        `policy_version`) at the next iteration's new instances, so that they can run
+        while the fit does. None where the next iteration does not sample the global
+        policy, or there is none."""
+        nxt = self.iteration + 1
+        if not self.config.stale_sampling or not self.complete or nxt >= self.config.iterations:
+            return None
+        if self._mode(self.phase(nxt)) != "global":
+            return None
+        if self._ahead is None:
+            params = self._instances(self.phase(nxt), nxt)
+            requests = [self._request(i, p, "global", nxt) for i, p in enumerate(params)]
+            self._ahead = (requests, self.policy.copy())
+        return self._ahead[0]
+
+    def refresh(self, instance: int) -> RolloutRequest:
+        """Re-plan a pending request of this round at the current policy version (a stale
+        request no worker can run any more: the policy it samples is no longer served)."""
+        plan = self.plan()
+        if instance in self._accepted or not 0 <= instance < len(plan):
+            raise ValueError(f"instance {instance} of iteration {self.iteration} is not pending")
+        plan[instance] = replace(plan[instance], policy_version=self.policy_version)
+        return plan[instance]
+
+    def _request(
+        self, i: int, params: np.ndarray, mode: Mode, iteration: int | None = None
+    ) -> RolloutRequest:
+        """Instance i's request for this round (or round 0 of a later `iteration`)."""
+        iteration = self.iteration if iteration is None else iteration
+        words = (iteration, i) if self.round == 0 else (iteration, i, self.round)
         controller = self.local[i] if mode == "local" else None
         if self.round > 0:
             controller = self._rounds[-1][i].residual
         return RolloutRequest(
-            iteration=self.iteration,
+            iteration=iteration,
             instance=i,
             params=params,
             mode=mode,
@@ -290,6 +324,15 @@ class MDGPS:
         if accepted.replaced is not None:
             self.local[accepted.update.instance] = accepted.replaced
 
+    def policy_of(self, version: int) -> GlobalPolicy:
+        """The global policy of `version`: the current one, or during a stale-sampling
+        iteration the one before (what its stale requests sample); ValueError otherwise."""
+        if version == self.policy_version:
+            return self.policy
+        if self._stale is not None and version == self.policy_version - 1:
+            return self._stale
+        raise ValueError(f"no policy {version} here: this is policy {self.policy_version}")
+
     def _kl_penalty(self, batch: SampleBatch) -> np.ndarray:
         """nu * (-log pi(u|o)) up to a constant, per sample and step: [N, T]."""
         err = batch.U - self.policy.batch_mean_actions(batch.O)
@@ -298,7 +341,8 @@ class MDGPS:
 
     def _sampling_cov(self, request: RolloutRequest, T: int) -> np.ndarray:
         """The covariance the global policy's samples were drawn with: [T, dU, dU]."""
-        return np.broadcast_to(request.noise_scale * self.policy.cov, (T, *self.policy.cov.shape))
+        cov = self.policy_of(request.policy_version).cov
+        return np.broadcast_to(request.noise_scale * cov, (T, *cov.shape))
 
     def _pi2(self, request: RolloutRequest, batch: SampleBatch) -> _Accepted:
         cfg = self.config
@@ -310,7 +354,7 @@ class MDGPS:
             if cfg.kl_penalty > 0 and self.policy_trained:
                 costs = costs + self._kl_penalty(batch)
         else:
-            kbar = batch.U - self.policy.batch_mean_actions(batch.O)
+            kbar = batch.U - self.policy_of(request.policy_version).batch_mean_actions(batch.O)
 
         if cfg.method == "reps":
             # Episodic weights: one temperature for the whole trajectory, no local policy.
@@ -430,7 +474,10 @@ class MDGPS:
         self.round = 0
         self.policy_version += 1
         self.policy_trained = True
-        self._plan = None
+        self._plan, self._stale = self._ahead or (None, None)
+        if self._plan is not None:
+            self._params = np.stack([r.params for r in self._plan])
+        self._ahead = None
         self._accepted = {}
         self._rounds = []
         return report
@@ -506,5 +553,6 @@ class MDGPS:
         self.policy_trained = bool(arrays["policy_trained"])
         self.round = 0
         self._plan = None
+        self._ahead = self._stale = None
         self._accepted = {}
         self._rounds = []

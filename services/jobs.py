@@ -61,6 +61,13 @@ class JobBoard:
     def complete(self) -> bool:
         return len(self._done) == len(self._ids)
 
+    def queued(self, jid: str) -> bool:
+        """Whether `jid` waits for a lease (never leased, or re-queued)."""
+        return jid in self._queue
+
+    def is_done(self, jid: str) -> bool:
+        return jid in self._done
+
     def lease(self, worker: str, now: float) -> str | None:
         """The next job for `worker`, leased until now + lease_s; None when none is queued.
 

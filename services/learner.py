@@ -125,6 +125,7 @@ class _Timing:
     started: float
     pi2_s: float = 0.0
     rollout_s: float = 0.0  # summed over workers, as they report it
+    stale_batches: int = 0  # batches that sampled the policy before the last fit
     audits_run: int = 0  # the counts of `Audits` when the iteration opened
     audits_refereed: int = 0
 
@@ -203,6 +204,10 @@ class Learner:
         save_config(config, run_dir)
         record_environment(run_dir)
         self._training = False
+        # algorithm.stale_sampling: the next iteration's board is open during the fit
+        # (leases go on), and the ids of its jobs that sample the policy before the fit.
+        self._ahead_open = False
+        self._stale_jobs: set[str] = set()
         self._stop = threading.Event()  # set by run(); step() alone never stops a fit
         self._round_rows: list[dict] = []  # instances.csv rows of this iteration's done rounds
         self._open_iteration()
@@ -250,35 +255,70 @@ class Learner:
         policy_bytes = self.signer.seal(policy_msg)
         with self._lock:
             self._policy_bytes = policy_bytes
-            self._jobs: dict[str, RolloutJob] = {}
-            self._earlier_rounds: set[str] = set()  # job ids whose round is done
-            self._refused = {}
-        self._open_round()
+            ahead, self._ahead_open = self._ahead_open, False
+            if not ahead:
+                self._jobs: dict[str, RolloutJob] = {}
+                self._earlier_rounds: set[str] = set()  # job ids whose round is done
+                self._refused = {}
+        if not ahead:
+            self._open_round()
+        self._refresh_stale_jobs()
         if self.on_policy is not None:
             self.on_policy(policy_bytes)
 
-    def _open_round(self) -> None:
-        """Encode this round's jobs once; reset the job board."""
+    def _open_round(self, plan: list[RolloutRequest] | None = None) -> None:
+        """Encode this round's jobs (or `plan`'s: the next iteration's, planned ahead)
+        once; reset the job board."""
         with self._lock:
             self._earlier_rounds.update(self._jobs)
-            if self.algo.done:
+            if plan is None and self.algo.done:
                 self.board = None
                 self._jobs = {}
                 return
-            plan = self.algo.plan()
+            if plan is None:
+                plan = self.algo.plan()
             self.board = JobBoard(
-                self.algo.iteration,
+                plan[0].iteration,
                 [r.instance for r in plan],
                 self.config.service.lease_s,
-                self.algo.round,
+                plan[0].round,
             )
             self._jobs = {job_id(r.iteration, r.instance, r.round): self._job(r) for r in plan}
             self._job_bytes = {jid: self.signer.seal(job) for jid, job in self._jobs.items()}
-            seed = (self.config.algorithm.seed, self.algo.iteration, self.algo.round)
+            seed = (self.config.algorithm.seed, plan[0].iteration, plan[0].round)
             self._to_audit = choose(self._jobs, self.config.service.audit_fraction, seed)
             self._sources: dict[str, str] = {}  # accepted job id -> the worker that ran it
             self._submitted: dict[str, int] = {}  # PI²-stepped job id -> its samples
             self.audits.clear()
+
+    def _open_ahead(self) -> None:
+        """With stale_sampling, before a fit: open the next iteration's board, whose jobs
+        sample the policy before the fit, so that workers run them during it."""
+        plan = self.algo.plan_ahead()
+        if plan is None:
+            return
+        self._open_round(plan)
+        with self._lock:
+            self._ahead_open = True
+            self._stale_jobs = set(self._jobs)
+
+    def _refresh_stale_jobs(self) -> None:
+        """Once the fit is done, a stale job that is queued (never leased, or given back
+        by a worker that does not hold the old policy) samples the new policy instead."""
+        if not self._stale_jobs or self._ahead_open:
+            return
+        with self._lock:
+            board = self.board
+            for jid in sorted(self._stale_jobs):
+                instance = board.instance_of(jid) if board is not None else None
+                if instance is None:  # the iteration is over
+                    self._stale_jobs.discard(jid)
+                elif board.queued(jid):
+                    job = self._job(self.algo.refresh(instance))
+                    self._jobs[jid], self._job_bytes[jid] = job, self.signer.seal(job)
+                    self._stale_jobs.discard(jid)
+                elif board.is_done(jid):
+                    self._stale_jobs.discard(jid)
 
     def _job(self, r: RolloutRequest) -> RolloutJob:
         return job_from_request(r, self.config.run_id, job_id(r.iteration, r.instance, r.round))
@@ -355,7 +395,7 @@ class Learner:
             self._seen[worker] = self.clock()
             if self.board is None or self.diverged or worker in self.quarantined:
                 return self.signer.seal(NoJob(run_id=self.config.run_id, reason="done"))
-            busy = self._training or self.paused
+            busy = (self._training and not self._ahead_open) or self.paused
             if not busy:
                 self._expire_leases()
                 audit = self.audits.lease(worker, self.clock())
@@ -580,6 +620,7 @@ class Learner:
     # -- compute loop (one thread) --------------------------------------------------
     def step(self, timeout: float = 0.1) -> IterationReport | None:
         """Take one arrived batch (PI² step); train when the iteration is complete."""
+        self._refresh_stale_jobs()
         with self._lock:
             self._expire_leases()
             now = self.clock()
@@ -604,6 +645,7 @@ class Learner:
         else:
             arrival = item
         started = self.clock()
+        stale = self.algo.plan()[arrival.instance].policy_version < self.algo.policy_version
         try:
             self.algo.submit(arrival.instance, arrival.batch)
         except ValueError as exc:
@@ -616,6 +658,7 @@ class Learner:
         self.samples_total += arrival.batch.n
         self._timing.pi2_s += self.clock() - started
         self._timing.rollout_s += arrival.rollout_s
+        self._timing.stale_batches += stale
         names = self.spec.instances.names
         if self.algo.round_complete and not self.algo.complete:
             rows = instance_rows(self.algo.iteration, names, self.algo.updates, self.algo.round)
@@ -634,6 +677,7 @@ class Learner:
             return None
         with self._lock:
             self._training = True
+        self._open_ahead()
         fit_started = self.clock()
         instances = self._round_rows + instance_rows(
             self.algo.iteration, names, self.algo.updates, self.algo.round
@@ -670,6 +714,7 @@ class Learner:
             # Rollouts spent on audits (services.audit): by workers, by the learner.
             "audit_jobs": self.audits.run - timing.audits_run,
             "audit_settled": self.audits.refereed - timing.audits_refereed,
+            "stale_batches": timing.stale_batches,  # algorithm.stale_sampling
         }
         append_metrics(self.run_dir, report, extra)
         if self._scalars is not None:
@@ -728,8 +773,8 @@ class Learner:
             self._referee = make_simulator(self.config.task, options, vision and vision[0])
         pol = self.config.algorithm.policy
         policy = GlobalPolicy.for_task(self._referee.spec, pol.hidden, pol.time_input)
-        policy.load_arrays(self.algo.policy.to_arrays())
         job = self._jobs[jid]
+        policy.load_arrays(self.algo.policy_of(job.policy_version).to_arrays())
         return execute(self._referee, request_from_job(job, self._referee.spec), policy).to_arrays()
 
     def _quarantine(self, worker: str, jid: str) -> None:
@@ -776,6 +821,8 @@ class Learner:
             self.algo.load_state_arrays(arrays)
         log.warning("iteration %d is redone from its start", self.algo.iteration)
         self._round_rows = []
+        with self._lock:
+            self._ahead_open, self._stale_jobs = False, set()
         self._open_iteration()
         with self._lock:
             self._training = False

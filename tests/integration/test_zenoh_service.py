@@ -1,6 +1,7 @@
 """Learner and workers over real Zenoh sessions on loopback (no multicast, no router)."""
 
 import contextlib
+import csv
 import json
 import os
 import signal
@@ -246,3 +247,23 @@ def test_a_learner_that_refuses_the_status_request_says_why(endpoint):
         result = CliRunner().invoke(app, ["status", "--set", connect])
     assert result.exit_code == 1
     assert "refused the status request: protocol_version: 3 != 4" in result.output
+
+
+def test_stale_sampling_runs_the_next_iteration_during_the_fit(tmp_path, endpoint):
+    # Fits long enough (1,500 steps) that the workers finish the next iteration's jobs
+    # during them: those batches sample the policy before the fit.
+    config = small_config(
+        "algorithm.stale_sampling=true",
+        "algorithm.iterations=4",
+        "algorithm.policy.steps=1500",
+    )
+    learner = Learner(config, tmp_path)
+    train_over_zenoh(learner, ZenohSettings(listen=[endpoint]), ZenohSettings(connect=[endpoint]))
+    assert learner.algo.done and not learner.rejected
+    alg = config.algorithm
+    assert learner.samples_total == alg.n_samples * (2 + 3 * alg.instances_per_iteration)
+    with (tmp_path / "metrics.csv").open() as fh:
+        stale = [int(float(r["stale_batches"])) for r in csv.DictReader(fh)]
+    assert stale[0] == 0  # initialisation samples the local controllers
+    assert sum(stale) > 0
+    assert all(s <= alg.instances_per_iteration for s in stale)

@@ -358,3 +358,55 @@ def test_pi2_rounds_need_a_pi2_step():
         AlgorithmConfig(method="reps", pi2_rounds=2)
     with pytest.raises(ValueError):
         AlgorithmConfig(pi2_rounds=0)
+
+
+def test_stale_sampling_plans_the_next_iteration_with_the_policy_before_the_fit():
+    algo = _algo(stale_sampling=True, iterations=4)
+    assert algo.plan_ahead() is None  # the iteration is not complete yet
+    _submit_round(algo)
+    ahead = algo.plan_ahead()
+    assert ahead is not None and algo.plan_ahead() is ahead
+    assert {r.policy_version for r in ahead} == {0} and {r.mode for r in ahead} == {"global"}
+    # ... run while the fit of iteration 0 runs, by the policy before it:
+    batches = [execute(SIM, r, algo.policy) for r in ahead]
+    before = algo.policy.copy()
+    algo.finish_iteration()
+    assert algo.plan() is ahead and algo.policy_version == 1
+    stale = algo.policy_of(0)
+    O = batches[0].O
+    np.testing.assert_array_equal(stale.batch_mean_actions(O), before.batch_mean_actions(O))
+    assert not np.allclose(algo.policy.batch_mean_actions(O), before.batch_mean_actions(O))
+    for r, b in zip(ahead, batches, strict=True):
+        algo.submit(r.instance, b)
+    # The targets are the stale policy's actions plus each step's feedforward change.
+    k = algo._accepted[0].feedforward
+    targets = algo._accepted[0].targets.reshape(b.n, SIM.spec.T, -1)
+    np.testing.assert_allclose(targets, before.batch_mean_actions(batches[0].O) + k, atol=1e-6)
+    algo.finish_iteration()
+    with pytest.raises(ValueError, match="no policy 0"):
+        algo.policy_of(0)
+
+
+def test_stale_sampling_matches_the_fresh_plan_but_for_its_policy_version():
+    fresh, stale = _algo(iterations=4), _algo(iterations=4, stale_sampling=True)
+    for algo in (fresh, stale):
+        _submit_round(algo)
+    ahead = stale.plan_ahead()
+    stale.finish_iteration()
+    fresh.finish_iteration()
+    for a, b in zip(ahead, fresh.plan(), strict=True):
+        np.testing.assert_array_equal(a.params, b.params)
+        assert (a.seed, a.policy_version, b.policy_version) == (b.seed, 0, 1)
+    refreshed = stale.refresh(1)
+    assert refreshed.policy_version == 1 and stale.plan()[1] is refreshed
+    stale.submit(1, execute(SIM, refreshed, stale.policy))
+    with pytest.raises(ValueError, match="not pending"):
+        stale.refresh(1)
+
+
+def test_stale_sampling_waits_for_a_global_iteration_and_needs_one_round():
+    algo = _algo(stale_sampling=True, init_iterations=2, iterations=4)
+    _submit_round(algo)
+    assert algo.plan_ahead() is None  # the next iteration samples local controllers
+    with pytest.raises(ValueError, match="pi2_rounds 1"):
+        AlgorithmConfig(stale_sampling=True, pi2_rounds=2)

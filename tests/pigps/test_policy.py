@@ -108,3 +108,48 @@ def test_a_policy_with_a_horizon_needs_the_step_and_keeps_it_through_arrays():
         GlobalPolicy(3, 2, (8,), 1.0, seed=0).load_arrays(policy.to_arrays())
     with pytest.raises(ValueError, match="at least 2"):
         GlobalPolicy(3, 2, (8,), 1.0, seed=0, horizon=1)
+
+
+def _smooth_problem(rows: int = 2000) -> tuple[np.ndarray, ...]:
+    rng = np.random.default_rng(4)
+    O = rng.normal(size=(rows, 3))
+    targets = np.stack([np.sin(O[:, 0]), O[:, 1] * O[:, 2]], axis=1)
+    return O, targets, np.broadcast_to(np.eye(2), (rows, 2, 2)), np.ones(rows)
+
+
+def test_patience_stops_a_fit_whose_held_out_loss_stopped_falling():
+    O, targets, precision, weights = _smooth_problem()
+    args = dict(lr=5e-3, batch_size=64, seed=0)
+    full = GlobalPolicy(3, 2, (40, 40), 1.0, seed=0).fit(
+        O, targets, precision, weights, steps=6000, **args
+    )
+    policy = GlobalPolicy(3, 2, (40, 40), 1.0, seed=0)
+    early = policy.fit(O, targets, precision, weights, steps=6000, patience=3, **args)
+    assert full.steps == 6000
+    assert 200 <= early.steps < 6000 and early.steps % 50 == 0
+    assert early.closed > 0.9  # it stopped because it was done, not because it was stuck
+    assert np.mean((policy.mean_actions(O) - targets) ** 2) < 0.1
+
+
+def test_patience_keeps_the_network_of_the_best_held_out_loss():
+    O, targets, precision, weights = _smooth_problem(400)
+    # An absurd step size makes every step far worse than the untrained network.
+    args = dict(lr=5.0, batch_size=64, seed=0)
+    plain = GlobalPolicy(3, 2, (40, 40), 1.0, seed=0).fit(
+        O, targets, precision, weights, steps=100, **args
+    )
+    early = GlobalPolicy(3, 2, (40, 40), 1.0, seed=0).fit(
+        O, targets, precision, weights, steps=2000, patience=2, **args
+    )
+    assert plain.closed < -10  # 100 such steps: the network is ruined
+    assert early.steps == 100  # two checks without progress after the one at step 0
+    assert early.closed == 0.0  # ... and it is the network it started from
+
+
+def test_patience_zero_is_the_plain_fit():
+    O, targets, precision, weights = _smooth_problem(400)
+    a, b = (GlobalPolicy(3, 2, (16,), 1.0, seed=2) for _ in range(2))
+    args = dict(lr=5e-3, steps=120, batch_size=32, seed=1)
+    a.fit(O, targets, precision, weights, **args)
+    b.fit(O, targets, precision, weights, patience=0, **args)
+    np.testing.assert_array_equal(a.mean_actions(O), b.mean_actions(O))
