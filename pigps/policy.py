@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+import contextlib
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -26,6 +27,19 @@ def warm_up_optimiser() -> None:
     compiler stack (torch._dynamo) then, about a second on one core. A learner calls this
     while it waits for rollouts, so that its first fit does not."""
     torch.optim.Adam([torch.zeros(1, requires_grad=True)])
+
+
+@contextlib.contextmanager
+def one_torch_thread() -> Iterator[None]:
+    """Run torch on one thread inside: workers do, and a rollout repeats bit for bit only
+    at the same thread count (the door's do not at 2), so whoever checks a worker's
+    rollout by running it again must run it so."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def build_mlp(d_in: int, d_out: int, hidden: Sequence[int]) -> nn.Sequential:

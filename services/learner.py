@@ -20,7 +20,7 @@ import numpy as np
 
 from pigps.driver import execute
 from pigps.mdgps import MDGPS, RESUME_ONLY, IterationReport, RolloutRequest
-from pigps.policy import FitInterrupted, GlobalPolicy, warm_up_optimiser
+from pigps.policy import FitInterrupted, GlobalPolicy, one_torch_thread, warm_up_optimiser
 from pigps.samples import SampleBatch
 from proto.arrays import pack_arrays
 from proto.codec import DecodeError, Limits, decode
@@ -775,7 +775,9 @@ class Learner:
         policy = GlobalPolicy.for_task(self._referee.spec, pol.hidden, pol.time_input)
         job = self._jobs[jid]
         policy.load_arrays(self.algo.policy_of(job.policy_version).to_arrays())
-        return execute(self._referee, request_from_job(job, self._referee.spec), policy).to_arrays()
+        with one_torch_thread():  # as workers run it, whatever service.fit_threads says
+            batch = execute(self._referee, request_from_job(job, self._referee.spec), policy)
+        return batch.to_arrays()
 
     def _quarantine(self, worker: str, jid: str) -> None:
         """Give `worker` no more jobs, and redo every job of this round it ran."""

@@ -103,3 +103,46 @@ def test_batches_are_compared_bit_for_bit_and_an_audit_goes_to_another_worker():
     audits.worker_lost("w2")
     assert [x.jid for x in audits.unattended(12.0, {"w0"}, wait_s=60)] == ["it0:inst0"]
     assert audits.unattended(12.0, {"w0", "w3"}, wait_s=60) == []  # w3 may take it
+
+
+def test_the_learner_reruns_a_door_job_as_a_worker_does_at_any_fit_threads(tmp_path):
+    # At 2 torch threads a door rollout differs from the same rollout at 1 (workers run
+    # on 1): a referee at the learner's fit_threads would quarantine honest workers.
+    import torch
+
+    from pigps.driver import execute
+    from proto.messages import JobRequest, RolloutJob
+    from services.config import load_config
+    from tests.conftest import ask
+    from workers.demos import record_run_demos
+    from workers.tasks import make_simulator
+    from workers.wire import request_from_job
+
+    config = load_config(
+        overrides=[
+            "task=door",
+            "task_options.demos=2",
+            "algorithm.init_iterations=0",
+            "algorithm.after_init=global",
+            "algorithm.iterations=1",
+            "algorithm.instances_per_iteration=1",
+            "algorithm.n_samples=10",
+        ]
+    )
+    record_run_demos(config, tmp_path)
+    learner = Learner(config, tmp_path)
+    job = ask(learner, "jobs", JobRequest(run_id=config.run_id), (RolloutJob,))
+    sim = make_simulator(config.task, config.task_options)
+    request = request_from_job(job, sim.spec)
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        honest = execute(sim, request, learner.algo.policy).to_arrays()
+        torch.set_num_threads(2)
+        at_two = execute(sim, request, learner.algo.policy).to_arrays()
+        refereed = learner._rerun(job.job_id)
+        assert torch.get_num_threads() == 2  # the learner's own setting is kept
+    finally:
+        torch.set_num_threads(threads)
+    assert not same_batch(honest, at_two)  # what the referee must not do
+    assert same_batch(honest, refereed)
