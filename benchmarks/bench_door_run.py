@@ -1,13 +1,16 @@
 """The whole state-based door run through the service: wall-clock and where it went.
 
-Run: python -m benchmarks.bench_door_run [--workers 2] [--audits 0,0.05,0.2]
+Run: python -m benchmarks.bench_door_run [--workers 2] [--compare 'NAME: KEY=VALUE ...']
+     python -m benchmarks.bench_door_run --audits 0,0.05,0.2
 
 `pigps train door --workers 2` in a fresh run directory: 2 initialisation + 5 global
 iterations of 5 poses x 10 samples (the paper's 350-rollout budget). Reported: the
 wall-clock of the training (from the learner's first iteration to its last checkpoint,
 which excludes process start-up and the demonstration recording, printed separately)
 and its split into rollouts (worker time / workers), PI² steps, supervised fits, and
-learner waiting. Target: <= 60 s on a 2-core machine. Absolute times depend on the
+learner waiting, and the training's wall-clock over its rollout time (goal <= 1.5x). Each
+`--compare` runs the preset again with its settings, one run after the other.
+Target: <= 60 s on a 2-core machine. Absolute times depend on the
 host, so it also prints the host's raw `mj_step` speed on the door (the development
 machine's quiet reference: ~4,400 control steps/s), measured before the run.
 
@@ -72,30 +75,55 @@ def compare_audits(fractions: list[float], workers: int) -> None:
         )
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--audits", type=str, default="", help="audit fractions, e.g. 0,0.05")
-    args = parser.parse_args()
-    if args.audits:
-        return compare_audits([float(f) for f in args.audits.split(",")], args.workers)
-    host = _host_speed()
-    rows, total = _train(args.workers)
+def _split(name: str, rows: list[dict], total: float, workers: int) -> float:
+    """Print one run's time split -> its training wall-clock over its rollout time."""
 
-    def col(name: str) -> float:
-        return sum(float(r[name]) for r in rows)
+    def col(key: str) -> float:
+        return sum(float(r[key]) for r in rows)
 
     wall = col("wall_s")
-    rollouts = col("rollout_s") / args.workers
+    rollouts = col("rollout_s") / workers
     samples = sum(int(float(r["samples"])) for r in rows)
-    print(f"door run: {len(rows)} iterations, {samples} rollouts, {args.workers} workers")
+    print(f"{name}: {len(rows)} iterations, {samples} rollouts, {workers} workers")
     print(f"training wall-clock: {wall:6.1f} s (target <= 60 s)")
     print(f"  rollouts:          {rollouts:6.1f} s ({col('rollout_s'):.1f} s of worker time)")
     print(f"  PI² steps:         {col('pi2_s'):6.1f} s")
     print(f"  supervised fits:   {col('fit_s'):6.1f} s")
     print(f"  learner waiting:   {col('learner_idle_s'):6.1f} s")
-    print(f"host: raw mj_step on the door {host:.0f} control steps/s (one core)")
+    if "stale_batches" in rows[0]:
+        print(f"  stale batches:     {col('stale_batches'):6.0f}")
+    print(f"training / rollouts: {wall / rollouts:6.2f}x (goal <= 1.5x)")
     print(f"whole command (start-up, demonstrations, shutdown included): {total:.1f} s")
+    return wall / rollouts
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--audits", type=str, default="", help="audit fractions, e.g. 0,0.05")
+    parser.add_argument(
+        "--compare",
+        action="append",
+        default=[],
+        help="'NAME: KEY=VALUE ...': also run the preset with these settings, in this run",
+    )
+    args = parser.parse_args()
+    if args.audits:
+        return compare_audits([float(f) for f in args.audits.split(",")], args.workers)
+    print(f"host: raw mj_step on the door {_host_speed():.0f} control steps/s (one core)")
+    runs = [("door run", ())]
+    for text in args.compare:
+        name, _, settings = text.partition(":")
+        runs.append((name.strip(), tuple(settings.split())))
+    ratios = {}
+    for name, settings in runs:
+        rows, total = _train(args.workers, *settings)
+        ratios[name] = _split(
+            name + (f" ({' '.join(settings)})" if settings else ""), rows, total, args.workers
+        )
+        print()
+    for name, ratio in ratios.items():
+        print(f"{name:20s}: training {ratio:.2f}x its rollout time")
 
 
 if __name__ == "__main__":

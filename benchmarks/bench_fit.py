@@ -28,7 +28,7 @@ from pigps.tasks.registry import task_definition
 from services.presets import preset
 
 CASES = {  # name: (preset, hidden, batch size, time input, rows)
-    "door preset (2 x 128, batch 64)": ("door", (128, 128), 64, False, 50_000),
+    "door, old preset (2 x 128, batch 64)": ("door", (128, 128), 64, False, 50_000),
     "bottle preset (2 x 256, batch 64)": ("bottle", (256, 256), 64, True, 100_000),
     "bottle, batch 256 (2 x 256)": ("bottle", (256, 256), 256, True, 100_000),
 }

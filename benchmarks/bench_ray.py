@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import csv
 import os
+import shutil
 import tempfile
 import time
 from pathlib import Path
@@ -35,6 +36,7 @@ from benchmarks.bench_service import over_zenoh
 from pigps.driver import execute
 from pigps.mdgps import RolloutRequest
 from pigps.policy import GlobalPolicy
+from services.checkpoint import DEMOS
 from services.config import RunConfig, load_config, save_config
 from services.launcher import free_port
 from services.learner import Learner
@@ -42,7 +44,7 @@ from workers.demos import record_run_demos
 from workers.tasks import make_simulator
 
 
-def door_config(jobs: int, samples: int, port: int) -> RunConfig:
+def door_config(jobs: int, samples: int, port: int, *overrides: str) -> RunConfig:
     """One iteration of `jobs` random door poses x `samples` rollouts of the global policy."""
     endpoint = f"tcp/127.0.0.1:{port}"
     return load_config(
@@ -57,6 +59,7 @@ def door_config(jobs: int, samples: int, port: int) -> RunConfig:
             "algorithm.policy.steps=1",
             f'learner_zenoh.listen=["{endpoint}"]',
             f'worker_zenoh.connect=["{endpoint}"]',
+            *overrides,
         ]
     )
 
@@ -144,21 +147,26 @@ def main() -> None:
     rollouts = args.jobs * args.samples
 
     sim = in_process(config, requests, policy)
-    ray_wall, ray_sim = with_ray(config, requests, policy, args.workers)
-    pigps_wall, pigps_sim = with_pigps(config, run_dir, args.workers)
+    sides = {"Ray actors": with_ray(config, requests, policy, args.workers)}
+    # pigps audits 5% of the jobs by default: another worker runs them again (extra
+    # rollouts Ray does not make); without audits it does what the Ray side does.
+    for name, audits in (("pigps, no audits", 0.0), ("pigps, 5% audited", 0.05)):
+        side = door_config(args.jobs, args.samples, free_port(), f"service.audit_fraction={audits}")
+        fresh = Path(tempfile.mkdtemp())  # a run of its own, from the same demonstrations
+        shutil.copy(run_dir / DEMOS, fresh / DEMOS)
+        sides[name] = with_pigps(side, fresh, args.workers)
     print(f"{args.jobs} door jobs x {args.samples} rollouts, {args.workers} workers")
     print(f"simulation alone, one process: {sim:.3f} s a job")
-    for name, wall, simulated in (
-        ("Ray actors", ray_wall, ray_sim),
-        ("pigps", pigps_wall, pigps_sim),
-    ):
+    for name, (wall, simulated) in sides.items():
         overhead = args.workers * wall / args.jobs - simulated / args.jobs
         print(
-            f"{name:11s}: {rollouts / wall:6.1f} rollouts/s ({wall:.2f} s), "
+            f"{name:17s}: {rollouts / wall:6.1f} rollouts/s ({wall:.2f} s), "
             f"simulating {simulated / args.jobs:.3f} s a job, "
             f"overhead {1e3 * overhead:6.1f} ms a job"
         )
-    print(f"pigps / Ray throughput: {ray_wall / pigps_wall:.2f}x (goal >= 1.0)")
+    ray_wall = sides["Ray actors"][0]
+    for name in ("pigps, no audits", "pigps, 5% audited"):
+        print(f"{name} / Ray throughput: {ray_wall / sides[name][0]:.2f}x (goal >= 1.0)")
 
 
 if __name__ == "__main__":

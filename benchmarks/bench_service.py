@@ -9,6 +9,10 @@ Run: python -m benchmarks.bench_service [--instances 24 --samples 100 --workers 
    the share of throughput the service keeps (target >= 0.95).
 2. Broadcast latency. The learner's publisher puts a 1 MB and an 8 MB policy message;
    the time until every worker session has it, median over repeats.
+3. Join latency (`--join`, alone). A worker started 3 s before its learner (as the
+   launcher starts them, during the demonstrations): from the learner's session opening
+   to the worker's first answered query, with Zenoh's own reconnect schedule and with
+   `ZenohSettings.connect_retry_max_ms`, median of 3.
 """
 
 from __future__ import annotations
@@ -25,7 +29,7 @@ from pathlib import Path
 
 from pigps.driver import execute
 from pigps.policy import warm_up_optimiser
-from proto.session import open_session
+from proto.session import open_session, zenoh_config
 from proto.settings import ZenohSettings
 from services.config import RunConfig, load_config, save_config
 from services.launcher import free_port
@@ -154,6 +158,35 @@ def broadcast_latency(size: int, workers: int, repeats: int) -> float:
     return statistics.median(latencies)
 
 
+def join_latency(retry_max_ms: int | None, head_start_s: float = 3.0) -> float:
+    """A worker's session opened `head_start_s` before the learner's: seconds from the
+    learner's session opening to the worker's first answered query, with our
+    `connect_retry_max_ms` (or, None, Zenoh's own retry: 1 s doubling to 4 s)."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    worker_settings = ZenohSettings(connect=[endpoint])
+    config = zenoh_config(worker_settings)
+    if retry_max_ms is None:
+        config.insert_json5("connect/retry", "null")
+    else:
+        retry = worker_settings.model_copy(update={"connect_retry_max_ms": retry_max_ms})
+        config = zenoh_config(retry)
+    import zenoh
+
+    worker = zenoh.open(config)
+    time.sleep(head_start_s)
+    learner = open_session(ZenohSettings(listen=[endpoint]))
+    start = time.perf_counter()
+    queryable = learner.declare_queryable("bench/hello", lambda q: q.reply("bench/hello", b"x"))
+    try:
+        while not [r for r in worker.get("bench/hello", timeout=0.2) if r.ok is not None]:
+            time.sleep(0.01)
+        return time.perf_counter() - start
+    finally:
+        queryable.undeclare()
+        learner.close()
+        worker.close()
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawTextHelpFormatter
@@ -162,7 +195,13 @@ def main() -> None:
     parser.add_argument("--samples", type=int, default=100)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--repeats", type=int, default=20)
+    parser.add_argument("--join", action="store_true", help="only the join latency (3.)")
     args = parser.parse_args()
+    if args.join:
+        for name, ms in (("Zenoh's own retry", None), ("connect_retry_max_ms 1000", 1000)):
+            lat = statistics.median(join_latency(ms) for _ in range(3))
+            print(f"worker started 3 s before the learner, {name}: joins {lat:.2f} s after it")
+        return
     config = _config(args.instances, args.samples, free_port())
     single = without_transport(config, 1)
     pool = without_transport(config, args.workers)
