@@ -200,7 +200,8 @@ def worker(
         stop_event(),
         timeout=cfg.service.query_timeout_s,
         max_jobs=max_jobs,
-        expected_task=named_task(config, set_),
+        expected_task=(task := named_task(config, set_)),
+        expected_options=cfg.task_options.model_dump() if task is not None else None,
     )
     typer.echo(json.dumps(stats.__dict__), err=True)
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import socket
 import threading
+from collections.abc import Mapping
 
 from proto.settings import ZenohSettings
 from proto.signing import Verifier
@@ -26,9 +27,11 @@ def serve_worker(
     timeout: float = 30.0,
     max_jobs: int | None = None,
     expected_task: str | None = None,
+    expected_options: Mapping | None = None,
 ) -> WorkerStats:
     """Serve jobs of run `run_id` until done or `stop`; the task is the learner's, and
-    a different `expected_task` (the worker's own config named one) is warned about.
+    a different `expected_task` (the worker's own config named one) is warned about;
+    with its `expected_options` the simulator is built before the learner answers.
     `learner_key`: the learner's public key, which every reply must verify with."""
     import torch
 
@@ -36,6 +39,12 @@ def serve_worker(
     torch.set_num_threads(1)
     with ZenohLink(settings, run_id, worker_id) as link:
         worker = Worker(
-            link, run_id, worker_id, learner_key, timeout=timeout, expected_task=expected_task
+            link,
+            run_id,
+            worker_id,
+            learner_key,
+            timeout=timeout,
+            expected_task=expected_task,
+            expected_options=expected_options,
         )
         return worker.run(stop, max_jobs=max_jobs)

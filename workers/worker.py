@@ -11,11 +11,13 @@ import logging
 import queue
 import threading
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 from pigps.driver import execute
-from pigps.interfaces import WorkerLink
+from pigps.interfaces import Simulator, WorkerLink
 from pigps.policy import GlobalPolicy
+from pigps.tasks.registry import read_options
 from proto.arrays import WireArray, unpack_arrays
 from proto.codec import DecodeError, encode
 from proto.messages import (
@@ -76,6 +78,7 @@ class Worker:
         retry_s: float = 0.2,
         pipeline: int = 1,
         expected_task: str | None = None,
+        expected_options: Mapping | None = None,
     ):
         self.link = link
         self.run_id = run_id
@@ -86,6 +89,7 @@ class Worker:
         self.timeout = timeout
         self.retry_s = retry_s
         self.expected_task = expected_task
+        self.expected_options = expected_options
         self.stats = WorkerStats()
         self.info: RunInfo | None = None
         self.policy: GlobalPolicy | None = None
@@ -196,7 +200,21 @@ class Worker:
         return True
 
     # -- the loop -------------------------------------------------------------------
+    def _prebuild(self) -> tuple[str, dict, Simulator] | None:
+        """The simulator of the task and options this worker's config names (a state
+        task: a camera task needs the run's vision layers), built before the learner
+        answers: a worker started beside its learner then starts its first job at once."""
+        task, options = self.expected_task, self.expected_options
+        if task is None or options is None or options.get("observation") == "vision":
+            return None
+        try:
+            chosen = read_options(task, options).model_dump()
+            return task, chosen, make_simulator(task, chosen)
+        except ValueError:  # the learner's RunInfo decides; connect says what is wrong
+            return None
+
     def connect(self, stop: threading.Event) -> RunInfo | None:
+        prebuilt = self._prebuild()
         hello = WorkerHello(run_id=self.run_id)
         info = self._call("hello", hello, (RunInfo,), stop)
         if info is None:
@@ -215,7 +233,18 @@ class Worker:
         vision = self._vision_arrays(info, stop) if info.vision_digest else None
         if info.vision_digest and vision is None:
             return None
-        self.sim = make_simulator(info.task, info.task_options, vision)
+        if (
+            prebuilt is not None
+            and not info.vision_digest
+            and prebuilt[:2]
+            == (
+                info.task,
+                read_options(info.task, info.task_options).model_dump(),
+            )
+        ):
+            self.sim = prebuilt[2]
+        else:
+            self.sim = make_simulator(info.task, info.task_options, vision)
         spec = self.sim.spec
         if (spec.T, spec.dX, spec.dU, spec.dO) != (info.T, info.dX, info.dU, info.dO):
             raise RuntimeError(

@@ -117,3 +117,31 @@ def test_a_worker_whose_file_names_another_task_says_so_and_serves_the_learner_s
     assert info is not None and info.task == "pointmass"
     assert worker.sim.spec.name == "pointmass"
     assert "this worker's config names task 'door'" in caplog.text
+
+
+def test_a_worker_builds_its_configs_simulator_before_the_learner_answers(tmp_path):
+    config = load_config(overrides=["algorithm.iterations=1", "algorithm.init_iterations=1"])
+    learner = Learner(config, tmp_path)
+    options = config.task_options.model_dump()
+
+    def connected(task: str, opts: dict) -> Worker:
+        worker = Worker(
+            LocalLink(learner, "w0"),
+            config.run_id,
+            "w0",
+            learner.public_key,
+            expected_task=task,
+            expected_options=opts,
+        )
+        built = []
+        original = worker._prebuild
+        worker._prebuild = lambda: built.append(original()) or built[0]
+        assert worker.connect(threading.Event()) is not None
+        worker.built = built[0]
+        return worker
+
+    same = connected("pointmass", options)
+    assert same.built is not None and same.sim is same.built[2]  # kept: the run's own
+    other = connected("pointmass", {**options, "fixed_instances": options["fixed_instances"] + 1})
+    assert other.built is not None and other.sim is not other.built[2]  # the learner's wins
+    assert other.sim.spec.name == "pointmass"
