@@ -21,7 +21,7 @@ def test_teacher_data_labels_every_visited_state_with_the_teacher_action():
 
 
 def test_imitating_one_door_demonstration_opens_that_door_and_an_unfitted_net_does_not():
-    fitted = run_one(ImitationSpec("door", 1, 10, 0, 1, 2017, ("algorithm.policy.steps=2000",)))
+    fitted = run_one(ImitationSpec("door", 1, 10, 0, 1, 2017, ()))  # the preset's own fit
     unfitted = run_one(ImitationSpec("door", 1, 10, 0, 1, 2017, ("algorithm.policy.steps=0",)))
     assert fitted["train_success"] == 1.0
     assert unfitted["train_success"] == 0.0
