@@ -396,7 +396,11 @@ def experiment_variants(
     set_: SetOpt = None,
     name: Annotated[str | None, typer.Option(help="Report name (default variants_TASK).")] = None,
     choose_by: Annotated[
-        str, typer.Option(help="success (rate) or return (minus the mean cost) chooses.")
+        str,
+        typer.Option(
+            help="success (rate) or return (minus the mean cost) chooses; fastest: the "
+            "quickest run whose validation success is within one s.e. of the preset's."
+        ),
     ] = "success",
     out: Annotated[Path, typer.Option(help="Where the runs go.")] = Path("runs/variants"),
     docs: Annotated[Path, typer.Option(help="Where the report goes.")] = Path("docs"),
@@ -404,8 +408,10 @@ def experiment_variants(
     """Variants of the preset: chosen on validation poses, reported on the test poses."""
     from lab.experiments import variants
 
-    if choose_by not in ("success", "return"):
-        raise typer.BadParameter(f"success or return, got {choose_by!r}", param_hint="--choose-by")
+    if choose_by not in variants.CRITERIA:
+        raise typer.BadParameter(
+            f"one of {', '.join(variants.CRITERIA)}, got {choose_by!r}", param_hint="--choose-by"
+        )
     check_task(task)
     try:
         parsed = [variants.parse_variant(v) for v in variant]

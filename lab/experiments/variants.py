@@ -59,8 +59,8 @@ def run(
 ) -> dict:
     """Train the preset and each variant on each seed (finished runs in `out` are
     reused) and evaluate every final policy on each split of SPLITS; `choose_by`
-    success (the success rate) or return (minus the mean cost: tasks whose success
-    says little, or that count none).
+    success (the success rate), return (minus the mean cost: tasks whose success
+    says little, or that count none) or fastest (`_fastest`: speed variants).
 
     -> {"task", "seeds", "common", "splits": {split: [poses, seed]},
         "variants": [{"name", "overrides", "runs": [{"seed", "run_dir", "wall_s", "fit_s",
@@ -115,15 +115,46 @@ def _evaluate_finals(runs: list[dict], workers: int, console: Console) -> None:
             r[f"{split}_return"] = float(np.mean(returns))
 
 
+CRITERIA = ("success", "return", "fastest")
+
+
 def _value(run: dict, split: str, by: str) -> float:
-    """A run's score on a split: its success rate, or its mean return (minus the cost)."""
-    return run[split] if by == "success" else run[f"{split}_return"]
+    """A run's score on a split: its success rate (by success or fastest), or its mean
+    return (minus the cost)."""
+    return run[f"{split}_return"] if by == "return" else run[split]
+
+
+def _success_se(p: float, q: float, n: int) -> float:
+    """The standard error of the difference of two success rates of n evaluations each."""
+    return float(np.sqrt((p * (1 - p) + q * (1 - q)) / n))
+
+
+def _fastest(result: dict) -> str:
+    """The variant of the shortest mean wall-clock among those whose mean validation
+    success is not below the preset's by more than one standard error of the difference
+    (speed variants: no slower row may cost success); the preset wins ties."""
+    poses = result["splits"]["validation"][0] * len(result["seeds"])
+    mean = {
+        row["name"]: (
+            float(np.mean([r["validation"] for r in row["runs"]])),
+            float(np.mean([r["wall_s"] for r in row["runs"]])),
+        )
+        for row in result["variants"]
+    }
+    base = mean[BASE][0]
+    best = BASE
+    for name, (success, wall) in mean.items():
+        if success >= base - _success_se(success, base, poses) and wall < mean[best][1]:
+            best = name
+    return best
 
 
 def choose(result: dict) -> str:
     """The variant with the highest mean validation success (or return, as the result's
-    `choose_by` says); the preset wins ties."""
+    `choose_by` says; or with `fastest`, `_fastest`); the preset wins ties."""
     by = result.get("choose_by", "success")
+    if by == "fastest":
+        return _fastest(result)
     best, best_value = BASE, -np.inf
     for row in result["variants"]:
         value = float(np.mean([_value(r, "validation", by) for r in row["runs"]]))
@@ -148,8 +179,8 @@ def report_data(result: dict, command: str) -> dict:
         if base is None:
             base, base_returns = means["validation"], returns
         p, q = means["validation"], base
-        if by == "success":
-            se = float(np.sqrt((p * (1 - p) + q * (1 - q)) / poses))
+        if by != "return":
+            se = _success_se(p, q, poses)
         else:  # the standard error of a difference of two means over the pooled poses
             se = float(np.sqrt((np.var(returns, ddof=1) + np.var(base_returns, ddof=1)) / poses))
         rows.append(

@@ -103,3 +103,28 @@ def test_the_return_report_gives_the_difference_in_return(tmp_path):
     # 200 episodes each, every return 1 from its mean: s.e. sqrt(2 / 200) ~ 0.10
     assert "| -8.00 |" in chosen and "+2.00 ± 0.10" in chosen and "| -12.00 |" in chosen
     assert "highest mean validation return" in text
+
+
+def _timed(rows: dict[str, tuple[float, float]]) -> dict:
+    """Each variant's (validation success, wall-clock), chosen by `fastest`."""
+    result = _result({name: (v, 0.5, 0.5) for name, (v, _) in rows.items()})
+    for row in result["variants"]:
+        for run in row["runs"]:
+            run["wall_s"] = rows[row["name"]][1]
+    return result | {"choose_by": "fastest"}
+
+
+def test_choosing_the_fastest_takes_no_variant_that_costs_success():
+    # 200 evaluations a row: the s.e. of 0.80 against 0.78 is about 0.04.
+    result = _timed({"preset": (0.80, 300.0), "slow": (0.95, 200.0), "fast": (0.78, 100.0)})
+    assert choose(result) == "fast"  # within noise of the preset, and the quickest
+    result = _timed({"preset": (0.80, 300.0), "slow": (0.95, 200.0), "fast": (0.60, 100.0)})
+    assert choose(result) == "slow"  # the quickest costs 20 points: not taken
+    assert choose(_timed({"preset": (0.8, 100.0), "a": (0.9, 100.0)})) == "preset"  # a tie
+
+
+def test_the_fastest_report_says_its_rule(tmp_path):
+    result = _timed({"preset": (0.80, 300.0), "fast": (0.78, 100.0)})
+    text = write_report(result, tmp_path, "cmd", "v", tmp_path).read_text()
+    assert "Chosen on the validation poses: **fast**" in text
+    assert "shortest mean wall-clock" in text and "-2.0 ± 4.1 points" in text
