@@ -124,9 +124,9 @@ def with_ray(
 
 def with_pigps(config: RunConfig, run_dir: Path, workers: int) -> tuple[float, float]:
     """-> (wall-clock from the first lease to the last accepted batch, worker seconds)."""
-    a = config.algorithm
+    a, T = config.algorithm, config.task_definition().spec.T
     steps_per_s = over_zenoh(config, workers, run_dir)
-    wall = a.instances_per_iteration * a.n_samples * 100 / steps_per_s  # the door's T
+    wall = a.instances_per_iteration * a.n_samples * T / steps_per_s
     with (run_dir / "metrics.csv").open() as fh:
         rows = list(csv.DictReader(fh))
     return wall, float(rows[-1]["rollout_s"])

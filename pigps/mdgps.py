@@ -230,8 +230,9 @@ class MDGPS:
         return self._ahead[0]
 
     def refresh(self, instance: int) -> RolloutRequest:
-        """Re-plan a pending request of this round at the current policy version (a stale
-        request no worker can run any more: the policy it samples is no longer served)."""
+        """Re-plan a pending request of this round at the current policy version: a stale
+        request that no worker took before the fit ended (the learner serves only the
+        newest policy, so it samples that one instead)."""
         plan = self.plan()
         if instance in self._accepted or not 0 <= instance < len(plan):
             raise ValueError(f"instance {instance} of iteration {self.iteration} is not pending")
