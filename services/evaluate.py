@@ -119,7 +119,9 @@ def evaluate(
     """The noiseless global policy on `poses` random poses of the full range, or on the
     run's demonstrated poses (does the policy reproduce what it was initialised from?).
     For the arm tasks, also how each rollout ended (`outcomes`) and the failures counted
-    by outcome (`failures`, e.g. {"fell over": 3}); None for the point mass."""
+    by outcome (`failures`, e.g. {"fell over": 3}); None for the point mass. For a camera
+    run, also how far (m) the pose head put the object's points, from the first image, from
+    where they were (`pose_errors`, per pose): failures of seeing or of acting?"""
     from pigps.driver import evaluate_policy
 
     config, policy = load_policy(run_dir, iteration)
@@ -129,10 +131,13 @@ def evaluate(
     else:
         test = evaluation_poses(sim.spec.instances, poses, seed)
     # One pose at a time: after each rollout the arm tasks say how it ended.
-    results, outcomes = [], []
+    results, outcomes, pose_errors = [], [], []
     for pose in test:
         results.append(evaluate_policy(sim, policy, pose[None]))
         outcomes.extend(getattr(sim, "last_outcomes", []))
+        errors = getattr(sim, "last_pose_errors", None)
+        if errors is not None:
+            pose_errors.extend(errors.tolist())
     success = np.concatenate([r[0] for r in results])
     cost = np.concatenate([r[1] for r in results])
     space = sim.spec.instances
@@ -152,6 +157,7 @@ def evaluate(
         "by_parameter": by_parameter,
         "outcomes": outcomes or None,
         "failures": dict(Counter(failed)) if outcomes else None,
+        "pose_errors": pose_errors or None,
     }
 
 

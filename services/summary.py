@@ -7,6 +7,8 @@ import json
 import os
 from pathlib import Path
 
+import numpy as np
+
 from proto.messages import Status
 from services.eval_defaults import EVAL_POSES, EVAL_SEED
 
@@ -58,10 +60,23 @@ def evaluation_text(result: dict, where: str, path: Path, by_parameter: bool = T
     ]
     if result["failures"]:
         lines.append("failures by outcome: " + counts_text(result["failures"]))
+    if result.get("pose_errors"):
+        lines.append(pose_error_text(result["success"], result["pose_errors"]))
     if by_parameter and result["by_parameter"]:  # None: the instances are not poses
         lines.append("success by pose parameter (equal thirds of its range, poses in brackets):")
         lines.append(format_by_parameter(result["by_parameter"]))
     return "\n".join(lines)
+
+
+def pose_error_text(success: list[bool], errors: list[float]) -> str:
+    """The pose head's mean error on the first image, on the successes and the failures."""
+    ok, errors_cm = np.asarray(success, bool), 100 * np.asarray(errors)
+    parts = [
+        f"{what} {errors_cm[mask].mean():.2f} cm ({mask.sum()} poses)"
+        for what, mask in (("successes", ok), ("failures", ~ok))
+        if mask.any()
+    ]
+    return "object points seen in the first image, mean error: " + ", ".join(parts)
 
 
 def plot_training(run_dir: Path) -> Path:

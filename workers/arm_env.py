@@ -243,6 +243,7 @@ class ArmTask(ABC):
         costs = np.empty((n, T))
         touched = np.zeros(n, dtype=bool)
         target = self.target_points(params) if self.relative_points else None
+        true_points = np.stack([self.object_points(d) for d in datas])  # [N, 3, 3] at t = 0
         for t in range(T):
             x = np.stack([self.state(d) for d in datas])
             if self.eyes is None:
@@ -264,11 +265,20 @@ class ArmTask(ABC):
         success = np.array([self.success(d, params) for d in datas])
         # Side channels for noise calibration and evaluation, not on the wire.
         self.last_touched = touched
+        self.last_pose_errors = self._first_image_errors(true_points)
         self.last_outcomes = [
             self.outcome(d, bool(c), bool(s))
             for d, c, s in zip(datas, touched, success, strict=True)
         ]
         return SampleBatch(X=X, U=U, O=O, costs=costs, success=success)
+
+    def _first_image_errors(self, true_points: np.ndarray) -> np.ndarray | None:
+        """Per sample, the mean distance (metres) of the object's three points as the pose
+        head saw them in the first image from where they were: [N]; None without eyes."""
+        seen = None if self.eyes is None else self.eyes.first_object_points
+        if seen is None:
+            return None
+        return np.linalg.norm(seen - true_points, axis=-1).mean(axis=-1)
 
     # -- demonstrations -------------------------------------------------------------
     def ik(self, pos: np.ndarray, R: np.ndarray, q0: np.ndarray) -> np.ndarray:

@@ -60,6 +60,8 @@ class Eyes:
         self.timing = EyesTiming()
         self._first: np.ndarray | None = None
         self._target: np.ndarray | None = None
+        # The pose head's object points from each sample's first image: [N, 3, 3].
+        self.first_object_points: np.ndarray | None = None
 
     def features(self, datas: list[mujoco.MjData]) -> np.ndarray:
         """The current image's feature points of each sample: [N, 64] float32."""
@@ -77,6 +79,7 @@ class Eyes:
         f = self.features(datas).astype(np.float64)
         if t == 0:
             self._first = f
+            self.first_object_points = self.predicted_points(f)[:, :9].reshape(-1, 3, 3)
             if self.task.relative_points:
                 self._target = self.task.target_points(self.predicted_pose(f[0]))
         assert self._first is not None, "a rollout observes t = 0 first"
@@ -85,13 +88,20 @@ class Eyes:
             O.append(X[:, HAND_POINTS] - self._target)
         return np.concatenate(O, axis=1)
 
+    def predicted_points(self, feature_points: np.ndarray) -> np.ndarray:
+        """The pose head's object and hand points: [N, 64] -> [N, 18] (metres); NaN
+        without a head."""
+        if self.head is None:
+            return np.full((len(feature_points), POSE_DIM), np.nan)
+        with torch.no_grad():
+            points = self.head(torch.as_tensor(feature_points, dtype=torch.float32))
+        return points.numpy().astype(np.float64)
+
     def predicted_pose(self, feature_points: np.ndarray) -> np.ndarray:
         """The object's pose (x, y, yaw) the pose head sees in one image's features."""
         assert self.head is not None
-        with torch.no_grad():
-            points = self.head(torch.as_tensor(feature_points, dtype=torch.float32)[None])[0]
-        assert points.shape[-1] == POSE_DIM
-        return self.task.pose_from_points(points.numpy()[:9].reshape(3, 3).astype(np.float64))
+        points = self.predicted_points(np.asarray(feature_points)[None])[0]
+        return self.task.pose_from_points(points[:9].reshape(3, 3))
 
     def close(self) -> None:
         self.camera.close()

@@ -1,20 +1,24 @@
 """A camera run through the service: the vision layers are pre-trained from rendered
 images, reach two in-process workers over Zenoh once, by digest, and the trajectories
-carry feature points, never images nor the object's pose."""
+carry feature points, never images nor the object's pose; the trained policy opens the
+door where the untrained one does not."""
 
 from __future__ import annotations
+
+import copy
 
 import numpy as np
 import pytest
 from PIL import Image
 
+from pigps.driver import evaluate_policy
 from proto.arrays import WireArray
 from proto.codec import DecodeError, Limits, decode, encode
 from proto.messages import ErrorReply, TrajectoryBatch, VisionRequest
 from proto.settings import ZenohSettings
 from services.checkpoint import load_vision_weights
 from services.config import resolve_config
-from services.evaluate import replay
+from services.evaluate import evaluate, replay, run_simulator
 from services.learner import Learner
 from services.pretrain import pretrain_run
 from tests.conftest import ask
@@ -29,8 +33,6 @@ CAMERA_RUN = [
     "algorithm.init_iterations=1",
     "algorithm.instances_per_iteration=2",
     "algorithm.replay_iterations=0",
-    "algorithm.policy.steps=20",
-    "algorithm.policy.hidden=[16, 16]",
     "vision.object_images=60",
     "vision.task_images=40",
     "vision.epochs=1",
@@ -51,6 +53,7 @@ def test_a_camera_run_trains_over_zenoh_on_feature_points(camera_run, endpoint):
     learner = Learner(config, run_dir)
     _, digest = load_vision_weights(run_dir)
     assert learner.vision_digest == digest and learner.spec.dO == 162
+    untrained = copy.deepcopy(learner.algo.policy)
     stats = train_over_zenoh(
         learner, ZenohSettings(listen=[endpoint]), ZenohSettings(connect=[endpoint])
     )
@@ -58,6 +61,13 @@ def test_a_camera_run_trains_over_zenoh_on_feature_points(camera_run, endpoint):
     assert learner.rejected == {}
     # The fit saw [feature points now, at the first step, state]: 162 numbers a step.
     assert learner.algo.policy.dO == 162
+    # From pre-training to a policy that works: noiseless, on the demonstrated poses
+    # (two demonstrations cannot teach the whole range), it opens the door; the untrained
+    # network, seeing the same feature points, does not.
+    trained = evaluate(run_dir, 0, demonstrated=True)
+    poses = np.array(trained["instances"])
+    before, _ = evaluate_policy(run_simulator(run_dir, config), untrained, poses)
+    assert trained["success_rate"] > before.mean()
     # What the network sees: the camera view with its 32 feature points drawn in red.
     path, _ = replay(run_dir, None, run_dir / "replay.gif", camera="shoulder")
     with Image.open(path) as gif:

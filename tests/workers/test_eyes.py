@@ -78,3 +78,24 @@ def test_relative_points_need_the_pose_head_and_vision_arrays_are_checked():
     arrays["net/final.weight"] = arrays["net/final.weight"][:3]
     with pytest.raises(ValueError, match="shape"):
         load_vision(arrays)
+
+
+def test_a_rollout_records_how_far_the_pose_head_saw_the_object_from_its_first_image():
+    task = DoorTask()
+    pose = task.spec.instances.center
+    task.apply_instance(pose)
+    data = task.new_data(pose)
+    mujoco.mj_forward(task.model, data)
+    arrays = _vision_arrays()
+    # A head that sees every image the same: the object's true points, 3 cm along x.
+    seen = task.object_points(data) + np.array([0.03, 0.0, 0.0])
+    arrays["head/weight"] = np.zeros((18, 64), np.float32)
+    arrays["head/bias"] = np.concatenate([seen.ravel(), np.zeros(9)]).astype(np.float32)
+    net, head = load_vision(arrays)
+    task.use_vision(Eyes(task, net, 64, 80, head))
+    noise = np.zeros((2, task.T, task.spec.dU))
+    task.rollout(pose, controller_actor(task.demonstration(pose, 1.0)), noise)
+    np.testing.assert_allclose(task.last_pose_errors, [0.03, 0.03], atol=1e-6)
+    state_based = DoorTask()
+    state_based.rollout(pose, controller_actor(state_based.demonstration(pose, 1.0)), noise)
+    assert state_based.last_pose_errors is None
