@@ -241,9 +241,14 @@ def _pretrain(
         console.print(f"[red]pre-training failed:\n{done.stderr[-2000:]}")
     else:
         summary = json.loads(done.stdout)
+        objects = summary.get("by_kind", {}).get("objects")  # absent in older caches
+        at_rest = ""
+        if objects:
+            at_rest = f"; {100 * objects['object_error_m']:.1f} cm on the object images"
         console.print(
             f"vision layers: held-out error {100 * summary['object_error_m']:.1f} cm (object), "
-            f"{100 * summary['hand_error_m']:.1f} cm (hand) on {summary['held_out']} images",
+            f"{100 * summary['hand_error_m']:.1f} cm (hand) on {summary['held_out']} images"
+            + at_rest,
             soft_wrap=True,
         )
     return done.returncode

@@ -188,6 +188,7 @@ def pretrain_run(
     arrays["head/weight"] = head.weight.detach().numpy().copy()
     arrays["head/bias"] = head.bias.detach().numpy().copy()
     save_file(arrays, str(out / "vision.safetensors"), metadata={"digest": net.digest()})
+    by_kind = held_out_by_kind(net, head, data, held_idx)
     figure = plot_held_out(config, net, head, data["images"][held_idx], data["labels"][held_idx])
     figure_path = out / "heldout.png"
     figure.savefig(figure_path)
@@ -201,11 +202,32 @@ def pretrain_run(
         "reused": reused,
         "object_error_m": report.object_error[-1],
         "hand_error_m": report.hand_error[-1],
+        "by_kind": by_kind,
         "digest": net.digest(),
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     shutil.copytree(out, trained, dirs_exist_ok=True)
     return {**summary, "reused_layers": False, "figure": str(figure_path), "metrics": str(metrics)}
+
+
+def held_out_by_kind(net, head, data: dict[str, np.ndarray], held_idx: np.ndarray) -> dict:
+    """The held-out errors (metres) of the object's and the hand's points on each kind of
+    image: {"objects": {...}, "task": {...}}. The object images (the arm posed at random,
+    the object at rest) are the closer to what the policy's first image shows."""
+    import torch
+
+    from pigps.vision import features, point_errors
+
+    with torch.no_grad():
+        predicted = head(torch.from_numpy(features(net, data["images"][held_idx]))).numpy()
+    kinds = data["kind"][held_idx]
+    out = {}
+    for code, name in ((0, "objects"), (1, "task")):
+        mask = kinds == code
+        if mask.any():
+            obj, hand = point_errors(predicted[mask], data["labels"][held_idx][mask])
+            out[name] = {"images": int(mask.sum()), "object_error_m": obj, "hand_error_m": hand}
+    return out
 
 
 def plot_held_out(config: RunConfig, net, head, images: np.ndarray, labels: np.ndarray, n: int = 6):

@@ -38,6 +38,12 @@ def test_pretraining_writes_weights_metrics_and_figure_and_reuses_the_images(tmp
         net.load_arrays({k[4:]: f.get_tensor(k) for k in f.keys() if k.startswith("net/")})  # noqa: SIM118
     assert net.digest() == digest == summary["digest"]
     assert (out / "heldout.png").stat().st_size > 0
+    # The held-out error split by kind of image adds up to the overall one.
+    kinds = summary["by_kind"]
+    assert sum(k["images"] for k in kinds.values()) == 20
+    for error in ("object_error_m", "hand_error_m"):
+        weighted = sum(k["images"] * k[error] for k in kinds.values()) / 20
+        assert abs(weighted - summary[error]) < 1e-5
     data, where, reused = load_or_collect(config, tmp_path / "data", workers=1)
     assert data["images"].shape == (200, 64, 80, 3) and data["labels"].shape == (200, 18)
     assert reused and where == Path(summary["dataset"])
