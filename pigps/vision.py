@@ -212,7 +212,9 @@ def pretrain(
     device = next(net.parameters()).device
     mean = torch.tensor(poses.mean(axis=0), dtype=torch.float32, device=device)
     scale = torch.tensor(poses.std(axis=0) + 1e-3, dtype=torch.float32, device=device)
-    head = nn.Linear(2 * FEATURE_MAPS, POSE_DIM).to(device)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)  # the head's initial weights too are a function of seed
+        head = nn.Linear(2 * FEATURE_MAPS, POSE_DIM).to(device)
     params = [*net.parameters(), *head.parameters()]
     opt = torch.optim.SGD(params, lr=lr, momentum=momentum)
     gen = torch.Generator().manual_seed(seed)

@@ -121,7 +121,12 @@ class VisionConfig(BaseModel):
     epochs: int = Field(16, ge=1, description="Pre-training epochs.")
     batch_size: int = Field(32, ge=1, description="Pre-training minibatch size.")
     lr: float = Field(0.05, gt=0, description="SGD learning rate (momentum 0.9).")
-    seed: int = Field(0, ge=0, description="Seed of the images, the split and the network.")
+    seed: int | None = Field(
+        None,
+        ge=0,
+        description="Seed of the images, the split and the network; unset: the run's "
+        "algorithm.seed, so that a run's seed covers its vision layers too.",
+    )
 
 
 class RunConfig(BaseModel):

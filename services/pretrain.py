@@ -24,6 +24,12 @@ BATCH = 100  # images per image job (1.5 MB at 64x80)
 _KIND_STREAM = {"objects": 21, "task": 22}
 
 
+def vision_seed(config: RunConfig) -> int:
+    """The seed of the run's images, their split and its vision layers."""
+    seed = config.vision.seed
+    return config.algorithm.seed if seed is None else seed
+
+
 def dataset_key(config: RunConfig) -> dict:
     """What the images depend on: the task and its options, the camera (its pose in the
     model and the image size), the counts and the seed."""
@@ -45,7 +51,7 @@ def dataset_key(config: RunConfig) -> dict:
         "width": config.task_options.camera_width,
         "object_images": v.object_images,
         "task_images": v.task_images,
-        "seed": v.seed,
+        "seed": vision_seed(config),
     }
 
 
@@ -143,7 +149,8 @@ def pretrain_run(
     from pigps.vision import FeatureNet, default_device, pretrain
 
     data, where, reused = load_or_collect(config, data_root, workers, on_batch)
-    v = config.vision
+    seed = vision_seed(config)
+    v = config.vision.model_copy(update={"seed": seed})
     out = run_dir / "pretrain"
     # The same images and settings give the same layers: a later run copies them.
     trained = where / ("trained-" + hashlib.sha256(v.model_dump_json().encode()).hexdigest()[:16])
@@ -156,9 +163,9 @@ def pretrain_run(
             "figure": str(out / "heldout.png"),
             "metrics": str(out / "metrics.csv"),
         }
-    train_idx, held_idx = split(len(data["images"]), v.held_out, v.seed)
+    train_idx, held_idx = split(len(data["images"]), v.held_out, seed)
     torch.set_num_threads(max(1, os.cpu_count() or 1))  # alone on the host while it trains
-    net = FeatureNet(seed=v.seed).to(default_device())
+    net = FeatureNet(seed=seed).to(default_device())
     out.mkdir(parents=True, exist_ok=True)
     metrics = out / "metrics.csv"
     with metrics.open("w", newline="") as fh:
@@ -179,7 +186,7 @@ def pretrain_run(
             epochs=v.epochs,
             batch_size=v.batch_size,
             lr=v.lr,
-            seed=v.seed,
+            seed=seed,
             on_epoch=epoch_done,
         )
     net = net.cpu().freeze()
@@ -204,6 +211,8 @@ def pretrain_run(
         "hand_error_m": report.hand_error[-1],
         "by_kind": by_kind,
         "digest": net.digest(),
+        # The layers are a function of the seed and of this (the order of the sums).
+        "torch_threads": torch.get_num_threads(),
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     shutil.copytree(out, trained, dirs_exist_ok=True)

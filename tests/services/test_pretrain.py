@@ -25,6 +25,12 @@ def test_a_batch_of_images_is_the_same_wherever_it_is_rendered():
     np.testing.assert_array_equal(la, lb)
 
 
+def test_the_vision_seed_is_the_run_s_unless_set():
+    assert dataset_key(_config())["seed"] == 0
+    assert dataset_key(_config("algorithm.seed=4"))["seed"] == 4
+    assert dataset_key(_config("algorithm.seed=4", "vision.seed=0")) == dataset_key(_config())
+
+
 def test_pretraining_writes_weights_metrics_and_figure_and_reuses_the_images(tmp_path):
     config = _config()
     summary = pretrain_run(config, tmp_path / "run", tmp_path / "data", workers=2)
@@ -54,6 +60,9 @@ def test_pretraining_writes_weights_metrics_and_figure_and_reuses_the_images(tmp
     assert again["digest"] == summary["digest"]
     copied = tmp_path / "again" / "pretrain" / "vision.safetensors"
     assert copied.read_bytes() == (out / "vision.safetensors").read_bytes()
+    # Trained afresh, the layers are the same: a function of the seed.
+    afresh = pretrain_run(config, tmp_path / "afresh", tmp_path / "data2", workers=1)
+    assert not afresh["reused_layers"] and afresh["digest"] == summary["digest"]
     other = pretrain_run(_config("vision.lr=0.02"), tmp_path / "lr", tmp_path / "data", 1)
     assert not other["reused_layers"] and other["reused"]  # the images are, the layers not
     # Another camera size is other images.
