@@ -61,11 +61,13 @@ def _stale(run_dir: Path, config: RunConfig) -> str | None:
     except ValidationError as exc:  # e.g. an option this version no longer has
         return f"its configuration is not this version's ({exc.error_count()} errors)"
     # The Zenoh endpoints differ run to run (a free port each); the rest must agree, the
-    # task options with their defaults (a run from before an option existed left it out).
-    if (saved.task, saved.task_options, saved.algorithm) != (
+    # task options with their defaults (a run from before an option existed left it out),
+    # and a camera run's pre-training.
+    if (saved.task, saved.task_options, saved.algorithm, saved.vision) != (
         config.task,
         config.task_options,
         config.algorithm,
+        config.vision,
     ):
         return "its configuration differs"
     demos = load_demos(run_dir)

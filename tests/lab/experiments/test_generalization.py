@@ -38,6 +38,7 @@ def test_a_run_with_the_same_configuration_and_demonstrations_is_reused(tmp_path
 def test_a_changed_configuration_or_demonstration_makes_a_run_stale(tmp_path):
     _trained(tmp_path / "a", _door())
     assert "configuration" in _stale(tmp_path / "a", _door("algorithm.replay_iterations=1"))
+    assert "configuration" in _stale(tmp_path / "a", _door("vision.epochs=3"))  # other layers
     _trained(tmp_path / "b", _door(), shift=np.float64(0.5))
     assert "demonstrations" in _stale(tmp_path / "b", _door())
 
