@@ -44,3 +44,11 @@ def test_an_empty_bin_has_no_rate_and_bad_shapes_are_refused():
         success_by_parameter(np.zeros((2, 3)), np.zeros(2, bool), SPACE)
     with pytest.raises(ValueError, match="bins"):
         success_by_parameter(np.zeros((2, 2)), np.zeros(2, bool), SPACE, bins=0)
+
+
+def test_the_pose_head_s_error_is_told_apart_on_successes_and_failures():
+    from services.summary import pose_error_text
+
+    text = pose_error_text([True, False, True, False], [0.01, 0.05, 0.03, 0.07])
+    assert "successes 2.00 cm (2 poses)" in text and "failures 6.00 cm (2 poses)" in text
+    assert "failures" not in pose_error_text([True], [0.01])
