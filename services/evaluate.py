@@ -123,6 +123,7 @@ def evaluate(
     run, also how far (m) the pose head put the object's points, from the first image, from
     where they were (`pose_errors`, per pose): failures of seeing or of acting?"""
     from pigps.driver import evaluate_policy
+    from pigps.policy import one_torch_thread
 
     config, policy = load_policy(run_dir, iteration)
     sim = run_simulator(run_dir, config)
@@ -132,12 +133,15 @@ def evaluate(
         test = evaluation_poses(sim.spec.instances, poses, seed)
     # One pose at a time: after each rollout the arm tasks say how it ended.
     results, outcomes, pose_errors = [], [], []
-    for pose in test:
-        results.append(evaluate_policy(sim, policy, pose[None]))
-        outcomes.extend(getattr(sim, "last_outcomes", []))
-        errors = getattr(sim, "last_pose_errors", None)
-        if errors is not None:
-            pose_errors.extend(errors.tolist())
+    # On one torch thread, as workers and the experiments' evaluations run: a door
+    # rollout is not the same at two (pigps.policy.one_torch_thread).
+    with one_torch_thread():
+        for pose in test:
+            results.append(evaluate_policy(sim, policy, pose[None]))
+            outcomes.extend(getattr(sim, "last_outcomes", []))
+            errors = getattr(sim, "last_pose_errors", None)
+            if errors is not None:
+                pose_errors.extend(errors.tolist())
     success = np.concatenate([r[0] for r in results])
     cost = np.concatenate([r[1] for r in results])
     space = sim.spec.instances
