@@ -243,7 +243,10 @@ class ArmTask(ABC):
         costs = np.empty((n, T))
         touched = np.zeros(n, dtype=bool)
         target = self.target_points(params) if self.relative_points else None
-        true_points = np.stack([self.object_points(d) for d in datas])  # [N, 3, 3] at t = 0
+        # Where the object is at t = 0, for the pose head's error: [N, 3, 3].
+        true_points = (
+            None if self.eyes is None else np.stack([self.object_points(d) for d in datas])
+        )
         for t in range(T):
             x = np.stack([self.state(d) for d in datas])
             if self.eyes is None:
@@ -272,11 +275,11 @@ class ArmTask(ABC):
         ]
         return SampleBatch(X=X, U=U, O=O, costs=costs, success=success)
 
-    def _first_image_errors(self, true_points: np.ndarray) -> np.ndarray | None:
+    def _first_image_errors(self, true_points: np.ndarray | None) -> np.ndarray | None:
         """Per sample, the mean distance (metres) of the object's three points as the pose
         head saw them in the first image from where they were: [N]; None without eyes."""
         seen = None if self.eyes is None else self.eyes.first_object_points
-        if seen is None:
+        if seen is None or true_points is None:
             return None
         return np.linalg.norm(seen - true_points, axis=-1).mean(axis=-1)
 
