@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -16,8 +17,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
 
-def plot_curves(
-    path: Path,
+def curves_figure(
     curves: Mapping[str, np.ndarray],
     *,
     title: str,
@@ -27,14 +27,18 @@ def plot_curves(
     logy: bool = False,
     dashed: Mapping[str, float] | None = None,
     each_row: bool = False,
-) -> None:
+    dashed_curves: frozenset[str] = frozenset(),
+) -> plt.Figure:
     """One line per label, mean over rows of [seeds, iterations] with a min-max band;
-    `each_row` also draws every row (seed) as a thin line."""
+    `each_row` also draws every row (seed) as a thin line; the curves named in
+    `dashed_curves` dashed (the paper draws local sampling so); `dashed`: levels drawn as
+    grey dashed horizontal lines."""
     fig, ax = plt.subplots(figsize=(5.5, 3.8), dpi=120)
     for label, values in curves.items():
         values = np.atleast_2d(values)
         xs = np.arange(1, values.shape[1] + 1) if x is None else x
-        (line,) = ax.plot(xs, values.mean(axis=0), label=label)
+        style = "--" if label in dashed_curves else "-"
+        (line,) = ax.plot(xs, values.mean(axis=0), style, label=label)
         if values.shape[0] > 1 and each_row:
             for row in values:
                 ax.plot(xs, row, color=line.get_color(), alpha=0.35, linewidth=0.8)
@@ -50,6 +54,12 @@ def plot_curves(
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()
+    return fig
+
+
+def plot_curves(path: Path, curves: Mapping[str, np.ndarray], **options: Any) -> None:
+    """`curves_figure(curves, **options)` written to path (PNG)."""
+    fig = curves_figure(curves, **options)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)
     plt.close(fig)

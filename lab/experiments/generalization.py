@@ -298,5 +298,6 @@ def write_report(result: dict, docs: Path, command: str, name: str, data_dir: Pa
         title=f"{data['task']}: noiseless policy on {result['poses']} test poses",
         xlabel="iteration",
         ylabel="success rate",
+        dashed_curves=frozenset({VARIANTS["local"]}),
     )
     return reports.write_report("generalization.md.j2", data, docs, name, data_dir)
