@@ -26,6 +26,9 @@ def spatial_soft_argmax(
     """maps: [B, C, H, W] -> [B, 2C]: per map the expected (x, y) under its softmax over
     pixels, pixel centres at -1 + (2 i + 1) / W (x) and likewise in y: (x_0, y_0, x_1, ...)."""
     B, C, H, W = maps.shape
+    # Channels-last maps (the frozen net's) would reshape to a strided view, over which
+    # the softmax runs ~5x slower; the copy gives the same numbers.
+    maps = maps.contiguous()
     weights = F.softmax(maps.reshape(B, C, H * W) / temperature, dim=-1).reshape(B, C, H, W)
     xs = (2 * torch.arange(W, dtype=maps.dtype, device=maps.device) + 1) / W - 1
     ys = (2 * torch.arange(H, dtype=maps.dtype, device=maps.device) + 1) / H - 1
@@ -67,10 +70,13 @@ class FeatureNet(nn.Module):
         """images: [B, 3, H, W] -> the final feature maps [B, 32, H', W'] (H' = ceil(H/2))."""
         h = F.relu(self.first(images))
         size = h.shape[-2:]
-        total = torch.zeros((), dtype=h.dtype, device=h.device)
+        total: torch.Tensor | None = None
         for conv, skip in zip(self.blocks, self.skips, strict=True):
             h = F.max_pool2d(F.relu(conv(h)), 2, ceil_mode=True)
-            total = total + F.interpolate(skip(h), size=size, mode="nearest")
+            up = F.interpolate(skip(h), size=size, mode="nearest")
+            # In place: the full-resolution sums are memory-bound on a CPU.
+            total = up if total is None else total.add_(up)
+        assert total is not None, "at least one block"
         return self.final(F.relu(total))
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:

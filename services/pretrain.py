@@ -41,7 +41,9 @@ def dataset_key(config: RunConfig) -> dict:
     camera = np.concatenate([model.cam_pos[cam], model.cam_quat[cam], [model.cam_fovy[cam]]])
     v = config.vision
     options = state_only(config.task_options).model_dump()
-    options.pop("vision_precision", None)  # how features are computed, not the images
+    # How features are computed and used, not the images.
+    options.pop("vision_precision", None)
+    options.pop("first_image", None)
     return {
         "format": 1,
         "task": config.task,

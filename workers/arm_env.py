@@ -76,7 +76,7 @@ class ArmTask(ABC):
         """Observe through `eyes` (workers.eyes): the camera's feature points and the
         robot state instead of the state and the object's true pose."""
         self.eyes = eyes
-        self.spec = arm_spec(self.task_name, self.relative_points, "vision")
+        self.spec = arm_spec(self.task_name, self.relative_points, "vision", eyes.first_image)
 
     # -- instance and state ---------------------------------------------------------
     @abstractmethod

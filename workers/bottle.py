@@ -22,7 +22,7 @@ import numpy as np
 from pigps.lingauss import LinearGaussianController
 from pigps.tasks.arm import BOTTLE, FINGER_GAP
 from workers.arm_env import HOME, ArmTask
-from workers.mjcf import TORQUE_LIMITS, scene_xml
+from workers.mjcf import SHOULDER_CAMERA, TORQUE_LIMITS, aimed_camera, scene_xml
 
 TABLE_TOP = 0.12
 HALF = np.array([0.03, 0.0225, 0.08])  # bottle half sizes: 6 x 4.5 x 16 cm
@@ -35,6 +35,17 @@ GRASP_HEIGHT = 0.03
 GRASP_TURN = np.pi  # the hand's yaw relative to the bottle's (see BottleTask.grasp_yaw)
 SUCCESS_DISTANCE = 0.04
 SUCCESS_TILT = np.deg2rad(15.0)
+
+# camera_view="table": the shoulder camera from the same place, aimed at the bottle's
+# table and zoomed (50 -> 30 deg), so the bottle is larger in the image: the recorded
+# bottle and hand points of every pre-training image fill the frame with a 6 pixel margin
+# at 64x80, where the shoulder view leaves two thirds of it to the floor and the sky.
+CAMERAS = {
+    "shoulder": SHOULDER_CAMERA,
+    "table": aimed_camera(
+        "shoulder", np.array([-0.35, -0.55, 1.35]), np.array([0.43, -0.03, 0.35]), 30
+    ),
+}
 
 _OBJECTS = f"""
 <body name="table" pos="0.5 0.05 {TABLE_TOP / 2}">
@@ -71,8 +82,13 @@ class BottleTask(ArmTask):
         relative_points: bool = False,
         finger_gap: float = FINGER_GAP,
         hand_yaw_follow: float = 1.0,
+        camera_view: str = "shoulder",
     ):
-        super().__init__(scene_xml(_OBJECTS, finger_gap=finger_gap), demo_pauses, relative_points)
+        super().__init__(
+            scene_xml(_OBJECTS, finger_gap=finger_gap, shoulder=CAMERAS[camera_view]),
+            demo_pauses,
+            relative_points,
+        )
         m = self.model
         self.bottle = m.body("bottle").id
         self.bottle_q = m.jnt_qposadr[m.joint("bottle").id]

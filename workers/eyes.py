@@ -3,7 +3,8 @@
 The N samples of a job are rendered in lockstep, and the frozen vision layers run once
 per control step on the batch; the observation carries the 32 feature points of the
 current image and of the episode's first (the paper keeps those for occlusions by the
-arm), then the robot state: o = [f_t (64), f_0 (64), x (34)], never the object's pose.
+arm), then the robot state: o = [f_t (64), f_0 (64), x (34)], never the object's pose
+(without `first_image`, o = [f_t, x]).
 With the task option `relative_points` the hand's points relative to the grasp follow,
 the grasp placed where the pose head predicts the object from the first image.
 """
@@ -39,6 +40,7 @@ class Eyes:
     head: the pose head of pre-training ([64] -> [18], metres), needed only with
     relative points. The first image's features are taken at t = 0 of each rollout.
     precision: the vision layers' number format (`pigps.vision.inference_dtype`).
+    first_image: whether the observation holds the first image's features too.
     """
 
     def __init__(
@@ -49,6 +51,7 @@ class Eyes:
         width: int,
         head: torch.nn.Linear | None = None,
         precision: str = "float32",
+        first_image: bool = True,
     ):
         if task.relative_points and head is None:
             raise ValueError("relative points from the camera need the pose head")
@@ -56,6 +59,7 @@ class Eyes:
         # The batched CNN on CUDA when present, in the run's precision (bfloat16 where native).
         self.net = net.to(default_device()).freeze(precision)
         self.head = head
+        self.first_image = first_image
         self.camera = Camera(task.model, height, width)
         self.timing = EyesTiming()
         self._first: np.ndarray | None = None
@@ -83,7 +87,7 @@ class Eyes:
             if self.task.relative_points:
                 self._target = self.task.target_points(self.predicted_pose(f[0]))
         assert self._first is not None, "a rollout observes t = 0 first"
-        O = [f, self._first, X]
+        O = [f, self._first, X] if self.first_image else [f, X]
         if self.task.relative_points:
             O.append(X[:, HAND_POINTS] - self._target)
         return np.concatenate(O, axis=1)

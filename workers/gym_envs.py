@@ -124,14 +124,19 @@ def make_bottle(
     relative_points: bool = False,
     finger_gap: float = FINGER_GAP,
     hand_yaw_follow: float = 1.0,
+    camera_view: str = "shoulder",
     **camera: Any,
 ) -> ArmEnv:
     """hand_yaw_follow matters to the observation with relative_points: it sets the grasp
-    the relative points are measured from (`BottleTask.grasp_yaw`); camera: as make_door."""
+    the relative points are measured from (`BottleTask.grasp_yaw`); camera_view: "shoulder"
+    or "table" (`BottleOptions`); camera: as make_door."""
     from workers.bottle import BottleTask
 
     task = BottleTask(
-        relative_points=relative_points, finger_gap=finger_gap, hand_yaw_follow=hand_yaw_follow
+        relative_points=relative_points,
+        finger_gap=finger_gap,
+        hand_yaw_follow=hand_yaw_follow,
+        camera_view=camera_view,
     )
     return ArmEnv(task, render_mode, **camera)
 

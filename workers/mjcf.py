@@ -10,6 +10,8 @@ integration, elliptic friction cones with impratio 10 (grasps hold).
 
 from __future__ import annotations
 
+import numpy as np
+
 from pigps.tasks.arm import FINGER_GAP
 
 ARM_JOINTS = tuple(f"j{i}" for i in range(1, 8))
@@ -109,11 +111,33 @@ ARM_SENSORS = "\n".join(
 ARM_SENSOR_DIM = 18
 
 
+# The over-the-shoulder camera the visuomotor policies see (the door's; a task may aim its own).
+SHOULDER_CAMERA = """<camera name="shoulder" pos="-0.35 -0.55 1.35"
+            xyaxes="0.484 -0.875 0 0.595 0.329 0.734" fovy="50"/>"""
+
+
+def aimed_camera(name: str, pos: np.ndarray, target: np.ndarray, fovy: float) -> str:
+    """A camera at pos looking at target (world frame, metres), its image rows level with
+    the floor; fovy the vertical field of view in degrees -> its MJCF element."""
+    forward = np.asarray(target, float) - np.asarray(pos, float)
+    forward /= np.linalg.norm(forward)
+    right = np.cross(forward, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    up = np.cross(right, forward)
+    xyaxes = " ".join(f"{v:.6f}" for v in (*right, *up))
+    at = " ".join(f"{v:g}" for v in pos)
+    return f'<camera name="{name}" pos="{at}" xyaxes="{xyaxes}" fovy="{fovy:g}"/>'
+
+
 def scene_xml(
-    objects: str, sensors: str = "", equalities: str = "", finger_gap: float = FINGER_GAP
+    objects: str,
+    sensors: str = "",
+    equalities: str = "",
+    finger_gap: float = FINGER_GAP,
+    shoulder: str = SHOULDER_CAMERA,
 ) -> str:
-    """A full model: floor, light, cameras, the arm (its gripper opening `finger_gap` m),
-    `objects`, the gripper coupling."""
+    """A full model: floor, light, cameras (`shoulder`: the policy's camera element), the
+    arm (its gripper opening `finger_gap` m), `objects`, the gripper coupling."""
     return f"""
 <mujoco model="pigps">
   <compiler angle="radian" autolimits="true"/>
@@ -127,8 +151,7 @@ def scene_xml(
   <worldbody>
     <light pos="0.4 -0.6 2.0" dir="0 0.3 -1" directional="true"/>
     <geom name="floor" type="plane" size="3 3 0.1" material="grid" contype="1" conaffinity="1"/>
-    <camera name="shoulder" pos="-0.35 -0.55 1.35" xyaxes="0.484 -0.875 0 0.595 0.329 0.734"
-            fovy="50"/>
+    {shoulder}
     <camera name="overview" pos="0.45 -1.6 1.2" xyaxes="1 0 0 0 0.5 0.87"/>
     {arm_xml(finger_gap)}
     {objects}

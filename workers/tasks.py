@@ -38,6 +38,7 @@ def _bottle(options: BottleOptions) -> Simulator:
         relative_points=options.relative_points,
         finger_gap=options.finger_gap,
         hand_yaw_follow=options.hand_yaw_follow,
+        camera_view=options.camera_view,
     )
 
 
@@ -91,7 +92,8 @@ def make_simulator(
 
         net, head = load_vision(dict(vision))
         size = (chosen.camera_height, chosen.camera_width)
-        sim.use_vision(Eyes(sim, net, *size, head, precision=chosen.vision_precision))
+        eyes = Eyes(sim, net, *size, head, chosen.vision_precision, chosen.first_image)
+        sim.use_vision(eyes)
     return sim
 
 

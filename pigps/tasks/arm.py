@@ -5,7 +5,8 @@ three points on the hand (9) and their velocities (9). Action u (dU = 8): seven 
 torques and the finger force. Observation o (dO = 37): x and the object's pose
 (x, y, yaw). The instance is that pose. With the task option `observation = "vision"`
 the pose is not observed: o holds the camera image's 32 feature points now and at the
-episode's first step, then x (dO = 64 + 64 + 34 = 162). With the task option `relative_points` the
+episode's first step, then x (dO = 64 + 64 + 34 = 162; 98 without the option
+`first_image`). With the task option `relative_points` the
 observation also holds the hand's three points minus where they are when the hand takes
 hold of the object (dO = 46): GPS's end-effector points relative to the target, which
 make reaching a pose a function of the remaining error rather than of the pose.
@@ -52,12 +53,17 @@ BOTTLE = TaskSpec(
 SPECS = {"door": DOOR, "bottle": BOTTLE}
 
 
-def arm_spec(name: str, relative_points: bool = False, observation: str = "state") -> TaskSpec:
+def arm_spec(
+    name: str, relative_points: bool = False, observation: str = "state", first_image: bool = True
+) -> TaskSpec:
     """The spec of arm task `name`: its observation the state and the object's pose
     (`state`) or the state and the camera's feature points now and at the first step
-    (`vision`, VISION_DO), widened by the relative hand points."""
+    (`vision`, VISION_DO; now only without `first_image`), widened by the relative hand
+    points."""
     spec = SPECS[name]
-    dO = VISION_DO if observation == "vision" else spec.dO
+    dO = spec.dO
+    if observation == "vision":
+        dO = VISION_DO - FEATURE_POINTS_DIM * (not first_image)
     return replace(spec, dO=dO + RELATIVE_POINTS_DIM * relative_points)
 
 

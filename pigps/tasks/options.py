@@ -51,6 +51,14 @@ class ArmOptions(TaskOptionsModel):
             "first step, from the frozen pre-trained vision layers (vision: `pigps pretrain`)."
         ),
     )
+    first_image: bool = Field(
+        True,
+        description=(
+            "Camera runs: the observation also holds the feature points of the episode's "
+            "first image (the paper's, for when the arm hides the object later); off, "
+            "only the current image's (64 numbers fewer)."
+        ),
+    )
     visual_randomisation: bool = Field(
         False,
         description=(
@@ -87,6 +95,14 @@ class BottleOptions(ArmOptions):
     )
     hand_yaw_follow: float = Field(
         1.0, ge=0, le=1, description="How far the demonstrated hand turns with the bottle's yaw."
+    )
+    camera_view: Literal["shoulder", "table"] = Field(
+        "shoulder",
+        description=(
+            "Camera runs: the door's over-the-shoulder view, or the same camera aimed at "
+            "the bottle's table and zoomed to 30 degrees (the bottle 2.5x the pixels; "
+            "docs/vision.md measures both)."
+        ),
     )
 
 

@@ -69,6 +69,11 @@ PRESETS: dict[str, dict] = {
             "demo_spread": 0.75,
             "hand_yaw_follow": 0.0,
             "relative_points": True,
+            # Camera runs see only the current image's feature points, not the first
+            # image's too: on validation poses 66% against 47% of 100 (seed 0; test and
+            # other poses in docs/vision.md). A guess at why: at initialisation the first
+            # image's 64 numbers take five values, one per demonstrated pose, to key on.
+            "first_image": False,
         },
         "algorithm": {
             "n_samples": 10,

@@ -31,6 +31,18 @@ def test_the_vision_seed_is_the_run_s_unless_set():
     assert dataset_key(_config("algorithm.seed=4", "vision.seed=0")) == dataset_key(_config())
 
 
+def test_the_images_depend_on_the_camera_not_on_how_the_policy_uses_them():
+    def key(*overrides: str) -> dict:
+        small = ["vision.object_images=150", "vision.task_images=50"]
+        return dataset_key(resolve_config(overrides=[*small, *overrides], task="bottle"))
+
+    plain = key()
+    assert key("task_options.first_image=true") == key("task_options.first_image=false")
+    assert key("task_options.vision_precision=bfloat16") == plain
+    table = key("task_options.camera_view=table")
+    assert table["camera"] != plain["camera"]
+
+
 def test_pretraining_writes_weights_metrics_and_figure_and_reuses_the_images(tmp_path):
     config = _config()
     summary = pretrain_run(config, tmp_path / "run", tmp_path / "data", workers=2)

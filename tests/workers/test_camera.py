@@ -28,13 +28,50 @@ def _poses(task, n: int = 60) -> list[np.ndarray]:
     return corners + list(space.sample(np.random.default_rng(7), n))
 
 
-@pytest.mark.parametrize(("task_type", "body"), [(DoorTask, "handle"), (BottleTask, "bottle")])
-def test_the_object_is_in_view_at_every_pose_of_the_range(task_type, body):
-    task = task_type()
+@pytest.mark.parametrize(
+    ("make", "body"),
+    [
+        (DoorTask, "handle"),
+        (BottleTask, "bottle"),
+        (lambda: BottleTask(camera_view="table"), "bottle"),
+    ],
+)
+def test_the_object_is_in_view_at_every_pose_of_the_range(make, body):
+    task = make()
     with Camera(task.model) as camera:
         for pose in _poses(task):
             data = _posed(task, pose)
             assert camera.in_view(data, geom_corners(task.model, data, body), margin=1), pose
+
+
+def test_an_aimed_camera_sees_its_target_at_the_image_centre():
+    from workers.mjcf import aimed_camera, scene_xml
+
+    target = np.array([0.43, -0.03, 0.35])
+    xml = scene_xml(
+        "", shoulder=aimed_camera("shoulder", np.array([-0.35, -0.55, 1.35]), target, 30)
+    )
+    model = mujoco.MjModel.from_xml_string(xml)
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)
+    with Camera(model, 64, 80) as camera:
+        pixels, front = camera.project(data, target[None])
+    assert front.all()
+    np.testing.assert_allclose(pixels[0], [40.0, 32.0], atol=1e-3)
+    assert model.cam_fovy[model.camera("shoulder").id] == 30
+
+
+def test_the_table_view_shows_the_bottle_larger_than_the_shoulder_view():
+    """camera_view="table" zooms onto the bottle's table: the bottle spans more pixels."""
+    spans = []
+    for view in ("table", "shoulder"):
+        task = BottleTask(camera_view=view)
+        data = _posed(task, task.nominal)
+        with Camera(task.model) as camera:
+            pixels, front = camera.project(data, geom_corners(task.model, data, "bottle"))
+        assert front.all()
+        spans.append(np.ptp(pixels, axis=0).prod())
+    assert spans[0] > 2.5 * spans[1]
 
 
 @pytest.mark.parametrize(("height", "width"), [(64, 80), (96, 128)])

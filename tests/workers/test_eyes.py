@@ -8,10 +8,12 @@ import torch
 
 from pigps.actors import controller_actor
 from pigps.tasks.arm import DX, VISION_DO
+from pigps.tasks.registry import read_options, task_plugin
 from pigps.vision import FeatureNet, features
 from workers.bottle import BottleTask
 from workers.door import DoorTask
 from workers.eyes import Eyes, load_vision
+from workers.tasks import make_simulator
 
 
 @pytest.mark.parametrize("task_type", [DoorTask, BottleTask])
@@ -50,6 +52,20 @@ def test_a_rollout_observes_feature_points_and_the_state_never_the_pose():
     assert not np.allclose(batch.O[:, -1, :64], first)  # the arm moved in view
     assert eyes.timing.frames == 3 * task.T
     assert DX == 34
+
+
+def test_without_the_first_image_a_rollout_observes_only_the_current_features():
+    """The ablation's observation [f_t, x], the same for the worker and the learner's spec."""
+    options = {"observation": "vision", "first_image": False, "relative_points": True}
+    task = make_simulator("bottle", options, _vision_arrays())
+    spec = task_plugin("bottle").define(read_options("bottle", options), 1.0).spec
+    assert task.spec.dO == spec.dO == 64 + DX + 9
+    pose = task.spec.instances.center
+    noise = np.random.default_rng(0).standard_normal((2, task.T, task.spec.dU))
+    batch = task.rollout(pose, controller_actor(task.demonstration(pose, 1.0)), noise)
+    assert batch.O.shape == (2, task.T, spec.dO)
+    np.testing.assert_array_equal(batch.O[:, :, 64 : 64 + DX], batch.X)
+    assert not np.allclose(batch.O[:, -1, :64], batch.O[:, 0, :64])
 
 
 def test_the_features_a_worker_computes_are_the_learner_s_for_the_same_image():

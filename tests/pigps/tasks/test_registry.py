@@ -84,12 +84,14 @@ def test_options_fill_in_every_default_and_check_the_rest():
         "demo_pauses": False,
         "relative_points": False,
         "observation": "state",
+        "first_image": True,
         "visual_randomisation": False,
         "camera_height": 64,
         "camera_width": 80,
         "vision_precision": "float32",
         "finger_gap": 0.10,
         "hand_yaw_follow": 0.0,
+        "camera_view": "shoulder",
     }
     assert read_options("door", {}) == read_options("door", {"demo_spread": 0.6})
     assert read_options("pointmass", {}).model_dump() == {"fixed_instances": 1, "step_delay_s": 0.0}
