@@ -22,7 +22,7 @@ import numpy as np
 from pigps.lingauss import LinearGaussianController
 from pigps.tasks.arm import BOTTLE, FINGER_GAP
 from workers.arm_env import HOME, ArmTask
-from workers.mjcf import SHOULDER_CAMERA, TORQUE_LIMITS, aimed_camera, scene_xml
+from workers.mjcf import SHOULDER_CAMERA, SHOULDER_POS, TORQUE_LIMITS, aimed_camera, scene_xml
 
 TABLE_TOP = 0.12
 HALF = np.array([0.03, 0.0225, 0.08])  # bottle half sizes: 6 x 4.5 x 16 cm
@@ -42,9 +42,7 @@ SUCCESS_TILT = np.deg2rad(15.0)
 # at 64x80, where the shoulder view leaves two thirds of it to the floor and the sky.
 CAMERAS = {
     "shoulder": SHOULDER_CAMERA,
-    "table": aimed_camera(
-        "shoulder", np.array([-0.35, -0.55, 1.35]), np.array([0.43, -0.03, 0.35]), 30
-    ),
+    "table": aimed_camera("shoulder", SHOULDER_POS, np.array([0.43, -0.03, 0.35]), 30),
 }
 
 _OBJECTS = f"""
@@ -84,6 +82,8 @@ class BottleTask(ArmTask):
         hand_yaw_follow: float = 1.0,
         camera_view: str = "shoulder",
     ):
+        if camera_view not in CAMERAS:
+            raise ValueError(f"camera_view {camera_view!r}: one of {sorted(CAMERAS)}")
         super().__init__(
             scene_xml(_OBJECTS, finger_gap=finger_gap, shoulder=CAMERAS[camera_view]),
             demo_pauses,

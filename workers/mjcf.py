@@ -111,7 +111,9 @@ ARM_SENSORS = "\n".join(
 ARM_SENSOR_DIM = 18
 
 
-# The over-the-shoulder camera the visuomotor policies see (the door's; a task may aim its own).
+# The over-the-shoulder camera the visuomotor policies see (the door's; a task may aim its own
+# from the same place, SHOULDER_POS).
+SHOULDER_POS = np.array([-0.35, -0.55, 1.35])
 SHOULDER_CAMERA = """<camera name="shoulder" pos="-0.35 -0.55 1.35"
             xyaxes="0.484 -0.875 0 0.595 0.329 0.734" fovy="50"/>"""
 

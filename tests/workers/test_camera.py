@@ -72,6 +72,8 @@ def test_the_table_view_shows_the_bottle_larger_than_the_shoulder_view():
         assert front.all()
         spans.append(np.ptp(pixels, axis=0).prod())
     assert spans[0] > 2.5 * spans[1]
+    with pytest.raises(ValueError, match="camera_view 'top'"):
+        BottleTask(camera_view="top")
 
 
 @pytest.mark.parametrize(("height", "width"), [(64, 80), (96, 128)])
