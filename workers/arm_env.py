@@ -76,7 +76,9 @@ class ArmTask(ABC):
         """Observe through `eyes` (workers.eyes): the camera's feature points and the
         robot state instead of the state and the object's true pose."""
         self.eyes = eyes
-        self.spec = arm_spec(self.task_name, self.relative_points, "vision", eyes.first_image)
+        self.spec = arm_spec(
+            self.task_name, self.relative_points, "vision", eyes.first_image, eyes.estimated_pose
+        )
 
     # -- instance and state ---------------------------------------------------------
     @abstractmethod

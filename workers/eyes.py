@@ -4,7 +4,9 @@ The N samples of a job are rendered in lockstep, and the frozen vision layers ru
 per control step on the batch; the observation carries the 32 feature points of the
 current image and of the episode's first (the paper keeps those for occlusions by the
 arm), then the robot state: o = [f_t (64), f_0 (64), x (34)], never the object's pose
-(without `first_image`, o = [f_t, x]).
+(without `first_image`, o = [f_t, x]). With `estimated_pose` the object's pose that the
+pose head reads from each sample's first image follows x (where the state-based
+observation has the true pose).
 With the task option `relative_points` the hand's points relative to the grasp follow,
 the grasp placed where the pose head predicts the object from the first image.
 """
@@ -41,6 +43,7 @@ class Eyes:
     relative points. The first image's features are taken at t = 0 of each rollout.
     precision: the vision layers' number format (`pigps.vision.inference_dtype`).
     first_image: whether the observation holds the first image's features too.
+    estimated_pose: whether it holds the pose head's pose of the first image too.
     """
 
     def __init__(
@@ -52,18 +55,21 @@ class Eyes:
         head: torch.nn.Linear | None = None,
         precision: str = "float32",
         first_image: bool = True,
+        estimated_pose: bool = False,
     ):
-        if task.relative_points and head is None:
-            raise ValueError("relative points from the camera need the pose head")
+        if (task.relative_points or estimated_pose) and head is None:
+            raise ValueError("relative points or an estimated pose need the pose head")
         self.task = task
         # The batched CNN on CUDA when present, in the run's precision (bfloat16 where native).
         self.net = net.to(default_device()).freeze(precision)
         self.head = head
         self.first_image = first_image
+        self.estimated_pose = estimated_pose
         self.camera = Camera(task.model, height, width)
         self.timing = EyesTiming()
         self._first: np.ndarray | None = None
         self._target: np.ndarray | None = None
+        self._pose: np.ndarray | None = None  # [N, 3], with estimated_pose
         # The pose head's object points from each sample's first image: [N, 3, 3].
         self.first_object_points: np.ndarray | None = None
 
@@ -84,10 +90,16 @@ class Eyes:
         if t == 0:
             self._first = f
             self.first_object_points = self.predicted_points(f)[:, :9].reshape(-1, 3, 3)
+            if self.estimated_pose:
+                self._pose = np.stack(
+                    [self.task.pose_from_points(p) for p in self.first_object_points]
+                )
             if self.task.relative_points:
                 self._target = self.task.target_points(self.predicted_pose(f[0]))
         assert self._first is not None, "a rollout observes t = 0 first"
         O = [f, self._first, X] if self.first_image else [f, X]
+        if self.estimated_pose:
+            O.append(self._pose)
         if self.task.relative_points:
             O.append(X[:, HAND_POINTS] - self._target)
         return np.concatenate(O, axis=1)

@@ -92,7 +92,15 @@ def make_simulator(
 
         net, head = load_vision(dict(vision))
         size = (chosen.camera_height, chosen.camera_width)
-        eyes = Eyes(sim, net, *size, head, chosen.vision_precision, chosen.first_image)
+        eyes = Eyes(
+            sim,
+            net,
+            *size,
+            head,
+            chosen.vision_precision,
+            chosen.first_image,
+            chosen.estimated_pose,
+        )
         sim.use_vision(eyes)
     return sim
 

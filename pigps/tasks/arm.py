@@ -6,7 +6,8 @@ torques and the finger force. Observation o (dO = 37): x and the object's pose
 (x, y, yaw). The instance is that pose. With the task option `observation = "vision"`
 the pose is not observed: o holds the camera image's 32 feature points now and at the
 episode's first step, then x (dO = 64 + 64 + 34 = 162; 98 without the option
-`first_image`). With the task option `relative_points` the
+`first_image`), then with the option `estimated_pose` the pose the pre-trained pose
+head reads from the first image (+3). With the task option `relative_points` the
 observation also holds the hand's three points minus where they are when the hand takes
 hold of the object (dO = 46): GPS's end-effector points relative to the target, which
 make reaching a pose a function of the remaining error rather than of the pose.
@@ -29,6 +30,7 @@ FINGER_GAP_RANGE = (0.07, 0.20)
 RELATIVE_POINTS_DIM = 9
 FEATURE_POINTS_DIM = 64  # 32 feature points (x, y) of the vision layers (pigps.vision)
 VISION_DO = 2 * FEATURE_POINTS_DIM + DX  # now, the first step's, the robot state
+POSE_PARAMS = 3  # the object's pose (x, y, yaw): observed, or estimated from the camera
 
 DOOR = TaskSpec(
     name="door",
@@ -54,16 +56,20 @@ SPECS = {"door": DOOR, "bottle": BOTTLE}
 
 
 def arm_spec(
-    name: str, relative_points: bool = False, observation: str = "state", first_image: bool = True
+    name: str,
+    relative_points: bool = False,
+    observation: str = "state",
+    first_image: bool = True,
+    estimated_pose: bool = False,
 ) -> TaskSpec:
     """The spec of arm task `name`: its observation the state and the object's pose
     (`state`) or the state and the camera's feature points now and at the first step
-    (`vision`, VISION_DO; now only without `first_image`), widened by the relative hand
-    points."""
+    (`vision`, VISION_DO; now only without `first_image`; with `estimated_pose` the pose
+    the pose head sees follows the state), widened by the relative hand points."""
     spec = SPECS[name]
     dO = spec.dO
     if observation == "vision":
-        dO = VISION_DO - FEATURE_POINTS_DIM * (not first_image)
+        dO = VISION_DO - FEATURE_POINTS_DIM * (not first_image) + POSE_PARAMS * estimated_pose
     return replace(spec, dO=dO + RELATIVE_POINTS_DIM * relative_points)
 
 

@@ -38,5 +38,11 @@ def bottle_definition(options: ArmOptions, initial_variance: float) -> TaskDefin
 
 
 def _arm(name: str, options: ArmOptions) -> TaskDefinition:
-    spec = arm_spec(name, options.relative_points, options.observation, options.first_image)
+    spec = arm_spec(
+        name,
+        options.relative_points,
+        options.observation,
+        options.first_image,
+        options.estimated_pose,
+    )
     return TaskDefinition(spec, demo_poses(spec, options.demos, options.demo_spread), None)

@@ -59,6 +59,15 @@ class ArmOptions(TaskOptionsModel):
             "only the current image's (64 numbers fewer)."
         ),
     )
+    estimated_pose: bool = Field(
+        False,
+        description=(
+            "Camera runs: the observation also holds the object's pose (x, y, yaw) that the "
+            "pre-trained pose head reads from the episode's first image, where the "
+            "state-based observation has the true pose (the pose head a frozen layer of "
+            "the policy)."
+        ),
+    )
     visual_randomisation: bool = Field(
         False,
         description=(
