@@ -336,6 +336,13 @@ def eval_(
     seed: Annotated[int | None, typer.Option(min=0, help="Seed of the poses, not --split.")] = None,
     iteration: Annotated[int | None, typer.Option(help="Checkpoint (default: the latest).")] = None,
     demonstrated: Annotated[bool, typer.Option(help="On the demonstrated poses instead.")] = False,
+    scenes: Annotated[
+        str,
+        typer.Option(
+            help="Camera runs: as-trained, plain (the task's own colours and light) or "
+            "randomised (visual randomisation's, drawn per pose)."
+        ),
+    ] = "as-trained",
 ) -> None:
     """Success rate of a run's noiseless policy on random (or demonstrated) poses; writes JSON."""
     from services.evaluate import evaluate
@@ -349,14 +356,16 @@ def eval_(
     seed = chosen.seed if chosen else seed
     poses = poses or (chosen.poses if chosen else EVAL_POSES)
     try:
-        result = evaluate(run_dir, poses, seed, iteration, demonstrated)
+        result = evaluate(run_dir, poses, seed, iteration, demonstrated, scenes)
     except (FileNotFoundError, ValueError) as exc:
         raise typer.BadParameter(str(exc), param_hint="RUN_DIR") from None
     result["split"] = None if demonstrated else split_of(seed)
-    path = run_dir / eval_file_name(poses, seed, iteration, demonstrated)
+    path = run_dir / eval_file_name(poses, seed, iteration, demonstrated, scenes)
     path.write_text(json.dumps(result, indent=2))
     name = result["split"]
     where = "demonstrated poses" if demonstrated else f"{name or 'random'} poses (seed {seed})"
+    if scenes != "as-trained":
+        where += f", {scenes} scenes"
     typer.echo(evaluation_text(result, where, path, by_parameter=not demonstrated))
 
 

@@ -15,6 +15,9 @@ from services.config import RunConfig, load_config
 from services.eval_defaults import EVAL_SEED
 
 EVAL_STREAM = 7  # seeds of evaluation poses: a stream training never draws from
+# What a camera run's evaluation scenes look like: as the run trained, the task's plain
+# colours and light, or visual randomisation's (workers.visuals, drawn per pose).
+SCENES = ("as-trained", "plain", "randomised")
 
 
 def checkpoint_path(run_dir: Path, iteration: int | None = None) -> Path:
@@ -115,18 +118,27 @@ def evaluate(
     seed: int = EVAL_SEED,
     iteration: int | None = None,
     demonstrated: bool = False,
+    scenes: str = "as-trained",
 ) -> dict:
     """The noiseless global policy on `poses` random poses of the full range, or on the
     run's demonstrated poses (does the policy reproduce what it was initialised from?).
     For the arm tasks, also how each rollout ended (`outcomes`) and the failures counted
     by outcome (`failures`, e.g. {"fell over": 3}); None for the point mass. For a camera
     run, also how far (m) the pose head put the object's points, from the first image, from
-    where they were (`pose_errors`, per pose): failures of seeing or of acting?"""
+    where they were (`pose_errors`, per pose): failures of seeing or of acting?
+    `scenes` (SCENES): a camera run evaluated on plain or randomised scenes, not as it
+    trained; ValueError for a run without a camera."""
     from pigps.driver import evaluate_policy
     from pigps.policy import one_torch_thread
 
+    if scenes not in SCENES:
+        raise ValueError(f"unknown scenes {scenes!r}; known: {', '.join(SCENES)}")
     config, policy = load_policy(run_dir, iteration)
     sim = run_simulator(run_dir, config)
+    if scenes != "as-trained":
+        if getattr(sim, "eyes", None) is None:
+            raise ValueError(f"--scenes {scenes}: {run_dir} is not a camera run")
+        sim.visual_randomisation = scenes == "randomised"
     if demonstrated:
         test = demonstrated_poses(run_dir, iteration)
     else:
@@ -153,6 +165,7 @@ def evaluate(
         "poses": len(test),
         "demonstrated": demonstrated,
         "seed": None if demonstrated else seed,
+        "randomised_scenes": bool(getattr(sim, "eyes", None) and sim.visual_randomisation),
         "success_rate": float(success.mean()),
         "mean_cost": float(cost.mean()),
         "success": success.tolist(),

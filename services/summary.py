@@ -38,7 +38,9 @@ def status_text(st: Status) -> str:
     )
 
 
-def eval_file_name(poses: int, seed: int, iteration: int | None, demonstrated: bool) -> str:
+def eval_file_name(
+    poses: int, seed: int, iteration: int | None, demonstrated: bool, scenes: str = "as-trained"
+) -> str:
     """One file per evaluation setting, so an evaluation on other poses keeps the default's."""
     if demonstrated:
         stem = "eval_demonstrated"
@@ -46,6 +48,8 @@ def eval_file_name(poses: int, seed: int, iteration: int | None, demonstrated: b
         stem = "eval"
     else:
         stem = f"eval_{poses}poses_seed{seed}"
+    if scenes != "as-trained":
+        stem += f"_{scenes}"
     return f"{stem}.json" if iteration is None else f"{stem}_{iteration:04d}.json"
 
 

@@ -1,6 +1,7 @@
 """A cut-down door run through the service: learner + two in-process workers over Zenoh."""
 
 import numpy as np
+import pytest
 
 from pigps.driver import evaluate_policy
 from pigps.policy import GlobalPolicy
@@ -56,3 +57,5 @@ def test_door_training_over_zenoh_improves_on_the_initial_policy(tmp_path, endpo
     assert set(result["outcomes"]) <= ended
     assert [o == "opened" for o in result["outcomes"]] == result["success"]
     assert sum(result["failures"].values()) == 4 - sum(result["success"])
+    with pytest.raises(ValueError, match="not a camera run"):
+        evaluate(tmp_path, poses=1, scenes="randomised")

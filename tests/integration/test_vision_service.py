@@ -68,6 +68,15 @@ def test_a_camera_run_trains_over_zenoh_on_feature_points(camera_run, endpoint):
     poses = np.array(trained["instances"])
     before, _ = evaluate_policy(run_simulator(run_dir, config), untrained, poses)
     assert trained["success_rate"] > before.mean()
+    # The same policy on randomised scenes (the visual-randomisation ablation's test):
+    # other colours, light and camera, so the pose head reads the door otherwise.
+    assert trained["randomised_scenes"] is False
+    other = evaluate(run_dir, 0, demonstrated=True, scenes="randomised")
+    assert other["randomised_scenes"] is True and other["instances"] == trained["instances"]
+    assert other["pose_errors"] != trained["pose_errors"]
+    assert evaluate(run_dir, 0, demonstrated=True, scenes="plain") == trained
+    with pytest.raises(ValueError, match="unknown scenes"):
+        evaluate(run_dir, 0, demonstrated=True, scenes="sunny")
     # What the network sees: the camera view with its 32 feature points drawn in red.
     path, _ = replay(run_dir, None, run_dir / "replay.gif", camera="shoulder")
     with Image.open(path) as gif:

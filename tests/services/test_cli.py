@@ -125,6 +125,8 @@ def test_eval_on_random_and_on_demonstrated_poses(tmp_path):
     demo = json.loads((tmp_path / "eval_demonstrated_0001.json").read_text())
     np.testing.assert_allclose(demo["instances"], learner.algo.fixed_instances)
     assert demo["iteration"] == 1 and demo["seed"] is None
+    result = runner.invoke(app, ["eval", str(tmp_path), "--poses", "3", "--scenes", "randomised"])
+    assert result.exit_code == 2 and "not a camera run" in _text(result.output)
 
 
 def test_a_finished_run_is_summarised_with_its_test_pose_success_and_files(tmp_path):
