@@ -44,7 +44,7 @@ def dataset_key(config: RunConfig) -> dict:
     # How features are computed and used, not the images.
     options.pop("vision_precision", None)
     options.pop("first_image", None)
-    options.pop("estimated_pose", None)
+    options.pop("camera_input", None)
     return {
         "format": 1,
         "task": config.task,

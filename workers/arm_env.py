@@ -77,7 +77,7 @@ class ArmTask(ABC):
         robot state instead of the state and the object's true pose."""
         self.eyes = eyes
         self.spec = arm_spec(
-            self.task_name, self.relative_points, "vision", eyes.first_image, eyes.estimated_pose
+            self.task_name, self.relative_points, "vision", eyes.first_image, eyes.camera_input
         )
 
     # -- instance and state ---------------------------------------------------------

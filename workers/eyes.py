@@ -4,9 +4,9 @@ The N samples of a job are rendered in lockstep, and the frozen vision layers ru
 per control step on the batch; the observation carries the 32 feature points of the
 current image and of the episode's first (the paper keeps those for occlusions by the
 arm), then the robot state: o = [f_t (64), f_0 (64), x (34)], never the object's pose
-(without `first_image`, o = [f_t, x]). With `estimated_pose` the object's pose that the
-pose head reads from each sample's first image follows x (where the state-based
-observation has the true pose).
+(without `first_image`, o = [f_t, x]). With `camera_input` "features+pose" the object's
+pose that the pose head reads from each sample's first image follows x (where the
+state-based observation has the true pose); with "pose" o = [x, that pose].
 With the task option `relative_points` the hand's points relative to the grasp follow,
 the grasp placed where the pose head predicts the object from the first image.
 """
@@ -24,6 +24,8 @@ from pigps.tasks.arm import HAND_POINTS
 from pigps.vision import POSE_DIM, FeatureNet, default_device, features
 from workers.arm_env import ArmTask
 from workers.camera import Camera
+
+CAMERA_INPUTS = ("features", "features+pose", "pose")  # the task option camera_input
 
 
 @dataclass
@@ -43,7 +45,7 @@ class Eyes:
     relative points. The first image's features are taken at t = 0 of each rollout.
     precision: the vision layers' number format (`pigps.vision.inference_dtype`).
     first_image: whether the observation holds the first image's features too.
-    estimated_pose: whether it holds the pose head's pose of the first image too.
+    camera_input: "features", "features+pose" or "pose" (the task option).
     """
 
     def __init__(
@@ -55,21 +57,23 @@ class Eyes:
         head: torch.nn.Linear | None = None,
         precision: str = "float32",
         first_image: bool = True,
-        estimated_pose: bool = False,
+        camera_input: str = "features",
     ):
-        if (task.relative_points or estimated_pose) and head is None:
+        if camera_input not in CAMERA_INPUTS:
+            raise ValueError(f"camera_input {camera_input!r}: one of {', '.join(CAMERA_INPUTS)}")
+        if (task.relative_points or camera_input != "features") and head is None:
             raise ValueError("relative points or an estimated pose need the pose head")
         self.task = task
         # The batched CNN on CUDA when present, in the run's precision (bfloat16 where native).
         self.net = net.to(default_device()).freeze(precision)
         self.head = head
         self.first_image = first_image
-        self.estimated_pose = estimated_pose
+        self.camera_input = camera_input
         self.camera = Camera(task.model, height, width)
         self.timing = EyesTiming()
         self._first: np.ndarray | None = None
         self._target: np.ndarray | None = None
-        self._pose: np.ndarray | None = None  # [N, 3], with estimated_pose
+        self._pose: np.ndarray | None = None  # [N, 3], with the estimated pose
         # The pose head's object points from each sample's first image: [N, 3, 3].
         self.first_object_points: np.ndarray | None = None
 
@@ -85,20 +89,26 @@ class Eyes:
         return f
 
     def observe(self, t: int, datas: list[mujoco.MjData], X: np.ndarray) -> np.ndarray:
-        """X: [N, dX] -> O: [N, dO] at time step t (t = 0 starts a rollout)."""
-        f = self.features(datas).astype(np.float64)
+        """X: [N, dX] -> O: [N, dO] at time step t (t = 0 starts a rollout). Observing only
+        the estimated pose, the camera looks at the first step alone."""
+        sees_features = self.camera_input != "pose"
+        if t == 0 or sees_features:
+            f = self.features(datas).astype(np.float64)
         if t == 0:
             self._first = f
             self.first_object_points = self.predicted_points(f)[:, :9].reshape(-1, 3, 3)
-            if self.estimated_pose:
+            if self.camera_input != "features":
                 self._pose = np.stack(
                     [self.task.pose_from_points(p) for p in self.first_object_points]
                 )
             if self.task.relative_points:
                 self._target = self.task.target_points(self.predicted_pose(f[0]))
         assert self._first is not None, "a rollout observes t = 0 first"
-        O = [f, self._first, X] if self.first_image else [f, X]
-        if self.estimated_pose:
+        O = []
+        if sees_features:
+            O += [f, self._first] if self.first_image else [f]
+        O.append(X)
+        if self.camera_input != "features":
             O.append(self._pose)
         if self.task.relative_points:
             O.append(X[:, HAND_POINTS] - self._target)

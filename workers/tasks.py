@@ -99,7 +99,7 @@ def make_simulator(
             head,
             chosen.vision_precision,
             chosen.first_image,
-            chosen.estimated_pose,
+            chosen.camera_input,
         )
         sim.use_vision(eyes)
     return sim

@@ -6,11 +6,13 @@ torques and the finger force. Observation o (dO = 37): x and the object's pose
 (x, y, yaw). The instance is that pose. With the task option `observation = "vision"`
 the pose is not observed: o holds the camera image's 32 feature points now and at the
 episode's first step, then x (dO = 64 + 64 + 34 = 162; 98 without the option
-`first_image`), then with the option `estimated_pose` the pose the pre-trained pose
-head reads from the first image (+3). With the task option `relative_points` the
-observation also holds the hand's three points minus where they are when the hand takes
-hold of the object (dO = 46): GPS's end-effector points relative to the target, which
-make reaching a pose a function of the remaining error rather than of the pose.
+`first_image`). The option `camera_input` adds the pose the pre-trained pose head reads
+from the first image after x (+3, "features+pose"), or observes that pose instead of
+the feature points ("pose": o = [x, estimated pose], laid out as the state-based o).
+With the task option `relative_points` the observation also holds the hand's three
+points minus where they are when the hand takes hold of the object (dO = 46): GPS's
+end-effector points relative to the target, which make reaching a pose a function of
+the remaining error rather than of the pose.
 """
 
 from __future__ import annotations
@@ -60,16 +62,18 @@ def arm_spec(
     relative_points: bool = False,
     observation: str = "state",
     first_image: bool = True,
-    estimated_pose: bool = False,
+    camera_input: str = "features",
 ) -> TaskSpec:
     """The spec of arm task `name`: its observation the state and the object's pose
     (`state`) or the state and the camera's feature points now and at the first step
-    (`vision`, VISION_DO; now only without `first_image`; with `estimated_pose` the pose
-    the pose head sees follows the state), widened by the relative hand points."""
+    (`vision`, VISION_DO; now only without `first_image`; `camera_input` "features+pose"
+    adds the pose the pose head sees, "pose" observes only that), widened by the relative
+    hand points."""
     spec = SPECS[name]
     dO = spec.dO
-    if observation == "vision":
-        dO = VISION_DO - FEATURE_POINTS_DIM * (not first_image) + POSE_PARAMS * estimated_pose
+    if observation == "vision" and camera_input != "pose":
+        dO = VISION_DO - FEATURE_POINTS_DIM * (not first_image)
+        dO += POSE_PARAMS * (camera_input == "features+pose")
     return replace(spec, dO=dO + RELATIVE_POINTS_DIM * relative_points)
 
 

@@ -43,6 +43,6 @@ def _arm(name: str, options: ArmOptions) -> TaskDefinition:
         options.relative_points,
         options.observation,
         options.first_image,
-        options.estimated_pose,
+        options.camera_input,
     )
     return TaskDefinition(spec, demo_poses(spec, options.demos, options.demo_spread), None)

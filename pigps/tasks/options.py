@@ -59,13 +59,14 @@ class ArmOptions(TaskOptionsModel):
             "only the current image's (64 numbers fewer)."
         ),
     )
-    estimated_pose: bool = Field(
-        False,
+    camera_input: Literal["features", "features+pose", "pose"] = Field(
+        "features",
         description=(
-            "Camera runs: the observation also holds the object's pose (x, y, yaw) that the "
-            "pre-trained pose head reads from the episode's first image, where the "
-            "state-based observation has the true pose (the pose head a frozen layer of "
-            "the policy)."
+            "Camera runs: what the policy gets of the image: the feature points (the "
+            "paper's), those and the object's pose (x, y, yaw) that the pre-trained pose "
+            "head reads from the episode's first image, or that pose alone, where the "
+            "state-based observation has the true pose (the pose head then a frozen layer "
+            "of the policy; `first_image` does not apply)."
         ),
     )
     visual_randomisation: bool = Field(

@@ -117,9 +117,11 @@ def test_a_rollout_records_how_far_the_pose_head_saw_the_object_from_its_first_i
     assert state_based.last_pose_errors is None
 
 
-def test_with_the_estimated_pose_a_rollout_observes_the_pose_the_head_reads():
+@pytest.mark.parametrize("camera_input", ["features+pose", "pose"])
+def test_with_the_estimated_pose_a_rollout_observes_the_pose_the_head_reads(camera_input):
     """A head that sees every image the door 3 cm along x: the observation holds that pose
-    after the state, for the worker and the learner's spec alike."""
+    after the state (and the feature points before it, or none), for the worker and the
+    learner's spec alike; observing the pose alone, only the first image is rendered."""
     task = DoorTask()
     pose = task.spec.instances.center + np.array([0.02, -0.01, 0.2])
     task.apply_instance(pose)
@@ -129,16 +131,20 @@ def test_with_the_estimated_pose_a_rollout_observes_the_pose_the_head_reads():
     seen = task.object_points(data) + np.array([0.03, 0.0, 0.0])
     arrays["head/weight"] = np.zeros((18, 64), np.float32)
     arrays["head/bias"] = np.concatenate([seen.ravel(), np.zeros(9)]).astype(np.float32)
-    options = {"observation": "vision", "first_image": False, "estimated_pose": True}
+    options = {"observation": "vision", "first_image": False, "camera_input": camera_input}
     sim = make_simulator("door", options, arrays)
     spec = task_plugin("door").define(read_options("door", options), 1.0).spec
-    assert sim.spec.dO == spec.dO == 64 + DX + 3
+    features = 64 if camera_input == "features+pose" else 0
+    assert sim.spec.dO == spec.dO == features + DX + 3
     noise = np.random.default_rng(1).standard_normal((2, sim.T, sim.spec.dU))
     batch = sim.rollout(pose, controller_actor(sim.demonstration(pose, 1.0)), noise)
-    np.testing.assert_array_equal(batch.O[:, :, 64 : 64 + DX], batch.X)
+    np.testing.assert_array_equal(batch.O[:, :, features : features + DX], batch.X)
     expected = pose + np.array([0.03, 0.0, 0.0])
-    np.testing.assert_allclose(batch.O[:, :, -3], np.full((2, sim.T), expected[0]), atol=1e-5)
-    np.testing.assert_allclose(batch.O[0, :, -3:], np.tile(expected, (sim.T, 1)), atol=1e-5)
-    net, _ = load_vision(arrays)
+    for sample in batch.O:
+        np.testing.assert_allclose(sample[:, -3:], np.tile(expected, (sim.T, 1)), atol=1e-5)
+    assert sim.eyes.timing.frames == (2 * sim.T if features else 2)
+    net, head = load_vision(arrays)
     with pytest.raises(ValueError, match="pose head"):
-        Eyes(DoorTask(), net, 64, 80, estimated_pose=True)
+        Eyes(DoorTask(), net, 64, 80, camera_input="pose")
+    with pytest.raises(ValueError, match="camera_input 'depth'"):
+        Eyes(DoorTask(), net, 64, 80, head, camera_input="depth")

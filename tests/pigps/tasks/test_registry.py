@@ -85,7 +85,7 @@ def test_options_fill_in_every_default_and_check_the_rest():
         "relative_points": False,
         "observation": "state",
         "first_image": True,
-        "estimated_pose": False,
+        "camera_input": "features",
         "visual_randomisation": False,
         "camera_height": 64,
         "camera_width": 80,
