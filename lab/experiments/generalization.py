@@ -109,6 +109,9 @@ def run(
         "eval_seed": eval_seed,
         "runs": runs,
         "overrides": overrides,
+        "task_options": load_config(
+            overrides=overrides, base=preset(task)
+        ).task_options.model_dump(),
     }
     if final_poses:
         result.update(final_poses=final_poses, final_seed=final_seed)
@@ -207,6 +210,28 @@ def evaluate_runs(
             r["final_success"] = final_by_run[r["run_dir"]]
 
 
+# What a camera policy sees besides the robot's state (task option camera_input).
+CAMERA_INPUTS = {
+    "features": "the camera's feature points, never the pose",
+    "features+pose": "the camera's feature points and the pose the pre-trained pose head "
+    "reads from the first image, never the true pose",
+    "pose": "the pose the pre-trained pose head reads from the first camera image, "
+    "never the true pose",
+}
+
+
+def _camera_input(result: dict) -> str | None:
+    """What the report's camera policy sees, in words; None for a state-based one.
+    (Results from before `task_options` was recorded saw the feature points.)"""
+    options = result.get("task_options")
+    if options is None:
+        camera = "task_options.observation=vision" in (result.get("overrides") or [])
+        return CAMERA_INPUTS["features"] if camera else None
+    if options.get("observation") != "vision":
+        return None
+    return CAMERA_INPUTS[options.get("camera_input", "features")]
+
+
 def report_data(result: dict, command: str, name: str) -> dict:
     """The numbers of the report, from the runs' metrics and evaluations."""
     task, runs = result["task"], result["runs"]
@@ -263,7 +288,7 @@ def report_data(result: dict, command: str, name: str) -> dict:
         "final_poses": result.get("final_poses", 0),
         "final_seed": result.get("final_seed"),
         "overrides": result.get("overrides") or [],
-        "camera": "task_options.observation=vision" in (result.get("overrides") or []),
+        "camera": _camera_input(result),
         "columns": columns,
         "variants": variants,
         "figures": {"training": f"{name}_training.png", "eval": f"{name}_eval.png"},

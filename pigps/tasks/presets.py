@@ -22,7 +22,13 @@ PRESETS: dict[str, dict] = {
     # policy sampling on 5 new random poses x 10 samples per iteration, lower learning rate.
     "door": {
         "task": "door",
-        "task_options": {"demos": 5},
+        "task_options": {
+            "demos": 5,
+            # Camera runs observe the door's pose as the pre-trained pose head reads it
+            # from the first image, not the 128 feature-point coordinates: on validation
+            # poses 98%, 97%, 95% against 74%, 77%, 87% of 100 (seeds 0-2; docs/vision.md).
+            "camera_input": "pose",
+        },
         "algorithm": {
             "n_samples": 10,
             "init_iterations": 2,

@@ -27,6 +27,7 @@ from workers.demos import record_run_demos
 
 CAMERA_RUN = [
     "task_options.observation=vision",
+    "task_options.camera_input=features",  # the paper's observation, not the preset's
     "task_options.demos=2",
     "algorithm.n_samples=3",
     "algorithm.iterations=2",

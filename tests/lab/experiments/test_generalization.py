@@ -103,6 +103,20 @@ def test_the_report_shows_the_final_policies_on_more_poses_when_evaluated(tmp_pa
     assert data["variants"][0]["other"] == [0.9, 0.92]  # the page's numbers, as data
 
 
+def test_the_report_says_what_a_camera_policy_sees():
+    from lab.experiments.generalization import CAMERA_INPUTS, report_data
+
+    def seen(result: dict) -> str | None:
+        return report_data(result, "cmd", "g")["camera"]
+
+    assert seen(_result(final=False)) is None  # state-based
+    camera = {**_result(final=False), "overrides": ["task_options.observation=vision"]}
+    assert seen(camera) == CAMERA_INPUTS["features"]  # recorded before camera_input
+    options = {"observation": "vision", "camera_input": "pose"}
+    assert seen({**camera, "task_options": options}) == CAMERA_INPUTS["pose"]
+    assert seen({**camera, "task_options": {"observation": "state"}}) is None
+
+
 def _pointmass_run(run_dir: Path, iterations: int) -> dict:
     """A run directory with `iterations` checkpoints of an untrained point-mass policy."""
     from pigps.mdgps import MDGPS
