@@ -9,7 +9,8 @@ them). Printed: the seconds of each job (the median of the repeats, the two jobs
 alternately, after one of each to warm up), the camera job's split into physics,
 rendering, the vision layers and the policy, the ratio camera / state, with the vision
 layers in float32 (the default) and, where the processor has it natively, in bfloat16
-(task option `vision_precision`); labelled pre-training images rendered per second on one
+(task option `vision_precision`), and observing only the pose head's estimate from the
+first image (task option `camera_input = "pose"`, the door preset's); labelled pre-training images rendered per second on one
 core; the bytes of one job on the wire with the feature points (as sent) against raw
 images.
 """
@@ -26,7 +27,7 @@ import torch
 import workers  # noqa: F401 - the GL backend, before mujoco
 from pigps.actors import policy_actor
 from pigps.policy import GlobalPolicy
-from pigps.vision import FeatureNet, inference_dtype
+from pigps.vision import POSE_DIM, FeatureNet, inference_dtype
 from proto.arrays import WireArray
 from proto.codec import encode
 from proto.messages import TrajectoryBatch
@@ -106,9 +107,13 @@ def main() -> None:
     for precision in precisions:
         camera_tasks[precision] = task = DoorTask()
         task.use_vision(Eyes(task, FeatureNet(), args.height, args.width, precision=precision))
+    # The door preset's camera input: the pose head's estimate, from the first image only.
+    camera_tasks["pose only"] = task = DoorTask()
+    head = torch.nn.Linear(64, POSE_DIM)
+    task.use_vision(Eyes(task, FeatureNet(), args.height, args.width, head, camera_input="pose"))
     # The jobs alternate, `repeats` times: this machine's speed drifts by tens of per
     # cent over a minute, which a ratio of jobs run far apart would carry.
-    state_runs, camera_runs = [], {p: [] for p in precisions}
+    state_runs, camera_runs = [], {p: [] for p in camera_tasks}
     for _ in range(args.repeats):
         state_runs.append(job_seconds(state_task, args.samples, 1))
         for precision, task in camera_tasks.items():
