@@ -10,9 +10,9 @@ alternately, after one of each to warm up), the camera job's split into physics,
 rendering, the vision layers and the policy, the ratio camera / state, with the vision
 layers in float32 (the default) and, where the processor has it natively, in bfloat16
 (task option `vision_precision`), and observing only the pose head's estimate from the
-first image (task option `camera_input = "pose"`, the door preset's); labelled pre-training images rendered per second on one
-core; the bytes of one job on the wire with the feature points (as sent) against raw
-images.
+first image (task option `camera_input = "pose"`, the door preset's); labelled
+pre-training images rendered per second on one core; the bytes of one job on the wire
+with the feature points (as sent) against raw images.
 """
 
 from __future__ import annotations
