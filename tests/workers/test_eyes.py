@@ -96,17 +96,23 @@ def test_relative_points_need_the_pose_head_and_vision_arrays_are_checked():
         load_vision(arrays)
 
 
-def test_a_rollout_records_how_far_the_pose_head_saw_the_object_from_its_first_image():
-    task = DoorTask()
-    pose = task.spec.instances.center
+def _shifted_head(task: DoorTask, pose: np.ndarray) -> dict[str, np.ndarray]:
+    """Vision arrays whose pose head sees every image the same: the door's true points at
+    `pose`, 3 cm along x."""
     task.apply_instance(pose)
     data = task.new_data(pose)
     mujoco.mj_forward(task.model, data)
     arrays = _vision_arrays()
-    # A head that sees every image the same: the object's true points, 3 cm along x.
     seen = task.object_points(data) + np.array([0.03, 0.0, 0.0])
     arrays["head/weight"] = np.zeros((18, 64), np.float32)
     arrays["head/bias"] = np.concatenate([seen.ravel(), np.zeros(9)]).astype(np.float32)
+    return arrays
+
+
+def test_a_rollout_records_how_far_the_pose_head_saw_the_object_from_its_first_image():
+    task = DoorTask()
+    pose = task.spec.instances.center
+    arrays = _shifted_head(task, pose)
     net, head = load_vision(arrays)
     task.use_vision(Eyes(task, net, 64, 80, head))
     noise = np.zeros((2, task.T, task.spec.dU))
@@ -122,15 +128,8 @@ def test_with_the_estimated_pose_a_rollout_observes_the_pose_the_head_reads(came
     """A head that sees every image the door 3 cm along x: the observation holds that pose
     after the state (and the feature points before it, or none), for the worker and the
     learner's spec alike; observing the pose alone, only the first image is rendered."""
-    task = DoorTask()
-    pose = task.spec.instances.center + np.array([0.02, -0.01, 0.2])
-    task.apply_instance(pose)
-    data = task.new_data(pose)
-    mujoco.mj_forward(task.model, data)
-    arrays = _vision_arrays()
-    seen = task.object_points(data) + np.array([0.03, 0.0, 0.0])
-    arrays["head/weight"] = np.zeros((18, 64), np.float32)
-    arrays["head/bias"] = np.concatenate([seen.ravel(), np.zeros(9)]).astype(np.float32)
+    pose = DoorTask().spec.instances.center + np.array([0.02, -0.01, 0.2])
+    arrays = _shifted_head(DoorTask(), pose)
     options = {"observation": "vision", "first_image": False, "camera_input": camera_input}
     sim = make_simulator("door", options, arrays)
     spec = task_plugin("door").define(read_options("door", options), 1.0).spec
