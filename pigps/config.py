@@ -33,6 +33,19 @@ class PolicyConfig(_Strict):
         False,
         description="The network also sees the phase of the episode (pigps.policy.GlobalPolicy).",
     )
+    vision_training: Literal["frozen", "end-to-end"] = Field(
+        "frozen",
+        description=(
+            "A camera run's vision layers: frozen after pre-training (the paper), or "
+            "end-to-end: each fit then also trains them with the network for "
+            "`vision_steps` steps on the rollouts' images (the paper's future work)."
+        ),
+    )
+    vision_steps: int = Field(100, ge=0, description="End-to-end steps per fit.")
+    vision_lr: float = Field(1e-4, gt=0, description="Adam learning rate of the end-to-end steps.")
+    vision_batch_size: int = Field(
+        32, ge=1, description="Rows per end-to-end step (each needs its images through the CNN)."
+    )
 
 
 class AlgorithmConfig(_Strict):

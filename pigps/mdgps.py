@@ -31,6 +31,7 @@ Phase = Literal["init", "global", "global_fixed", "local"]
 _INSTANCE_STREAM = 1
 _NOISE_STREAM = 2
 _FIT_STREAM = 3
+_VISION_STREAM = 4
 
 
 @dataclass(frozen=True)
@@ -84,6 +85,10 @@ class IterationReport:
     refined_success_rate: float = float("nan")
     # The share of the fit's objective (distance to its targets) the fit removed.
     fit_closed: float = float("nan")
+    # End-to-end: the steps that trained the vision layers too, and their last tenth's
+    # mean loss (0 and 0 without).
+    vision_fit_steps: int = 0
+    vision_fit_loss: float = 0.0
 
 
 @dataclass
@@ -97,10 +102,15 @@ class _Accepted:
     feedforward: np.ndarray | None = None  # [T, dU]: a global-mode step's k
     residual: LinearGaussianController | None = None  # what a global-mode round samples next
     replaced: LinearGaussianController | None = None  # a local step's controller before it
+    frames: np.ndarray | None = None  # [M, H, W, 3] uint8, each row's image (end-to-end)
 
 
 def _replayed(
-    O: np.ndarray, targets: np.ndarray, weights: np.ndarray, covariance: np.ndarray
+    O: np.ndarray,
+    targets: np.ndarray,
+    weights: np.ndarray,
+    covariance: np.ndarray,
+    frames: np.ndarray | None = None,
 ) -> _Accepted:
     """Training data of an earlier iteration, rebuilt from its checkpointed arrays."""
     T = covariance.shape[0]
@@ -114,6 +124,7 @@ def _replayed(
         precision=precision.reshape(n * T, *covariance.shape[1:]),
         weights=weights,
         covariance=covariance,
+        frames=frames,
     )
 
 
@@ -409,6 +420,7 @@ class MDGPS:
             precision=precision.reshape(N * T, *C.shape[1:]),
             weights=sample_weights.reshape(N * T),
             covariance=C,
+            frames=_rows(batch.frames),
             feedforward=result.k if request.mode == "global" and cfg.method == "pigps" else None,
             # Only a later round needs it (and replay would keep its [T, dU, dX] zeros).
             residual=self._residual(result.k, C)
@@ -438,7 +450,7 @@ class MDGPS:
         T = self.spec.T  # every instance's rows are [N, T] flattened: step = row % T
         before = self.policy.to_arrays()
         try:
-            fit = self._fit(data, T, lr, should_stop)
+            fit, vision_fit = self._fit(data, T, lr, should_stop)
         except FitInterrupted:
             self.policy.load_arrays(before)
             raise
@@ -461,6 +473,8 @@ class MDGPS:
             fit_final_loss=fit.final_loss,
             refined_success_rate=float(np.mean([a.update.success_rate for a in accepted])),
             fit_closed=fit.closed,
+            vision_fit_steps=vision_fit.steps if vision_fit is not None else 0,
+            vision_fit_loss=vision_fit.final_loss if vision_fit is not None else 0.0,
         )
         if cfg.replay_iterations > 0:
             self._replay = [*self._replay, accepted][-cfg.replay_iterations :]
@@ -485,13 +499,27 @@ class MDGPS:
 
     def _fit(
         self, data: list[_Accepted], T: int, lr: float, should_stop: Callable[[], bool] | None
-    ) -> FitReport:
+    ) -> tuple[FitReport, FitReport | None]:
+        """The supervised fit -> its report and, for a policy with its own vision layers
+        (end-to-end), that of the steps that train them too; else None."""
         cfg = self.config
-        return self.policy.fit(
-            np.concatenate([a.O for a in data]),
-            np.concatenate([a.targets for a in data]),
-            np.concatenate([a.precision for a in data]),
-            np.concatenate([a.weights for a in data]),
+        policy = self.policy
+        O = np.concatenate([a.O for a in data])
+        targets = np.concatenate([a.targets for a in data])
+        precision = np.concatenate([a.precision for a in data])
+        weights = np.concatenate([a.weights for a in data])
+        frames = None
+        if policy.vision is not None:
+            if any(a.frames is None for a in data):
+                raise ValueError("an end-to-end fit needs the image of every row it trains on")
+            frames = np.concatenate([a.frames for a in data])
+            # The layers changed since most of these rows were observed: what they see now.
+            O = policy.with_vision_columns(O, frames, T)
+        fit = policy.fit(
+            O,
+            targets,
+            precision,
+            weights,
             t=np.concatenate([np.tile(np.arange(T), len(a.O) // T) for a in data]),
             lr=lr,
             steps=cfg.policy.steps,
@@ -500,6 +528,22 @@ class MDGPS:
             should_stop=should_stop,
             patience=cfg.policy.patience,
         )
+        if frames is None or cfg.policy.vision_steps == 0:
+            return fit, None
+        vision_fit = policy.fit_vision(
+            frames,
+            O,
+            targets,
+            precision,
+            weights,
+            T=T,
+            lr=cfg.policy.vision_lr,
+            steps=cfg.policy.vision_steps,
+            batch_size=cfg.policy.vision_batch_size,
+            seed=derive_seed(cfg.seed, _VISION_STREAM, self.iteration),
+            should_stop=should_stop,
+        )
+        return fit, vision_fit
 
     # -- checkpoints: flat arrays only ---------------------------------------------
     def state_arrays(self) -> dict[str, np.ndarray]:
@@ -514,6 +558,8 @@ class MDGPS:
             for i, a in enumerate(earlier):
                 for name in ("O", "targets", "weights", "covariance"):
                     arrays[f"replay/{k}/{i}/{name}"] = getattr(a, name)
+                if a.frames is not None:
+                    arrays[f"replay/{k}/{i}/frames"] = a.frames
         if self.last_steps is not None:
             arrays["steps/params"], arrays["steps/feedforward"] = self.last_steps
         arrays["iteration"] = np.array(self.iteration)
@@ -540,8 +586,9 @@ class MDGPS:
             earlier, i = [], 0
             while f"replay/{k}/{i}/O" in arrays:
                 get = lambda name, k=k, i=i: arrays[f"replay/{k}/{i}/{name}"]  # noqa: E731
+                frames = arrays.get(f"replay/{k}/{i}/frames")
                 earlier.append(
-                    _replayed(get("O"), get("targets"), get("weights"), get("covariance"))
+                    _replayed(get("O"), get("targets"), get("weights"), get("covariance"), frames)
                 )
                 i += 1
             self._replay.append(earlier)
@@ -557,3 +604,8 @@ class MDGPS:
         self._ahead = self._stale = None
         self._accepted = {}
         self._rounds = []
+
+
+def _rows(frames: np.ndarray | None) -> np.ndarray | None:
+    """[N, T, H, W, 3] images -> [N T, H, W, 3], the rows' order of the fit's arrays."""
+    return None if frames is None else frames.reshape(-1, *frames.shape[2:])

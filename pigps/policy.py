@@ -11,8 +11,10 @@ import torch
 from torch import nn
 
 from pigps.tasks.spec import TaskSpec
+from pigps.vision import FEATURE_MAPS, FeatureNet, features, to_tensor
 
 _NET_PREFIX = "net."
+_VISION_PREFIX = "vision."  # an end-to-end policy's own vision layers
 _MIN_OBS_STD = 1e-3
 _STOP_CHECK_STEPS = 50  # how often a fit asks whether to stop
 _MIN_IMPROVEMENT = 1e-3  # a held-out score this much below the best counts as progress
@@ -88,6 +90,11 @@ class _EarlyStop:
             self.net.load_state_dict(self.best_state)
 
 
+def _weighted_loss(err: torch.Tensor, lam: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+    """err: [B, dU], lam: [B, dU, dU], w: [B] -> mean_b w_b err_b^T lam_b err_b."""
+    return (w * torch.einsum("bu,buv,bv->b", err, lam, err)).mean()
+
+
 class GlobalPolicy:
     """MLP mean, frozen observation normalisation, a shared noise covariance.
 
@@ -119,6 +126,21 @@ class GlobalPolicy:
         self.obs_scale = np.ones(dO)
         self.normaliser_fitted = False
         self.cov = variance * np.eye(dU)
+        self.vision: FeatureNet | None = None  # `attach_vision`: trained with the network
+        self.vision_first_image = False
+
+    def attach_vision(self, net: FeatureNet, first_image: bool) -> None:
+        """Train `net` with the policy (end-to-end): O's first 64 columns are its feature
+        points of the current image and, with `first_image`, the next 64 those of the
+        episode's first. Its weights then travel with the policy's arrays ("vision.*"),
+        and `fit_vision` trains them; `fit` leaves them as they are."""
+        width = 2 * FEATURE_MAPS * (2 if first_image else 1)
+        if self.dO < width:
+            raise ValueError(f"an observation of {self.dO} numbers has no {width} feature columns")
+        self.vision = net.float().train()
+        for p in self.vision.parameters():
+            p.requires_grad_(True)
+        self.vision_first_image = first_image
 
     @classmethod
     def for_task(
@@ -189,33 +211,18 @@ class GlobalPolicy:
         by 0.1%, and keeps the network of the best score; `steps` is then a ceiling.
         """
         M = O.shape[0]
-        if targets.shape != (M, self.dU) or precision.shape != (M, self.dU, self.dU):
-            raise ValueError(
-                f"fit: O {O.shape}, targets {targets.shape}, precision {precision.shape} "
-                "do not agree"
-            )
-        if weights.shape != (M,) or (weights < 0).any():
-            raise ValueError("fit: weights must be [M] and non-negative")
-        for name, a in (("O", O), ("targets", targets), ("precision", precision)):
-            if not np.isfinite(a).all():
-                raise ValueError(f"fit: {name} has non-finite values")
+        y, lam, w = self._objective_tensors(O, targets, precision, weights)
         if not self.normaliser_fitted:
             self.obs_mean = O.mean(axis=0)
             self.obs_scale = 1.0 / np.maximum(O.std(axis=0), _MIN_OBS_STD)
             self.normaliser_fitted = True
-        scale = np.trace(precision, axis1=1, axis2=2).mean() / self.dU
-        weights = weights / max(weights.mean(), 1e-300)
         if t is not None and np.shape(t) != (M,):
             raise ValueError(f"fit: t must be [M] = [{M}], got {np.shape(t)}")
         z = self._inputs(O, t)
-        y = torch.from_numpy(targets.astype(np.float32))
-        lam = torch.from_numpy((precision / scale).astype(np.float32))
-        w = torch.from_numpy(weights.astype(np.float32))
 
         def objective(rows: torch.Tensor | slice = slice(None)) -> float:
             with torch.no_grad():
-                err = y[rows] - self.net(z[rows])
-                return float((w[rows] * torch.einsum("bu,buv,bv->b", err, lam[rows], err)).mean())
+                return float(_weighted_loss(y[rows] - self.net(z[rows]), lam[rows], w[rows]))
 
         before = objective()
         gen = torch.Generator().manual_seed(seed)
@@ -236,8 +243,7 @@ class GlobalPolicy:
             idx = torch.randint(0, M if train is None else len(train), (batch,), generator=gen)
             if train is not None:
                 idx = train[idx]
-            err = y[idx] - self.net(z[idx])
-            loss = (w[idx] * torch.einsum("bu,buv,bv->b", err, lam[idx], err)).mean()
+            loss = _weighted_loss(y[idx] - self.net(z[idx]), lam[idx], w[idx])
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -252,6 +258,120 @@ class GlobalPolicy:
             closed=1.0 - objective() / before if before > 0 else float("nan"),
         )
 
+    def _objective_tensors(
+        self, O: np.ndarray, targets: np.ndarray, precision: np.ndarray, weights: np.ndarray
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Check a fit's arrays (ValueError) -> its targets, precisions and weights as
+        float32 tensors. The precisions are rescaled to unit mean trace per dimension so
+        the learning rate means the same whatever the local covariances' magnitude."""
+        M = O.shape[0]
+        if targets.shape != (M, self.dU) or precision.shape != (M, self.dU, self.dU):
+            raise ValueError(
+                f"fit: O {O.shape}, targets {targets.shape}, precision {precision.shape} "
+                "do not agree"
+            )
+        if weights.shape != (M,) or (weights < 0).any():
+            raise ValueError("fit: weights must be [M] and non-negative")
+        for name, a in (("O", O), ("targets", targets), ("precision", precision)):
+            if not np.isfinite(a).all():
+                raise ValueError(f"fit: {name} has non-finite values")
+        scale = np.trace(precision, axis1=1, axis2=2).mean() / self.dU
+        weights = weights / max(weights.mean(), 1e-300)
+        return (
+            torch.from_numpy(targets.astype(np.float32)),
+            torch.from_numpy((precision / scale).astype(np.float32)),
+            torch.from_numpy(weights.astype(np.float32)),
+        )
+
+    # -- end-to-end: the vision layers trained with the network ----------------------
+    def vision_columns(self, frames: np.ndarray, T: int) -> np.ndarray:
+        """The attached vision layers' feature columns of rows whose images are frames
+        [M, H, W, 3] uint8, episodes of T steps in order (row m's first image is
+        frames[m - m % T]) -> [M, 64] or, with the first image, [M, 128] (float64)."""
+        if self.vision is None:
+            raise ValueError("this policy has no vision layers of its own (attach_vision)")
+        f = features(self.vision, frames).astype(np.float64)
+        if not self.vision_first_image:
+            return f
+        rows = np.arange(len(frames))
+        return np.concatenate([f, f[rows - rows % T]], axis=1)
+
+    def with_vision_columns(self, O: np.ndarray, frames: np.ndarray, T: int) -> np.ndarray:
+        """O: [M, dO] with its feature columns recomputed by the vision layers as they are
+        now (`vision_columns`): what the policy observes on those images today."""
+        columns = self.vision_columns(frames, T)
+        out = np.array(O, dtype=np.float64, copy=True)
+        out[:, : columns.shape[1]] = columns
+        return out
+
+    def fit_vision(
+        self,
+        frames: np.ndarray,
+        O: np.ndarray,
+        targets: np.ndarray,
+        precision: np.ndarray,
+        weights: np.ndarray,
+        *,
+        T: int,
+        lr: float,
+        steps: int,
+        batch_size: int,
+        seed: int,
+        should_stop: Callable[[], bool] | None = None,
+    ) -> FitReport:
+        """Minimise `fit`'s objective over the vision layers and the network together
+        (end-to-end), each row's feature columns computed from its images.
+
+        frames: [M, H, W, 3] uint8, row m's image, in episodes of T steps (row m is time
+        step m % T, its first image frames[m - m % T]); O: [M, dO], whose other columns
+        are used as they are; targets, precision, weights as in `fit`, which must have
+        run first (it freezes the observation normalisation). The report's `closed` is
+        NaN: scoring the whole data would run the vision layers on every image.
+        """
+        if self.vision is None:
+            raise ValueError("fit_vision needs vision layers: attach_vision first")
+        if not self.normaliser_fitted:
+            raise ValueError("fit_vision after fit: the observation normalisation is unset")
+        M = O.shape[0]
+        if frames.shape[0] != M or frames.ndim != 4 or frames.dtype != np.uint8:
+            raise ValueError(f"fit_vision: frames {frames.shape} {frames.dtype} for {M} rows")
+        if T < 1 or M % T:
+            raise ValueError(f"fit_vision: {M} rows are not episodes of {T} steps")
+        y, lam, w = self._objective_tensors(O, targets, precision, weights)
+        O32 = torch.from_numpy(O.astype(np.float32))
+        mean = torch.from_numpy(self.obs_mean.astype(np.float32))
+        scale = torch.from_numpy(self.obs_scale.astype(np.float32))
+        gen = torch.Generator().manual_seed(seed)
+        opt = torch.optim.Adam([*self.net.parameters(), *self.vision.parameters()], lr=lr)
+        batch = min(batch_size, M)
+        losses = []
+        self.vision.train()
+        for step in range(steps):
+            if step % _STOP_CHECK_STEPS == 0 and should_stop is not None and should_stop():
+                raise FitInterrupted(f"vision fit stopped after {step} of {steps} steps")
+            idx = torch.randint(0, M, (batch,), generator=gen).numpy()
+            images = frames[idx]
+            if self.vision_first_image:
+                images = np.concatenate([images, frames[idx - idx % T]])
+            f = self.vision(to_tensor(images))
+            columns = torch.cat([f[:batch], f[batch:]], dim=1) if self.vision_first_image else f
+            o = torch.cat([columns, O32[idx, columns.shape[1] :]], dim=1)
+            z = (o - mean) * scale
+            if self.horizon is not None:
+                phase = torch.from_numpy(2.0 * (idx % T) / (self.horizon - 1) - 1.0).float()
+                z = torch.cat([z, phase[:, None]], dim=1)
+            loss = _weighted_loss(y[idx] - self.net(z), lam[idx], w[idx])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            losses.append(loss.item())
+        tenth = max(1, len(losses) // 10)
+        return FitReport(
+            initial_loss=float(np.mean(losses[:tenth])) if losses else 0.0,
+            final_loss=float(np.mean(losses[-tenth:])) if losses else 0.0,
+            steps=len(losses),
+        )
+
     # -- flat named arrays ----------------------------------------------------------
     def to_arrays(self) -> dict[str, np.ndarray]:
         arrays = {
@@ -262,6 +382,8 @@ class GlobalPolicy:
         arrays["obs_scale"] = self.obs_scale.copy()
         arrays["cov"] = self.cov.copy()
         arrays["normaliser_fitted"] = np.array(self.normaliser_fitted)
+        if self.vision is not None:
+            arrays.update({_VISION_PREFIX + k: v for k, v in self.vision.to_arrays().items()})
         return arrays
 
     def load_arrays(self, arrays: dict[str, np.ndarray]) -> None:
@@ -291,8 +413,14 @@ class GlobalPolicy:
         self.obs_scale = np.array(arrays["obs_scale"], dtype=np.float64)
         self.cov = cov
         self.normaliser_fitted = bool(arrays["normaliser_fitted"])
+        if self.vision is not None:  # checked above: the same names, shapes, finite
+            n = len(_VISION_PREFIX)
+            own = {k[n:]: v for k, v in arrays.items() if k.startswith(_VISION_PREFIX)}
+            self.vision.load_arrays(own)
 
     def copy(self) -> GlobalPolicy:
         other = GlobalPolicy(self.dO, self.dU, self.hidden, 1.0, seed=0, horizon=self.horizon)
+        if self.vision is not None:
+            other.attach_vision(FeatureNet(), self.vision_first_image)
         other.load_arrays(self.to_arrays())
         return other

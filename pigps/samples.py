@@ -45,6 +45,9 @@ class SampleBatch:
     O: np.ndarray
     costs: np.ndarray
     success: np.ndarray
+    # [N, T, H, W, 3] uint8: the camera image of each step, where a fit trains the vision
+    # layers (end-to-end).
+    frames: np.ndarray | None = None
 
     @property
     def n(self) -> int:
@@ -66,14 +69,25 @@ class SampleBatch:
                 raise ValueError(f"sample batch {name}: shape {a.shape}, expected {shape}")
             if name != "success" and not np.isfinite(a).all():
                 raise ValueError(f"sample batch {name} has non-finite values")
+        if self.frames is not None:
+            f = self.frames
+            if f.dtype != np.uint8 or f.ndim != 5 or f.shape[:2] != (N, spec.T) or f.shape[-1] != 3:
+                raise ValueError(
+                    f"sample batch frames: {f.dtype} {f.shape}, "
+                    f"expected uint8 [{N}, {spec.T}, H, W, 3]"
+                )
 
     def to_arrays(self) -> dict[str, np.ndarray]:
-        return {k: getattr(self, k) for k in _FIELDS}
+        """The named arrays, "frames" among them only where the batch has images."""
+        arrays = {k: getattr(self, k) for k in _FIELDS}
+        if self.frames is not None:
+            arrays["frames"] = self.frames
+        return arrays
 
     @classmethod
     def from_arrays(cls, arrays: dict[str, np.ndarray]) -> SampleBatch:
         """The inverse of `to_arrays`; ValueError if the names are not the batch's."""
-        if set(arrays) != set(_FIELDS):
+        if set(arrays) - {"frames"} != set(_FIELDS):
             raise ValueError(f"a sample batch has arrays {list(_FIELDS)}, got {sorted(arrays)}")
         return cls(**arrays)
 

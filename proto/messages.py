@@ -57,6 +57,9 @@ class RunInfo(Message):
     time_input: bool = False  # the policy also sees the time step (pigps.policy)
     # A camera run's frozen vision layers, by the sha256 of their weights; "" without.
     vision_digest: Annotated[str, Field(pattern=r"^([0-9a-f]{64})?$")] = ""
+    # end-to-end: the policy's arrays carry its own vision layers ("vision.*"), which the
+    # worker's camera then sees through; those of vision_digest are its start.
+    vision_training: Literal["frozen", "end-to-end"] = "frozen"
 
 
 class PolicyRequest(Message):
@@ -116,6 +119,7 @@ class RolloutJob(Message):
     noise_smoothing: Annotated[float, Field(ge=0, le=50)] = 0.0
     round: Annotated[int, Field(ge=0, le=1_000)] = 0
     controller: ArrayMap | None = None
+    frames: bool = False  # the batch also carries every step's camera image (end-to-end)
 
 
 class ImageJob(Message):
@@ -152,7 +156,8 @@ class NoJob(Message):
 
 
 class TrajectoryBatch(Message):
-    """The samples of one job. X: [N, T, dX], U: [N, T, dU], O: [N, T, dO], costs: [N, T]."""
+    """The samples of one job. X: [N, T, dX], U: [N, T, dU], O: [N, T, dO], costs: [N, T];
+    frames: [N, T, H, W, 3] uint8, the camera image of each step, where the job asked."""
 
     kind: Literal["batch"] = "batch"
     job_id: JobId
@@ -165,6 +170,7 @@ class TrajectoryBatch(Message):
     success: WireArray
     rollout_s: Annotated[float, Field(ge=0, allow_inf_nan=False)] = 0.0
     env_steps: Count = 0
+    frames: WireArray | None = None
 
 
 class JobRelease(Message):

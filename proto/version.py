@@ -6,4 +6,5 @@
 #    and ImageBatch (pre-training images rendered by the workers)
 # 6: no body names its worker (the key does: pigps/<run>/<endpoint>/<worker_id>); the
 #    learner's replies and publications are Signed envelopes
-PROTOCOL_VERSION = 6
+# 7: RunInfo.vision_training, RolloutJob.frames and TrajectoryBatch.frames (end-to-end)
+PROTOCOL_VERSION = 7

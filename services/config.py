@@ -6,7 +6,7 @@ import json
 import textwrap
 import tomllib
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import yaml
 from pydantic import (
@@ -24,6 +24,9 @@ from pigps.tasks.options import PointMassOptions
 from pigps.tasks.registry import TaskDefinition, preset, read_options, task_definition
 from proto.keys import check_name
 from proto.settings import DEFAULT_ENDPOINT, ZenohSettings
+
+if TYPE_CHECKING:  # torch is imported where a policy is made, not with the config
+    from pigps.policy import GlobalPolicy
 
 
 class ServiceConfig(BaseModel):
@@ -167,9 +170,47 @@ class RunConfig(BaseModel):
             data = {**data, "task_options": read_options(task, data.get("task_options", {}))}
         return data
 
+    @model_validator(mode="after")
+    def _end_to_end_sees_features(self) -> RunConfig:
+        if self.algorithm.policy.vision_training == "frozen":
+            return self
+        options = self.task_options
+        if getattr(options, "observation", "state") != "vision":
+            raise ValueError(
+                "algorithm.policy.vision_training=end-to-end trains a camera policy's vision "
+                "layers: it needs task_options.observation=vision"
+            )
+        # The pose and the hand's points relative to the grasp come through the pose head,
+        # which the fit does not train: only the feature points can follow the layers.
+        if getattr(options, "camera_input", "features") != "features" or getattr(
+            options, "relative_points", False
+        ):
+            raise ValueError(
+                "end-to-end vision training needs task_options.camera_input=features and "
+                "relative_points=false: the policy must see the feature points alone"
+            )
+        return self
+
     def task_definition(self) -> TaskDefinition:
         """The run's task as the algorithm sees it: spec, fixed instances, controllers."""
         return task_definition(self.task, self.task_options, self.algorithm.initial_variance)
+
+    def end_to_end(self) -> bool:
+        """Whether the global policy trains its own vision layers."""
+        return self.algorithm.policy.vision_training == "end-to-end"
+
+    def new_policy(self) -> GlobalPolicy:
+        """An untrained global policy of this run's shape, with vision layers of its own
+        where they are trained end-to-end (what its checkpoints' policy arrays load into)."""
+        from pigps.policy import GlobalPolicy
+        from pigps.vision import FeatureNet
+
+        spec = self.task_definition().spec
+        pc = self.algorithm.policy
+        policy = GlobalPolicy.for_task(spec, pc.hidden, pc.time_input)
+        if self.end_to_end():
+            policy.attach_vision(FeatureNet(), bool(self.task_options.first_image))
+        return policy
 
 
 def _set_path(tree: dict[str, Any], dotted: str, value: Any) -> None:

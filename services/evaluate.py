@@ -44,10 +44,7 @@ def run_config(run_dir: Path) -> RunConfig:
 def load_policy(run_dir: Path, iteration: int | None = None) -> tuple[RunConfig, GlobalPolicy]:
     """The run's config and the global policy of a checkpoint (default: the latest)."""
     config = run_config(run_dir)
-
-    spec = config.task_definition().spec
-    pc = config.algorithm.policy
-    policy = GlobalPolicy.for_task(spec, pc.hidden, pc.time_input)
+    policy = config.new_policy()
     policy.load_arrays(read_arrays(checkpoint_path(run_dir, iteration), "policy/"))
     return config, policy
 
@@ -104,12 +101,17 @@ def demonstrated_poses(run_dir: Path, iteration: int | None = None) -> np.ndarra
     return np.atleast_2d(arrays[""])
 
 
-def run_simulator(run_dir: Path, config: RunConfig):
-    """The run's simulator; a camera run's observes through its pre-trained vision layers."""
+def run_simulator(run_dir: Path, config: RunConfig, policy: GlobalPolicy | None = None):
+    """The run's simulator; a camera run's observes through its pre-trained vision layers,
+    or through `policy`'s own where it trained them (end-to-end)."""
+    from workers.jobs import see_policy_vision
     from workers.tasks import make_simulator
 
     vision = load_vision_weights(run_dir)
-    return make_simulator(config.task, config.task_options, vision[0] if vision else None)
+    sim = make_simulator(config.task, config.task_options, vision[0] if vision else None)
+    if policy is not None:
+        see_policy_vision(sim, policy)
+    return sim
 
 
 def evaluate(
@@ -134,7 +136,7 @@ def evaluate(
     if scenes not in SCENES:
         raise ValueError(f"unknown scenes {scenes!r}; known: {', '.join(SCENES)}")
     config, policy = load_policy(run_dir, iteration)
-    sim = run_simulator(run_dir, config)
+    sim = run_simulator(run_dir, config, policy)
     if scenes != "as-trained":
         if getattr(sim, "eyes", None) is None:
             raise ValueError(f"--scenes {scenes}: {run_dir} is not a camera run")
@@ -190,7 +192,7 @@ def replay(
     from workers.render import render_rollout
 
     config, policy = load_policy(run_dir, iteration)
-    sim = run_simulator(run_dir, config)
+    sim = run_simulator(run_dir, config, policy)
     if not hasattr(sim, "model"):
         raise ValueError(f"task {config.task} has no MuJoCo scene to render")
     pose = sim.nominal if pose is None else np.asarray(pose, dtype=np.float64)

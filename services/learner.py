@@ -18,9 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pigps.driver import execute
 from pigps.mdgps import MDGPS, RESUME_ONLY, IterationReport, RolloutRequest
-from pigps.policy import FitInterrupted, GlobalPolicy, one_torch_thread, warm_up_optimiser
+from pigps.policy import FitInterrupted, one_torch_thread, warm_up_optimiser
 from pigps.samples import SampleBatch
 from proto.arrays import pack_arrays
 from proto.codec import DecodeError, Limits, decode
@@ -65,6 +64,7 @@ from services.logs import RejectionLog
 from services.provenance import record_environment
 from services.ratelimit import RateLimiter
 from services.tensorboard import TensorBoardScalars
+from workers.jobs import execute_job
 from workers.tasks import make_simulator, physics_of
 from workers.wire import job_from_request, request_from_job
 
@@ -164,6 +164,11 @@ class Learner:
         self.signer = signer or run_signer(run_dir, config.run_id)
         self.vision_digest, self._vision_bytes = self._load_vision(config, run_dir)
         self.algo = MDGPS(alg, task.spec, instances, controllers)
+        if config.end_to_end():  # the pre-trained layers, from now on the policy's own
+            from workers.eyes import load_vision
+
+            net, _ = load_vision(load_vision_weights(run_dir)[0])
+            self.algo.policy.attach_vision(net, bool(config.task_options.first_image))
         self._start = (instances, controllers)  # what a redone first iteration starts from
         self.failed_fits = 0  # fits that raised in a row (`_redo_iteration`)
         self._optimiser_warm = False  # `warm_up_optimiser` ran (at the first idle moment)
@@ -321,7 +326,9 @@ class Learner:
                     self._stale_jobs.discard(jid)
 
     def _job(self, r: RolloutRequest) -> RolloutJob:
-        return job_from_request(r, self.config.run_id, job_id(r.iteration, r.instance, r.round))
+        job = job_from_request(r, self.config.run_id, job_id(r.iteration, r.instance, r.round))
+        # End-to-end, the fit needs every step's image: what a rollout job brings back.
+        return job.model_copy(update={"frames": True}) if self.config.end_to_end() else job
 
     # -- request handling (any thread) ---------------------------------------------
     def handle(self, endpoint: str, payload: bytes, sender: str | None = None) -> bytes:
@@ -387,6 +394,7 @@ class Learner:
             hidden=list(self.config.algorithm.policy.hidden),
             time_input=self.config.algorithm.policy.time_input,
             vision_digest=self.vision_digest,
+            vision_training=self.config.algorithm.policy.vision_training,
         )
 
     def _next_job(self, worker: str) -> bytes:
@@ -488,6 +496,14 @@ class Learner:
             arrays = batch_arrays(
                 msg, job.n_samples, self.spec.T, self.spec.dX, self.spec.dU, self.spec.dO
             )
+            if job.frames:
+                o = self.config.task_options
+                if msg.frames is None:
+                    raise ValueError("the job asked for the camera images")
+                shape = (job.n_samples, self.spec.T, o.camera_height, o.camera_width, 3)
+                arrays["frames"] = msg.frames.numpy(shape, "uint8")
+            elif msg.frames is not None:
+                raise ValueError("images the job did not ask for")
         except ValueError as exc:
             return None, f"bad_arrays: {exc}"
         absurd = implausible(arrays)
@@ -771,12 +787,12 @@ class Learner:
                 options = options.model_copy(update={"step_delay_s": 0.0})
             vision = load_vision_weights(self.run_dir) if self.vision_digest else None
             self._referee = make_simulator(self.config.task, options, vision and vision[0])
-        pol = self.config.algorithm.policy
-        policy = GlobalPolicy.for_task(self._referee.spec, pol.hidden, pol.time_input)
+        policy = self.config.new_policy()
         job = self._jobs[jid]
         policy.load_arrays(self.algo.policy_of(job.policy_version).to_arrays())
+        request = request_from_job(job, self._referee.spec)
         with one_torch_thread():  # as workers run it, whatever service.fit_threads says
-            batch = execute(self._referee, request_from_job(job, self._referee.spec), policy)
+            batch = execute_job(self._referee, request, policy, job.frames)
         return batch.to_arrays()
 
     def _quarantine(self, worker: str, jid: str) -> None:

@@ -275,7 +275,8 @@ class ArmTask(ABC):
             self.outcome(d, bool(c), bool(s))
             for d, c, s in zip(datas, touched, success, strict=True)
         ]
-        return SampleBatch(X=X, U=U, O=O, costs=costs, success=success)
+        frames = self.eyes.take_frames() if self.eyes is not None else None
+        return SampleBatch(X=X, U=U, O=O, costs=costs, success=success, frames=frames)
 
     def _first_image_errors(self, true_points: np.ndarray | None) -> np.ndarray | None:
         """Per sample, the mean distance (metres) of the object's three points as the pose

@@ -9,10 +9,14 @@ pose that the pose head reads from each sample's first image follows x (where th
 state-based observation has the true pose); with "pose" o = [x, that pose].
 With the task option `relative_points` the hand's points relative to the grasp follow,
 the grasp placed where the pose head predicts the object from the first image.
+
+Where the vision layers are trained end-to-end, the eyes see through the policy's own
+(`see_through`) and keep each step's images for the learner (`keep_frames`).
 """
 
 from __future__ import annotations
 
+import copy
 import time
 from dataclasses import dataclass, field
 
@@ -66,6 +70,10 @@ class Eyes:
         self.task = task
         # The batched CNN on CUDA when present, in the run's precision (bfloat16 where native).
         self.net = net.to(default_device()).freeze(precision)
+        self.precision = precision
+        self.net_digest = ""  # that of the policy's layers `see_through` installed
+        self.keep_frames = False  # keep every image of a rollout (`take_frames`)
+        self._frames: list[np.ndarray] = []
         self.head = head
         self.first_image = first_image
         self.camera_input = camera_input
@@ -81,6 +89,8 @@ class Eyes:
         """The current image's feature points of each sample: [N, 64] float32."""
         start = time.perf_counter()
         frames = self.camera.frames(datas)
+        if self.keep_frames:
+            self._frames.append(frames)
         rendered = time.perf_counter()
         f = features(self.net, frames)
         self.timing.render_s += rendered - start
@@ -92,6 +102,8 @@ class Eyes:
         """X: [N, dX] -> O: [N, dO] at time step t (t = 0 starts a rollout). Observing only
         the estimated pose, the camera looks at the first step alone."""
         sees_features = self.camera_input != "pose"
+        if t == 0:
+            self._frames = []
         if t == 0 or sees_features:
             f = self.features(datas).astype(np.float64)
         if t == 0:
@@ -113,6 +125,23 @@ class Eyes:
         if self.task.relative_points:
             O.append(X[:, HAND_POINTS] - self._target)
         return np.concatenate(O, axis=1)
+
+    def take_frames(self) -> np.ndarray | None:
+        """The images kept during the last rollout: [N, T, H, W, 3] uint8; None unless
+        `keep_frames` (and then it starts afresh)."""
+        if not self.keep_frames:
+            return None
+        if self.camera_input == "pose":
+            raise ValueError("an eye that sees only the first image keeps no image per step")
+        frames, self._frames = np.stack(self._frames, axis=1), []
+        return frames
+
+    def see_through(self, net: FeatureNet) -> None:
+        """Observe with (a frozen copy of) `net`, the policy's own layers, from now on."""
+        digest = net.digest()
+        if digest != self.net_digest:
+            self.net = copy.deepcopy(net).to(default_device()).freeze(self.precision)
+            self.net_digest = digest
 
     def predicted_points(self, feature_points: np.ndarray) -> np.ndarray:
         """The pose head's object and hand points: [N, 64] -> [N, 18] (metres); NaN

@@ -14,7 +14,6 @@ import time
 from collections.abc import Mapping
 from dataclasses import dataclass
 
-from pigps.driver import execute
 from pigps.interfaces import Simulator, WorkerLink
 from pigps.policy import GlobalPolicy
 from pigps.tasks.registry import read_options
@@ -38,6 +37,7 @@ from proto.messages import (
     WorkerHello,
 )
 from proto.signing import Verifier
+from workers.jobs import execute_job
 from workers.tasks import make_simulator
 from workers.wire import request_from_job
 
@@ -252,6 +252,15 @@ class Worker:
                 f"!= this worker's {(spec.T, spec.dX, spec.dU, spec.dO)}"
             )
         self.policy = GlobalPolicy.for_task(spec, info.hidden, info.time_input)
+        if info.vision_training == "end-to-end":
+            eyes = getattr(self.sim, "eyes", None)
+            if eyes is None:
+                raise RuntimeError(
+                    f"run {self.run_id} trains vision layers of a task without a camera"
+                )
+            from pigps.vision import FeatureNet
+
+            self.policy.attach_vision(FeatureNet(), eyes.first_image)
         log.info("%s serving run %s (task %s)", self.worker_id, self.run_id, info.task)
         return info
 
@@ -333,7 +342,7 @@ class Worker:
             self._give_back(job, f"refused: {exc}", stop)
             return
         start = time.perf_counter()
-        batch = execute(self.sim, request, self.policy)
+        batch = execute_job(self.sim, request, self.policy, job.frames)
         elapsed = time.perf_counter() - start
         steps = batch.n * self.sim.spec.T
         message = TrajectoryBatch(

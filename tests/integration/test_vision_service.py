@@ -6,6 +6,7 @@ door where the untrained one does not."""
 from __future__ import annotations
 
 import copy
+import shutil
 
 import numpy as np
 import pytest
@@ -14,11 +15,18 @@ from PIL import Image
 from pigps.driver import evaluate_policy
 from proto.arrays import WireArray
 from proto.codec import DecodeError, Limits, decode, encode
-from proto.messages import ErrorReply, TrajectoryBatch, VisionRequest
+from proto.messages import (
+    Ack,
+    ErrorReply,
+    JobRequest,
+    RolloutJob,
+    TrajectoryBatch,
+    VisionRequest,
+)
 from proto.settings import ZenohSettings
-from services.checkpoint import load_vision_weights
+from services.checkpoint import DEMOS, VISION, load_vision_weights
 from services.config import resolve_config
-from services.evaluate import evaluate, replay, run_simulator
+from services.evaluate import evaluate, load_policy, replay, run_simulator
 from services.learner import Learner
 from services.pretrain import pretrain_run
 from tests.conftest import ask
@@ -113,3 +121,84 @@ def test_a_trajectory_carrying_images_is_refused_by_the_size_limit(camera_run):
     assert len(payload) > 8 * 2**20  # a door job of 2 samples: 12 MB of pixels
     with pytest.raises(DecodeError, match="oversized"):
         decode(payload, (TrajectoryBatch,), config.run_id, Limits(max_message_bytes=8 * 2**20))
+
+
+def test_end_to_end_vision_layers_train_with_the_policy_and_travel_with_it(
+    camera_run, endpoint, tmp_path
+):
+    """algorithm.policy.vision_training=end-to-end: the jobs bring back every step's
+    image, the fit trains the pre-trained layers with the network, the workers see
+    through the policy's layers from the next iteration on, and evaluation does too."""
+    config, camera_dir = camera_run
+    run_dir = tmp_path / "e2e"
+    (run_dir / "pretrain").mkdir(parents=True)
+    shutil.copy(camera_dir / DEMOS, run_dir / DEMOS)
+    shutil.copy(camera_dir / VISION, run_dir / VISION)
+    e2e = config.model_copy(
+        update={
+            "algorithm": config.algorithm.model_copy(
+                update={
+                    "policy": config.algorithm.policy.model_copy(
+                        update={
+                            "vision_training": "end-to-end",
+                            "vision_steps": 6,
+                            "vision_batch_size": 4,
+                        }
+                    )
+                }
+            )
+        }
+    )
+    learner = Learner(e2e, run_dir)
+    pretrained = learner.algo.policy.vision.digest()
+    assert pretrained == learner.vision_digest
+    stats = train_over_zenoh(
+        learner, ZenohSettings(listen=[endpoint]), ZenohSettings(connect=[endpoint])
+    )
+    assert learner.algo.done and learner.rejected == {} and all(s.jobs > 0 for s in stats)
+    assert all(r.vision_fit_steps == 6 for r in learner.reports)
+    trained = learner.algo.policy.vision.digest()
+    assert trained != pretrained  # the fit moved the layers
+    # The checkpoint's policy carries its own layers; evaluation sees through them.
+    config_back, policy = load_policy(run_dir)
+    assert config_back.end_to_end() and policy.vision.digest() == trained
+    sim = run_simulator(run_dir, config_back, policy)
+    assert sim.eyes.net_digest == trained
+    result = evaluate(run_dir, 0, demonstrated=True)
+    assert result["poses"] == 2
+    # A batch of an end-to-end job without its images is refused before it counts.
+    fresh = tmp_path / "fresh"
+    shutil.copytree(run_dir, fresh, ignore=shutil.ignore_patterns("checkpoints", "*.csv"))
+    learner = Learner(e2e, fresh)
+    job = ask(learner, "jobs", JobRequest(run_id=e2e.run_id), (RolloutJob,))
+    assert job.frames
+    n, T, s = job.n_samples, learner.spec.T, learner.spec
+    arrays = {
+        "X": np.zeros((n, T, s.dX)),
+        "U": np.zeros((n, T, s.dU)),
+        "O": np.zeros((n, T, s.dO)),
+        "costs": np.zeros((n, T)),
+        "success": np.zeros(n, bool),
+    }
+    fields = dict(run_id=e2e.run_id, job_id=job.job_id, iteration=0, instance=job.instance)
+    batch = TrajectoryBatch(**fields, **{k: WireArray.of(v) for k, v in arrays.items()})
+    ack = ask(learner, "results", batch, (Ack,))
+    assert ack.status == "rejected" and "asked for the camera images" in ack.reason
+    small = WireArray.of(np.zeros((n, T, 32, 40, 3), np.uint8))  # not the camera's size
+    ack = ask(learner, "results", batch.model_copy(update={"frames": small}), (Ack,))
+    assert ack.status == "rejected" and "shape" in ack.reason
+
+
+def test_end_to_end_training_needs_the_feature_points(camera_run):
+    config, _ = camera_run
+    with pytest.raises(ValueError, match="camera_input=features"):
+        resolve_config(
+            overrides=[
+                *CAMERA_RUN[:1],
+                "task_options.camera_input=pose",
+                "algorithm.policy.vision_training=end-to-end",
+            ],
+            task="door",
+        )
+    with pytest.raises(ValueError, match="observation=vision"):
+        resolve_config(overrides=["algorithm.policy.vision_training=end-to-end"], task="door")
