@@ -1,5 +1,7 @@
 """The MDGPS state machine, driven in process on the point mass."""
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -8,7 +10,8 @@ from pigps.config import AlgorithmConfig, PolicyConfig
 from pigps.driver import execute, train_in_process
 from pigps.lingauss import LinearGaussianController
 from pigps.mdgps import MDGPS
-from pigps.tasks.pointmass import PointMass
+from pigps.samples import SampleBatch
+from pigps.tasks.pointmass import PointMass, PointMassConfig
 
 SIM = PointMass()
 GOAL = SIM.spec.instances.center
@@ -410,3 +413,79 @@ def test_stale_sampling_waits_for_a_global_iteration_and_needs_one_round():
     assert algo.plan_ahead() is None  # the next iteration samples local controllers
     with pytest.raises(ValueError, match="pi2_rounds 1"):
         AlgorithmConfig(stale_sampling=True, pi2_rounds=2)
+
+
+class _SeenPointMass:
+    """The point mass through a drawn camera: each step's image a white square as far
+    along the width as the mass is along x, o = [the policy's own layers' feature points
+    of that image, the point mass's o]; the batch keeps the images (end-to-end)."""
+
+    def __init__(self, vision):
+        self.inner = PointMass(PointMassConfig(T=6))
+        self.spec = replace(self.inner.spec, dO=64 + self.inner.spec.dO)
+        self.vision = vision  # () -> the policy's FeatureNet, as it is now
+
+    def rollout(self, params, actor, noise):
+        from pigps.vision import features
+
+        seen, images = [], []
+
+        def seeing(t, x, o, eps):
+            frames = np.zeros((len(x), 64, 64, 3), np.uint8)
+            for frame, pos in zip(frames, np.clip(x[:, 0], -1, 1), strict=True):
+                col = int((pos + 1) / 2 * 52)
+                frame[26:38, col : col + 12] = 255
+            o = np.concatenate([features(self.vision(), frames), o], axis=1)
+            seen.append(o)
+            images.append(frames)
+            return actor(t, x, o, eps)
+
+        b = self.inner.rollout(params, seeing, noise)
+        O, frames = np.stack(seen, axis=1), np.stack(images, axis=1)
+        return SampleBatch(b.X, b.U, O, b.costs, b.success, frames=frames)
+
+
+def _seeing_algo(**overrides) -> tuple[MDGPS, _SeenPointMass]:
+    from pigps.vision import FeatureNet
+
+    policy = PolicyConfig(steps=10, vision_training="end-to-end", vision_steps=3)
+    base = dict(n_samples=3, init_iterations=1, iterations=2, instances_per_iteration=2)
+    cfg = AlgorithmConfig(**{**base, "policy": policy, **overrides})
+    holder: list[MDGPS] = []
+    sim = _SeenPointMass(lambda: holder[0].policy.vision)
+    goal = sim.spec.instances.center
+    controller = sim.inner.initial_controller(1.0)
+    algo = MDGPS(cfg, sim.spec, np.stack([goal, goal + 0.1]), [controller] * 2)
+    algo.policy.attach_vision(FeatureNet(seed=1), first_image=False)
+    holder.append(algo)
+    return algo, sim
+
+
+def test_end_to_end_fits_train_the_layers_on_the_images_and_resume_from_a_checkpoint():
+    algo, sim = _seeing_algo(replay_iterations=1)
+    start = algo.policy.vision.digest()
+    reports = train_in_process(algo, sim)
+    assert algo.done and algo.policy.vision.digest() != start
+    assert len(reports) == 2 and all(r.vision_fit_steps == 3 for r in reports)
+
+    algo, sim = _seeing_algo(replay_iterations=1)
+    for r in algo.plan():
+        algo.submit(r.instance, execute(sim, r, algo.policy))
+    algo.finish_iteration()
+    state = algo.state_arrays()
+    assert state["replay/0/0/frames"].shape == (3 * 6, 64, 64, 3)
+    resumed, resumed_sim = _seeing_algo(replay_iterations=1)
+    resumed.load_state_arrays(state)
+    assert resumed.policy.vision.digest() == algo.policy.vision.digest()
+    a, b = train_in_process(algo, sim), train_in_process(resumed, resumed_sim)
+    assert [r.vision_fit_loss for r in a] == [r.vision_fit_loss for r in b]
+    assert resumed.policy.vision.digest() == algo.policy.vision.digest()
+
+
+def test_an_end_to_end_fit_needs_every_rows_image():
+    algo, sim = _seeing_algo()
+    for r in algo.plan():
+        b = execute(sim, r, algo.policy)
+        algo.submit(r.instance, replace(b, frames=None))
+    with pytest.raises(ValueError, match="image of every row"):
+        algo.finish_iteration()

@@ -153,3 +153,79 @@ def test_patience_zero_is_the_plain_fit():
     a.fit(O, targets, precision, weights, **args)
     b.fit(O, targets, precision, weights, patience=0, **args)
     np.testing.assert_array_equal(a.mean_actions(O), b.mean_actions(O))
+
+
+def _squares(xs: np.ndarray, size: int = 64) -> np.ndarray:
+    """One image per x in [-1, 1]: a white 12-pixel square that far along the width."""
+    frames = np.zeros((len(xs), size, size, 3), np.uint8)
+    for frame, x in zip(frames, xs, strict=True):
+        col = int((x + 1) / 2 * (size - 12))
+        frame[26:38, col : col + 12] = 255
+    return frames
+
+
+def _seeing_policy(first_image: bool = True) -> GlobalPolicy:
+    from pigps.vision import FeatureNet
+
+    policy = GlobalPolicy(64 * (2 if first_image else 1) + 2, 1, (32,), 1.0, seed=0, horizon=4)
+    policy.attach_vision(FeatureNet(seed=3), first_image)
+    return policy
+
+
+def test_attached_vision_layers_travel_in_the_arrays_and_copies():
+    policy = _seeing_policy()
+    arrays = policy.to_arrays()
+    assert "vision.first.weight" in arrays and "vision.log_temperature" in arrays
+    twin = policy.copy()
+    assert twin.vision is not policy.vision and twin.vision.digest() == policy.vision.digest()
+    plain = GlobalPolicy(policy.dO, 1, (32,), 1.0, seed=0, horizon=4)
+    with pytest.raises(ValueError, match="unexpected"):
+        plain.load_arrays(arrays)  # a frozen-vision worker refuses an end-to-end policy
+    with pytest.raises(ValueError, match="missing"):
+        twin.load_arrays(plain.to_arrays())
+    with pytest.raises(ValueError, match="no 128 feature columns"):
+        GlobalPolicy(100, 1, (8,), 1.0, seed=0).attach_vision(policy.vision, True)
+
+
+def test_fit_vision_trains_the_layers_and_the_network_toward_the_targets():
+    """Two episodes of four steps; the target is where the square is. After a short fit
+    of the network alone, the end-to-end steps move the layers and bring the objective
+    (the features recomputed by the layers as they are then) lower."""
+    T = 4
+    xs = np.array([-0.8, -0.3, 0.2, 0.7, 0.9, 0.4, -0.1, -0.6])
+    frames = _squares(xs)
+    policy = _seeing_policy()
+    O = policy.with_vision_columns(np.zeros((8, policy.dO)), frames, T)
+    # The first image's columns are those of each episode's first row.
+    np.testing.assert_array_equal(O[:4, 64:128], np.repeat(O[:1, :64], 4, axis=0))
+    np.testing.assert_array_equal(O[4:, 64:128], np.repeat(O[4:5, :64], 4, axis=0))
+    targets, precision, weights = xs[:, None], np.ones((8, 1, 1)), np.ones(8)
+    t = np.arange(8) % T
+    policy.fit(O, targets, precision, weights, t=t, lr=1e-3, steps=5, batch_size=8, seed=0)
+
+    def objective() -> float:
+        now = policy.with_vision_columns(O, frames, T)
+        return float(np.mean((policy.mean_actions(now, t) - targets) ** 2))
+
+    before, digest = objective(), policy.vision.digest()
+    report = policy.fit_vision(
+        frames, O, targets, precision, weights, T=T, lr=1e-3, steps=20, batch_size=4, seed=0
+    )
+    assert report.steps == 20 and policy.vision.digest() != digest
+    assert objective() < 0.8 * before
+
+
+def test_fit_vision_refuses_what_it_cannot_train_on():
+    policy = _seeing_policy(first_image=False)
+    frames, O = _squares(np.zeros(4)), np.zeros((4, policy.dO))
+    args = (np.zeros((4, 1)), np.ones((4, 1, 1)), np.ones(4))
+    kw = dict(T=4, lr=1e-3, steps=1, batch_size=2, seed=0)
+    with pytest.raises(ValueError, match="after fit"):
+        policy.fit_vision(frames, O, *args, **kw)
+    policy.fit(O, *args, t=np.arange(4), lr=1e-3, steps=1, batch_size=2, seed=0)
+    with pytest.raises(ValueError, match="frames"):
+        policy.fit_vision(frames[:3], O, *args, **kw)
+    with pytest.raises(ValueError, match="episodes of 3"):
+        policy.fit_vision(frames, O, *args, **{**kw, "T": 3})
+    with pytest.raises(ValueError, match="attach_vision"):
+        GlobalPolicy(66, 1, (8,), 1.0, seed=0).fit_vision(frames, O, *args, **kw)
