@@ -187,18 +187,3 @@ def test_end_to_end_vision_layers_train_with_the_policy_and_travel_with_it(
     small = WireArray.of(np.zeros((n, T, 32, 40, 3), np.uint8))  # not the camera's size
     ack = ask(learner, "results", batch.model_copy(update={"frames": small}), (Ack,))
     assert ack.status == "rejected" and "shape" in ack.reason
-
-
-def test_end_to_end_training_needs_the_feature_points(camera_run):
-    config, _ = camera_run
-    with pytest.raises(ValueError, match="camera_input=features"):
-        resolve_config(
-            overrides=[
-                *CAMERA_RUN[:1],
-                "task_options.camera_input=pose",
-                "algorithm.policy.vision_training=end-to-end",
-            ],
-            task="door",
-        )
-    with pytest.raises(ValueError, match="observation=vision"):
-        resolve_config(overrides=["algorithm.policy.vision_training=end-to-end"], task="door")

@@ -60,3 +60,23 @@ def test_pigps_config_prints_the_preset_described_and_it_loads_back(task, tmp_pa
         if (" = " in line and not line.startswith("# ")) or line.endswith("(unset)")
     }
     assert set(AlgorithmConfig.model_fields) - {"policy"} <= described  # every one listed
+
+
+def test_end_to_end_vision_training_needs_a_camera_policy_on_feature_points_alone():
+    camera = ["task=door", "task_options.observation=vision"]
+    e2e = "algorithm.policy.vision_training=end-to-end"
+    config = load_config(overrides=[*camera, "task_options.camera_input=features", e2e])
+    assert config.end_to_end()
+    policy = config.new_policy()
+    assert policy.vision is not None and policy.vision_first_image
+    assert load_config(overrides=[*camera]).new_policy().vision is None
+    for wrong, why in [
+        (["task=door"], "observation=vision"),
+        ([*camera, "task_options.camera_input=pose"], "camera_input=features"),
+        (
+            [*camera, "task_options.camera_input=features", "task_options.relative_points=true"],
+            "relative_points=false",
+        ),
+    ]:
+        with pytest.raises(ValidationError, match=why):
+            load_config(overrides=[*wrong, e2e])
