@@ -33,6 +33,15 @@ class PolicyConfig(_Strict):
         False,
         description="The network also sees the phase of the episode (pigps.policy.GlobalPolicy).",
     )
+    min_obs_std: float = Field(
+        1e-3,
+        gt=0,
+        description=(
+            "Floor of each observation column's standard deviation in the normalisation "
+            "(frozen at the first fit): a column that barely varied then is scaled by at "
+            "most 1/min_obs_std."
+        ),
+    )
     vision_training: Literal["frozen", "end-to-end"] = Field(
         "frozen",
         description=(

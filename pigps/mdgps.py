@@ -527,6 +527,7 @@ class MDGPS:
             seed=derive_seed(cfg.seed, _FIT_STREAM, self.iteration),
             should_stop=should_stop,
             patience=cfg.policy.patience,
+            min_obs_std=cfg.policy.min_obs_std,
         )
         if frames is None or cfg.policy.vision_steps == 0:
             return fit, None

@@ -15,7 +15,7 @@ from pigps.vision import FEATURE_MAPS, FeatureNet, features, to_tensor
 
 _NET_PREFIX = "net."
 _VISION_PREFIX = "vision."  # an end-to-end policy's own vision layers
-_MIN_OBS_STD = 1e-3
+MIN_OBS_STD = 1e-3  # the default floor of the normalisation's standard deviations
 _STOP_CHECK_STEPS = 50  # how often a fit asks whether to stop
 _MIN_IMPROVEMENT = 1e-3  # a held-out score this much below the best counts as progress
 
@@ -196,6 +196,7 @@ class GlobalPolicy:
         seed: int,
         should_stop: Callable[[], bool] | None = None,
         patience: int = 0,
+        min_obs_std: float = MIN_OBS_STD,
     ) -> FitReport:
         """Minimise mean_m w_m (mu_m - f(o_m))^T Lambda_m (mu_m - f(o_m)) with Adam.
 
@@ -203,7 +204,8 @@ class GlobalPolicy:
         t: [M] the time step of each row (needed only with a horizon).
         The precisions are rescaled to unit mean trace per dimension so the learning
         rate means the same whatever the local covariances' magnitude. The observation
-        normalisation is frozen at the first call. `should_stop` is asked every
+        normalisation is frozen at the first call, each column's standard deviation
+        floored at `min_obs_std`. `should_stop` is asked every
         50 steps; when it says so the fit raises FitInterrupted.
 
         With `patience` > 0 a random tenth of the rows is held out and scored every 50
@@ -214,7 +216,7 @@ class GlobalPolicy:
         y, lam, w = self._objective_tensors(O, targets, precision, weights)
         if not self.normaliser_fitted:
             self.obs_mean = O.mean(axis=0)
-            self.obs_scale = 1.0 / np.maximum(O.std(axis=0), _MIN_OBS_STD)
+            self.obs_scale = 1.0 / np.maximum(O.std(axis=0), min_obs_std)
             self.normaliser_fitted = True
         if t is not None and np.shape(t) != (M,):
             raise ValueError(f"fit: t must be [M] = [{M}], got {np.shape(t)}")

@@ -229,3 +229,14 @@ def test_fit_vision_refuses_what_it_cannot_train_on():
         policy.fit_vision(frames, O, *args, **{**kw, "T": 3})
     with pytest.raises(ValueError, match="attach_vision"):
         GlobalPolicy(66, 1, (8,), 1.0, seed=0).fit_vision(frames, O, *args, **kw)
+
+
+def test_the_normalisation_floors_each_columns_deviation_at_min_obs_std():
+    rng = np.random.default_rng(0)
+    O = np.stack([rng.normal(size=40), 1e-4 * rng.normal(size=40)], axis=1)
+    args = (np.zeros((40, 1)), np.ones((40, 1, 1)), np.ones(40))
+    for floor in (1e-3, 0.05):
+        policy = GlobalPolicy(2, 1, (4,), 1.0, seed=0)
+        policy.fit(O, *args, lr=1e-3, steps=1, batch_size=8, seed=0, min_obs_std=floor)
+        assert policy.obs_scale[1] == pytest.approx(1 / floor)
+        assert policy.obs_scale[0] == pytest.approx(1 / O[:, 0].std())
