@@ -21,6 +21,7 @@ import numpy as np
 from pigps.mdgps import MDGPS, RESUME_ONLY, IterationReport, RolloutRequest
 from pigps.policy import FitInterrupted, one_torch_thread, warm_up_optimiser
 from pigps.samples import SampleBatch
+from pigps.vision import features
 from proto.arrays import pack_arrays
 from proto.codec import DecodeError, Limits, decode
 from proto.keys import WORKER_ENDPOINTS
@@ -74,6 +75,12 @@ log = logging.getLogger("pigps.learner")
 # Magnitudes no simulated state, action, observation or cost reaches: finite values past
 # them are refused (1e200 actions once passed every check and killed the fit).
 PLAUSIBLE = {"X": 1e9, "U": 1e9, "O": 1e9, "costs": 1e12}
+
+
+# End-to-end batches: images whose feature points the learner recomputes, and how far
+# (image coordinates in [-1, 1]) a worker's may be: bfloat16 layers are within 0.1 pixel.
+SPOT_CHECKED_IMAGES = 4
+FEATURE_TOLERANCE = 0.01
 
 
 def implausible(arrays: dict[str, np.ndarray]) -> list[str]:
@@ -191,6 +198,7 @@ class Learner:
         # Per job, the batches the physics check refused: job id -> [(worker, arrays)].
         self._refused: dict[str, list[tuple[str, dict[str, np.ndarray]]]] = {}
         self._referee = None  # the learner's own simulator, made at the first dispute
+        self._spot_rows = np.random.default_rng()  # unseeded: no worker may predict them
         self.reports: list[IterationReport] = []
         self._scalars = TensorBoardScalars(run_dir) if config.service.tensorboard else None
         self.samples_total = 0
@@ -512,9 +520,27 @@ class Learner:
         X, U, O, costs, success = (arrays[k] for k in ("X", "U", "O", "costs", "success"))
         params = job.params.numpy().astype(np.float64)
         impossible = self.physics.implausible(params, X, U, costs, success, O)
+        if job.frames and not impossible:
+            impossible = self._unseen(job, arrays)
         if impossible:
             return arrays, f"impossible: {'; '.join(impossible)}"
         return arrays, ""
+
+    def _unseen(self, job: RolloutJob, arrays: dict[str, np.ndarray]) -> list[str]:
+        """End-to-end, the images train the vision layers, so they must be those the
+        policy saw: at a few rows no worker can foresee, the batch's feature points must
+        be what the job's policy's layers see in its images. -> what disagrees, if any."""
+        vision = self.algo.policy_of(job.policy_version).vision
+        assert vision is not None, "an end-to-end policy has its own layers"
+        frames, O = arrays["frames"], arrays["O"]
+        n, T = O.shape[:2]
+        rows = self._spot_rows.integers(0, n * T, SPOT_CHECKED_IMAGES)
+        seen = features(vision, frames.reshape(n * T, *frames.shape[2:])[rows])
+        claimed = O.reshape(n * T, -1)[rows, : seen.shape[1]]
+        off = float(np.abs(seen - claimed).max())
+        if off <= FEATURE_TOLERANCE:
+            return []
+        return [f"feature points {off:.3g} off what the policy's layers see in the images"]
 
     def _refused_again(self, jid: str, worker: str, arrays: dict, why: str) -> None:
         """Note a batch the physics check refused. The same batch from two workers cannot

@@ -32,6 +32,8 @@ from services.pretrain import pretrain_run
 from tests.conftest import ask
 from tests.integration.conftest import train_over_zenoh
 from workers.demos import record_run_demos
+from workers.jobs import execute_job
+from workers.wire import request_from_job
 
 CAMERA_RUN = [
     "task_options.observation=vision",
@@ -187,3 +189,15 @@ def test_end_to_end_vision_layers_train_with_the_policy_and_travel_with_it(
     small = WireArray.of(np.zeros((n, T, 32, 40, 3), np.uint8))  # not the camera's size
     ack = ask(learner, "results", batch.model_copy(update={"frames": small}), (Ack,))
     assert ack.status == "rejected" and "shape" in ack.reason
+    # The job's real rollouts, but other images than the policy saw (mirrored): the
+    # layers would train on a lie. The feature points give it away; the real ones pass.
+    sim = run_simulator(fresh, e2e, learner.algo.policy)
+    policy = learner.algo.policy_of(job.policy_version)
+    real = execute_job(sim, request_from_job(job, sim.spec), policy, frames=True)
+    wire = {k: WireArray.of(v) for k, v in real.to_arrays().items()}
+    mirrored = WireArray.of(np.ascontiguousarray(real.frames[:, :, :, ::-1]))
+    lie = TrajectoryBatch(**fields, **{**wire, "frames": mirrored})
+    ack = ask(learner, "results", lie, (Ack,))
+    assert ack.status == "rejected" and "what the policy's layers see" in ack.reason
+    ack = ask(learner, "results", TrajectoryBatch(**fields, **wire), (Ack,))
+    assert ack.status == "accepted", ack.reason
