@@ -197,7 +197,7 @@ def test_slow_learner_never_gets_a_worker_link_closed(tmp_path, endpoint):
     """A fit far longer than the link lease: the workers keep asking, nobody is dropped."""
     lease_ms = 1000
     config = small_config(
-        "algorithm.policy.steps=6000",  # several seconds per fit on this machine
+        "algorithm.policy.steps=2500",  # 3-4 s per fit on this machine, 3x the lease
         f'learner_zenoh={{"listen": ["{endpoint}"], "lease_ms": {lease_ms}}}',
         f'worker_zenoh={{"connect": ["{endpoint}"], "lease_ms": {lease_ms}}}',
     )
