@@ -12,6 +12,7 @@ from pigps.lingauss import LinearGaussianController
 from pigps.mdgps import MDGPS
 from pigps.samples import SampleBatch
 from pigps.tasks.pointmass import PointMass, PointMassConfig
+from tests.pigps.test_policy import squares
 
 SIM = PointMass()
 GOAL = SIM.spec.instances.center
@@ -431,10 +432,7 @@ class _SeenPointMass:
         seen, images = [], []
 
         def seeing(t, x, o, eps):
-            frames = np.zeros((len(x), 64, 64, 3), np.uint8)
-            for frame, pos in zip(frames, np.clip(x[:, 0], -1, 1), strict=True):
-                col = int((pos + 1) / 2 * 52)
-                frame[26:38, col : col + 12] = 255
+            frames = squares(x[:, 0])
             o = np.concatenate([features(self.vision(), frames), o], axis=1)
             seen.append(o)
             images.append(frames)

@@ -155,10 +155,11 @@ def test_patience_zero_is_the_plain_fit():
     np.testing.assert_array_equal(a.mean_actions(O), b.mean_actions(O))
 
 
-def _squares(xs: np.ndarray, size: int = 64) -> np.ndarray:
-    """One image per x in [-1, 1]: a white 12-pixel square that far along the width."""
+def squares(xs: np.ndarray, size: int = 64) -> np.ndarray:
+    """One image per x in [-1, 1] (clipped): a white 12-pixel square that far along the
+    width."""
     frames = np.zeros((len(xs), size, size, 3), np.uint8)
-    for frame, x in zip(frames, xs, strict=True):
+    for frame, x in zip(frames, np.clip(xs, -1, 1), strict=True):
         col = int((x + 1) / 2 * (size - 12))
         frame[26:38, col : col + 12] = 255
     return frames
@@ -193,7 +194,7 @@ def test_fit_vision_trains_the_layers_and_the_network_toward_the_targets():
     (the features recomputed by the layers as they are then) lower."""
     T = 4
     xs = np.array([-0.8, -0.3, 0.2, 0.7, 0.9, 0.4, -0.1, -0.6])
-    frames = _squares(xs)
+    frames = squares(xs)
     policy = _seeing_policy()
     O = policy.with_vision_columns(np.zeros((8, policy.dO)), frames, T)
     # The first image's columns are those of each episode's first row.
@@ -217,7 +218,7 @@ def test_fit_vision_trains_the_layers_and_the_network_toward_the_targets():
 
 def test_fit_vision_refuses_what_it_cannot_train_on():
     policy = _seeing_policy(first_image=False)
-    frames, O = _squares(np.zeros(4)), np.zeros((4, policy.dO))
+    frames, O = squares(np.zeros(4)), np.zeros((4, policy.dO))
     args = (np.zeros((4, 1)), np.ones((4, 1, 1)), np.ones(4))
     kw = dict(T=4, lr=1e-3, steps=1, batch_size=2, seed=0)
     with pytest.raises(ValueError, match="after fit"):
