@@ -1,20 +1,22 @@
 """Many workers: what the learner sustains, and its lease latency, with 2 to 128 workers.
 
 Run: python -m benchmarks.bench_many_workers [--workers 2,8,32,128] [--jobs-per-worker 6]
-     [--job-s 0.17] [--out runs/many-workers]
+     [--job-s 0.17] [--compare-meshed] [--out runs/many-workers]
 
 Each worker is a real `Worker` with its own Zenoh session (16 to a host process), on
 loopback, serving one iteration of `workers x jobs-per-worker` jobs of 10 samples (at
-least `least-jobs`). The
-simulator is `benchmarks/sleeper_task.py`, installed as a task plugin: the door's
-dimensions (a 10-sample batch is 0.6 MB on the wire), a rollout that sleeps the door's
-per-job time, so the 2 cores are not spent simulating. Measured from the first lease to
-the last accepted batch: jobs/s and trajectories/s, the learner process's CPU time per
-job over that phase (decoding, checks, PI² steps, leases, its Zenoh threads; not the
-fit), its share of one core,
-and each `jobs` request's round trip at the workers (p50, p99). The ideal rate is
-workers / job-s jobs a second. Goal (issue 31): >= 2,000 trajectories/s and lease p99
-<= 10 ms with 128 workers, the cost per job flat. Writes OUT/many_workers.json and .png.
+least `least-jobs`). The simulator is `benchmarks/sleeper_task.py`, installed as a task
+plugin: the door's dimensions (a 10-sample batch is 0.6 MB on the wire), a rollout that
+sleeps the door's per-job time, so the 2 cores are not spent simulating. Measured from
+the first lease until the last batch is PI²-stepped (not only accepted: a learner that
+accepts faster than it steps falls behind): jobs/s and trajectories/s; the CPU time per
+job over that phase of the learner process (decoding, checks, PI² steps, leases, its
+Zenoh threads; not the fit) and of the worker host processes, with their shares of one
+core; how long after the last accepted batch the last PI² step came; and each `jobs`
+request's round trip at the workers (p50, p99). The ideal rate is workers / job-s jobs
+a second. `--compare-meshed` measures each fleet again as Zenoh's defaults had it
+(`MESHED`). Goal (issue 31): >= 2,000 trajectories/s and lease p99 <= 10 ms with 128
+workers, the cost per job flat. Writes OUT/many_workers.json and .png.
 """
 
 from __future__ import annotations
@@ -22,17 +24,21 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import select
 import shutil
+import signal
 import subprocess
 import sys
 import tempfile
 import threading
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
 
 PER_HOST = 16
+HOST_TIMEOUT_S = 20.0  # after the run, for a host's workers to hear 'done' and finish
 HERE = Path(__file__).resolve().parent
 
 
@@ -72,6 +78,11 @@ def host(config_path: str, key: str, ids: list[str]) -> None:
                 times.append(time.perf_counter() - start)
             return reply
 
+    def report(*_: object) -> None:
+        print(json.dumps(times), flush=True)
+        os._exit(0)
+
+    signal.signal(signal.SIGTERM, report)  # the parent's, once the run is over
     stop = threading.Event()
     links = [TimedLink(config.worker_zenoh, config.run_id, i) for i in ids]
     workers = [Worker(link, config.run_id, i, key) for link, i in zip(links, ids, strict=True)]
@@ -80,12 +91,38 @@ def host(config_path: str, key: str, ids: list[str]) -> None:
         t.start()
     for t in threads:
         t.join()
+    print(json.dumps(times), flush=True)  # before closing: meshed sessions close slowly
     for link in links:
         link.close()
-    print(json.dumps(times))
 
 
-def measure(n: int, jobs: int, job_s: float, site: Path) -> dict:
+def host_times(host: subprocess.Popen, timeout: float) -> tuple[list[float], bool]:
+    """A host's round trips, and whether its workers all heard 'done' within `timeout`
+    of the run's end (else it is told to report what it has: some never heard it)."""
+    ready, _, _ = select.select([host.stdout], [], [], timeout)
+    if not ready:
+        host.terminate()
+    return json.loads(host.stdout.readline()), bool(ready)
+
+
+def process_cpu_s(pid: int) -> float:
+    """User + system CPU seconds of process `pid` so far (Linux's /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+# What the sessions did before pigps set them (Zenoh's defaults, on loopback here): every
+# peer listens, the learner tells each worker of the others and they connect to each
+# other, and idle workers ask for a job 20 times a second however many they are.
+MESHED = [
+    "learner_zenoh.gossip=true",
+    "worker_zenoh.gossip=true",
+    'worker_zenoh.listen=["tcp/127.0.0.1:0"]',
+    "service.idle_polls_per_s=1e9",
+]
+
+
+def measure(n: int, jobs: int, job_s: float, site: Path, extra: Sequence[str] = ()) -> dict:
     from services.config import load_config, save_config
     from services.launcher import free_port
     from services.learner import Learner
@@ -106,6 +143,7 @@ def measure(n: int, jobs: int, job_s: float, site: Path) -> dict:
             "service.audit_fraction=0",
             f'learner_zenoh.listen=["{endpoint}"]',
             f'worker_zenoh.connect=["{endpoint}"]',
+            *extra,
         ]
     )
     run_dir = Path(tempfile.mkdtemp())
@@ -131,31 +169,43 @@ def measure(n: int, jobs: int, job_s: float, site: Path) -> dict:
             time.sleep(0.05)
         time.sleep(1.0)  # every worker past its hello and policy fetch
         runner = threading.Thread(target=learner.run, args=(threading.Event(),))
+        hosts_cpu = sum(process_cpu_s(h.pid) for h in hosts)
         cpu, learner.paused = time.process_time(), False
         runner.start()
         while learner.samples_total < 10 * jobs:  # the CPU time of the rollout phase only
             time.sleep(0.001)
-        cpu = time.process_time() - cpu
+        cpu, stepped_at = time.process_time() - cpu, learner.clock()
+        hosts_cpu = sum(process_cpu_s(h.pid) for h in hosts) - hosts_cpu
         runner.join()
-        latencies = [x for h in hosts for x in json.loads(h.communicate(timeout=120)[0])]
+        heard = [host_times(h, HOST_TIMEOUT_S) for h in hosts]
+        latencies = [x for times, _ in heard for x in times]
+        hung = sum(not finished for _, finished in heard)
     finally:
         for h in hosts:
             if h.poll() is None:
                 h.kill()
         server.close()
-    wall = learner.last_accept_at - learner.first_lease_at
+    # Until the last batch is PI²-stepped, not only accepted: a learner that accepts
+    # faster than it steps falls behind, and does not sustain the rate.
+    wall = stepped_at - learner.first_lease_at
+    lag = stepped_at - learner.last_accept_at
     return {
         "workers": n,
         "jobs": jobs,
         "wall_s": wall,
         "jobs_per_s": jobs / wall,
         "trajectories_per_s": 10 * jobs / wall,
+        "job_s": job_s,
         "ideal_jobs_per_s": n / job_s,
+        "step_lag_s": lag,
         "learner_cpu_ms_per_job": 1000 * cpu / jobs,
         "learner_core_share": cpu / wall,
+        "workers_cpu_ms_per_job": 1000 * hosts_cpu / jobs,
+        "workers_core_share": hosts_cpu / wall,
         "lease_p50_ms": 1000 * float(np.percentile(latencies, 50)),
         "lease_p99_ms": 1000 * float(np.percentile(latencies, 99)),
         "requests": len(latencies),
+        "hosts_hung": hung,
     }
 
 
@@ -165,14 +215,22 @@ def plot(rows: list[dict], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    n = [r["workers"] for r in rows]
     fig, (ax_rate, ax_cost) = plt.subplots(1, 2, figsize=(9, 3.5))
-    ax_rate.plot(n, [r["trajectories_per_s"] for r in rows], "o-", label="sustained")
-    ax_rate.plot(n, [10 * r["ideal_jobs_per_s"] for r in rows], "k--", label="workers / job time")
+    for variant, style in (("pigps", "o-"), ("meshed", "s:")):
+        mine = [r for r in rows if r["variant"] == variant]
+        if not mine:
+            continue
+        n = [r["workers"] for r in mine]
+        ax_rate.plot(n, [r["trajectories_per_s"] for r in mine], style, label=variant)
+        for who, colour in (("learner", "C0"), ("workers", "C1")):
+            cost = [r[f"{who}_cpu_ms_per_job"] for r in mine]
+            ax_cost.plot(n, cost, style, color=colour, label=f"{who}, {variant}")
+    n = sorted({r["workers"] for r in rows})
+    ax_rate.plot(n, [10 * k / rows[0]["job_s"] for k in n], "k--", label="workers / job time")
     ax_rate.set(xscale="log", yscale="log", xlabel="workers", ylabel="trajectories / s")
     ax_rate.legend()
-    ax_cost.plot(n, [r["learner_cpu_ms_per_job"] for r in rows], "o-")
-    ax_cost.set(xscale="log", xlabel="workers", ylabel="learner CPU ms per job", ylim=(0, None))
+    ax_cost.set(xscale="log", yscale="log", xlabel="workers", ylabel="CPU ms per job")
+    ax_cost.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -188,25 +246,38 @@ def main() -> None:
     parser.add_argument("--least-jobs", type=int, default=60, help="At least this many a run.")
     parser.add_argument("--job-s", type=float, default=0.17)
     parser.add_argument("--out", type=Path, default=Path("runs/many-workers"))
+    parser.add_argument(
+        "--compare-meshed",
+        action="store_true",
+        help="Also measure each fleet as Zenoh's defaults had it (MESHED), in the same run.",
+    )
     args = parser.parse_args()
     import torch
 
     torch.set_num_threads(1)  # as `pigps learner` runs (service.fit_threads)
+    from pigps.policy import warm_up_optimiser
+
+    warm_up_optimiser()  # a learner pays it while its workers start, not in the first row
     args.out.mkdir(parents=True, exist_ok=True)
     site = install_sleeper(Path(tempfile.mkdtemp()))
     sys.path.insert(0, str(site))
     rows = []
+    variants = [("pigps", [])] + ([("meshed", MESHED)] if args.compare_meshed else [])
     for n in (int(x) for x in args.workers.split(",")):
         jobs = max(n * args.jobs_per_worker, args.least_jobs)
-        rows.append(measure(n, jobs, args.job_s, site))
-        r = rows[-1]
-        print(
-            f"{n:4d} workers: {r['trajectories_per_s']:7.0f} trajectories/s "
-            f"(ideal {10 * r['ideal_jobs_per_s']:.0f}), learner {r['learner_cpu_ms_per_job']:.2f} "
-            f"CPU ms/job, {100 * r['learner_core_share']:.0f}% of a core, lease p50 "
-            f"{r['lease_p50_ms']:.1f} ms p99 {r['lease_p99_ms']:.1f} ms",
-            flush=True,
-        )
+        for variant, extra in variants:
+            rows.append({"variant": variant, **measure(n, jobs, args.job_s, site, extra)})
+            r = rows[-1]
+            print(
+                f"{variant:>6} {n:4d} workers: {r['trajectories_per_s']:5.0f} trajectories/s "
+                f"(ideal {10 * r['ideal_jobs_per_s']:.0f}); CPU ms/job: learner "
+                f"{r['learner_cpu_ms_per_job']:.1f} ({100 * r['learner_core_share']:.0f}% of a "
+                f"core), workers {r['workers_cpu_ms_per_job']:.1f} "
+                f"({100 * r['workers_core_share']:.0f}%); lease p50 {r['lease_p50_ms']:.1f} ms "
+                f"p99 {r['lease_p99_ms']:.1f} ms; last PI² step {r['step_lag_s']:.2f} s after "
+                f"the last accept; hosts whose workers never heard 'done': {r['hosts_hung']}",
+                flush=True,
+            )
     (args.out / "many_workers.json").write_text(json.dumps(rows, indent=1))
     plot(rows, args.out / "many_workers.png")
 

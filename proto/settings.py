@@ -17,9 +17,20 @@ class ZenohSettings(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     mode: Literal["peer", "client", "router"] = Field("peer", description="Zenoh session mode.")
-    listen: list[str] = Field(default_factory=list, description="Endpoints to listen on.")
+    listen: list[str] = Field(
+        default_factory=list,
+        description="Endpoints to listen on; none: nowhere, unless config_file says where.",
+    )
     connect: list[str] = Field(default_factory=list, description="Endpoints to connect to.")
     multicast_scouting: bool = Field(False, description="Discover peers by UDP multicast.")
+    gossip: bool = Field(
+        False,
+        description=(
+            "Peers pass on each other's addresses and connect to one another (Zenoh's "
+            "default). Off: a session reaches only its `connect` endpoints, so workers do "
+            "not mesh (128 meshed worker peers spent ~170 CPU ms a job, docs/benchmarks.md)."
+        ),
+    )
     lease_ms: int = Field(
         10_000, ge=500, description="Link lease: a silent peer is dropped after this long."
     )
@@ -55,11 +66,13 @@ class ZenohSettings(BaseModel):
         pairs = [
             ("mode", json.dumps(self.mode)),
             ("scouting/multicast/enabled", json.dumps(self.multicast_scouting)),
+            ("scouting/gossip/enabled", json.dumps(self.gossip)),
             ("transport/link/tx/lease", json.dumps(self.lease_ms)),
             ("transport/link/tx/keep_alive", json.dumps(4)),
             ("transport/link/rx/max_message_size", json.dumps(self.max_message_bytes)),
         ]
-        if self.listen:
+        if self.listen or self.config_file is None:
+            # Even none: Zenoh's default has a peer listen on every interface.
             pairs.append(("listen/endpoints", json.dumps(self.listen)))
         if self.connect:
             pairs.append(("connect/endpoints", json.dumps(self.connect)))

@@ -36,7 +36,7 @@ from proto.messages import (
 )
 from proto.signing import Signer
 from services.config import RunConfig, save_config
-from services.jobs import JobBoard, Outcome, job_id
+from services.jobs import JobBoard, Outcome, idle_wait_s, job_id
 from services.logs import RejectionLog
 
 log = logging.getLogger("pigps.collect")
@@ -144,7 +144,8 @@ class ImageCollector:
             self.board.expire(self.clock())
             jid = self.board.lease(worker, self.clock())
             if jid is None:
-                return NoJob(run_id=self.config.run_id, reason="wait", retry_after_s=0.05)
+                retry = idle_wait_s(len(self.live_workers), self.config.service.idle_polls_per_s)
+                return NoJob(run_id=self.config.run_id, reason="wait", retry_after_s=retry)
             return self.jobs[jid]
 
     def _accept(self, msg: ImageBatch, worker: str) -> Ack:

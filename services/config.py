@@ -70,7 +70,16 @@ class ServiceConfig(BaseModel):
         gt=0,
         description=(
             "Requests a second one worker may make (bursts of twice that); more are refused "
-            "unread. An honest worker polls for jobs at 20 a second."
+            "unread. An honest worker polls for jobs at 20 a second at most."
+        ),
+    )
+    idle_polls_per_s: float = Field(
+        100.0,
+        gt=0,
+        description=(
+            "Requests a second that all idle workers together make for a job: each waits "
+            "workers / this seconds (0.05 to 1) before it asks again, or until the learner "
+            "publishes a new policy."
         ),
     )
     keep_checkpoints: int | None = Field(

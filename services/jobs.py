@@ -20,6 +20,18 @@ class _Lease:
     deadline: float
 
 
+MIN_WAIT_S = 0.05  # an idle worker's shortest pause between two requests for a job
+MAX_WAIT_S = 1.0  # and its longest: a re-queued job waits at most this long for a taker
+
+
+def idle_wait_s(live_workers: int, idle_polls_per_s: float) -> float:
+    """How long an idle worker pauses before it asks again: idle workers together ask
+    about `idle_polls_per_s` times a second, however many there are (128 workers asking
+    20 times a second left the learner's compute thread a third of a core), within
+    [MIN_WAIT_S, MAX_WAIT_S]. A new policy's publication wakes them earlier."""
+    return min(MAX_WAIT_S, max(MIN_WAIT_S, live_workers / idle_polls_per_s))
+
+
 def job_id(iteration: int, instance: int, round: int = 0) -> str:
     """Stable across retries: a re-queued job keeps its id, so a late submit is a duplicate."""
     if round == 0:

@@ -60,7 +60,7 @@ from services.checkpoint import (
 )
 from services.config import RunConfig, save_config
 from services.credentials import run_signer
-from services.jobs import JobBoard, Outcome, job_id
+from services.jobs import JobBoard, Outcome, idle_wait_s, job_id
 from services.logs import RejectionLog
 from services.provenance import record_environment
 from services.ratelimit import RateLimiter
@@ -210,6 +210,8 @@ class Learner:
         self.done_event = threading.Event()
         self.paused = False  # while True, job requests are answered 'wait'
         self.on_policy: Callable[[bytes], None] | None = None
+        self._wait_replies: dict[float, bytes] = {}  # NoJob(wait) by pause, signed once
+        self._done_reply = self.signer.seal(NoJob(run_id=config.run_id, reason="done"))
         self.warning = ""  # why the run diverges, once it does (shown by status)
         self.diverged = False  # stopped for diverging (service.stop_on_divergence)
         self._started = clock()
@@ -410,7 +412,7 @@ class Learner:
         with self._lock:
             self._seen[worker] = self.clock()
             if self.board is None or self.diverged or worker in self.quarantined:
-                return self.signer.seal(NoJob(run_id=self.config.run_id, reason="done"))
+                return self._done_reply
             busy = (self._training and not self._ahead_open) or self.paused
             if not busy:
                 self._expire_leases()
@@ -419,12 +421,21 @@ class Learner:
                     return audit
             jid = None if busy else self.board.lease(worker, self.clock())
             if jid is None:
-                wait = NoJob(run_id=self.config.run_id, reason="wait", retry_after_s=0.05)
-                return self.signer.seal(wait)
+                return self._wait_reply(len(self._live()))
             if self.first_lease_at is None:
                 self.first_lease_at = self.clock()
             log.debug("leased %s to %s", jid, worker)
             return self._job_bytes[jid]
+
+    def _wait_reply(self, live_workers: int) -> bytes:
+        """The signed NoJob(wait) for a fleet of `live_workers`: one per distinct pause,
+        signed once (a poll is the learner's commonest request)."""
+        retry = round(idle_wait_s(live_workers, self.config.service.idle_polls_per_s), 2)
+        reply = self._wait_replies.get(retry)
+        if reply is None:
+            wait = NoJob(run_id=self.config.run_id, reason="wait", retry_after_s=retry)
+            reply = self._wait_replies[retry] = self.signer.seal(wait)
+        return reply
 
     def _accept(self, msg: TrajectoryBatch, worker: str) -> Ack:
         def ack(status: str, reason: str = "") -> Ack:

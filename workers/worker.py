@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import queue
+import random
 import threading
 import time
 from collections.abc import Mapping
@@ -65,6 +66,8 @@ class WorkerStats:
 
 # While the learner stays unreachable, a worker retries every retry_s but warns this often.
 WARN_EVERY_S = 10.0
+# An idle worker looks for a new policy push this often (a local read, no request).
+PUSH_CHECK_S = 0.02
 
 
 class Worker:
@@ -95,6 +98,7 @@ class Worker:
         self.policy: GlobalPolicy | None = None
         self.policy_version = -1
         self._refused_push: bytes | None = None
+        self._jitter = random.Random()  # idle pauses only: nothing a result depends on
         self._camera = None  # the pre-training images' camera, made at the first image job
         self._outbox: queue.Queue[TrajectoryBatch | ImageBatch | None] = queue.Queue(pipeline)
 
@@ -302,6 +306,7 @@ class Worker:
     def _pull(self, stop: threading.Event, max_jobs: int | None) -> None:
         started = 0
         while not stop.is_set() and (max_jobs is None or started < max_jobs):
+            pushed = self.link.latest_policy()  # before asking: no push is missed
             reply = self._call(
                 "jobs",
                 JobRequest(run_id=self.run_id),
@@ -316,13 +321,24 @@ class Worker:
                 if reply.reason == "done":
                     log.info("%s: training is done", self.worker_id)
                     break
-                stop.wait(reply.retry_after_s)
+                self._idle(reply.retry_after_s, pushed, stop)
                 continue
             if isinstance(reply, ImageJob):
                 self._serve_images(reply)
             else:
                 self._serve(reply, stop)
             started += 1
+
+    def _idle(self, seconds: float, pushed: bytes | None, stop: threading.Event) -> None:
+        """Pause about `seconds` (0.5x to 1.5x, drawn, so that a fleet told alike does not
+        ask in step) before asking for a job again, or less: until stopped or until a
+        policy publication other than `pushed` arrives (a new iteration: new jobs)."""
+        deadline = time.monotonic() + seconds * self._jitter.uniform(0.5, 1.5)
+        while not stop.is_set() and self.link.latest_policy() == pushed:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                return
+            stop.wait(min(left, PUSH_CHECK_S))
 
     def _serve(self, job: RolloutJob, stop: threading.Event) -> None:
         if not self._ensure_policy(job.policy_version, stop):

@@ -1,7 +1,11 @@
 import json
+import time
 
-from proto.session import zenoh_config
+import zenoh
+
+from proto.session import open_session, zenoh_config
 from proto.settings import ZenohSettings
+from tests.conftest import free_endpoint
 
 
 def test_a_connecting_side_retries_quickly_up_to_its_ceiling():
@@ -13,3 +17,40 @@ def test_a_connecting_side_retries_quickly_up_to_its_ceiling():
 def test_a_listening_side_keeps_zenohs_retry():
     settings = ZenohSettings(listen=["tcp/127.0.0.1:7447"])
     assert json.loads(zenoh_config(settings).get_json("connect/retry")) is None
+
+
+def test_a_session_listens_only_where_told_and_does_not_gossip():
+    conf = zenoh_config(ZenohSettings(connect=["tcp/127.0.0.1:7447"]))
+    assert json.loads(conf.get_json("listen/endpoints")) == []  # not Zenoh's tcp/[::]:0
+    assert json.loads(conf.get_json("scouting/gossip/enabled")) is False
+
+
+def test_a_config_files_listen_endpoints_stay_unless_the_settings_name_some(tmp_path):
+    path = tmp_path / "zenoh.json5"
+    path.write_text('{ listen: { endpoints: ["tcp/127.0.0.1:7999"] } }')
+    kept = zenoh_config(ZenohSettings(config_file=path))
+    assert json.loads(kept.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7999"]
+    named = zenoh_config(ZenohSettings(config_file=path, listen=["tcp/127.0.0.1:7998"]))
+    assert json.loads(named.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7998"]
+
+
+def _peers(session: zenoh.Session) -> int:
+    return len(list(session.info.peers_zid()))
+
+
+def test_workers_reach_their_learner_and_not_each_other():
+    # Zenoh's defaults would have every peer listen and, told of the others by the
+    # learner, connect to each of them: a mesh of n^2 links (benchmarks/bench_many_workers).
+    endpoint = free_endpoint()
+    learner = open_session(ZenohSettings(listen=[endpoint]))
+    workers = [open_session(ZenohSettings(connect=[endpoint])) for _ in range(3)]
+    try:
+        deadline = time.monotonic() + 10
+        while _peers(learner) < 3 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert _peers(learner) == 3
+        time.sleep(0.5)  # time enough for gossip to have meshed them
+        assert [_peers(w) for w in workers] == [1, 1, 1]
+    finally:
+        for session in [*workers, learner]:
+            session.close()

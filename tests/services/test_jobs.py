@@ -1,4 +1,4 @@
-from services.jobs import JobBoard, Outcome, job_id
+from services.jobs import MAX_WAIT_S, MIN_WAIT_S, JobBoard, Outcome, idle_wait_s, job_id
 
 
 def test_leases_expire_and_are_requeued():
@@ -59,3 +59,10 @@ def test_only_the_holder_gives_a_job_back_and_it_is_queued_first():
     board.complete_job(a, "w2")
     assert board.give_back(a, "w2") is Outcome.DUPLICATE
     assert board.give_back(a, "w1") is Outcome.DUPLICATE  # an earlier holder, now done
+
+
+def test_idle_workers_together_poll_at_the_rate_asked_within_bounds():
+    assert idle_wait_s(1, 100.0) == MIN_WAIT_S
+    assert idle_wait_s(50, 100.0) == 0.5  # 50 workers / 0.5 s = 100 requests a second
+    assert idle_wait_s(10_000, 100.0) == MAX_WAIT_S
+    assert idle_wait_s(50, 25.0) == MAX_WAIT_S

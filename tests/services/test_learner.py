@@ -145,6 +145,11 @@ def test_flood_of_job_requests_gets_wait_once_all_are_leased(learner):
     ]
     assert sum(isinstance(r, RolloutJob) for r in replies) == 2
     assert all(r.reason == "wait" for r in replies if isinstance(r, NoJob))
+    # Idle workers are told to pause longer as their number grows: the learner hears
+    # about idle_polls_per_s (100) requests a second from all of them, 1 s at most.
+    waits = [r.retry_after_s for r in replies if isinstance(r, NoJob)]
+    assert waits[0] == 0.05 and waits == sorted(waits)
+    assert waits[47] == 0.5 and waits[-1] == 1.0  # 50 ids had asked by then; 200
 
 
 @pytest.mark.parametrize(

@@ -4,6 +4,7 @@ does not fit the task is refused and given back, and the worker goes on serving.
 
 import logging
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -111,6 +112,40 @@ def test_a_job_that_does_not_fit_the_task_is_refused_with_the_reason():
     ):
         with pytest.raises(ValueError, match=reason):
             request_from_job(job, spec)
+
+
+class Waits:
+    """A learner that answers 'wait' (for `wait_s`) to the first `waits` job requests,
+    then 'done'; `push` stands for a policy publication arriving."""
+
+    def __init__(self, signer: Signer, wait_s: float, waits: int = 1):
+        self.signer, self.wait_s, self.waits = signer, wait_s, waits
+        self.asked: list[float] = []
+        self.pushed: bytes | None = None
+
+    def request(self, endpoint: str, payload: bytes, timeout: float) -> bytes:
+        assert endpoint == "jobs"
+        self.asked.append(time.monotonic())
+        run = self.signer.run_id
+        if len(self.asked) <= self.waits:
+            return self.signer.seal(NoJob(run_id=run, reason="wait", retry_after_s=self.wait_s))
+        return self.signer.seal(NoJob(run_id=run, reason="done"))
+
+    def latest_policy(self) -> bytes | None:
+        return self.pushed
+
+
+def test_an_idle_worker_waits_as_told_or_until_a_new_policy_is_published():
+    signer = Signer.generate("default")
+    told = Waits(signer, wait_s=0.4, waits=2)
+    Worker(told, "default", "w0", signer.public_hex)._pull(threading.Event(), None)
+    gaps = np.diff(told.asked)
+    assert len(told.asked) == 3 and (gaps >= 0.2).all()  # 0.5x to 1.5x the pause told
+
+    woken = Waits(signer, wait_s=600.0)
+    threading.Timer(0.2, lambda: setattr(woken, "pushed", b"policy 1")).start()
+    Worker(woken, "default", "w0", signer.public_hex)._pull(threading.Event(), None)
+    assert len(woken.asked) == 2 and woken.asked[1] - woken.asked[0] < 60
 
 
 class OneBadJobFirst(LocalLink):
