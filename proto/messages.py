@@ -271,10 +271,11 @@ KINDS: dict[str, type[Message]] = {m.model_fields["kind"].default: m for m in AL
 def batch_arrays(msg: TrajectoryBatch, n: int, T: int, dX: int, dU: int, dO: int) -> dict:
     """The batch's arrays after checking every shape, dtype and value."""
     floats = ("float64", "float32")
+    wide = {"dtype": "float64", "copy": False}  # `numpy` returned a fresh copy already
     return {
-        "X": msg.X.numpy((n, T, dX), floats).astype("float64"),
-        "U": msg.U.numpy((n, T, dU), floats).astype("float64"),
-        "O": msg.O.numpy((n, T, dO), floats).astype("float64"),
-        "costs": msg.costs.numpy((n, T), floats).astype("float64"),
+        "X": msg.X.numpy((n, T, dX), floats).astype(**wide),
+        "U": msg.U.numpy((n, T, dU), floats).astype(**wide),
+        "O": msg.O.numpy((n, T, dO), floats).astype(**wide),
+        "costs": msg.costs.numpy((n, T), floats).astype(**wide),
         "success": msg.success.numpy((n,), "bool"),
     }
