@@ -108,11 +108,16 @@ PRESETS: dict[str, dict] = {
             # and the lift's target moves on, so a time-invariant policy held the closed
             # gripper there for good (2 of 5 demonstrated poses placed after initialisation,
             # 3 and 5 of 5 with it, seeds 0 and 1, before the grasp fix: README).
+            # 750 steps of 512 rows, not 6,000 of 64: the same rows seen, runs half as
+            # long, validation success 81.7% against 77.7% (3 seeds,
+            # docs/variants_bottle_fit.md). Commands of reports from before pin the old fits
+            # with `--set algorithm.policy.steps=6000 --set algorithm.policy.batch_size=64`.
             "policy": {
                 "hidden": [256, 256],
                 "lr_init": 5e-3,
                 "lr_global": 1e-4,
-                "steps": 6000,
+                "steps": 750,
+                "batch_size": 512,
                 "time_input": True,
             },
         },
