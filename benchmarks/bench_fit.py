@@ -29,7 +29,7 @@ from services.presets import preset
 
 CASES = {  # name: (preset, hidden, batch size, time input, rows)
     "door, old preset (2 x 128, batch 64)": ("door", (128, 128), 64, False, 50_000),
-    "bottle preset (2 x 256, batch 64)": ("bottle", (256, 256), 64, True, 100_000),
+    "bottle, old preset (2 x 256, batch 64)": ("bottle", (256, 256), 64, True, 100_000),
     "bottle, batch 256 (2 x 256)": ("bottle", (256, 256), 256, True, 100_000),
 }
 DU, T, STEPS, ROUNDS = 8, 200, 400, 3
