@@ -28,7 +28,9 @@ from pigps.tasks.registry import task_definition
 from services.presets import preset
 
 CASES = {  # name: (preset, hidden, batch size, time input, rows)
+    "door preset (2 x 128, batch 512)": ("door", (128, 128), 512, False, 50_000),
     "door, old preset (2 x 128, batch 64)": ("door", (128, 128), 64, False, 50_000),
+    "bottle preset (2 x 256, batch 512)": ("bottle", (256, 256), 512, True, 100_000),
     "bottle, old preset (2 x 256, batch 64)": ("bottle", (256, 256), 64, True, 100_000),
     "bottle, batch 256 (2 x 256)": ("bottle", (256, 256), 256, True, 100_000),
 }
@@ -43,7 +45,8 @@ def observation_size(task: str) -> int:
 
 def steps_per_s(
     task: str, hidden: tuple[int, ...], batch: int, time_input: bool, rows: int
-) -> float:
+) -> tuple[float, list[np.ndarray]]:
+    """Adam steps per second of one fit, and the fitted weights."""
     rng = np.random.default_rng(0)
     dO = observation_size(task)
     policy = GlobalPolicy(dO, DU, hidden, 1.0, 0, T if time_input else None)
@@ -52,7 +55,8 @@ def steps_per_s(
     t = np.tile(np.arange(T), rows // T)
     start = time.perf_counter()
     policy.fit(O, Y, precision, np.ones(rows), t=t, lr=1e-3, steps=STEPS, batch_size=batch, seed=0)
-    return STEPS / (time.perf_counter() - start)
+    rate = STEPS / (time.perf_counter() - start)
+    return rate, [p.detach().numpy().copy() for p in policy.net.parameters()]
 
 
 def first_adam_s() -> float:
@@ -110,13 +114,17 @@ def main() -> None:
         return breakdown()
     for name, case in CASES.items():
         best = {1: 0.0, 2: 0.0}
+        weights: dict[int, list[np.ndarray]] = {}
         for _ in range(ROUNDS):
             for threads in (1, 2):
                 torch.set_num_threads(threads)
-                best[threads] = max(best[threads], steps_per_s(*case))
+                rate, weights[threads] = steps_per_s(*case)
+                best[threads] = max(best[threads], rate)
+        same = all(np.array_equal(a, b) for a, b in zip(weights[1], weights[2], strict=True))
         print(
-            f"{name:36s}: 1 thread {best[1]:6.0f} steps/s, 2 threads {best[2]:6.0f} "
-            f"steps/s, ratio 1/2 {best[1] / best[2]:.2f}"
+            f"{name:38s}: 1 thread {best[1]:6.0f} steps/s, 2 threads {best[2]:6.0f} "
+            f"steps/s, ratio 1/2 {best[1] / best[2]:.2f}, "
+            f"weights {'bit-identical' if same else 'differ'}"
         )
 
 
