@@ -261,6 +261,13 @@ def experiment_single(
         str,
         typer.Option(help="Least noise variance a PI² step leaves (Nm^2); several: chosen too."),
     ] = "1e-4",
+    covariance_damping: Annotated[
+        str,
+        typer.Option(
+            help="Damping of the PI² covariance update (> 0); several: chosen too. "
+            "Empty: each task preset's."
+        ),
+    ] = "",
     validation_seeds: Annotated[
         str, typer.Option(help="Seeds that choose among several settings (never reported).")
     ] = "100,101,102",
@@ -301,6 +308,9 @@ def experiment_single(
             )
     epsilons = parse_floats(epsilon, "--epsilon")
     floors = parse_floats(cov_floor, "--cov-floor")
+    dampings = (
+        parse_floats(covariance_damping, "--covariance-damping") if covariance_damping else []
+    )
     if choose_by not in single.CRITERIA:
         raise typer.BadParameter(
             f"--choose-by is one of {', '.join(single.CRITERIA)}, got {choose_by!r}"
@@ -316,6 +326,7 @@ def experiment_single(
             parse_seeds(validation_seeds),
             floors,
             choose_by,
+            dampings,
         )
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="--validation-seeds") from None

@@ -66,6 +66,11 @@ class Run:
     variance: float
     epsilon: float
     cov_floor: float = 1e-4
+    damping: float | None = None  # of the PI² covariance update; None: the task preset's
+
+    @property
+    def covariance_damping(self) -> float:
+        return CASES[self.case].covariance_damping if self.damping is None else self.damping
 
 
 def _setup(case: Case):
@@ -124,7 +129,7 @@ def run_one(run: Run) -> dict:
     task, target, demo = _setup(case)
     trace: list[dict] = []
     if run.optimiser == "pi2":
-        optimiser = pi2_optimiser(run.epsilon, run.cov_floor, case.covariance_damping)
+        optimiser = pi2_optimiser(run.epsilon, run.cov_floor, run.covariance_damping)
     elif run.optimiser == "lqr":
         from pigps.lqr import lqr_optimiser
 
@@ -166,14 +171,17 @@ def run_all(
     validation_seeds: list[int] | None = None,
     cov_floors: list[float] | None = None,
     choose_by: str = "mean",
+    dampings: list[float] | None = None,
 ) -> tuple[list[dict], list[dict], list[dict]]:
-    """Calibrate each case's noise; with several `epsilons` or `cov_floors`, run each
-    pair on the validation seeds and choose one per case and optimiser (`_choose`, by
-    `choose_by`); then run every case x optimiser x seed with its choice. `variances`
-    replaces a case's initial noise variance (case -> Nm^2).
+    """Calibrate each case's noise; with several `epsilons`, `cov_floors` or `dampings`
+    (of the covariance update; none: each task preset's), run each combination on the
+    validation seeds and choose one per case and optimiser (`_choose`, by `choose_by`);
+    then run every case x optimiser x seed with its choice. `variances` replaces a
+    case's initial noise variance (case -> Nm^2).
     -> (calibrations, results, tuning); ValueError if the seed sets overlap."""
     floors = list(cov_floors or [1e-4])
-    settings = [(e, f) for e in sorted(epsilons) for f in sorted(floors)]
+    damps: list[float | None] = list(sorted(dampings)) if dampings else [None]
+    settings = [(e, f, d) for e in sorted(epsilons) for f in sorted(floors) for d in damps]
     validation = list(validation_seeds or VALIDATION_SEEDS) if len(settings) > 1 else []
     if set(validation) & set(seeds):
         raise ValueError(
@@ -203,15 +211,15 @@ def run_all(
         chosen = {(c, o): settings[0] for c in cases for o in optimisers}
         if validation:
             trials = [
-                Run(c, o, s, variance[c], e, f)
+                Run(c, o, s, variance[c], e, f, d)
                 for c in cases
                 for o in optimisers
-                for e, f in settings
+                for e, f, d in settings
                 for s in validation
             ]
             tuning = _choose(run_many(trials, "settings on the validation seeds"), choose_by)
             chosen = {
-                (t["case"], t["optimiser"]): (t["epsilon"], t["cov_floor"])
+                (t["case"], t["optimiser"]): (t["epsilon"], t["cov_floor"], t["damping"])
                 for t in tuning
                 if t["chosen"]
             }
@@ -240,16 +248,23 @@ def _held(success: list[float]) -> bool:
 
 
 def _choose(trials: list[dict], choose_by: str = "mean") -> list[dict]:
-    """One row per case, optimiser, KL bound and covariance floor: its mean success over
-    the iterations and seeds, its seeds that held 90%, and whether it is the one chosen
-    for its case and optimiser by CRITERIA[choose_by] (the smaller setting on a tie)."""
+    """One row per case, optimiser, KL bound, covariance floor and damping: its mean
+    success over the iterations and seeds, its seeds that held 90%, and whether it is the
+    one chosen for its case and optimiser by CRITERIA[choose_by] (the smaller setting on
+    a tie)."""
     if choose_by not in CRITERIA:
         raise ValueError(f"choose_by is one of {sorted(CRITERIA)}, got {choose_by!r}")
     by_key: dict[tuple, list[list[float]]] = {}
     seeds: dict[tuple, list[int]] = {}
     for t in trials:
         run = t["run"]
-        key = (run["case"], run["optimiser"], run["epsilon"], run.get("cov_floor", 1e-4))
+        key = (
+            run["case"],
+            run["optimiser"],
+            run["epsilon"],
+            run.get("cov_floor", 1e-4),
+            _damping(run),
+        )
         by_key.setdefault(key, []).append(t["success"])
         seeds.setdefault(key, []).append(run["seed"])
     rows = [
@@ -258,18 +273,19 @@ def _choose(trials: list[dict], choose_by: str = "mean") -> list[dict]:
             "optimiser": o,
             "epsilon": e,
             "cov_floor": f,
-            "seeds": sorted(seeds[(c, o, e, f)]),
+            "damping": d,
+            "seeds": sorted(seeds[(c, o, e, f, d)]),
             "mean_success": float(np.mean(v)),
             "held": sum(_held(x) for x in v),
             "per_iteration": np.mean(v, axis=0).tolist(),
             "chosen": False,
             "criterion": CRITERIA[choose_by],
         }
-        for (c, o, e, f), v in by_key.items()
+        for (c, o, e, f, d), v in by_key.items()
     ]
 
     def score(r: dict) -> tuple:
-        tie = (-r["epsilon"], -r["cov_floor"])
+        tie = (-r["epsilon"], -r["cov_floor"], -r["damping"])
         if choose_by == "held":
             return (r["held"], round(r["mean_success"], 9), *tie)
         return (round(r["mean_success"], 9), *tie)
@@ -278,6 +294,12 @@ def _choose(trials: list[dict], choose_by: str = "mean") -> list[dict]:
         mine = [r for r in rows if (r["case"], r["optimiser"]) == (c, o)]
         max(mine, key=score)["chosen"] = True
     return rows
+
+
+def _damping(run: dict) -> float:
+    """The covariance damping a run (as `asdict(Run)`) used."""
+    own = run.get("damping")
+    return CASES[run["case"]].covariance_damping if own is None else float(own)
 
 
 LABELS = {"pi2": "PI²", "lqr": "LQR"}
@@ -350,6 +372,7 @@ def report_data(
     floor_of = {
         (r["run"]["case"], r["run"]["optimiser"]): r["run"].get("cov_floor", 1e-4) for r in results
     }
+    damping_of = {(r["run"]["case"], r["run"]["optimiser"]): _damping(r["run"]) for r in results}
     success_rows = []
     for (case_key, opt), values in success.items():
         per_seed = np.array(values)
@@ -360,6 +383,7 @@ def report_data(
                 "optimiser": LABELS[opt],
                 "epsilon": epsilon_of[(case_key, opt)],
                 "cov_floor": floor_of[(case_key, opt)],
+                "damping": damping_of[(case_key, opt)],
                 "seeds": len(values),
                 "per_iteration": mean.tolist(),
                 "first_full": first_at(mean, 1.0),
@@ -383,7 +407,13 @@ def report_data(
             {**t, "case": CASES[t["case"]].name, "optimiser": LABELS[t["optimiser"]]}
             for t in sorted(
                 tuning or [],
-                key=lambda t: (t["case"], t["optimiser"], t["epsilon"], t["cov_floor"]),
+                key=lambda t: (
+                    t["case"],
+                    t["optimiser"],
+                    t["epsilon"],
+                    t["cov_floor"],
+                    t["damping"],
+                ),
             )
         ],
         "exploration": exploration,

@@ -72,3 +72,39 @@ def test_the_command_passes_every_setting_to_choose_from(tmp_path):
     assert len(tuning) == 4  # 2 bounds x 2 floors, on the one validation seed
     assert sum("| 0.1 |" in row for row in tuning) == 2
     assert "the most seeds at 90% or more" in text
+
+
+def test_covariance_dampings_are_a_setting_to_choose_and_each_run_uses_its_own():
+    from lab.experiments.single import CASES, Run, _choose, run_all, run_one
+
+    preset = CASES["pointmass"].covariance_damping
+    assert Run("pointmass", "pi2", 0, 1.0, 1.0).covariance_damping == preset
+    assert Run("pointmass", "pi2", 0, 1.0, 1.0, damping=7.0).covariance_damping == 7.0
+    # The damping reaches the PI² step: a larger one keeps more exploration, so the
+    # curves differ.
+    runs = [run_one(Run("pointmass", "pi2", 3, 1.0, 1.0, damping=d)) for d in (1.0, 16.0)]
+    assert runs[0]["cost"][0] == runs[1]["cost"][0]  # the same first samples
+    assert runs[0]["cost"][1:] != runs[1]["cost"][1:]
+    _, results, tuning = run_all(
+        ["pointmass"], ["pi2"], [0], [1.0], 1, validation_seeds=[5], dampings=[1.0, 16.0]
+    )
+    assert sorted(t["damping"] for t in tuning) == [1.0, 16.0]
+    (best,) = [t for t in tuning if t["chosen"]]
+    assert [r["run"]["damping"] for r in results] == [best["damping"]]
+    tie = [
+        {
+            "run": {
+                "case": "pointmass",
+                "optimiser": "pi2",
+                "epsilon": 1.0,
+                "seed": 0,
+                "cov_floor": 1e-4,
+                "damping": d,
+            },
+            "success": [0.5, 0.5],
+        }
+        for d in (8.0, None)
+    ]
+    rows = _choose(tie, "held")
+    assert {r["damping"] for r in rows} == {8.0, preset}
+    assert [r["damping"] for r in rows if r["chosen"]] == [min(8.0, preset)]
