@@ -36,6 +36,12 @@ class LocalIteration:
     iteration: int
     success_rate: float
     mean_cost: float
+    exploration: float  # the sampling covariance's trace, mean over time steps
+
+
+def exploration(controller: LinearGaussianController) -> float:
+    """Mean over time steps of tr C_t (C: [T, dU, dU]): how much noise the samples get."""
+    return float(np.trace(controller.C, axis1=1, axis2=2).mean())
 
 
 def pi2_optimiser(epsilon: float, cov_floor: float, damping: float = 0.0) -> LocalStep:
@@ -56,7 +62,12 @@ def optimise_local(
     for it in range(iterations):
         batch = sample(controller, it)
         history.append(
-            LocalIteration(it, float(np.mean(batch.success)), float(batch.costs.sum(axis=1).mean()))
+            LocalIteration(
+                it,
+                float(np.mean(batch.success)),
+                float(batch.costs.sum(axis=1).mean()),
+                exploration(controller),
+            )
         )
         controller = optimiser(controller, batch)
     return controller, history

@@ -154,6 +154,7 @@ def run_one(run: Run) -> dict:
         "run": asdict(run),
         "success": [h.success_rate for h in history],
         "cost": [h.mean_cost for h in history],
+        "exploration": [h.exploration for h in history],
         "trace": trace,
     }
 
@@ -353,6 +354,21 @@ def report_data(
                 "best": float(c.min(axis=1).mean()),
             }
         )
+    exploration: dict[tuple[str, str], list] = {}
+    for r in results:
+        if r.get("exploration"):
+            exploration.setdefault((r["run"]["case"], r["run"]["optimiser"]), []).append(
+                r["exploration"]
+            )
+    exploration_rows = [
+        {
+            "case": CASES[case_key].name,
+            "optimiser": LABELS[opt],
+            "per_iteration": np.mean(values, axis=0).tolist(),
+            "first_step_per_seed": [v[1] / v[0] for v in values if len(v) > 1 and v[0] > 0],
+        }
+        for (case_key, opt), values in exploration.items()
+    ]
     lqr = []
     for case_key, runs in traces.items():
         steps = [s for run in runs for s in run if s["predicted_gain"] is not None]
@@ -432,6 +448,7 @@ def report_data(
         ],
         "success": success_rows,
         "costs": cost_rows,
+        "exploration_rows": exploration_rows,
         "lqr": lqr,
         "raw": str(raw),
     }

@@ -31,6 +31,7 @@ def test_several_kl_bounds_are_chosen_on_validation_seeds_and_reported_on_others
     assert [r["run"]["seed"] for r in results] == [0]
     text = write_report(calibrations, results, tmp_path, tmp_path, "cmd", "s", tuning).read_text()
     assert "chosen on validation seeds" in text and "(chosen)" in text
+    assert "first update's factor" in text
 
 
 def test_the_held_criterion_does_not_average_a_stuck_seed_away():
@@ -85,6 +86,10 @@ def test_covariance_dampings_are_a_setting_to_choose_and_each_run_uses_its_own()
     runs = [run_one(Run("pointmass", "pi2", 3, 1.0, 1.0, damping=d)) for d in (1.0, 16.0)]
     assert runs[0]["cost"][0] == runs[1]["cost"][0]  # the same first samples
     assert runs[0]["cost"][1:] != runs[1]["cost"][1:]
+    # Both start from variance 1 on each of the point mass's 2 controls; the larger
+    # damping shrinks the exploration less.
+    assert runs[0]["exploration"][0] == runs[1]["exploration"][0] == 2.0
+    assert runs[1]["exploration"][1] > runs[0]["exploration"][1]
     _, results, tuning = run_all(
         ["pointmass"], ["pi2"], [0], [1.0], 1, validation_seeds=[5], dampings=[1.0, 16.0]
     )
