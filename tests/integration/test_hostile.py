@@ -158,13 +158,18 @@ def test_hostile_client_is_rejected_and_changes_nothing(tmp_path, endpoint, capl
 
 
 def test_forged_policies_on_the_policy_key_are_refused_and_training_goes_on(tmp_path, endpoint):
+    """Through a router, as across hosts: a forger that reaches the workers' subscription.
+
+    (Peers on loopback do not relay: a stranger connected to the learner alone never
+    reaches the workers, which is not the case this test is about.)"""
     config = small_config()
     learner = Learner(config, tmp_path)
     poisoned = {k: v + 3 if ".bias" in k else v for k, v in learner.algo.policy.to_arrays().items()}
     impostor = Signer.generate(config.run_id)
+    client = ZenohSettings(mode="client", connect=[endpoint])
 
     def forge() -> None:  # an unsigned and a wrongly signed copy of each version, +3 biases
-        with open_session(ZenohSettings(connect=[endpoint])) as attacker:
+        with open_session(client) as attacker:
             publisher = attacker.declare_publisher(Keys(config.run_id).policy)
             while not learner.algo.done:
                 update = PolicyUpdate(
@@ -179,13 +184,14 @@ def test_forged_policies_on_the_policy_key_are_refused_and_training_goes_on(tmp_
                 time.sleep(0.005)
 
     forging = threading.Event()
-    stats = train_over_zenoh(
-        learner,
-        ZenohSettings(listen=[endpoint]),
-        ZenohSettings(connect=[endpoint]),
-        during=forge,
-        workers_start=forging,
-    )
+    with open_session(ZenohSettings(mode="router", listen=[endpoint])):
+        stats = train_over_zenoh(
+            learner,
+            client,
+            client,
+            during=forge,
+            workers_start=forging,
+        )
     assert sum(s.refused_policies for s in stats) > 0
     alg, task = config.algorithm, config.task_definition()
     reference = MDGPS(alg, task.spec, task.fixed_instances, task.initial_controllers)
