@@ -268,6 +268,13 @@ def experiment_single(
             "Empty: each task preset's."
         ),
     ] = "",
+    covariance_about: Annotated[
+        str,
+        typer.Option(
+            help="The mean PI²'s covariance is taken about: new (the paper's), old "
+            "(PI²-CMA); both (new,old): chosen too."
+        ),
+    ] = "new",
     validation_seeds: Annotated[
         str, typer.Option(help="Seeds that choose among several settings (never reported).")
     ] = "100,101,102",
@@ -311,6 +318,12 @@ def experiment_single(
     dampings = (
         parse_floats(covariance_damping, "--covariance-damping") if covariance_damping else []
     )
+    abouts = [a.strip() for a in covariance_about.split(",") if a.strip()]
+    if not abouts or set(abouts) - set(single.ABOUT):
+        raise typer.BadParameter(
+            f"one or both of {', '.join(single.ABOUT)}, got {covariance_about!r}",
+            param_hint="--covariance-about",
+        )
     if choose_by not in single.CRITERIA:
         raise typer.BadParameter(
             f"--choose-by is one of {', '.join(single.CRITERIA)}, got {choose_by!r}"
@@ -327,6 +340,7 @@ def experiment_single(
             floors,
             choose_by,
             dampings,
+            abouts,
         )
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="--validation-seeds") from None

@@ -165,6 +165,15 @@ class AlgorithmConfig(_Strict):
             "shrinking it by the few samples' own spread every iteration."
         ),
     )
+    covariance_about: Literal["new_mean", "old_mean"] = Field(
+        "new_mean",
+        description=(
+            "The mean PI²'s weighted covariance is taken about: the new one (the paper's "
+            "formula) or the one the samples were drawn about (PI²-CMA, Stulp and Sigaud "
+            "2012): then a greedy step keeps the spread of the step it took instead of "
+            "collapsing the noise to cov_floor, and uninformative weights keep it as it was."
+        ),
+    )
     pi2_rounds: int = Field(
         1,
         ge=1,
@@ -197,4 +206,9 @@ class AlgorithmConfig(_Strict):
             raise ValueError("stale_sampling needs pi2_rounds 1: a later round needs the fit")
         if self.pi2_rounds > 1 and self.method == "reps":
             raise ValueError("pi2_rounds > 1 needs a PI² local step: method reps has none")
+        if self.unbiased_covariance and self.covariance_about == "old_mean":
+            raise ValueError(
+                "unbiased_covariance corrects the covariance about the new mean; about the "
+                "old mean it is unbiased already: choose one"
+            )
         return self

@@ -19,11 +19,14 @@ def pi2_local_update(
     epsilon: float,
     cov_floor: float,
     damping: float = 0.0,
+    about_old_mean: bool = False,
 ) -> tuple[LinearGaussianController, PI2Result]:
     """PI² on k and C with K fixed, KL-bounded against `controller` (which sampled batch);
-    damping > 0 damps the covariance update against controller.C (`damp_covariance`)."""
+    damping > 0 damps the covariance update against controller.C (`damp_covariance`);
+    about_old_mean takes the weighted covariance about controller.k (`weighted_moments`)."""
     kbar = controller.feedforward_samples(batch.X, batch.U)
-    result = pi2_step(kbar, costs, epsilon, cov_floor, controller.C, damping)
+    k_old = controller.k if about_old_mean else None
+    result = pi2_step(kbar, costs, epsilon, cov_floor, controller.C, damping, k_old=k_old)
     return controller.with_feedforward(result.k, result.C), result
 
 
@@ -44,9 +47,13 @@ def exploration(controller: LinearGaussianController) -> float:
     return float(np.trace(controller.C, axis1=1, axis2=2).mean())
 
 
-def pi2_optimiser(epsilon: float, cov_floor: float, damping: float = 0.0) -> LocalStep:
+def pi2_optimiser(
+    epsilon: float, cov_floor: float, damping: float = 0.0, about_old_mean: bool = False
+) -> LocalStep:
     def step(controller: LinearGaussianController, batch: SampleBatch) -> LinearGaussianController:
-        return pi2_local_update(controller, batch, batch.costs, epsilon, cov_floor, damping)[0]
+        return pi2_local_update(
+            controller, batch, batch.costs, epsilon, cov_floor, damping, about_old_mean
+        )[0]
 
     return step
 

@@ -377,9 +377,11 @@ class MDGPS:
             targets = batch.U
         else:
             if request.controller is not None:  # a local controller, or a later round's residual
-                C_old = request.controller.C
+                C_old, k_old = request.controller.C, request.controller.k
+                if request.mode == "local":  # kbar is about the controller that made it
+                    k_old = controller.k
             else:
-                C_old = self._sampling_cov(request, T)
+                C_old, k_old = self._sampling_cov(request, T), np.zeros(kbar.shape[1:])
             epsilon = cfg.epsilon
             if request.mode == "local" and cfg.local_epsilon is not None:
                 epsilon = cfg.local_epsilon
@@ -391,6 +393,7 @@ class MDGPS:
                 C_old,
                 cfg.covariance_damping,
                 cfg.unbiased_covariance,
+                k_old if cfg.covariance_about == "old_mean" else None,
             )
             weights, C = result.temperatures.weights, result.C
             eta, kl = result.temperatures.eta, result.temperatures.kl

@@ -198,7 +198,11 @@ _MAX_UNBIAS = 1e3
 
 
 def weighted_moments(
-    kbar: np.ndarray, weights: np.ndarray, cov_floor: float, unbiased: bool = False
+    kbar: np.ndarray,
+    weights: np.ndarray,
+    cov_floor: float,
+    unbiased: bool = False,
+    about: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Weighted mean and covariance of the sampled feedforward controls.
 
@@ -207,9 +211,16 @@ def weighted_moments(
     C_old has expectation (1 - sum w^2) C_old even when the weights carry no information
     (N/(N-1) for uniform weights; ~0.7 for N = 10 at a KL bound of 1), so repeated
     updates shrink the noise whatever the costs say.
+    about: [T, dU] the mean the samples were drawn about; C is then taken about it, not
+    about the new mean (PI²-CMA, Stulp and Sigaud 2012, as CMA-ES's rank-mu update).
+    Weights that carry no information then leave E[C] = C_old however concentrated they
+    are, and a greedy step (weights on one sample) keeps the spread of the step it took
+    instead of collapsing to the floor. Incompatible with `unbiased`.
     """
     k = np.einsum("nt,ntu->tu", weights, kbar)
-    diff = kbar - k[None]
+    if about is not None and unbiased:
+        raise ValueError("the covariance about the old mean is unbiased already")
+    diff = kbar - (k if about is None else np.asarray(about, dtype=np.float64))[None]
     C = np.einsum("nt,ntu,ntv->tuv", weights, diff, diff)
     if unbiased:
         C = C / np.maximum(1.0 - np.sum(weights**2, axis=0), 1.0 / _MAX_UNBIAS)[:, None, None]
@@ -243,6 +254,7 @@ def pi2_step(
     C_old: np.ndarray | None = None,
     damping: float = 0.0,
     unbiased: bool = False,
+    k_old: np.ndarray | None = None,
 ) -> PI2Result:
     """One KL-constrained PI² update of the feedforward terms and covariances.
 
@@ -254,6 +266,8 @@ def pi2_step(
         maximum-likelihood estimate, floored at cov_floor.
     unbiased: correct the weighted covariance for the weights' concentration
         (`weighted_moments`) before damping.
+    k_old: [T, dU] the mean kbar was sampled about; given, the covariance is taken about
+        it instead of the new mean (`weighted_moments`' `about`).
     """
     kbar = np.asarray(kbar, dtype=np.float64)
     costs = np.asarray(costs, dtype=np.float64)
@@ -266,8 +280,10 @@ def pi2_step(
         raise ValueError(f"cov_floor must be finite and >= 0, got {cov_floor}")
     if not (np.isfinite(damping) and damping >= 0):
         raise ValueError(f"damping must be finite and >= 0, got {damping}")
+    if k_old is not None and np.shape(k_old) != kbar.shape[1:]:
+        raise ValueError(f"k_old {np.shape(k_old)} does not match kbar's [T, dU] {kbar.shape[1:]}")
     temps = solve_temperatures(cost_to_go(costs), epsilon)
-    k, C = weighted_moments(kbar, temps.weights, cov_floor, unbiased)
+    k, C = weighted_moments(kbar, temps.weights, cov_floor, unbiased, k_old)
     if damping > 0:
         if C_old is None or C_old.shape != C.shape:
             raise ValueError(f"covariance damping needs C_old of shape {C.shape}")

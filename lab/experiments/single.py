@@ -67,6 +67,7 @@ class Run:
     epsilon: float
     cov_floor: float = 1e-4
     damping: float | None = None  # of the PI² covariance update; None: the task preset's
+    about: str = "new"  # the mean PI²'s covariance is taken about: "new" or "old"
 
     @property
     def covariance_damping(self) -> float:
@@ -129,7 +130,9 @@ def run_one(run: Run) -> dict:
     task, target, demo = _setup(case)
     trace: list[dict] = []
     if run.optimiser == "pi2":
-        optimiser = pi2_optimiser(run.epsilon, run.cov_floor, run.covariance_damping)
+        optimiser = pi2_optimiser(
+            run.epsilon, run.cov_floor, run.covariance_damping, about_old_mean=run.about == "old"
+        )
     elif run.optimiser == "lqr":
         from pigps.lqr import lqr_optimiser
 
@@ -173,16 +176,27 @@ def run_all(
     cov_floors: list[float] | None = None,
     choose_by: str = "mean",
     dampings: list[float] | None = None,
+    abouts: list[str] | None = None,
 ) -> tuple[list[dict], list[dict], list[dict]]:
-    """Calibrate each case's noise; with several `epsilons`, `cov_floors` or `dampings`
-    (of the covariance update; none: each task preset's), run each combination on the
+    """Calibrate each case's noise; with several `epsilons`, `cov_floors`, `dampings`
+    (of the covariance update; none: each task preset's) or `abouts` (the mean the
+    covariance is taken about, ABOUT's keys; none: "new"), run each combination on the
     validation seeds and choose one per case and optimiser (`_choose`, by `choose_by`);
     then run every case x optimiser x seed with its choice. `variances` replaces a
     case's initial noise variance (case -> Nm^2).
     -> (calibrations, results, tuning); ValueError if the seed sets overlap."""
     floors = list(cov_floors or [1e-4])
     damps: list[float | None] = list(sorted(dampings)) if dampings else [None]
-    settings = [(e, f, d) for e in sorted(epsilons) for f in sorted(floors) for d in damps]
+    centres = list(abouts or ["new"])
+    if set(centres) - set(ABOUT):
+        raise ValueError(f"the covariance is about one of {sorted(ABOUT)}, got {centres}")
+    settings = [
+        (e, f, d, a)
+        for e in sorted(epsilons)
+        for f in sorted(floors)
+        for d in damps
+        for a in sorted(centres, reverse=True)  # "new", the paper's, first
+    ]
     validation = list(validation_seeds or VALIDATION_SEEDS) if len(settings) > 1 else []
     if set(validation) & set(seeds):
         raise ValueError(
@@ -212,15 +226,20 @@ def run_all(
         chosen = {(c, o): settings[0] for c in cases for o in optimisers}
         if validation:
             trials = [
-                Run(c, o, s, variance[c], e, f, d)
+                Run(c, o, s, variance[c], e, f, d, a)
                 for c in cases
                 for o in optimisers
-                for e, f, d in settings
+                for e, f, d, a in settings
                 for s in validation
             ]
             tuning = _choose(run_many(trials, "settings on the validation seeds"), choose_by)
             chosen = {
-                (t["case"], t["optimiser"]): (t["epsilon"], t["cov_floor"], t["damping"])
+                (t["case"], t["optimiser"]): (
+                    t["epsilon"],
+                    t["cov_floor"],
+                    t["damping"],
+                    t["about"],
+                )
                 for t in tuning
                 if t["chosen"]
             }
@@ -233,6 +252,11 @@ def run_all(
         results = run_many(runs, "single-instance runs")
     return calibrations, results, tuning
 
+
+ABOUT = {
+    "new": "the new mean (the paper's formula)",
+    "old": "the old mean (PI²-CMA)",
+}
 
 CRITERIA = {
     "mean": "the highest mean success over all iterations and those seeds",
@@ -249,7 +273,7 @@ def _held(success: list[float]) -> bool:
 
 
 def _choose(trials: list[dict], choose_by: str = "mean") -> list[dict]:
-    """One row per case, optimiser, KL bound, covariance floor and damping: its mean
+    """One row per case, optimiser, KL bound, covariance floor, damping and centre: its mean
     success over the iterations and seeds, its seeds that held 90%, and whether it is the
     one chosen for its case and optimiser by CRITERIA[choose_by] (the smaller setting on
     a tie)."""
@@ -265,6 +289,7 @@ def _choose(trials: list[dict], choose_by: str = "mean") -> list[dict]:
             run["epsilon"],
             run.get("cov_floor", 1e-4),
             _damping(run),
+            run.get("about", "new"),
         )
         by_key.setdefault(key, []).append(t["success"])
         seeds.setdefault(key, []).append(run["seed"])
@@ -275,18 +300,19 @@ def _choose(trials: list[dict], choose_by: str = "mean") -> list[dict]:
             "epsilon": e,
             "cov_floor": f,
             "damping": d,
-            "seeds": sorted(seeds[(c, o, e, f, d)]),
+            "about": a,
+            "seeds": sorted(seeds[(c, o, e, f, d, a)]),
             "mean_success": float(np.mean(v)),
             "held": sum(_held(x) for x in v),
             "per_iteration": np.mean(v, axis=0).tolist(),
             "chosen": False,
             "criterion": CRITERIA[choose_by],
         }
-        for (c, o, e, f, d), v in by_key.items()
+        for (c, o, e, f, d, a), v in by_key.items()
     ]
 
     def score(r: dict) -> tuple:
-        tie = (-r["epsilon"], -r["cov_floor"], -r["damping"])
+        tie = (-r["epsilon"], -r["cov_floor"], -r["damping"], r["about"] == "new")
         if choose_by == "held":
             return (r["held"], round(r["mean_success"], 9), *tie)
         return (round(r["mean_success"], 9), *tie)
@@ -389,6 +415,9 @@ def report_data(
         (r["run"]["case"], r["run"]["optimiser"]): r["run"].get("cov_floor", 1e-4) for r in results
     }
     damping_of = {(r["run"]["case"], r["run"]["optimiser"]): _damping(r["run"]) for r in results}
+    about_of = {
+        (r["run"]["case"], r["run"]["optimiser"]): r["run"].get("about", "new") for r in results
+    }
     success_rows = []
     for (case_key, opt), values in success.items():
         per_seed = np.array(values)
@@ -400,6 +429,7 @@ def report_data(
                 "epsilon": epsilon_of[(case_key, opt)],
                 "cov_floor": floor_of[(case_key, opt)],
                 "damping": damping_of[(case_key, opt)],
+                "about": ABOUT[about_of[(case_key, opt)]],
                 "seeds": len(values),
                 "per_iteration": mean.tolist(),
                 "first_full": first_at(mean, 1.0),
@@ -420,7 +450,12 @@ def report_data(
         "seeds": sorted({r["run"]["seed"] for r in results}),
         "epsilons": sorted(set(epsilon_of.values())),
         "tuning": [
-            {**t, "case": CASES[t["case"]].name, "optimiser": LABELS[t["optimiser"]]}
+            {
+                **t,
+                "case": CASES[t["case"]].name,
+                "optimiser": LABELS[t["optimiser"]],
+                "about": ABOUT[t.get("about", "new")],
+            }
             for t in sorted(
                 tuning or [],
                 key=lambda t: (
@@ -429,6 +464,7 @@ def report_data(
                     t["epsilon"],
                     t["cov_floor"],
                     t["damping"],
+                    t.get("about", "new"),
                 ),
             )
         ],

@@ -10,6 +10,7 @@ from pigps.config import AlgorithmConfig, PolicyConfig
 from pigps.driver import execute, train_in_process
 from pigps.lingauss import LinearGaussianController
 from pigps.mdgps import MDGPS
+from pigps.pi2 import pi2_step
 from pigps.samples import SampleBatch
 from pigps.tasks.pointmass import PointMass, PointMassConfig
 from tests.pigps.test_policy import squares
@@ -283,6 +284,38 @@ def _submit_round(algo: MDGPS) -> list:
     for r in plan:
         algo.submit(r.instance, execute(SIM, r, algo.policy))
     return plan
+
+
+def test_covariance_about_the_old_mean_takes_each_steps_sampling_mean():
+    # Local steps are about the controller's k, global ones about the policy's mean (0 in
+    # kbar = u - mean), later rounds about the residual's k: as pi2_step computes it.
+    algo = _algo(covariance_about="old_mean", covariance_damping=2.0, pi2_rounds=2)
+    for request in algo.plan():
+        batch = execute(SIM, request, algo.policy)
+        kbar = request.controller.feedforward_samples(batch.X, batch.U)
+        expected = pi2_step(
+            kbar, batch.costs, 1.0, 1e-6, request.controller.C, 2.0, k_old=request.controller.k
+        )
+        algo.submit(request.instance, batch)
+        np.testing.assert_allclose(algo.local[request.instance].C, expected.C, rtol=1e-10)
+        plain = pi2_step(kbar, batch.costs, 1.0, 1e-6, request.controller.C, 2.0)
+        assert not np.allclose(plain.C, expected.C)
+    algo.finish_iteration()
+    for rnd in range(2):
+        for request in algo.plan():
+            batch = execute(SIM, request, algo.policy)
+            kbar = batch.U - algo.policy.batch_mean_actions(batch.O)
+            C_old = request.controller.C if rnd else algo._sampling_cov(request, SIM.spec.T)
+            k_old = request.controller.k if rnd else np.zeros(kbar.shape[1:])
+            expected = pi2_step(kbar, batch.costs, 1.0, 1e-6, C_old, 2.0, k_old=k_old)
+            algo.submit(request.instance, batch)
+            np.testing.assert_allclose(
+                algo._accepted[request.instance].covariance, expected.C, rtol=1e-10
+            )
+        if rnd == 0:
+            algo.next_round()
+    with pytest.raises(ValueError, match="unbiased"):
+        AlgorithmConfig(covariance_about="old_mean", unbiased_covariance=True)
 
 
 def test_pi2_rounds_sample_around_the_last_step_before_one_fit():

@@ -201,6 +201,69 @@ def test_uninformative_weights_shrink_the_plain_estimate_but_not_the_unbiased_on
     assert abs(scale(unbiased) - 1.0) < 0.05
 
 
+def test_about_the_old_mean_uninformative_weights_keep_the_noise_even_when_greedy():
+    # Costs independent of the noise, at a bound that binds (1) and one above log N (3,
+    # the weights on one sample per step): about the old mean the scale stays at 1 on
+    # average; about the new mean the greedy step takes it to the floor.
+    rng = np.random.default_rng(7)
+    n, t, du, runs = 10, 50, 2, 40
+    for epsilon in (1.0, 3.0):
+        old, new = [], []
+        for _ in range(runs):
+            kbar = rng.normal(size=(n, t, du))
+            costs = rng.exponential(size=(n, t))
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", PI2Warning)
+                old.append(pi2_step(kbar, costs, epsilon, 1e-12, k_old=np.zeros((t, du))).C)
+                new.append(pi2_step(kbar, costs, epsilon, 1e-12).C)
+        scale = lambda Cs: float(np.mean(np.trace(np.stack(Cs), axis1=-2, axis2=-1)) / du)  # noqa: E731
+        assert abs(scale(old) - 1.0) < 0.1, epsilon
+        assert scale(new) < (0.8 if epsilon == 1.0 else 1e-3), epsilon
+
+
+def test_a_greedy_damped_step_about_the_old_mean_is_set_by_the_samples_not_the_floor():
+    # The defect behind the single-instance runs' stuck seeds: with epsilon above log N,
+    # the damped step about the new mean shrinks C_old by (floor / variance)^(1/d)
+    # whatever the samples were. About the old mean it follows the chosen samples.
+    rng = np.random.default_rng(8)
+    n, t, du, variance = 10, 6, 7, 3.0
+    C_old = np.tile(variance * np.eye(du), (t, 1, 1))
+    kbar = rng.normal(scale=np.sqrt(variance), size=(n, t, du))
+    costs = rng.exponential(size=(n, t))
+    factors = {}
+    for floor in (1e-4, 1e-8):
+        for about in ("new", "old"):
+            k_old = np.zeros((t, du)) if about == "old" else None
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", PI2Warning)
+                step = pi2_step(kbar, costs, 3.0, floor, C_old, damping=4.0, k_old=k_old)
+            factors[floor, about] = step.C[:, 0, 0] / variance
+    np.testing.assert_allclose(factors[1e-4, "new"], (1e-4 / variance) ** 0.25, rtol=1e-3)
+    np.testing.assert_allclose(factors[1e-8, "new"], (1e-8 / variance) ** 0.25, rtol=1e-3)
+    np.testing.assert_allclose(factors[1e-4, "old"], factors[1e-8, "old"], rtol=1e-3)
+    assert np.ptp(factors[1e-4, "old"]) > 0.05, "each step's factor is its own"
+    assert (factors[1e-4, "old"] > 0.3).all()
+
+
+def test_about_the_old_mean_a_consistent_step_widens_the_noise_along_it():
+    # All weight on samples displaced the same way: the covariance about the old mean
+    # grows along the displacement (the step the costs ask for), about the new one it
+    # shrinks to the samples' own spread.
+    rng = np.random.default_rng(9)
+    kbar = rng.normal(scale=0.1, size=(10, 3, 2)) + np.array([2.0, 0.0])
+    step = pi2_step(kbar, np.zeros((10, 3)), 1.0, 1e-12, k_old=np.zeros((3, 2)))
+    assert (step.C[:, 0, 0] > 3.5).all() and (step.C[:, 1, 1] < 0.05).all()
+    np.testing.assert_allclose(step.k, pi2_step(kbar, np.zeros((10, 3)), 1.0, 1e-12).k)
+
+
+def test_the_old_mean_must_match_the_samples_and_excludes_the_unbiased_correction():
+    kbar, costs = np.zeros((4, 3, 2)), np.ones((4, 3))
+    with pytest.raises(ValueError, match="k_old"):
+        pi2_step(kbar, costs, 1.0, 1e-6, k_old=np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="unbiased"):
+        pi2_step(kbar, costs, 1.0, 1e-6, unbiased=True, k_old=np.zeros((3, 2)))
+
+
 # -- edge cases an independent implementation found (issue 30) -------------------------
 
 

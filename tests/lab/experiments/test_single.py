@@ -1,6 +1,7 @@
 """The single-instance report's per-seed milestones."""
 
 import numpy as np
+import pytest
 
 from lab.experiments.single import first_at, held_from
 
@@ -113,3 +114,26 @@ def test_covariance_dampings_are_a_setting_to_choose_and_each_run_uses_its_own()
     rows = _choose(tie, "held")
     assert {r["damping"] for r in rows} == {8.0, preset}
     assert [r["damping"] for r in rows if r["chosen"]] == [min(8.0, preset)]
+
+
+def test_the_covariance_centre_is_a_setting_to_choose_and_reaches_the_pi2_step(tmp_path):
+    from lab.experiments.single import Run, run_all, run_one, write_report
+
+    # A greedy bound (3 > log 10): about the new mean the first update shrinks the
+    # exploration to the floor's share; about the old mean it follows the samples.
+    new, old = (
+        run_one(Run("pointmass", "pi2", 3, 1.0, 3.0, damping=2.0, about=a)) for a in ("new", "old")
+    )
+    assert new["cost"][0] == old["cost"][0]
+    assert new["exploration"][1] < 0.05 * new["exploration"][0]
+    assert old["exploration"][1] > 0.2 * old["exploration"][0]
+    with pytest.raises(ValueError, match="about one of"):
+        run_all(["pointmass"], ["pi2"], [0], [1.0], 1, abouts=["median"])
+    calibrations, results, tuning = run_all(
+        ["pointmass"], ["pi2"], [0], [3.0], 1, validation_seeds=[5], abouts=["new", "old"]
+    )
+    assert sorted(t["about"] for t in tuning) == ["new", "old"]
+    (best,) = [t for t in tuning if t["chosen"]]
+    assert [r["run"]["about"] for r in results] == [best["about"]]
+    text = write_report(calibrations, results, tmp_path, tmp_path, "cmd", "s", tuning).read_text()
+    assert "the old mean (PI²-CMA)" in text and "the new mean (the paper's formula)" in text
