@@ -190,6 +190,10 @@ def point_errors(predicted: np.ndarray, true: np.ndarray) -> tuple[float, float]
     return float(d[:, :3].mean()), float(d[:, 3:].mean())
 
 
+class PretrainDiverged(FloatingPointError):
+    """Pre-training's loss or held-out error became non-finite: nothing worth keeping."""
+
+
 def pretrain(
     net: FeatureNet,
     images: np.ndarray,
@@ -215,6 +219,8 @@ def pretrain(
     -> (the pose head [64 -> 18], the per-epoch report). `net` is left in train mode;
     call `net.freeze()` to fix it for the policy.
     """
+    if not (np.isfinite(poses).all() and np.isfinite(held_out[1]).all()):
+        raise ValueError("pre-training poses must be finite")
     device = next(net.parameters()).device
     mean = torch.tensor(poses.mean(axis=0), dtype=torch.float32, device=device)
     scale = torch.tensor(poses.std(axis=0) + 1e-3, dtype=torch.float32, device=device)
@@ -245,12 +251,23 @@ def pretrain(
             idx = order[start : start + batch_size]
             x = to_tensor(images[idx.numpy()], device)
             loss = ((head(net(x)) - targets[idx.to(device)]) ** 2).sum(dim=-1).mean()
+            losses.append(loss.item())
+            if not np.isfinite(losses[-1]):
+                raise PretrainDiverged(
+                    f"pre-training diverged: the loss is {losses[-1]} at epoch {epoch}, "
+                    f"minibatch {start // batch_size + 1} (learning rate {lr:g}); lower the "
+                    "learning rate (vision.lr)"
+                )
             opt.zero_grad()
             loss.backward()
             nn.utils.clip_grad_norm_(params, clip)
             opt.step()
-            losses.append(loss.item())
         obj, hand = point_errors(predict(held_out[0]), held_out[1])
+        if not (np.isfinite(obj) and np.isfinite(hand)):
+            raise PretrainDiverged(
+                f"pre-training diverged: the held-out error is not finite after epoch {epoch} "
+                f"(learning rate {lr:g}); lower the learning rate (vision.lr)"
+            )
         report.epochs.append(epoch)
         report.train_loss.append(float(np.mean(losses)))
         report.object_error.append(obj)

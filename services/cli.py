@@ -94,14 +94,18 @@ def pretrain(
                 f"{100 * obj:.1f} cm object, {100 * hand:.1f} cm hand",
             )
 
-        summary = pretrain_run(
-            cfg,
-            run_dir,
-            data_dir,
-            workers,
-            on_batch=lambda d, n: progress.update(images, completed=d, total=n),
-            on_epoch=epoch,
-        )
+        try:
+            summary = pretrain_run(
+                cfg,
+                run_dir,
+                data_dir,
+                workers,
+                on_batch=lambda d, n: progress.update(images, completed=d, total=n),
+                on_epoch=epoch,
+            )
+        except FloatingPointError as exc:  # diverged: the images are cached, the layers not
+            typer.echo(f"error: {exc}", err=True)
+            raise typer.Exit(1) from None
     typer.echo(json.dumps(summary, indent=1))
 
 

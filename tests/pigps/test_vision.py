@@ -5,7 +5,14 @@ import numpy as np
 import pytest
 import torch
 
-from pigps.vision import FeatureNet, features, point_errors, pretrain, spatial_soft_argmax
+from pigps.vision import (
+    FeatureNet,
+    PretrainDiverged,
+    features,
+    point_errors,
+    pretrain,
+    spatial_soft_argmax,
+)
 
 
 @pytest.mark.parametrize(("cx", "cy"), [(17.3, 9.6), (8.75, 22.2), (31.5, 15.0)])
@@ -96,3 +103,16 @@ def test_bfloat16_vision_layers_place_the_points_within_a_fifth_of_a_pixel_of_fl
     assert inference_dtype("auto") in (torch.float32, torch.bfloat16)
     with pytest.raises(ValueError, match="precision"):
         inference_dtype("float16")
+
+
+def test_a_diverging_pretraining_stops_with_a_clear_error_instead_of_nan_layers():
+    # A learning rate far too large drives the loss to inf/NaN (as 12,000 bottle object
+    # images did at the preset's 0.05): the fit must say so, not return NaN layers.
+    rng = np.random.default_rng(1)
+    train, held = _squares(64, rng), _squares(16, rng)
+    with pytest.raises(PretrainDiverged, match=r"epoch \d+.*vision.lr"):
+        pretrain(FeatureNet(seed=0), *train, held_out=held, epochs=20, batch_size=16, lr=1e8)
+    bad = train[1].copy()
+    bad[3, 0] = np.nan
+    with pytest.raises(ValueError, match="finite"):
+        pretrain(FeatureNet(seed=0), train[0], bad, held_out=held, epochs=1, batch_size=16)

@@ -104,3 +104,19 @@ def test_pretraining_on_rendered_images_locates_the_door_on_held_out_ones():
     assert guess > 0.06  # the door's pose varies by 16 x 8 cm and 60 degrees
     assert report.object_error[-1] < 0.045  # ~3 cm after 8 epochs on 300 images
     assert report.object_error[-1] < 0.7 * guess
+
+
+def test_a_diverging_pretraining_exits_with_the_reason_and_writes_no_layers(tmp_path):
+    from typer.testing import CliRunner
+
+    from services.cli import app
+
+    args = ["pretrain", "door", "--workers", "1", "--run-dir", str(tmp_path / "run")]
+    args += ["--data-dir", str(tmp_path / "data")]
+    for value in ("vision.object_images=100", "vision.task_images=0", "vision.epochs=6"):
+        args += ["--set", value]
+    result = CliRunner().invoke(app, [*args, "--set", "vision.lr=1e8"])
+    assert result.exit_code == 1, result.output
+    assert "diverged" in result.output and "vision.lr" in result.output
+    assert not (tmp_path / "run" / "pretrain" / "vision.safetensors").exists()
+    assert list((tmp_path / "data").iterdir()), "the rendered images are kept for a retry"
