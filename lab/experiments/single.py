@@ -422,14 +422,15 @@ def report_data(
     for (case_key, opt), values in success.items():
         per_seed = np.array(values)
         mean = per_seed.mean(axis=0)
+        pi2 = opt == "pi2"  # the floor, damping and centre are PI²'s; LQR has none of them
         success_rows.append(
             {
                 "case": CASES[case_key].name,
                 "optimiser": LABELS[opt],
                 "epsilon": epsilon_of[(case_key, opt)],
-                "cov_floor": floor_of[(case_key, opt)],
-                "damping": damping_of[(case_key, opt)],
-                "about": ABOUT[about_of[(case_key, opt)]],
+                "cov_floor": floor_of[(case_key, opt)] if pi2 else None,
+                "damping": damping_of[(case_key, opt)] if pi2 else None,
+                "about": ABOUT[about_of[(case_key, opt)]] if pi2 else None,
                 "seeds": len(values),
                 "per_iteration": mean.tolist(),
                 "first_full": first_at(mean, 1.0),

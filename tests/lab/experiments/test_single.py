@@ -137,3 +137,25 @@ def test_the_covariance_centre_is_a_setting_to_choose_and_reaches_the_pi2_step(t
     assert [r["run"]["about"] for r in results] == [best["about"]]
     text = write_report(calibrations, results, tmp_path, tmp_path, "cmd", "s", tuning).read_text()
     assert "the old mean (PI²-CMA)" in text and "the new mean (the paper's formula)" in text
+
+
+def test_the_lqr_rows_show_no_pi2_settings(tmp_path):
+    from lab.experiments.single import write_report
+
+    def result(optimiser: str) -> dict:
+        run = {"case": "pointmass", "optimiser": optimiser, "seed": 0, "variance": 1.0}
+        run |= {"epsilon": 1.0, "cov_floor": 1e-4, "damping": 3.0, "about": "new"}
+        success = np.linspace(0.0, 1.0, 10).tolist()  # the point mass case's 10 iterations
+        return {"run": run, "success": success, "cost": success, "trace": []}
+
+    calibrations = [{"case": "pointmass", "variance": 1.0, "rates": {}}]
+    results = [result("pi2"), result("lqr")]
+    text = write_report(calibrations, results, tmp_path, tmp_path, "cmd", "s").read_text()
+    rows = {
+        opt: line
+        for line in text.splitlines()
+        for opt in ("PI²", "LQR")
+        if line.startswith(f"| point mass (no demonstration) | {opt} | 1 |")
+    }
+    assert "| 1 | 0.0001 | 3 | the new mean" in rows["PI²"]
+    assert "| 1 | - | - | - |" in rows["LQR"]
