@@ -281,6 +281,7 @@ def _choose(trials: list[dict], choose_by: str = "mean") -> list[dict]:
         raise ValueError(f"choose_by is one of {sorted(CRITERIA)}, got {choose_by!r}")
     by_key: dict[tuple, list[list[float]]] = {}
     seeds: dict[tuple, list[int]] = {}
+    explored: dict[tuple, list[list[float]]] = {}
     for t in trials:
         run = t["run"]
         key = (
@@ -293,23 +294,29 @@ def _choose(trials: list[dict], choose_by: str = "mean") -> list[dict]:
         )
         by_key.setdefault(key, []).append(t["success"])
         seeds.setdefault(key, []).append(run["seed"])
-    rows = [
-        {
-            "case": c,
-            "optimiser": o,
-            "epsilon": e,
-            "cov_floor": f,
-            "damping": d,
-            "about": a,
-            "seeds": sorted(seeds[(c, o, e, f, d, a)]),
-            "mean_success": float(np.mean(v)),
-            "held": sum(_held(x) for x in v),
-            "per_iteration": np.mean(v, axis=0).tolist(),
-            "chosen": False,
-            "criterion": CRITERIA[choose_by],
-        }
-        for (c, o, e, f, d, a), v in by_key.items()
-    ]
+        if t.get("exploration"):
+            explored.setdefault(key, []).append(t["exploration"])
+    rows = []
+    for key, v in by_key.items():
+        c, o, e, f, d, a = key
+        rows.append(
+            {
+                "case": c,
+                "optimiser": o,
+                "epsilon": e,
+                "cov_floor": f,
+                "damping": d,
+                "about": a,
+                "seeds": sorted(seeds[key]),
+                "mean_success": float(np.mean(v)),
+                "held": sum(_held(x) for x in v),
+                "per_iteration": np.mean(v, axis=0).tolist(),
+                # tr C per iteration, mean over the seeds: how fast the setting shrinks noise
+                "exploration": np.mean(explored[key], axis=0).tolist() if key in explored else None,
+                "chosen": False,
+                "criterion": CRITERIA[choose_by],
+            }
+        )
 
     def score(r: dict) -> tuple:
         tie = (-r["epsilon"], -r["cov_floor"], -r["damping"], r["about"] == "new")

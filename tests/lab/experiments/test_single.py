@@ -133,6 +133,9 @@ def test_the_covariance_centre_is_a_setting_to_choose_and_reaches_the_pi2_step(t
         ["pointmass"], ["pi2"], [0], [3.0], 1, validation_seeds=[5], abouts=["new", "old"]
     )
     assert sorted(t["about"] for t in tuning) == ["new", "old"]
+    explored = {t["about"]: t["exploration"] for t in tuning}  # tr C per iteration, kept
+    assert explored["new"][0] == explored["old"][0] == 2.0
+    assert explored["new"][1] < 0.05 * 2.0 < explored["old"][1]
     (best,) = [t for t in tuning if t["chosen"]]
     assert [r["run"]["about"] for r in results] == [best["about"]]
     text = write_report(calibrations, results, tmp_path, tmp_path, "cmd", "s", tuning).read_text()
