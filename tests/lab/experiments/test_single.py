@@ -116,6 +116,7 @@ def test_covariance_dampings_are_a_setting_to_choose_and_each_run_uses_its_own()
     assert [r["damping"] for r in rows if r["chosen"]] == [min(8.0, preset)]
 
 
+@pytest.mark.filterwarnings("ignore::pigps.pi2.PI2Warning")  # epsilon 3 is greedy on purpose
 def test_the_covariance_centre_is_a_setting_to_choose_and_reaches_the_pi2_step(tmp_path):
     from lab.experiments.single import Run, run_all, run_one, write_report
 
