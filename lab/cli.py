@@ -14,6 +14,7 @@ import typer
 
 from proto.keys import name_from
 from services.cli_support import RunDirArg, SetOpt, check_task, command_line, load_run_config
+from services.config import parse_override
 from services.eval_defaults import (
     EVAL_POSES,
     EVAL_SEED,
@@ -286,6 +287,10 @@ def experiment_single(
         list[str] | None,
         typer.Option(help="CASE=V, repeated: that case's initial noise variance (Nm^2)."),
     ] = None,
+    task_option: Annotated[
+        list[str] | None,
+        typer.Option(help="KEY=VALUE, repeated: a task option of every case's simulator."),
+    ] = None,
     workers: Annotated[int, typer.Option(min=1, help="Parallel processes.")] = 2,
     name: Annotated[str, typer.Option(help="Report name under docs/.")] = "single_instance",
     out: Annotated[Path, typer.Option(help="Where raw results go.")] = Path("runs/single"),
@@ -318,6 +323,14 @@ def experiment_single(
     dampings = (
         parse_floats(covariance_damping, "--covariance-damping") if covariance_damping else []
     )
+    try:
+        task_options = dict(parse_override(item) for item in task_option or [])
+        from pigps.tasks.registry import read_options
+
+        for task in {single.CASES[c].task for c in chosen}:
+            read_options(task, task_options)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc), param_hint="--task-option") from None
     abouts = [a.strip() for a in covariance_about.split(",") if a.strip()]
     if not abouts or set(abouts) - set(single.ABOUT):
         raise typer.BadParameter(
@@ -341,6 +354,7 @@ def experiment_single(
             choose_by,
             dampings,
             abouts,
+            task_options,
         )
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="--validation-seeds") from None

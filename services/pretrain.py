@@ -41,7 +41,8 @@ def dataset_key(config: RunConfig) -> dict:
     camera = np.concatenate([model.cam_pos[cam], model.cam_quat[cam], [model.cam_fovy[cam]]])
     v = config.vision
     options = state_only(config.task_options).model_dump()
-    # How features are computed and used, not the images.
+    # How features are computed and used, and the cost, not the images.
+    options.pop("final_l1_weight", None)
     options.pop("vision_precision", None)
     options.pop("first_image", None)
     options.pop("camera_input", None)

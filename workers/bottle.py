@@ -34,6 +34,7 @@ AXIS_POINTS = np.array([[0.0, 0.0, -HALF[2]], [0.0, 0.0, 0.0], [0.0, 0.0, HALF[2
 GRASP_HEIGHT = 0.03
 GRASP_TURN = np.pi  # the hand's yaw relative to the bottle's (see BottleTask.grasp_yaw)
 SUCCESS_DISTANCE = 0.04
+L1_ALPHA = 1e-4  # m^2: the ramp's l1 term is quadratic within about a centimetre
 SUCCESS_TILT = np.deg2rad(15.0)
 
 # camera_view="table": the shoulder camera from the same place, aimed at the bottle's
@@ -81,6 +82,7 @@ class BottleTask(ArmTask):
         finger_gap: float = FINGER_GAP,
         hand_yaw_follow: float = 1.0,
         camera_view: str = "shoulder",
+        final_l1_weight: float = 0.0,
     ):
         if camera_view not in CAMERAS:
             raise ValueError(f"camera_view {camera_view!r}: one of {sorted(CAMERAS)}")
@@ -93,6 +95,7 @@ class BottleTask(ArmTask):
         self.bottle = m.body("bottle").id
         self.bottle_q = m.jnt_qposadr[m.joint("bottle").id]
         self.weights = final_weight, velocity_weight, control_weight
+        self.final_l1_weight = final_l1_weight
         self.hand_yaw_follow = hand_yaw_follow
         self.torque_scale = np.append(TORQUE_LIMITS, 40.0)
         self.goal_points = np.array([GOAL[0], GOAL[1], TABLE_TOP + HALF[2]]) + AXIS_POINTS
@@ -139,7 +142,10 @@ class BottleTask(ArmTask):
         cost = w_vel * np.sum(qd**2, axis=1) + w_u * np.sum((U / self.torque_scale) ** 2, axis=1)
         if t == self.T - 1:
             points = readings[:, 7:].reshape(-1, 3, 3)
-            cost = cost + w_final * np.sum((points - self.goal_points) ** 2, axis=(1, 2))
+            squared = np.sum((points - self.goal_points) ** 2, axis=2)  # [N, 3] d_p^2
+            cost = cost + w_final * squared.sum(axis=1)
+            if self.final_l1_weight:
+                cost = cost + self.final_l1_weight * np.sqrt(L1_ALPHA + squared).sum(axis=1)
         return cost
 
     def success(self, data: mujoco.MjData, params: np.ndarray) -> bool:

@@ -39,6 +39,7 @@ def _bottle(options: BottleOptions) -> Simulator:
         finger_gap=options.finger_gap,
         hand_yaw_follow=options.hand_yaw_follow,
         camera_view=options.camera_view,
+        final_l1_weight=options.final_l1_weight,
     )
 
 

@@ -14,6 +14,7 @@ import json
 import multiprocessing
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -68,16 +69,17 @@ class Run:
     cov_floor: float = 1e-4
     damping: float | None = None  # of the PI² covariance update; None: the task preset's
     about: str = "new"  # the mean PI²'s covariance is taken about: "new" or "old"
+    task_options: tuple[tuple[str, object], ...] = ()  # (key, value) pairs for the simulator
 
     @property
     def covariance_damping(self) -> float:
         return CASES[self.case].covariance_damping if self.damping is None else self.damping
 
 
-def _setup(case: Case):
+def _setup(case: Case, task_options: tuple[tuple[str, object], ...] = ()):
     from workers.tasks import make_simulator
 
-    task = make_simulator(case.task, {})
+    task = make_simulator(case.task, dict(task_options))
     if case.task == "pointmass":
         return task, task.spec.instances.center, task.initial_controller(case.variance)
     dx, dy, dyaw = case.displacement
@@ -91,7 +93,7 @@ def _with_variance(controller, variance: float):
     return controller.with_feedforward(controller.k, np.tile(variance * np.eye(dU), (T, 1, 1)))
 
 
-def calibrate(case_key: str) -> dict:
+def calibrate(case_key: str, task_options: tuple[tuple[str, object], ...] = ()) -> dict:
     """Touch and success rates of every candidate variance on the calibration samples."""
     import torch
 
@@ -100,7 +102,7 @@ def calibrate(case_key: str) -> dict:
 
     torch.set_num_threads(1)
     case = CASES[case_key]
-    task, target, demo = _setup(case)
+    task, target, demo = _setup(case, task_options)
     rates = {}
     if case.task == "pointmass":  # only the arm tasks report touches
         return {"case": case_key, "variance": case.variance, "rates": rates}
@@ -127,7 +129,7 @@ def run_one(run: Run) -> dict:
 
     torch.set_num_threads(1)
     case = CASES[run.case]
-    task, target, demo = _setup(case)
+    task, target, demo = _setup(case, run.task_options)
     trace: list[dict] = []
     if run.optimiser == "pi2":
         optimiser = pi2_optimiser(
@@ -177,13 +179,15 @@ def run_all(
     choose_by: str = "mean",
     dampings: list[float] | None = None,
     abouts: list[str] | None = None,
+    task_options: dict | None = None,
 ) -> tuple[list[dict], list[dict], list[dict]]:
     """Calibrate each case's noise; with several `epsilons`, `cov_floors`, `dampings`
     (of the covariance update; none: each task preset's) or `abouts` (the mean the
     covariance is taken about, ABOUT's keys; none: "new"), run each combination on the
     validation seeds and choose one per case and optimiser (`_choose`, by `choose_by`);
     then run every case x optimiser x seed with its choice. `variances` replaces a
-    case's initial noise variance (case -> Nm^2).
+    case's initial noise variance (case -> Nm^2); `task_options` set up every case's
+    simulator (ValueError on an option its task does not have).
     -> (calibrations, results, tuning); ValueError if the seed sets overlap."""
     floors = list(cov_floors or [1e-4])
     damps: list[float | None] = list(sorted(dampings)) if dampings else [None]
@@ -203,11 +207,17 @@ def run_all(
             f"validation seeds {validation} and report seeds {seeds} must differ: the "
             "seeds that choose the KL bound are not reported"
         )
+    options = tuple(sorted((task_options or {}).items()))
+    if options:
+        from pigps.tasks.registry import read_options
+
+        for task in {CASES[c].task for c in cases}:
+            read_options(task, dict(options))  # refused here, not in a worker process
     ctx = multiprocessing.get_context("spawn")
     with Progress() as progress, ProcessPoolExecutor(workers, mp_context=ctx) as pool:
         cal_task = progress.add_task("calibrating the initial noise", total=len(cases))
         calibrations = []
-        for c in pool.map(calibrate, cases):
+        for c in pool.map(partial(calibrate, task_options=options), cases):
             calibrations.append(c)
             progress.advance(cal_task)
         variance = {c["case"]: c["variance"] for c in calibrations} | (variances or {})
@@ -226,7 +236,7 @@ def run_all(
         chosen = {(c, o): settings[0] for c in cases for o in optimisers}
         if validation:
             trials = [
-                Run(c, o, s, variance[c], e, f, d, a)
+                Run(c, o, s, variance[c], e, f, d, a, options)
                 for c in cases
                 for o in optimisers
                 for e, f, d, a in settings
@@ -244,7 +254,7 @@ def run_all(
                 if t["chosen"]
             }
         runs = [
-            Run(c, o, s, variance[c], *chosen[(c, o)])
+            Run(c, o, s, variance[c], *chosen[(c, o)], options)
             for c in cases
             for o in optimisers
             for s in seeds
@@ -477,6 +487,9 @@ def report_data(
             )
         ],
         "exploration": exploration,
+        "task_options": sorted(
+            {f"{k}={v}" for r in results for k, v in r["run"].get("task_options", ())}
+        ),
         "calibration_samples": CALIBRATION_SAMPLES,
         "calibration_seed": CALIBRATION_SEED,
         "calibrations": [

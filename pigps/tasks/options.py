@@ -106,6 +106,17 @@ class BottleOptions(ArmOptions):
     hand_yaw_follow: float = Field(
         1.0, ge=0, le=1, description="How far the demonstrated hand turns with the bottle's yaw."
     )
+    final_l1_weight: float = Field(
+        0.0,
+        ge=0,
+        le=1e3,
+        description=(
+            "Weight of a sharp term added to the final cost, w * sum_p sqrt(1e-4 + d_p^2) "
+            "over the bottle's three axis points' distances d_p to the goal (metres; the "
+            "l1/l2 ramp of the GPS code): it separates a placement from a near miss that "
+            "the quadratic term (100 x sum d_p^2) hardly tells apart. 0: the quadratic alone."
+        ),
+    )
     camera_view: Literal["shoulder", "table"] = Field(
         "shoulder",
         description=(

@@ -39,6 +39,7 @@ def test_the_images_depend_on_the_camera_not_on_how_the_policy_uses_them():
     plain = key()
     assert key("task_options.first_image=true") == key("task_options.first_image=false")
     assert key("task_options.vision_precision=bfloat16") == plain
+    assert key("task_options.final_l1_weight=10") == plain  # the cost is not in the images
     table = key("task_options.camera_view=table")
     assert table["camera"] != plain["camera"]
 

@@ -91,3 +91,24 @@ def test_each_rollout_says_how_it_ended(task):
     assert outcomes["never releases"] == (False, "still held")
     assert outcomes["drops it on the way"][0] is False
     assert outcomes["drops it on the way"][1] in ("fell over", "placed off the goal")
+
+
+def test_the_final_l1_term_adds_the_ramp_of_each_axis_points_distance():
+    from workers.bottle import L1_ALPHA
+    from workers.tasks import make_simulator
+
+    plain, sharp = BottleTask(), make_simulator("bottle", {"final_l1_weight": 10.0})
+    offsets = np.array([0.0, 0.01, 0.05])  # the bottle on the goal, 1 cm and 5 cm off in x
+    readings = np.zeros((3, 16))
+    readings[:, 7:] = (
+        plain.goal_points[None] + np.array([1.0, 0, 0]) * offsets[:, None, None]
+    ).reshape(3, 9)
+    U = np.zeros((3, 8))
+    last = plain.T - 1
+    extra = sharp.costs(readings, last, U, plain.nominal) - plain.costs(
+        readings, last, U, plain.nominal
+    )
+    np.testing.assert_allclose(extra, 10.0 * 3 * np.sqrt(L1_ALPHA + offsets**2))
+    np.testing.assert_allclose(plain.costs(readings, last, U, plain.nominal), 100 * 3 * offsets**2)
+    mid = plain.T // 2  # only the final step carries the term
+    np.testing.assert_array_equal(sharp.costs(readings, mid, U, plain.nominal), 0.0)

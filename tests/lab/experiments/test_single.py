@@ -163,3 +163,20 @@ def test_the_lqr_rows_show_no_pi2_settings(tmp_path):
     }
     assert "| 1 | 0.0001 | 3 | the new mean" in rows["PI²"]
     assert "| 1 | - | - | - |" in rows["LQR"]
+
+
+def test_task_options_set_up_every_simulator_and_a_bad_one_is_refused_up_front(tmp_path):
+    from typer.testing import CliRunner
+
+    from lab.experiments.single import CASES, _setup, run_all
+    from services.cli import app
+    from services.cli_support import load_plugins
+
+    task, _, _ = _setup(CASES["bottle"], (("final_l1_weight", 10.0),))
+    assert task.final_l1_weight == 10.0
+    with pytest.raises(ValueError, match="unknown pointmass options"):
+        run_all(["pointmass"], ["pi2"], [0], [1.0], 1, task_options={"final_l1_weight": 1.0})
+    load_plugins(app)
+    args = ["experiment", "single", "--cases", "bottle", "--seeds", "0", "--out", str(tmp_path)]
+    result = CliRunner().invoke(app, [*args, "--task-option", "final_l1_weight=-1"])
+    assert result.exit_code == 2 and "final_l1_weight" in result.output

@@ -92,6 +92,7 @@ def test_options_fill_in_every_default_and_check_the_rest():
         "vision_precision": "float32",
         "finger_gap": 0.10,
         "hand_yaw_follow": 0.0,
+        "final_l1_weight": 0.0,
         "camera_view": "shoulder",
     }
     assert read_options("door", {}) == read_options("door", {"demo_spread": 0.6})
