@@ -285,7 +285,10 @@ def experiment_single(
     ] = "mean",
     variance: Annotated[
         list[str] | None,
-        typer.Option(help="CASE=V, repeated: that case's initial noise variance (Nm^2)."),
+        typer.Option(
+            help="CASE=V, repeated: that case's initial noise variance (Nm^2); several "
+            "(CASE=V1,V2): chosen too."
+        ),
     ] = None,
     task_option: Annotated[
         list[str] | None,
@@ -310,10 +313,10 @@ def experiment_single(
     for item in variance or []:
         case, _, value = item.partition("=")
         try:
-            variances[case.strip()] = float(value)
+            variances[case.strip()] = [float(v) for v in value.split(",")]
         except ValueError:
-            raise typer.BadParameter(f"CASE=V with V a number, got {item!r}") from None
-        if case.strip() not in chosen or not variances[case.strip()] > 0:
+            raise typer.BadParameter(f"CASE=V with V numbers, got {item!r}") from None
+        if case.strip() not in chosen or not min(variances[case.strip()]) > 0:
             raise typer.BadParameter(
                 f"{item!r}: the case must be one of --cases ({', '.join(chosen)}), V > 0",
                 param_hint="--variance",

@@ -173,7 +173,7 @@ def run_all(
     seeds: list[int],
     epsilons: list[float],
     workers: int,
-    variances: dict[str, float] | None = None,
+    variances: dict[str, list[float]] | None = None,
     validation_seeds: list[int] | None = None,
     cov_floors: list[float] | None = None,
     choose_by: str = "mean",
@@ -186,7 +186,8 @@ def run_all(
     covariance is taken about, ABOUT's keys; none: "new"), run each combination on the
     validation seeds and choose one per case and optimiser (`_choose`, by `choose_by`);
     then run every case x optimiser x seed with its choice. `variances` replaces a
-    case's initial noise variance (case -> Nm^2); `task_options` set up every case's
+    case's initial noise variance (case -> Nm^2, several: chosen too); `task_options`
+    set up every case's
     simulator (ValueError on an option its task does not have).
     -> (calibrations, results, tuning); ValueError if the seed sets overlap."""
     floors = list(cov_floors or [1e-4])
@@ -201,7 +202,8 @@ def run_all(
         for d in damps
         for a in sorted(centres, reverse=True)  # "new", the paper's, first
     ]
-    validation = list(validation_seeds or VALIDATION_SEEDS) if len(settings) > 1 else []
+    grid = len(settings) * max([len(v) for v in (variances or {}).values()] + [1])
+    validation = list(validation_seeds or VALIDATION_SEEDS) if grid > 1 else []
     if set(validation) & set(seeds):
         raise ValueError(
             f"validation seeds {validation} and report seeds {seeds} must differ: the "
@@ -220,9 +222,7 @@ def run_all(
         for c in pool.map(partial(calibrate, task_options=options), cases):
             calibrations.append(c)
             progress.advance(cal_task)
-        variance = {c["case"]: c["variance"] for c in calibrations} | (variances or {})
-        for c in calibrations:
-            c["variance"] = variance[c["case"]]
+        variance = {c["case"]: [c["variance"]] for c in calibrations} | (variances or {})
 
         def run_many(runs: list[Run], what: str) -> list[dict]:
             bar = progress.add_task(what, total=len(runs))
@@ -233,18 +233,20 @@ def run_all(
             return done
 
         tuning: list[dict] = []
-        chosen = {(c, o): settings[0] for c in cases for o in optimisers}
+        chosen = {(c, o): (variance[c][0], *settings[0]) for c in cases for o in optimisers}
         if validation:
             trials = [
-                Run(c, o, s, variance[c], e, f, d, a, options)
+                Run(c, o, s, v, e, f, d, a, options)
                 for c in cases
                 for o in optimisers
+                for v in sorted(variance[c])
                 for e, f, d, a in settings
                 for s in validation
             ]
             tuning = _choose(run_many(trials, "settings on the validation seeds"), choose_by)
             chosen = {
                 (t["case"], t["optimiser"]): (
+                    t["variance"],
                     t["epsilon"],
                     t["cov_floor"],
                     t["damping"],
@@ -254,11 +256,10 @@ def run_all(
                 if t["chosen"]
             }
         runs = [
-            Run(c, o, s, variance[c], *chosen[(c, o)], options)
-            for c in cases
-            for o in optimisers
-            for s in seeds
+            Run(c, o, s, *chosen[(c, o)], options) for c in cases for o in optimisers for s in seeds
         ]
+        for cal in calibrations:  # the variance the report's runs start from
+            cal["variance"] = next(v[0] for (c, _), v in chosen.items() if c == cal["case"])
         results = run_many(runs, "single-instance runs")
     return calibrations, results, tuning
 
@@ -301,6 +302,7 @@ def _choose(trials: list[dict], choose_by: str = "mean") -> list[dict]:
             run.get("cov_floor", 1e-4),
             _damping(run),
             run.get("about", "new"),
+            run.get("variance"),
         )
         by_key.setdefault(key, []).append(t["success"])
         seeds.setdefault(key, []).append(run["seed"])
@@ -308,7 +310,7 @@ def _choose(trials: list[dict], choose_by: str = "mean") -> list[dict]:
             explored.setdefault(key, []).append(t["exploration"])
     rows = []
     for key, v in by_key.items():
-        c, o, e, f, d, a = key
+        c, o, e, f, d, a, v0 = key
         rows.append(
             {
                 "case": c,
@@ -317,6 +319,7 @@ def _choose(trials: list[dict], choose_by: str = "mean") -> list[dict]:
                 "cov_floor": f,
                 "damping": d,
                 "about": a,
+                "variance": v0,
                 "seeds": sorted(seeds[key]),
                 "mean_success": float(np.mean(v)),
                 "held": sum(_held(x) for x in v),
@@ -329,7 +332,13 @@ def _choose(trials: list[dict], choose_by: str = "mean") -> list[dict]:
         )
 
     def score(r: dict) -> tuple:
-        tie = (-r["epsilon"], -r["cov_floor"], -r["damping"], r["about"] == "new")
+        tie = (
+            -r["epsilon"],
+            -r["cov_floor"],
+            -r["damping"],
+            r["about"] == "new",
+            -(r["variance"] or 0.0),
+        )
         if choose_by == "held":
             return (r["held"], round(r["mean_success"], 9), *tie)
         return (round(r["mean_success"], 9), *tie)
@@ -483,6 +492,7 @@ def report_data(
                     t["cov_floor"],
                     t["damping"],
                     t.get("about", "new"),
+                    t.get("variance") or 0.0,
                 ),
             )
         ],

@@ -180,3 +180,19 @@ def test_task_options_set_up_every_simulator_and_a_bad_one_is_refused_up_front(t
     args = ["experiment", "single", "--cases", "bottle", "--seeds", "0", "--out", str(tmp_path)]
     result = CliRunner().invoke(app, [*args, "--task-option", "final_l1_weight=-1"])
     assert result.exit_code == 2 and "final_l1_weight" in result.output
+
+
+def test_several_initial_variances_are_a_setting_to_choose(tmp_path):
+    from lab.experiments.single import run_all, write_report
+
+    calibrations, results, tuning = run_all(
+        ["pointmass"], ["pi2"], [0], [1.0], 1, {"pointmass": [0.5, 2.0]}, validation_seeds=[5]
+    )
+    assert sorted(t["variance"] for t in tuning) == [0.5, 2.0]
+    assert tuning[0]["per_iteration"] != tuning[1]["per_iteration"]
+    (best,) = [t for t in tuning if t["chosen"]]
+    assert [r["run"]["variance"] for r in results] == [best["variance"]]
+    assert calibrations[0]["variance"] == best["variance"]
+    assert results[0]["exploration"][0] == 2 * best["variance"]  # tr C of 2 controls
+    text = write_report(calibrations, results, tmp_path, tmp_path, "cmd", "s", tuning).read_text()
+    assert "| initial variance |" in text
