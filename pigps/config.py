@@ -171,7 +171,9 @@ class AlgorithmConfig(_Strict):
             "The mean PI²'s weighted covariance is taken about: the new one (the paper's "
             "formula) or the one the samples were drawn about (PI²-CMA, Stulp and Sigaud "
             "2012): then a greedy step keeps the spread of the step it took instead of "
-            "collapsing the noise to cov_floor, and uninformative weights keep it as it was."
+            "collapsing the noise to cov_floor, and uninformative weights keep it as it "
+            "was; the noise then hardly shrinks (it lost on every single-instance case, "
+            "docs/single_instance.md)."
         ),
     )
     pi2_rounds: int = Field(

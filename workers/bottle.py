@@ -142,9 +142,10 @@ class BottleTask(ArmTask):
         cost = w_vel * np.sum(qd**2, axis=1) + w_u * np.sum((U / self.torque_scale) ** 2, axis=1)
         if t == self.T - 1:
             points = readings[:, 7:].reshape(-1, 3, 3)
-            squared = np.sum((points - self.goal_points) ** 2, axis=2)  # [N, 3] d_p^2
-            cost = cost + w_final * squared.sum(axis=1)
+            # Summed as ever: a reordered sum moves the last bits, and contacts amplify them.
+            cost = cost + w_final * np.sum((points - self.goal_points) ** 2, axis=(1, 2))
             if self.final_l1_weight:
+                squared = np.sum((points - self.goal_points) ** 2, axis=2)  # [N, 3] d_p^2
                 cost = cost + self.final_l1_weight * np.sqrt(L1_ALPHA + squared).sum(axis=1)
         return cost
 
