@@ -315,7 +315,9 @@ def experiment_single(
         try:
             variances[case.strip()] = [float(v) for v in value.split(",")]
         except ValueError:
-            raise typer.BadParameter(f"CASE=V with V numbers, got {item!r}") from None
+            raise typer.BadParameter(
+                f"CASE=V with V a number (or several, V1,V2), got {item!r}"
+            ) from None
         if case.strip() not in chosen or not min(variances[case.strip()]) > 0:
             raise typer.BadParameter(
                 f"{item!r}: the case must be one of --cases ({', '.join(chosen)}), V > 0",
