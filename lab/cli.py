@@ -330,10 +330,7 @@ def experiment_single(
     )
     try:
         task_options = dict(parse_override(item) for item in task_option or [])
-        from pigps.tasks.registry import read_options
-
-        for task in {single.CASES[c].task for c in chosen}:
-            read_options(task, task_options)
+        single.check_task_options(chosen, task_options)
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="--task-option") from None
     abouts = [a.strip() for a in covariance_about.split(",") if a.strip()]

@@ -164,6 +164,14 @@ def run_one(run: Run) -> dict:
     }
 
 
+def check_task_options(cases: list[str], task_options: dict) -> None:
+    """ValueError naming the option if a case's task does not have it or refuses its value."""
+    from pigps.tasks.registry import read_options
+
+    for task in {CASES[c].task for c in cases}:
+        read_options(task, task_options)
+
+
 VALIDATION_SEEDS = (100, 101, 102)  # choose the KL bound; the report's seeds only report
 
 
@@ -187,8 +195,7 @@ def run_all(
     validation seeds and choose one per case and optimiser (`_choose`, by `choose_by`);
     then run every case x optimiser x seed with its choice. `variances` replaces a
     case's initial noise variance (case -> Nm^2, several: chosen too); `task_options`
-    set up every case's
-    simulator (ValueError on an option its task does not have).
+    set up every case's simulator (`check_task_options`).
     -> (calibrations, results, tuning); ValueError if the seed sets overlap."""
     floors = list(cov_floors or [1e-4])
     damps: list[float | None] = list(sorted(dampings)) if dampings else [None]
@@ -210,11 +217,7 @@ def run_all(
             "seeds that choose the KL bound are not reported"
         )
     options = tuple(sorted((task_options or {}).items()))
-    if options:
-        from pigps.tasks.registry import read_options
-
-        for task in {CASES[c].task for c in cases}:
-            read_options(task, dict(options))  # refused here, not in a worker process
+    check_task_options(cases, dict(options))  # refused here, not in a worker process
     ctx = multiprocessing.get_context("spawn")
     with Progress() as progress, ProcessPoolExecutor(workers, mp_context=ctx) as pool:
         cal_task = progress.add_task("calibrating the initial noise", total=len(cases))
