@@ -158,8 +158,10 @@ def test_a_partition_across_namespaces_loses_and_double_counts_nothing(tmp_path,
         f'learner_zenoh={{"mode": "client", "connect": ["{tls}"], '
         f'"config_file": "{learner_json5}"}}',
         f'worker_zenoh={{"mode": "client", "connect": ["{tls}"], "config_file": "{worker_json5}"}}',
-        "service.query_timeout_s=2",
-        "service.lease_s=3",
+        # Loose enough for a loaded 2-core host: at 2 s and 3 s, replies through the TLS
+        # router came late under a full suite and the leases kept expiring.
+        "service.query_timeout_s=4",
+        "service.lease_s=6",
     )
     cfg = save_config(config, tmp_path / "cfg")
     log = (tmp_path / "processes.log").open("wb")
@@ -191,7 +193,7 @@ def test_a_partition_across_namespaces_loses_and_double_counts_nothing(tmp_path,
             time.sleep(0.01)
         assert learner.algo.iteration >= 1, "the run never got going across the namespaces"
         hosts.workers_link_up(False)  # the partition, for longer than a lease
-        time.sleep(3 * config.service.lease_s)
+        time.sleep(2 * config.service.lease_s)
         hosts.workers_link_up(True)
         compute.join(timeout=240)
         assert not compute.is_alive(), "the run did not recover from the partition"
