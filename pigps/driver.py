@@ -27,13 +27,39 @@ def request_actor(request: RolloutRequest, policy: GlobalPolicy) -> Actor:
     return policy_actor(policy, request.noise_scale)
 
 
+def rows_of_whole(actor: Actor, whole: int, rows: slice) -> Actor:
+    """`actor` for samples `rows` of a batch of `whole`: it acts on a batch of the whole's
+    size (zeros in the other rows) and keeps their rows. A torch forward rounds a row
+    differently for another batch size, so this gives the piece of a split request the
+    very actions the whole request takes."""
+
+    def act(t: int, x: np.ndarray, o: np.ndarray, noise: np.ndarray) -> np.ndarray:
+        def padded(a: np.ndarray) -> np.ndarray:
+            out = np.zeros((whole, *a.shape[1:]), a.dtype)
+            out[rows] = a
+            return out
+
+        return actor(t, padded(x), padded(o), padded(noise))[rows]
+
+    return act
+
+
 def execute(sim: Simulator, request: RolloutRequest, policy: GlobalPolicy) -> SampleBatch:
-    """Run one request: its explicit noise comes from its seed, so this is reproducible."""
+    """Run one request: its explicit noise comes from its seed, so this is reproducible.
+    A piece of a request (`whole_samples`) draws the whole request's noise and runs its
+    own rows of it, acting as the whole would (`rows_of_whole`): the pieces' batches,
+    joined, are the whole request's batch (where observations come from a camera, up
+    to the rounding of its network's convolutions at a smaller batch)."""
     spec = sim.spec
-    noise = standard_noise(
-        request.seed, request.n_samples, spec.T, spec.dU, request.noise_smoothing
-    )
-    return sim.rollout(request.params, request_actor(request, policy), noise)
+    whole = request.whole_samples or request.n_samples
+    noise = standard_noise(request.seed, whole, spec.T, spec.dU, request.noise_smoothing)
+    actor = request_actor(request, policy)
+    if whole == request.n_samples:
+        return sim.rollout(request.params, actor, noise)
+    rows = slice(request.first_sample, request.first_sample + request.n_samples)
+    if rows.stop > whole:
+        raise ValueError(f"samples {rows.start}..{rows.stop} of a request of {whole}")
+    return sim.rollout(request.params, rows_of_whole(actor, whole, rows), noise[rows])
 
 
 def evaluate_policy(

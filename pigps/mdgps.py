@@ -42,7 +42,11 @@ class RolloutRequest:
     `controller`, or the global policy of `policy_version`, with its covariance scaled
     by `noise_scale`, or plus a residual `controller` (no gains: a later round's
     feedforward and covariance) in its stead; seed: the seed of the explicit noise and
-    of the simulator; noise_smoothing: its temporal smoothing (`standard_noise`).
+    of the simulator; noise_smoothing: its temporal smoothing (`standard_noise`);
+    first_sample, whole_samples: a piece of a request of `whole_samples` samples (a job
+    of `service.samples_per_job`; 0: the request is whole) runs its samples first_sample
+    .. first_sample + n_samples, exactly as the whole request runs them
+    (`pigps.driver.execute`).
     """
 
     iteration: int
@@ -56,6 +60,8 @@ class RolloutRequest:
     controller: LinearGaussianController | None = None
     noise_smoothing: float = 0.0
     round: int = 0
+    first_sample: int = 0
+    whole_samples: int = 0
 
 
 @dataclass(frozen=True)

@@ -91,5 +91,19 @@ class SampleBatch:
             raise ValueError(f"a sample batch has arrays {list(_FIELDS)}, got {sorted(arrays)}")
         return cls(**arrays)
 
+    @classmethod
+    def join(cls, batches: list[SampleBatch]) -> SampleBatch:
+        """The pieces of one instance's batch, in sample order, as one batch; ValueError
+        if some carry camera images and others not."""
+        if not batches:
+            raise ValueError("no batches to join")
+        framed = {b.frames is not None for b in batches}
+        if len(framed) > 1:
+            raise ValueError("some pieces carry camera images and others not")
+        arrays = {k: np.concatenate([getattr(b, k) for b in batches]) for k in _FIELDS}
+        if framed == {True}:
+            arrays["frames"] = np.concatenate([b.frames for b in batches])
+        return cls(**arrays)
+
 
 _FIELDS = ("X", "U", "O", "costs", "success")

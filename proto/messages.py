@@ -114,6 +114,10 @@ class RolloutJob(Message):
     params: WireArray
     mode: Literal["local", "global"]
     n_samples: Annotated[int, Field(ge=1, le=10_000)]
+    # A piece of a job of whole_samples (service.samples_per_job; 0: whole): its samples
+    # first_sample .. first_sample + n_samples (`pigps.driver.execute`).
+    first_sample: Annotated[int, Field(ge=0, le=10_000)] = 0
+    whole_samples: Annotated[int, Field(ge=0, le=10_000)] = 0
     seed: Count
     noise_scale: Annotated[float, Field(ge=0)]
     noise_smoothing: Annotated[float, Field(ge=0, le=50)] = 0.0

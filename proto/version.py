@@ -7,4 +7,5 @@
 # 6: no body names its worker (the key does: pigps/<run>/<endpoint>/<worker_id>); the
 #    learner's replies and publications are Signed envelopes
 # 7: RunInfo.vision_training, RolloutJob.frames and TrajectoryBatch.frames (end-to-end)
-PROTOCOL_VERSION = 7
+# 8: RolloutJob.first_sample and whole_samples (an instance's samples split over jobs)
+PROTOCOL_VERSION = 8

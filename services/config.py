@@ -109,6 +109,16 @@ class ServiceConfig(BaseModel):
             "a second thread changed the fit's speed by -8% to +11% (docs/benchmarks.md)."
         ),
     )
+    samples_per_job: int | None = Field(
+        None,
+        ge=1,
+        description=(
+            "Split each instance's samples into jobs of at most this many, so that more "
+            "workers than instances share an iteration and its last jobs are shorter; the "
+            "learner joins the pieces before the PI² step, which sees the same samples. "
+            "None: one job per instance."
+        ),
+    )
 
 
 class VisionConfig(BaseModel):
@@ -178,6 +188,17 @@ class RunConfig(BaseModel):
             task = data.get("task", cls.model_fields["task"].default)
             data = {**data, "task_options": read_options(task, data.get("task_options", {}))}
         return data
+
+    @model_validator(mode="after")
+    def _split_jobs_sample_one_policy(self) -> RunConfig:
+        # A stale job still queued after the fit samples the new policy instead: the
+        # pieces of one instance would sample two policies.
+        if self.service.samples_per_job is not None and self.algorithm.stale_sampling:
+            raise ValueError(
+                "service.samples_per_job and algorithm.stale_sampling do not go together: "
+                "the pieces of an instance could sample two policy versions"
+            )
+        return self
 
     @model_validator(mode="after")
     def _end_to_end_sees_features(self) -> RunConfig:

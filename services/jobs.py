@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, replace
 from enum import StrEnum
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # pigps.mdgps imports torch; the image collector needs none
+    from pigps.mdgps import RolloutRequest
 
 
 class Outcome(StrEnum):
@@ -32,22 +36,58 @@ def idle_wait_s(live_workers: int, idle_polls_per_s: float) -> float:
     return min(MAX_WAIT_S, max(MIN_WAIT_S, live_workers / idle_polls_per_s))
 
 
-def job_id(iteration: int, instance: int, round: int = 0) -> str:
-    """Stable across retries: a re-queued job keeps its id, so a late submit is a duplicate."""
-    if round == 0:
-        return f"it{iteration}:inst{instance}"
-    return f"it{iteration}:r{round}:inst{instance}"
+def job_id(iteration: int, instance: int, round: int = 0, first_sample: int | None = None) -> str:
+    """Stable across retries: a re-queued job keeps its id, so a late submit is a duplicate.
+    `first_sample`: a piece of the instance's samples (`split_request`) ends in `:s<first>`."""
+    jid = f"it{iteration}:" + (f"r{round}:" if round else "") + f"inst{instance}"
+    return jid if first_sample is None else f"{jid}:s{first_sample}"
+
+
+def split_samples(n: int, per_job: int) -> list[tuple[int, int]]:
+    """n samples as ceil(n / per_job) pieces of sizes differing by one at most, larger
+    first: [(first sample, count)]. 10 at 4 a job: (0, 4), (4, 3), (7, 3)."""
+    if n < 1 or per_job < 1:
+        raise ValueError(f"split_samples needs n >= 1 and per_job >= 1, got {n}, {per_job}")
+    pieces = -(-n // per_job)
+    size, extra = divmod(n, pieces)
+    counts = [size + (i < extra) for i in range(pieces)]
+    firsts = [sum(counts[:i]) for i in range(pieces)]
+    return list(zip(firsts, counts, strict=True))
+
+
+def split_request(request: RolloutRequest, per_job: int | None) -> list[RolloutRequest]:
+    """An instance's request as the jobs that run it: itself where `per_job` is None,
+    else pieces of at most `per_job` samples (`RolloutRequest.first_sample`), which
+    together draw exactly the whole request's noise, so their joined batch is its."""
+    if per_job is None:
+        return [request]
+    whole = request.n_samples
+    return [
+        replace(request, first_sample=first, n_samples=count, whole_samples=whole)
+        for first, count in split_samples(whole, per_job)
+    ]
 
 
 class JobBoard:
     """The jobs of the current round of an iteration. Time is passed in (`now`), never
     read here."""
 
-    def __init__(self, iteration: int, instances: Sequence[int], lease_s: float, round: int = 0):
+    def __init__(
+        self,
+        iteration: int,
+        instances: Sequence[int] | Mapping[str, int],
+        lease_s: float,
+        round: int = 0,
+    ):
+        """`instances`: one job per instance, or job id -> instance (several jobs of one
+        instance: its samples split, `split_request`)."""
         self.iteration = iteration
         self.round = round
         self.lease_s = lease_s
-        self._ids = {job_id(iteration, i, round): i for i in instances}
+        if isinstance(instances, Mapping):
+            self._ids = dict(instances)
+        else:
+            self._ids = {job_id(iteration, i, round): i for i in instances}
         self._queue = list(self._ids)
         self._leases: dict[str, _Lease] = {}
         self._done: set[str] = set()

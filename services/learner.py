@@ -60,7 +60,7 @@ from services.checkpoint import (
 )
 from services.config import RunConfig, save_config
 from services.credentials import run_signer
-from services.jobs import JobBoard, Outcome, idle_wait_s, job_id
+from services.jobs import JobBoard, Outcome, idle_wait_s, job_id, split_request
 from services.logs import RejectionLog
 from services.provenance import record_environment
 from services.ratelimit import RateLimiter
@@ -292,18 +292,22 @@ class Learner:
                 return
             if plan is None:
                 plan = self.algo.plan()
+            per_job = self.config.service.samples_per_job
+            pieces = [piece for r in plan for piece in split_request(r, per_job)]
+            self._jobs = {self._job_id(r): self._job(r) for r in pieces}
             self.board = JobBoard(
                 plan[0].iteration,
-                [r.instance for r in plan],
+                {jid: job.instance for jid, job in self._jobs.items()},
                 self.config.service.lease_s,
                 plan[0].round,
             )
-            self._jobs = {job_id(r.iteration, r.instance, r.round): self._job(r) for r in plan}
             self._job_bytes = {jid: self.signer.seal(job) for jid, job in self._jobs.items()}
             seed = (self.config.algorithm.seed, plan[0].iteration, plan[0].round)
             self._to_audit = choose(self._jobs, self.config.service.audit_fraction, seed)
             self._sources: dict[str, str] = {}  # accepted job id -> the worker that ran it
-            self._submitted: dict[str, int] = {}  # PI²-stepped job id -> its samples
+            self._pieces = Counter(job.instance for job in self._jobs.values())  # jobs each
+            self._arrived: dict[int, dict[str, _Arrival]] = {}  # instance -> job id -> piece
+            self._stepped: dict[int, int] = {}  # PI²-stepped instance -> its samples
             self.audits.clear()
 
     def _open_ahead(self) -> None:
@@ -335,8 +339,12 @@ class Learner:
                 elif board.is_done(jid):
                     self._stale_jobs.discard(jid)
 
+    def _job_id(self, r: RolloutRequest) -> str:
+        split = self.config.service.samples_per_job is not None
+        return job_id(r.iteration, r.instance, r.round, r.first_sample if split else None)
+
     def _job(self, r: RolloutRequest) -> RolloutJob:
-        job = job_from_request(r, self.config.run_id, job_id(r.iteration, r.instance, r.round))
+        job = job_from_request(r, self.config.run_id, self._job_id(r))
         # End-to-end, the fit needs every step's image: what a rollout job brings back.
         return job.model_copy(update={"frames": True}) if self.config.end_to_end() else job
 
@@ -698,20 +706,25 @@ class Learner:
         else:
             arrival = item
         started = self.clock()
-        stale = self.algo.plan()[arrival.instance].policy_version < self.algo.policy_version
+        self._timing.rollout_s += arrival.rollout_s
+        self._timing.stale_batches += (
+            self.algo.plan()[arrival.instance].policy_version < self.algo.policy_version
+        )
+        batch = self._joined(arrival)
+        if batch is None:  # the instance's other pieces are still out
+            return None
         try:
-            self.algo.submit(arrival.instance, arrival.batch)
+            self.algo.submit(arrival.instance, batch)
         except ValueError as exc:
             log.error("PI² step on %s failed (%s); the job is redone", arrival.jid, exc)
             with self._lock:
-                if self.board is not None:
-                    self.board.reopen(arrival.jid)
+                for jid in self._arrived.pop(arrival.instance):
+                    if self.board is not None:
+                        self.board.reopen(jid)
             return None
-        self._submitted[arrival.jid] = arrival.batch.n
-        self.samples_total += arrival.batch.n
+        self._stepped[arrival.instance] = batch.n
+        self.samples_total += batch.n
         self._timing.pi2_s += self.clock() - started
-        self._timing.rollout_s += arrival.rollout_s
-        self._timing.stale_batches += stale
         names = self.spec.instances.names
         if self.algo.round_complete and not self.algo.complete:
             rows = instance_rows(self.algo.iteration, names, self.algo.updates, self.algo.round)
@@ -801,6 +814,18 @@ class Learner:
             self.done_event.set()
         return report
 
+    def _joined(self, arrival: _Arrival) -> SampleBatch | None:
+        """The instance's whole batch once each of its jobs has arrived (its pieces in
+        sample order: `service.samples_per_job`); None until then."""
+        pieces = self._arrived.setdefault(arrival.instance, {})
+        pieces[arrival.jid] = arrival
+        if len(pieces) < self._pieces[arrival.instance]:
+            return None
+        if len(pieces) == 1:
+            return arrival.batch
+        ordered = sorted(pieces.values(), key=lambda a: self._jobs[a.jid].first_sample)
+        return SampleBatch.join([a.batch for a in ordered])
+
     # -- audits (compute thread) ----------------------------------------------------
     def _settle(self, dispute: _Dispute) -> _Arrival | None:
         """Run the disputed job here and quarantine whoever disagrees with this run ->
@@ -846,9 +871,11 @@ class Learner:
                 if self.audits.get(j) is not None:
                     self.audits.close(j)
         for j in theirs:
-            if j in self._submitted:
-                self.algo.retract(self._jobs[j].instance)
-                self.samples_total -= self._submitted.pop(j)
+            instance = self._jobs[j].instance
+            if instance in self._stepped:  # its PI² step saw this worker's samples
+                self.algo.retract(instance)
+                self.samples_total -= self._stepped.pop(instance)
+            self._arrived.get(instance, {}).pop(j, None)
             with self._lock:
                 if self.board is not None:
                     self.board.reopen(j)

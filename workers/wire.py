@@ -26,6 +26,8 @@ def job_from_request(request: RolloutRequest, run_id: str, job_id: str) -> Rollo
         params=WireArray.of(request.params),
         mode=request.mode,
         n_samples=request.n_samples,
+        first_sample=request.first_sample,
+        whole_samples=request.whole_samples,
         seed=request.seed,
         noise_scale=request.noise_scale,
         noise_smoothing=request.noise_smoothing,
@@ -48,6 +50,11 @@ def request_from_job(job: RolloutJob, spec: TaskSpec) -> RolloutRequest:
             )
     elif job.mode == "local":
         raise ValueError("a local job needs a controller")
+    whole = job.whole_samples or job.n_samples
+    if job.first_sample + job.n_samples > whole:
+        raise ValueError(
+            f"samples {job.first_sample}..{job.first_sample + job.n_samples} of a job of {whole}"
+        )
     return RolloutRequest(
         iteration=job.iteration,
         instance=job.instance,
@@ -55,6 +62,8 @@ def request_from_job(job: RolloutJob, spec: TaskSpec) -> RolloutRequest:
         params=params.astype(np.float64),
         mode=job.mode,
         n_samples=job.n_samples,
+        first_sample=job.first_sample,
+        whole_samples=job.whole_samples,
         seed=job.seed,
         noise_scale=job.noise_scale,
         noise_smoothing=job.noise_smoothing,

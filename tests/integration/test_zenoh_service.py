@@ -35,14 +35,16 @@ def _serve(learner, endpoint):
     return LearnerServer(learner, ZenohSettings(listen=[endpoint]))
 
 
-@pytest.mark.parametrize("rounds", [1, 2])
-def test_training_over_zenoh_equals_the_in_process_driver(tmp_path, endpoint, rounds):
+@pytest.mark.parametrize("rounds,per_job", [(1, None), (2, None), (2, 3)])
+def test_training_over_zenoh_equals_the_in_process_driver(tmp_path, endpoint, rounds, per_job):
     # Smoothed noise and damped covariances: both must reach the workers over the wire;
-    # with two PI² rounds, so must the second round's residual controllers.
+    # with two PI² rounds, so must the second round's residual controllers; split into
+    # jobs of 3 samples (8 as 3, 3, 2), the pieces must make the whole.
     config = small_config(
         "algorithm.noise_smoothing=1.5",
         "algorithm.covariance_damping=2",
         f"algorithm.pi2_rounds={rounds}",
+        *([f"service.samples_per_job={per_job}", "service.audit_fraction=0"] if per_job else []),
     )
     learner = Learner(config, tmp_path)
     stats = train_over_zenoh(
@@ -50,7 +52,8 @@ def test_training_over_zenoh_equals_the_in_process_driver(tmp_path, endpoint, ro
     )
     assert learner.algo.done
     assert all(s.jobs > 0 for s in stats), "both workers must have served jobs"
-    assert sum(s.jobs for s in stats) == 2 + rounds * (3 + 3)  # initialisation: 1 round
+    pieces = 3 if per_job else 1
+    assert sum(s.jobs for s in stats) == pieces * (2 + rounds * (3 + 3))  # init: 1 round
 
     alg = config.algorithm
     task = config.task_definition()

@@ -5,6 +5,7 @@ same job, settled by the learner's own run, quarantined, and its jobs redone."""
 import threading
 
 import numpy as np
+import pytest
 
 from services.audit import Audit, Audits, audit_id, audited_id, choose, same_batch
 from services.inprocess import LocalLink, train_local
@@ -34,8 +35,10 @@ def _train(learner: Learner, workers: list[Worker]) -> None:
             t.join(timeout=60)
 
 
-def test_a_worker_with_wrong_batches_is_quarantined_and_the_run_equals_a_clean_one(tmp_path):
-    config = small_config("service.audit_fraction=1")
+# Split: the liar's pieces of an instance are redone, the honest workers' pieces kept.
+@pytest.mark.parametrize("split", [[], ["service.samples_per_job=3"]])
+def test_a_worker_with_wrong_batches_is_quarantined_and_the_run_equals_a_clean_one(tmp_path, split):
+    config = small_config("service.audit_fraction=1", *split)
     learner = Learner(config, tmp_path / "audited")
     key = learner.public_key
     pool = [Worker(LocalLink(learner, w), config.run_id, w, key) for w in ("w0", "w1")]

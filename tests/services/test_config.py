@@ -62,6 +62,15 @@ def test_pigps_config_prints_the_preset_described_and_it_loads_back(task, tmp_pa
     assert set(AlgorithmConfig.model_fields) - {"policy"} <= described  # every one listed
 
 
+def test_split_jobs_refuse_stale_sampling():
+    split = "service.samples_per_job=3"
+    assert load_config(overrides=[split]).service.samples_per_job == 3
+    with pytest.raises(ValidationError, match="two policy versions"):
+        load_config(overrides=[split, "algorithm.stale_sampling=true"])
+    with pytest.raises(ValidationError, match="samples_per_job"):
+        load_config(overrides=["service.samples_per_job=0"])
+
+
 def test_end_to_end_vision_training_needs_a_camera_policy_on_feature_points_alone():
     camera = ["task=door", "task_options.observation=vision"]
     e2e = "algorithm.policy.vision_training=end-to-end"

@@ -1,4 +1,59 @@
-from services.jobs import MAX_WAIT_S, MIN_WAIT_S, JobBoard, Outcome, idle_wait_s, job_id
+import numpy as np
+import pytest
+
+from pigps.mdgps import RolloutRequest
+from services.jobs import (
+    MAX_WAIT_S,
+    MIN_WAIT_S,
+    JobBoard,
+    Outcome,
+    idle_wait_s,
+    job_id,
+    split_request,
+    split_samples,
+)
+
+
+def test_samples_split_into_pieces_that_differ_by_one_at_most():
+    assert split_samples(10, 4) == [(0, 4), (4, 3), (7, 3)]
+    assert split_samples(10, 5) == [(0, 5), (5, 5)]
+    assert split_samples(10, 10) == split_samples(10, 99) == [(0, 10)]
+    assert split_samples(3, 1) == [(0, 1), (1, 1), (2, 1)]
+    for n in range(1, 30):
+        for per_job in range(1, 12):
+            pieces = split_samples(n, per_job)
+            counts = [c for _, c in pieces]
+            assert sum(counts) == n and max(counts) <= per_job
+            assert max(counts) - min(counts) <= 1 and len(pieces) == -(-n // per_job)
+            assert [f for f, _ in pieces] == list(np.cumsum([0, *counts[:-1]]))
+    with pytest.raises(ValueError, match="per_job >= 1"):
+        split_samples(10, 0)
+
+
+def test_a_request_split_into_jobs_names_its_pieces_and_their_whole():
+    request = RolloutRequest(2, 1, np.zeros(2), "global", 10, 7, 1.0, 3)
+    assert split_request(request, None) == [request]
+    pieces = split_request(request, 4)
+    assert [(p.first_sample, p.n_samples, p.whole_samples) for p in pieces] == [
+        (0, 4, 10),
+        (4, 3, 10),
+        (7, 3, 10),
+    ]
+    assert {(p.seed, p.instance, p.iteration) for p in pieces} == {(7, 1, 2)}
+    assert job_id(2, 1, 0, 4) == "it2:inst1:s4" and job_id(2, 1, 1, 0) == "it2:r1:inst1:s0"
+    assert job_id(2, 1) == "it2:inst1" and job_id(2, 1, 1) == "it2:r1:inst1"
+
+
+def test_a_board_of_pieces_completes_when_every_piece_is_in():
+    ids = {job_id(0, i, 0, f): i for i in (0, 1) for f in (0, 5)}
+    board = JobBoard(0, ids, lease_s=10.0)
+    leased = [board.lease("w", now=0.0) for _ in range(4)]
+    assert sorted(leased) == sorted(ids) and board.lease("w", 0.0) is None
+    assert board.instance_of("it0:inst1:s5") == 1
+    for jid in leased[:3]:
+        assert board.complete_job(jid, "w") is Outcome.ACCEPTED
+    assert not board.complete
+    assert board.complete_job(leased[3], "w") is Outcome.ACCEPTED and board.complete
 
 
 def test_leases_expire_and_are_requeued():

@@ -108,6 +108,41 @@ def test_expired_lease_is_redone_and_the_late_submit_is_a_duplicate(learner):
     assert submit(learner, rollout(learner, first), "other").reason.startswith("not_holder")
 
 
+def test_an_instance_split_into_jobs_is_pi2_stepped_once_all_its_pieces_are_in(tmp_path):
+    learner = Learner(
+        small_config("service.samples_per_job=3", "service.audit_fraction=0"), tmp_path, Clock()
+    )
+    jobs = [lease(learner, f"w{i}") for i in range(6)]  # 2 instances x 8 samples as 3, 3, 2
+    assert [(j.instance, j.first_sample, j.n_samples, j.whole_samples) for j in jobs] == [
+        (i, f, n, 8) for i in (0, 1) for f, n in ((0, 3), (3, 3), (6, 2))
+    ]
+    assert jobs[1].job_id == "it0:inst0:s3"
+    for i, job in reversed(list(enumerate(jobs[:3]))):  # in any order
+        assert submit(learner, rollout(learner, job), f"w{i}").status == "accepted"
+        learner.step(timeout=0.0)
+        assert learner.samples_total == (8 if i == 0 else 0)
+    ((_, update),) = learner.algo.updates
+    assert update.instance == 0
+    whole = execute(
+        make_simulator("pointmass", {}),
+        request_from_job(lease(Learner(small_config(), tmp_path / "whole"), "w0"), learner.spec),
+        learner.algo.policy,
+    )
+    assert update.mean_cost == pytest.approx(whole.costs.sum(1).mean(), rel=0)
+
+
+def test_split_jobs_train_exactly_as_whole_ones(tmp_path):
+    whole, _ = train_local(small_config(), tmp_path / "whole")
+    split, stats = train_local(small_config("service.samples_per_job=3"), tmp_path / "split")
+    assert split.algo.done and split.samples_total == whole.samples_total
+    assert sum(s.jobs for s in stats) == 3 * (2 + 3 + 3) + split.audits.run
+    assert [r.mean_cost for r in split.reports] == [r.mean_cost for r in whole.reports]
+    assert read_instances(tmp_path / "split") == read_instances(tmp_path / "whole")
+    ours, theirs = split.algo.policy.to_arrays(), whole.algo.policy.to_arrays()
+    for name in theirs:
+        np.testing.assert_array_equal(ours[name], theirs[name], err_msg=name)
+
+
 def give_back(learner, job: RolloutJob, worker="w0", **override) -> Ack:
     fields = dict(
         run_id=RUN,

@@ -32,6 +32,8 @@ def test_every_field_of_a_request_round_trips_through_the_encoded_job():
         controller=controller,
         noise_smoothing=1.5,
         round=2,
+        first_sample=3,
+        whole_samples=10,
     )
     job = decode(encode(job_from_request(request, "run1", "it3:r2:inst2")), (RolloutJob,), "run1")
     assert job.job_id == "it3:r2:inst2"

@@ -3,6 +3,7 @@ through; a Zenoh query nobody answers says so instead of blaming a timeout; a jo
 does not fit the task is refused and given back, and the worker goes on serving."""
 
 import logging
+import re
 import threading
 import time
 
@@ -109,6 +110,8 @@ def test_a_job_that_does_not_fit_the_task_is_refused_with_the_reason():
         (_job(mode="local", controller=_controller(T + 1, dU, dX)), "controller gains"),
         (_job(mode="local", controller=_controller(T, dU, dX + 1)), "controller gains"),
         (_job(mode="local", controller={"K": WireArray.of(np.zeros((T, dU, dX)))}), "lacks"),
+        (_job(first_sample=2, whole_samples=5), re.escape("samples 2..6 of a job of 5")),
+        (_job(first_sample=1), re.escape("samples 1..5 of a job of 4")),
     ):
         with pytest.raises(ValueError, match=reason):
             request_from_job(job, spec)
