@@ -116,11 +116,17 @@ def main() -> None:
         name, _, settings = text.partition(":")
         runs.append((name.strip(), tuple(settings.split())))
     ratios = {}
+    first_costs = None
     for name, settings in runs:
         rows, total = _train(args.workers, *settings)
         ratios[name] = _split(
             name + (f" ({' '.join(settings)})" if settings else ""), rows, total, args.workers
         )
+        costs = [r["mean_cost"] for r in rows]  # as written: every digit
+        if first_costs is None:
+            first_costs = costs
+        else:  # a setting of the service alone (samples_per_job) changes no number
+            print(f"every iteration's mean cost that of the door run: {costs == first_costs}")
         print()
     for name, ratio in ratios.items():
         print(f"{name:20s}: training {ratio:.2f}x its rollout time")

@@ -122,7 +122,12 @@ MESHED = [
 ]
 
 
-def measure(n: int, jobs: int, job_s: float, site: Path, extra: Sequence[str] = ()) -> dict:
+def measure(
+    n: int, jobs: int, job_s: float, site: Path, extra: Sequence[str] = (), iterations: int = 1
+) -> dict:
+    """`iterations` > 1: the rates are the whole run's (and its fits'); "iteration_wall_s"
+    lists each iteration's wall-clock, from its policy's publication to its fit's end."""
+    from services.checkpoint import read_metrics
     from services.config import load_config, save_config
     from services.launcher import free_port
     from services.learner import Learner
@@ -134,7 +139,7 @@ def measure(n: int, jobs: int, job_s: float, site: Path, extra: Sequence[str] = 
             "task=sleeper",
             f"run_id=many{n}",
             f"task_options.job_s={job_s}",
-            "algorithm.iterations=1",
+            f"algorithm.iterations={iterations}",
             "algorithm.init_iterations=0",
             "algorithm.after_init=global",
             f"algorithm.instances_per_iteration={jobs}",
@@ -172,7 +177,7 @@ def measure(n: int, jobs: int, job_s: float, site: Path, extra: Sequence[str] = 
         hosts_cpu = sum(process_cpu_s(h.pid) for h in hosts)
         cpu, learner.paused = time.process_time(), False
         runner.start()
-        while learner.samples_total < 10 * jobs:  # the CPU time of the rollout phase only
+        while learner.samples_total < 10 * jobs * iterations:  # the rollout phase's CPU only
             time.sleep(0.001)
         cpu, stepped_at = time.process_time() - cpu, learner.clock()
         hosts_cpu = sum(process_cpu_s(h.pid) for h in hosts) - hosts_cpu
@@ -189,7 +194,9 @@ def measure(n: int, jobs: int, job_s: float, site: Path, extra: Sequence[str] = 
     # faster than it steps falls behind, and does not sustain the rate.
     wall = stepped_at - learner.first_lease_at
     lag = stepped_at - learner.last_accept_at
+    jobs *= iterations
     return {
+        "iteration_wall_s": [float(r["wall_s"]) for r in read_metrics(run_dir)],
         "workers": n,
         "jobs": jobs,
         "wall_s": wall,

@@ -143,6 +143,13 @@ def launch(
 ) -> int:
     """Run a whole training locally; returns the learner's exit code (0 when done)."""
     console = console or Console(stderr=True)
+    instances = config.algorithm.instances_per_iteration
+    if workers > instances and config.service.samples_per_job is None:
+        console.print(
+            f"[yellow]{workers} workers for {instances} instances an iteration: "
+            f"{workers - instances} will sit idle unless the instances' samples are split "
+            f"(--set service.samples_per_job=N)"
+        )
     config = local_config(config, free_port())
     config_path = save_config(config, run_dir)
     common = ["--config", str(config_path), "--log-level", log_level]

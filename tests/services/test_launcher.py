@@ -63,6 +63,24 @@ def test_a_worker_that_cannot_start_stops_the_learner_already_started(tmp_path, 
     assert started[0].poll() is not None  # stopped, not left running
 
 
+@pytest.mark.parametrize("split", [False, True])
+def test_more_workers_than_instances_are_said_to_sit_idle_unless_jobs_are_split(
+    tmp_path, monkeypatch, split
+):
+    def popen(args, **kwargs):
+        raise OSError("not started")
+
+    monkeypatch.setattr(launcher, "_record_demos", lambda *args: 0)
+    monkeypatch.setattr(launcher.subprocess, "Popen", popen)
+    config = small_config(*(["service.samples_per_job=4"] if split else []))
+    out = io.StringIO()
+    console = Console(file=out, width=200)
+    with pytest.raises(OSError, match="not started"):
+        launcher.launch(config, tmp_path / "run", workers=5, console=console)
+    idle = "5 workers for 3 instances an iteration: 2 will sit idle"
+    assert (idle in out.getvalue()) is not split
+
+
 class _FinishesAfter:
     """A stand-in for the learner's process: running for `polls` polls, then exited 0."""
 
