@@ -6,7 +6,7 @@ import json
 import textwrap
 import tomllib
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import yaml
 from pydantic import (
@@ -109,14 +109,14 @@ class ServiceConfig(BaseModel):
             "a second thread changed the fit's speed by -8% to +11% (docs/benchmarks.md)."
         ),
     )
-    samples_per_job: int | None = Field(
+    samples_per_job: Annotated[int, Field(ge=1)] | Literal["auto"] | None = Field(
         None,
-        ge=1,
         description=(
             "Split each instance's samples into jobs of at most this many, so that more "
-            "workers than instances share an iteration and its last jobs are shorter; the "
-            "learner joins the pieces before the PI² step, which sees the same samples. "
-            "None: one job per instance."
+            "workers than instances share an iteration; the learner joins the pieces "
+            "before the PI² step, which sees the very same samples. 'auto': one job per "
+            "live worker when they outnumber a round's instances (state-based runs without "
+            "stale sampling). None: one job per instance."
         ),
     )
 
@@ -193,7 +193,7 @@ class RunConfig(BaseModel):
     def _split_jobs_sample_one_policy(self) -> RunConfig:
         # A stale job still queued after the fit samples the new policy instead: the
         # pieces of one instance would sample two policies.
-        if self.service.samples_per_job is not None and self.algorithm.stale_sampling:
+        if isinstance(self.service.samples_per_job, int) and self.algorithm.stale_sampling:
             raise ValueError(
                 "service.samples_per_job and algorithm.stale_sampling do not go together: "
                 "the pieces of an instance could sample two policy versions"

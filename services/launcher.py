@@ -148,7 +148,7 @@ def launch(
         console.print(
             f"[yellow]{workers} workers for {instances} instances an iteration: "
             f"{workers - instances} will sit idle unless the instances' samples are split "
-            f"(--set service.samples_per_job=N)"
+            f"(--set service.samples_per_job=auto)"
         )
     config = local_config(config, free_port())
     config_path = save_config(config, run_dir)

@@ -8,6 +8,7 @@ lock, so they answer at once even while the compute thread trains the global pol
 from __future__ import annotations
 
 import logging
+import math
 import queue
 import threading
 import time
@@ -292,7 +293,7 @@ class Learner:
                 return
             if plan is None:
                 plan = self.algo.plan()
-            per_job = self.config.service.samples_per_job
+            per_job = self._samples_per_job(plan)
             pieces = [piece for r in plan for piece in split_request(r, per_job)]
             self._jobs = {self._job_id(r): self._job(r) for r in pieces}
             self.board = JobBoard(
@@ -339,9 +340,23 @@ class Learner:
                 elif board.is_done(jid):
                     self._stale_jobs.discard(jid)
 
+    def _samples_per_job(self, plan: list[RolloutRequest]) -> int | None:
+        """How many samples a job of this round has at most (None: an instance's all).
+        'auto' splits each instance into as many pieces as there are live workers for
+        it (floor(workers / instances), so no worker waits for a second job); not camera
+        runs, whose pieces' feature points may differ from the whole job's in the last
+        bits. Called with the lock held."""
+        setting = self.config.service.samples_per_job
+        if setting != "auto":
+            return setting
+        pieces = len(self._live()) // len(plan)
+        if pieces < 2 or self.vision_digest or self.config.algorithm.stale_sampling:
+            return None
+        return math.ceil(max(r.n_samples for r in plan) / pieces)
+
     def _job_id(self, r: RolloutRequest) -> str:
-        split = self.config.service.samples_per_job is not None
-        return job_id(r.iteration, r.instance, r.round, r.first_sample if split else None)
+        """A piece of an instance's samples (`split_request`) is named by its first."""
+        return job_id(r.iteration, r.instance, r.round, r.first_sample if r.whole_samples else None)
 
     def _job(self, r: RolloutRequest) -> RolloutJob:
         job = job_from_request(r, self.config.run_id, self._job_id(r))

@@ -67,8 +67,11 @@ def test_split_jobs_refuse_stale_sampling():
     assert load_config(overrides=[split]).service.samples_per_job == 3
     with pytest.raises(ValidationError, match="two policy versions"):
         load_config(overrides=[split, "algorithm.stale_sampling=true"])
-    with pytest.raises(ValidationError, match="samples_per_job"):
-        load_config(overrides=["service.samples_per_job=0"])
+    auto = load_config(overrides=["service.samples_per_job=auto", "algorithm.stale_sampling=true"])
+    assert auto.service.samples_per_job == "auto"  # which then never splits
+    for wrong in ("0", "many"):
+        with pytest.raises(ValidationError, match="samples_per_job"):
+            load_config(overrides=[f"service.samples_per_job={wrong}"])
 
 
 def test_end_to_end_vision_training_needs_a_camera_policy_on_feature_points_alone():

@@ -1,6 +1,7 @@
 """The learner's handlers, fed bytes directly: acks, idempotence, hostile input."""
 
 import threading
+import time
 
 import msgpack
 import numpy as np
@@ -141,6 +142,39 @@ def test_split_jobs_train_exactly_as_whole_ones(tmp_path):
     ours, theirs = split.algo.policy.to_arrays(), whole.algo.policy.to_arrays()
     for name in theirs:
         np.testing.assert_array_equal(ours[name], theirs[name], err_msg=name)
+
+
+def test_auto_split_gives_each_live_worker_a_job_and_changes_no_number(tmp_path):
+    # 6 workers for 3 instances of 8 samples: pieces of 4 once they have asked (iteration
+    # 0 opens before any worker does, so its jobs are whole).
+    config = small_config("service.samples_per_job=auto", "service.audit_fraction=0")
+
+    def train(run_dir, workers: int) -> tuple[Learner, int]:
+        learner = Learner(config, run_dir)
+        learner.paused = True  # until every worker has asked once
+        ids = [f"w{i}" for i in range(workers)]
+        pool = [Worker(LocalLink(learner, w), RUN, w, learner.public_key) for w in ids]
+        stop = threading.Event()
+        stats = []
+        threads = [threading.Thread(target=lambda w=w: stats.append(w.run(stop))) for w in pool]
+        for t in threads:
+            t.start()
+        while len(learner.live_workers) < workers:
+            time.sleep(0.01)
+        learner.paused = False
+        try:
+            learner.run(stop)
+        finally:
+            stop.set()
+            for t in threads:
+                t.join()
+        return learner, sum(s.jobs for s in stats)
+
+    split, jobs = train(tmp_path / "auto", 6)
+    assert jobs == 2 + 2 * 3 + 2 * 3
+    whole, _ = train_local(small_config("service.audit_fraction=0"), tmp_path / "whole", 6)
+    assert [r.mean_cost for r in split.reports] == [r.mean_cost for r in whole.reports]
+    assert train(tmp_path / "few", 5)[1] == 2 + 3 + 3  # 5 // 3: one job per instance
 
 
 def give_back(learner, job: RolloutJob, worker="w0", **override) -> Ack:
