@@ -52,11 +52,11 @@ def main() -> None:
     for n in (int(x) for x in args.workers.split(",")):
         per_job = math.ceil(SAMPLES * args.instances / n)
         for variant, extra in (
-            ("whole", []),
+            ("whole", ["service.samples_per_job=null"]),
             (f"split {per_job}", [f"service.samples_per_job={per_job}"]),
         ):
             r = measure(n, args.instances, args.job_s, site, extra, args.iterations)
-            pieces = math.ceil(SAMPLES / per_job) if extra else 1
+            pieces = math.ceil(SAMPLES / per_job) if variant != "whole" else 1
             rounds = math.ceil(args.instances * pieces / n)  # jobs a worker runs, at most
             ideal = rounds * args.job_s / pieces
             median = float(np.median(r["iteration_wall_s"][1:]))

@@ -110,13 +110,13 @@ class ServiceConfig(BaseModel):
         ),
     )
     samples_per_job: Annotated[int, Field(ge=1)] | Literal["auto"] | None = Field(
-        None,
+        "auto",
         description=(
             "Split each instance's samples into jobs of at most this many, so that more "
             "workers than instances share an iteration; the learner joins the pieces "
-            "before the PI² step, which sees the very same samples. 'auto': one job per "
-            "live worker when they outnumber a round's instances (state-based runs without "
-            "stale sampling). None: one job per instance."
+            "before the PI² step, which sees the very same samples. 'auto': "
+            "floor(live workers / instances) jobs an instance once that is 2 or more "
+            "(state-based runs without stale sampling). null: one job per instance."
         ),
     )
 
@@ -224,6 +224,13 @@ class RunConfig(BaseModel):
     def task_definition(self) -> TaskDefinition:
         """The run's task as the algorithm sees it: spec, fixed instances, controllers."""
         return task_definition(self.task, self.task_options, self.algorithm.initial_variance)
+
+    def may_split_jobs(self) -> bool:
+        """Whether service.samples_per_job=auto may split this run's jobs: not a camera
+        run's (its pieces' feature points may differ from the whole job's in the last
+        bits) nor with stale sampling (an instance's pieces could sample two policies)."""
+        camera = getattr(self.task_options, "observation", "state") == "vision"
+        return not camera and not self.algorithm.stale_sampling
 
     def end_to_end(self) -> bool:
         """Whether the global policy trains its own vision layers."""

@@ -55,6 +55,21 @@ def split_samples(n: int, per_job: int) -> list[tuple[int, int]]:
     return list(zip(firsts, counts, strict=True))
 
 
+def samples_per_job(
+    setting: int | str | None, workers: int, instances: int, n_samples: int, may_split: bool
+) -> int | None:
+    """The most samples a job of a round has (None: an instance's all) under
+    `service.samples_per_job` = `setting` with `workers` live: 'auto' splits each of the
+    round's `instances` into floor(workers / instances) pieces, so that no worker waits
+    for a second job, once that is 2 or more and the run `may_split`."""
+    if setting != "auto":
+        return None if setting is None else int(setting)
+    pieces = workers // max(instances, 1)
+    if pieces < 2 or not may_split:
+        return None
+    return -(-n_samples // pieces)
+
+
 def split_request(request: RolloutRequest, per_job: int | None) -> list[RolloutRequest]:
     """An instance's request as the jobs that run it: itself where `per_job` is None,
     else pieces of at most `per_job` samples (`RolloutRequest.first_sample`), which

@@ -30,6 +30,7 @@ from proto.settings import ZenohSettings
 from services.checkpoint import DEMOS, VISION
 from services.config import RunConfig, save_config
 from services.credentials import client_side, load_verifier, make_bundle
+from services.jobs import samples_per_job, split_samples
 from services.transport import StatusRefused, query_status
 
 log = logging.getLogger("pigps.launcher")
@@ -134,6 +135,14 @@ def _describe(status: Status | None) -> str:
     )
 
 
+def jobs_per_round(config: RunConfig, workers: int) -> int:
+    """The jobs of a global-sampling round with `workers` live (`Learner._samples_per_job`)."""
+    instances, n = config.algorithm.instances_per_iteration, config.algorithm.n_samples
+    setting = config.service.samples_per_job
+    per_job = samples_per_job(setting, workers, instances, n, config.may_split_jobs())
+    return instances * (1 if per_job is None else len(split_samples(n, per_job)))
+
+
 def launch(
     config: RunConfig,
     run_dir: Path,
@@ -143,12 +152,12 @@ def launch(
 ) -> int:
     """Run a whole training locally; returns the learner's exit code (0 when done)."""
     console = console or Console(stderr=True)
-    instances = config.algorithm.instances_per_iteration
-    if workers > instances and config.service.samples_per_job is None:
+    jobs = jobs_per_round(config, workers)
+    if workers > jobs:
         console.print(
-            f"[yellow]{workers} workers for {instances} instances an iteration: "
-            f"{workers - instances} will sit idle unless the instances' samples are split "
-            f"(--set service.samples_per_job=auto)"
+            f"[yellow]{workers} workers for {jobs} jobs an iteration "
+            f"({config.algorithm.instances_per_iteration} instances, service.samples_per_job="
+            f"{config.service.samples_per_job}): {workers - jobs} will sit idle"
         )
     config = local_config(config, free_port())
     config_path = save_config(config, run_dir)

@@ -8,7 +8,6 @@ lock, so they answer at once even while the compute thread trains the global pol
 from __future__ import annotations
 
 import logging
-import math
 import queue
 import threading
 import time
@@ -61,7 +60,7 @@ from services.checkpoint import (
 )
 from services.config import RunConfig, save_config
 from services.credentials import run_signer
-from services.jobs import JobBoard, Outcome, idle_wait_s, job_id, split_request
+from services.jobs import JobBoard, Outcome, idle_wait_s, job_id, samples_per_job, split_request
 from services.logs import RejectionLog
 from services.provenance import record_environment
 from services.ratelimit import RateLimiter
@@ -341,18 +340,11 @@ class Learner:
                     self._stale_jobs.discard(jid)
 
     def _samples_per_job(self, plan: list[RolloutRequest]) -> int | None:
-        """How many samples a job of this round has at most (None: an instance's all).
-        'auto' splits each instance into as many pieces as there are live workers for
-        it (floor(workers / instances), so no worker waits for a second job); not camera
-        runs, whose pieces' feature points may differ from the whole job's in the last
-        bits. Called with the lock held."""
-        setting = self.config.service.samples_per_job
-        if setting != "auto":
-            return setting
-        pieces = len(self._live()) // len(plan)
-        if pieces < 2 or self.vision_digest or self.config.algorithm.stale_sampling:
-            return None
-        return math.ceil(max(r.n_samples for r in plan) / pieces)
+        """How many samples a job of this round has at most (`services.jobs.
+        samples_per_job`, with the workers live now). Called with the lock held."""
+        n = max(r.n_samples for r in plan)
+        setting, may_split = self.config.service.samples_per_job, self.config.may_split_jobs()
+        return samples_per_job(setting, len(self._live()), len(plan), n, may_split)
 
     def _job_id(self, r: RolloutRequest) -> str:
         """A piece of an instance's samples (`split_request`) is named by its first."""

@@ -67,8 +67,9 @@ def test_split_jobs_refuse_stale_sampling():
     assert load_config(overrides=[split]).service.samples_per_job == 3
     with pytest.raises(ValidationError, match="two policy versions"):
         load_config(overrides=[split, "algorithm.stale_sampling=true"])
-    auto = load_config(overrides=["service.samples_per_job=auto", "algorithm.stale_sampling=true"])
-    assert auto.service.samples_per_job == "auto"  # which then never splits
+    assert load_config().service.samples_per_job == "auto"
+    stale = load_config(overrides=["algorithm.stale_sampling=true"])
+    assert stale.service.samples_per_job == "auto" and not stale.may_split_jobs()
     for wrong in ("0", "many"):
         with pytest.raises(ValidationError, match="samples_per_job"):
             load_config(overrides=[f"service.samples_per_job={wrong}"])

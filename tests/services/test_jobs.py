@@ -9,6 +9,7 @@ from services.jobs import (
     Outcome,
     idle_wait_s,
     job_id,
+    samples_per_job,
     split_request,
     split_samples,
 )
@@ -28,6 +29,17 @@ def test_samples_split_into_pieces_that_differ_by_one_at_most():
             assert [f for f, _ in pieces] == list(np.cumsum([0, *counts[:-1]]))
     with pytest.raises(ValueError, match="per_job >= 1"):
         split_samples(10, 0)
+
+
+def test_auto_gives_each_instance_a_piece_per_worker_it_has():
+    assert samples_per_job("auto", workers=10, instances=5, n_samples=10, may_split=True) == 5
+    assert samples_per_job("auto", 14, 5, 10, True) == 5  # 2 pieces; 4 workers left over
+    assert samples_per_job("auto", 50, 5, 10, True) == 1
+    assert samples_per_job("auto", 15, 5, 10, True) == 4  # 3 pieces: 4, 3, 3
+    assert samples_per_job("auto", 9, 5, 10, True) is None  # one piece: whole jobs
+    assert samples_per_job("auto", 50, 5, 10, may_split=False) is None  # camera, stale
+    assert samples_per_job(None, 50, 5, 10, True) is None
+    assert samples_per_job(3, 1, 5, 10, True) == 3  # a number is kept, whatever the fleet
 
 
 def test_a_request_split_into_jobs_names_its_pieces_and_their_whole():

@@ -63,22 +63,32 @@ def test_a_worker_that_cannot_start_stops_the_learner_already_started(tmp_path, 
     assert started[0].poll() is not None  # stopped, not left running
 
 
-@pytest.mark.parametrize("split", [False, True])
-def test_more_workers_than_instances_are_said_to_sit_idle_unless_jobs_are_split(
-    tmp_path, monkeypatch, split
-):
+# small_config: 3 instances of 8 samples an iteration.
+@pytest.mark.parametrize(
+    "setting,workers,said",
+    [
+        ("auto", 5, "5 workers for 3 jobs an iteration (3 instances, "),  # 5 // 3: whole
+        ("auto", 6, None),  # two pieces each
+        ("auto", 8, "8 workers for 6 jobs"),
+        ("null", 4, "4 workers for 3 jobs"),
+        ("4", 5, None),
+        ("4", 7, "7 workers for 6 jobs"),
+    ],
+)
+def test_workers_that_would_sit_idle_are_said(tmp_path, monkeypatch, setting, workers, said):
     def popen(args, **kwargs):
         raise OSError("not started")
 
     monkeypatch.setattr(launcher, "_record_demos", lambda *args: 0)
     monkeypatch.setattr(launcher.subprocess, "Popen", popen)
-    config = small_config(*(["service.samples_per_job=4"] if split else []))
+    config = small_config(f"service.samples_per_job={setting}")
     out = io.StringIO()
-    console = Console(file=out, width=200)
     with pytest.raises(OSError, match="not started"):
-        launcher.launch(config, tmp_path / "run", workers=5, console=console)
-    idle = "5 workers for 3 instances an iteration: 2 will sit idle"
-    assert (idle in out.getvalue()) is not split
+        launcher.launch(config, tmp_path / "run", workers, console=Console(file=out, width=200))
+    if said is None:
+        assert "sit idle" not in out.getvalue()
+    else:
+        assert said in out.getvalue() and "will sit idle" in out.getvalue()
 
 
 class _FinishesAfter:

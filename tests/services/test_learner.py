@@ -133,7 +133,7 @@ def test_an_instance_split_into_jobs_is_pi2_stepped_once_all_its_pieces_are_in(t
 
 
 def test_split_jobs_train_exactly_as_whole_ones(tmp_path):
-    whole, _ = train_local(small_config(), tmp_path / "whole")
+    whole, _ = train_local(small_config("service.samples_per_job=null"), tmp_path / "whole")
     split, stats = train_local(small_config("service.samples_per_job=3"), tmp_path / "split")
     assert split.algo.done and split.samples_total == whole.samples_total
     assert sum(s.jobs for s in stats) == 3 * (2 + 3 + 3) + split.audits.run
@@ -147,7 +147,7 @@ def test_split_jobs_train_exactly_as_whole_ones(tmp_path):
 def test_auto_split_gives_each_live_worker_a_job_and_changes_no_number(tmp_path):
     # 6 workers for 3 instances of 8 samples: pieces of 4 once they have asked (iteration
     # 0 opens before any worker does, so its jobs are whole).
-    config = small_config("service.samples_per_job=auto", "service.audit_fraction=0")
+    config = small_config("service.audit_fraction=0")  # samples_per_job=auto, the default
 
     def train(run_dir, workers: int) -> tuple[Learner, int]:
         learner = Learner(config, run_dir)
@@ -172,7 +172,8 @@ def test_auto_split_gives_each_live_worker_a_job_and_changes_no_number(tmp_path)
 
     split, jobs = train(tmp_path / "auto", 6)
     assert jobs == 2 + 2 * 3 + 2 * 3
-    whole, _ = train_local(small_config("service.audit_fraction=0"), tmp_path / "whole", 6)
+    never = small_config("service.audit_fraction=0", "service.samples_per_job=null")
+    whole, _ = train_local(never, tmp_path / "whole", 6)
     assert [r.mean_cost for r in split.reports] == [r.mean_cost for r in whole.reports]
     assert train(tmp_path / "few", 5)[1] == 2 + 3 + 3  # 5 // 3: one job per instance
 
