@@ -225,6 +225,7 @@ class Learner:
         self._stale_jobs: set[str] = set()
         self._stop = threading.Event()  # set by run(); step() alone never stops a fit
         self._round_rows: list[dict] = []  # instances.csv rows of this iteration's done rounds
+        self._split_as: int | None = None  # the last round's samples_per_job (logged)
         self._open_iteration()
 
     # -- lifecycle -------------------------------------------------------------------
@@ -293,6 +294,16 @@ class Learner:
             if plan is None:
                 plan = self.algo.plan()
             per_job = self._samples_per_job(plan)
+            if per_job != self._split_as:  # said when it changes, not every round
+                self._split_as = per_job
+                log.info(
+                    "jobs of %s samples from iteration %d on (service.samples_per_job=%s, "
+                    "%d workers live)",
+                    "all an instance's" if per_job is None else f"at most {per_job}",
+                    plan[0].iteration,
+                    self.config.service.samples_per_job,
+                    len(self._live()),
+                )
             pieces = [piece for r in plan for piece in split_request(r, per_job)]
             self._jobs = {self._job_id(r): self._job(r) for r in pieces}
             self.board = JobBoard(
