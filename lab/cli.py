@@ -140,14 +140,15 @@ def parse_seeds(text: str) -> list[int]:
     return parse_ints(text)
 
 
-def parse_floats(text: str, what: str) -> list[float]:
-    """'1,2.5' -> [1.0, 2.5], each > 0; BadParameter otherwise."""
+def parse_floats(text: str, what: str, zero: bool = False) -> list[float]:
+    """'1,2.5' -> [1.0, 2.5], each > 0 (>= 0 with `zero`); BadParameter otherwise."""
     try:
         values = [float(v) for v in text.split(",") if v.strip()]
     except ValueError:
         raise typer.BadParameter(f"{what}: comma-separated numbers, got {text!r}") from None
-    if not values or not all(v > 0 for v in values):
-        raise typer.BadParameter(f"{what}: at least one, each > 0, got {text!r}")
+    if not values or not all(v > 0 or (zero and v == 0) for v in values):
+        least = ">= 0" if zero else "> 0"
+        raise typer.BadParameter(f"{what}: at least one, each {least}, got {text!r}")
     return values
 
 
@@ -276,6 +277,13 @@ def experiment_single(
             "(PI²-CMA); both (new,old): chosen too."
         ),
     ] = "new",
+    noise_smoothing: Annotated[
+        str,
+        typer.Option(
+            help="Width (steps) of the exploration noise's filter over time (>= 0); several: "
+            "chosen too. Empty: each task preset's."
+        ),
+    ] = "",
     validation_seeds: Annotated[
         str, typer.Option(help="Seeds that choose among several settings (never reported).")
     ] = "100,101,102",
@@ -328,6 +336,9 @@ def experiment_single(
     dampings = (
         parse_floats(covariance_damping, "--covariance-damping") if covariance_damping else []
     )
+    smoothings = (
+        parse_floats(noise_smoothing, "--noise-smoothing", zero=True) if noise_smoothing else []
+    )
     try:
         task_options = dict(parse_override(item) for item in task_option or [])
         single.check_task_options(chosen, task_options)
@@ -357,6 +368,7 @@ def experiment_single(
             dampings,
             abouts,
             task_options,
+            smoothings,
         )
     except ValueError as exc:
         raise typer.BadParameter(str(exc), param_hint="--validation-seeds") from None

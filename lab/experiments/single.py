@@ -70,10 +70,15 @@ class Run:
     damping: float | None = None  # of the PI² covariance update; None: the task preset's
     about: str = "new"  # the mean PI²'s covariance is taken about: "new" or "old"
     task_options: tuple[tuple[str, object], ...] = ()  # (key, value) pairs for the simulator
+    smoothing: float | None = None  # of the exploration noise, in steps; None: the preset's
 
     @property
     def covariance_damping(self) -> float:
         return CASES[self.case].covariance_damping if self.damping is None else self.damping
+
+    @property
+    def noise_smoothing(self) -> float:
+        return CASES[self.case].noise_smoothing if self.smoothing is None else self.smoothing
 
 
 def _setup(case: Case, task_options: tuple[tuple[str, object], ...] = ()):
@@ -148,7 +153,7 @@ def run_one(run: Run) -> dict:
             case.samples,
             task.spec.T,
             task.spec.dU,
-            smoothing=case.noise_smoothing,
+            smoothing=run.noise_smoothing,
         )
         return task.rollout(target, controller_actor(controller), noise)
 
@@ -188,10 +193,13 @@ def run_all(
     dampings: list[float] | None = None,
     abouts: list[str] | None = None,
     task_options: dict | None = None,
+    smoothings: list[float] | None = None,
 ) -> tuple[list[dict], list[dict], list[dict]]:
     """Calibrate each case's noise; with several `epsilons`, `cov_floors`, `dampings`
-    (of the covariance update; none: each task preset's) or `abouts` (the mean the
-    covariance is taken about, ABOUT's keys; none: "new"), run each combination on the
+    (of the covariance update; none: each task preset's), `abouts` (the mean the
+    covariance is taken about, ABOUT's keys; none: "new") or `smoothings` (of the
+    exploration noise, in steps; none: each task preset's; the calibration keeps the
+    preset's), run each combination on the
     validation seeds and choose one per case and optimiser (`_choose`, by `choose_by`);
     then run every case x optimiser x seed with its choice. `variances` replaces a
     case's initial noise variance (case -> Nm^2, several: chosen too); `task_options`
@@ -202,12 +210,14 @@ def run_all(
     centres = list(abouts or ["new"])
     if set(centres) - set(ABOUT):
         raise ValueError(f"the covariance is about one of {sorted(ABOUT)}, got {centres}")
+    smooths: list[float | None] = list(sorted(smoothings)) if smoothings else [None]
     settings = [
-        (e, f, d, a)
+        (e, f, d, a, m)
         for e in sorted(epsilons)
         for f in sorted(floors)
         for d in damps
         for a in sorted(centres, reverse=True)  # "new", the paper's, first
+        for m in smooths
     ]
     grid = len(settings) * max([len(v) for v in (variances or {}).values()] + [1])
     validation = list(validation_seeds or VALIDATION_SEEDS) if grid > 1 else []
@@ -239,11 +249,11 @@ def run_all(
         chosen = {(c, o): (variance[c][0], *settings[0]) for c in cases for o in optimisers}
         if validation:
             trials = [
-                Run(c, o, s, v, e, f, d, a, options)
+                Run(c, o, s, v, e, f, d, a, options, m)
                 for c in cases
                 for o in optimisers
                 for v in sorted(variance[c])
-                for e, f, d, a in settings
+                for e, f, d, a, m in settings
                 for s in validation
             ]
             tuning = _choose(run_many(trials, "settings on the validation seeds"), choose_by)
@@ -254,12 +264,16 @@ def run_all(
                     t["cov_floor"],
                     t["damping"],
                     t["about"],
+                    t["smoothing"],
                 )
                 for t in tuning
                 if t["chosen"]
             }
         runs = [
-            Run(c, o, s, *chosen[(c, o)], options) for c in cases for o in optimisers for s in seeds
+            Run(c, o, s, *chosen[(c, o)][:5], options, chosen[(c, o)][5])
+            for c in cases
+            for o in optimisers
+            for s in seeds
         ]
         for cal in calibrations:  # the variance the report's runs start from
             cal["variance"] = next(v[0] for (c, _), v in chosen.items() if c == cal["case"])
@@ -306,6 +320,7 @@ def _choose(trials: list[dict], choose_by: str = "mean") -> list[dict]:
             _damping(run),
             run.get("about", "new"),
             run.get("variance"),
+            _smoothing(run),
         )
         by_key.setdefault(key, []).append(t["success"])
         seeds.setdefault(key, []).append(run["seed"])
@@ -313,7 +328,7 @@ def _choose(trials: list[dict], choose_by: str = "mean") -> list[dict]:
             explored.setdefault(key, []).append(t["exploration"])
     rows = []
     for key, v in by_key.items():
-        c, o, e, f, d, a, v0 = key
+        c, o, e, f, d, a, v0, m = key
         rows.append(
             {
                 "case": c,
@@ -323,6 +338,7 @@ def _choose(trials: list[dict], choose_by: str = "mean") -> list[dict]:
                 "damping": d,
                 "about": a,
                 "variance": v0,
+                "smoothing": m,
                 "seeds": sorted(seeds[key]),
                 "mean_success": float(np.mean(v)),
                 "held": sum(_held(x) for x in v),
@@ -341,6 +357,7 @@ def _choose(trials: list[dict], choose_by: str = "mean") -> list[dict]:
             -r["damping"],
             r["about"] == "new",
             -(r["variance"] or 0.0),
+            -r["smoothing"],
         )
         if choose_by == "held":
             return (r["held"], round(r["mean_success"], 9), *tie)
@@ -356,6 +373,12 @@ def _damping(run: dict) -> float:
     """The covariance damping a run (as `asdict(Run)`) used."""
     own = run.get("damping")
     return CASES[run["case"]].covariance_damping if own is None else float(own)
+
+
+def _smoothing(run: dict) -> float:
+    """The noise smoothing (steps) a run (as `asdict(Run)`) used."""
+    own = run.get("smoothing")
+    return CASES[run["case"]].noise_smoothing if own is None else float(own)
 
 
 LABELS = {"pi2": "PI²", "lqr": "LQR"}
@@ -444,6 +467,9 @@ def report_data(
         (r["run"]["case"], r["run"]["optimiser"]): r["run"].get("cov_floor", 1e-4) for r in results
     }
     damping_of = {(r["run"]["case"], r["run"]["optimiser"]): _damping(r["run"]) for r in results}
+    smoothing_of = {
+        (r["run"]["case"], r["run"]["optimiser"]): _smoothing(r["run"]) for r in results
+    }
     about_of = {
         (r["run"]["case"], r["run"]["optimiser"]): r["run"].get("about", "new") for r in results
     }
@@ -460,6 +486,7 @@ def report_data(
                 "cov_floor": floor_of[(case_key, opt)] if pi2 else None,
                 "damping": damping_of[(case_key, opt)] if pi2 else None,
                 "about": ABOUT[about_of[(case_key, opt)]] if pi2 else None,
+                "smoothing": smoothing_of[(case_key, opt)],
                 "seeds": len(values),
                 "per_iteration": mean.tolist(),
                 "first_full": first_at(mean, 1.0),
@@ -496,6 +523,7 @@ def report_data(
                     t["damping"],
                     t.get("about", "new"),
                     t.get("variance") or 0.0,
+                    t.get("smoothing") or 0.0,
                 ),
             )
         ],

@@ -196,3 +196,22 @@ def test_several_initial_variances_are_a_setting_to_choose(tmp_path):
     assert results[0]["exploration"][0] == 2 * best["variance"]  # tr C of 2 controls
     text = write_report(calibrations, results, tmp_path, tmp_path, "cmd", "s", tuning).read_text()
     assert "| initial variance |" in text
+
+
+def test_noise_smoothings_are_a_setting_to_choose_and_each_run_samples_its_own(tmp_path):
+    from lab.experiments.single import CASES, Run, run_all, run_one, write_report
+
+    preset = CASES["pointmass"].noise_smoothing
+    assert Run("pointmass", "pi2", 0, 1.0, 1.0).noise_smoothing == preset
+    white, smooth = (run_one(Run("pointmass", "pi2", 3, 1.0, 1.0, smoothing=m)) for m in (0, 4))
+    assert white["cost"][0] != smooth["cost"][0]  # other noise from the first samples on
+    calibrations, results, tuning = run_all(
+        ["pointmass"], ["pi2"], [0], [1.0], 1, validation_seeds=[5], smoothings=[0.0, 4.0]
+    )
+    assert sorted(t["smoothing"] for t in tuning) == [0.0, 4.0]
+    (best,) = [t for t in tuning if t["chosen"]]
+    assert [r["run"]["smoothing"] for r in results] == [best["smoothing"]]
+    text = write_report(calibrations, results, tmp_path, tmp_path, "cmd", "s", tuning).read_text()
+    assert "| noise smoothing |" in text
+    # The report's row: centre, smoothing, seeds.
+    assert f"the new mean (the paper's formula) | {best['smoothing']:g} | 1 |" in text
