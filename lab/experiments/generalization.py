@@ -20,9 +20,9 @@ from pathlib import Path
 import numpy as np
 from pydantic import ValidationError
 from rich.console import Console
-from rich.progress import Progress
 
 from lab import reports
+from lab.progress import ExperimentProgress
 from services.checkpoint import load_demos
 from services.config import RunConfig, load_config
 from services.eval_defaults import FINAL_SEED
@@ -192,7 +192,10 @@ def evaluate_runs(
     )
     console.print(f"evaluating {what}")
     ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(workers, mp_context=ctx) as pool, Progress(console=console) as bar:
+    with (
+        ProcessPoolExecutor(workers, mp_context=ctx) as pool,
+        ExperimentProgress(console=console) as bar,
+    ):
         task_bar = bar.add_task("evaluations", total=len(jobs) + len(finals))
         evals = []
         for e in pool.map(_evaluate, jobs + finals):

@@ -21,9 +21,9 @@ from pathlib import Path
 
 import numpy as np
 from rich.console import Console
-from rich.progress import Progress
 
 from lab import reports
+from lab.progress import ExperimentProgress
 from services.eval_defaults import SPLITS
 
 METHODS = {"pigps": "PI-GPS", "sac": "SAC", "ppo": "PPO"}
@@ -173,7 +173,7 @@ def run(
         ctx = multiprocessing.get_context("spawn")
         with (
             ProcessPoolExecutor(min(workers, len(jobs)), mp_context=ctx) as pool,
-            Progress(console=console) as bar,
+            ExperimentProgress(console=console) as bar,
         ):
             done = bar.add_task(f"SB3 runs of {budget:,} steps", total=len(jobs))
             for r in pool.map(sb3_run, jobs):

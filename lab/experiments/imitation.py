@@ -22,9 +22,9 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
-from rich.progress import Progress
 
 from lab import reports
+from lab.progress import ExperimentProgress
 from pigps.mdgps import derive_seed
 
 if TYPE_CHECKING:
@@ -120,7 +120,7 @@ def run_one(spec: ImitationSpec) -> dict:
 def run_grid(specs: list[ImitationSpec], workers: int) -> list[dict]:
     ctx = multiprocessing.get_context("spawn")
     results = []
-    with ProcessPoolExecutor(workers, mp_context=ctx) as pool, Progress() as progress:
+    with ProcessPoolExecutor(workers, mp_context=ctx) as pool, ExperimentProgress() as progress:
         bar = progress.add_task("imitation fits", total=len(specs))
         for result in pool.map(run_one, specs):
             results.append(result)

@@ -16,9 +16,9 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
-from rich.progress import Progress
 
 from lab import reports
+from lab.progress import ExperimentProgress
 from pigps.config import AlgorithmConfig, PolicyConfig
 from pigps.driver import evaluate_policy, train_in_process
 from pigps.mdgps import MDGPS
@@ -140,7 +140,7 @@ def grid(
 def run_grid(specs: list[RunSpec], workers: int) -> list[dict]:
     ctx = multiprocessing.get_context("spawn")
     results = []
-    with Progress() as progress, ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+    with ExperimentProgress() as progress, ProcessPoolExecutor(workers, mp_context=ctx) as pool:
         task = progress.add_task("point-mass grid", total=len(specs))
         for result in pool.map(run_one, specs):
             results.append(result)

@@ -18,9 +18,9 @@ from functools import partial
 from pathlib import Path
 
 import numpy as np
-from rich.progress import Progress
 
 from lab import reports
+from lab.progress import ExperimentProgress
 from services.presets import preset
 
 VARIANCES = (1.0, 3.0, 5.0, 10.0)  # candidates shown in the calibration table
@@ -229,7 +229,7 @@ def run_all(
     options = tuple(sorted((task_options or {}).items()))
     check_task_options(cases, dict(options))  # refused here, not in a worker process
     ctx = multiprocessing.get_context("spawn")
-    with Progress() as progress, ProcessPoolExecutor(workers, mp_context=ctx) as pool:
+    with ExperimentProgress() as progress, ProcessPoolExecutor(workers, mp_context=ctx) as pool:
         cal_task = progress.add_task("calibrating the initial noise", total=len(cases))
         calibrations = []
         for c in pool.map(partial(calibrate, task_options=options), cases):

@@ -17,10 +17,10 @@ from pathlib import Path
 
 import numpy as np
 from rich.console import Console
-from rich.progress import Progress
 
 from lab import reports
 from lab.experiments.generalization import _evaluate, train_run
+from lab.progress import ExperimentProgress
 from proto.keys import name_from
 from services.eval_defaults import SPLITS
 
@@ -100,7 +100,10 @@ def _evaluate_finals(runs: list[dict], workers: int, console: Console) -> None:
     jobs = [(r["run_dir"], None, s.poses, s.seed) for r in runs for s in SPLITS.values()]
     console.print(f"evaluating {len(runs)} final policies on {', '.join(SPLITS)} poses")
     ctx = multiprocessing.get_context("spawn")
-    with ProcessPoolExecutor(workers, mp_context=ctx) as pool, Progress(console=console) as bar:
+    with (
+        ProcessPoolExecutor(workers, mp_context=ctx) as pool,
+        ExperimentProgress(console=console) as bar,
+    ):
         task_bar = bar.add_task("evaluations", total=len(jobs))
         results = []
         for e in pool.map(_evaluate, jobs):
