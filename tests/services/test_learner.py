@@ -132,6 +132,29 @@ def test_an_instance_split_into_jobs_is_pi2_stepped_once_all_its_pieces_are_in(t
     assert update.mean_cost == pytest.approx(whole.costs.sum(1).mean(), rel=0)
 
 
+def test_a_piece_whose_lease_ran_out_is_redone_and_its_instance_counted_once(tmp_path):
+    learner = Learner(
+        small_config("service.samples_per_job=3", "service.audit_fraction=0"), tmp_path, Clock()
+    )
+    slow, *rest = (lease(learner, w) for w in ("slow", "w1", "w2"))  # inst0: s0, s3, s6
+    whole = slow.model_copy(update={"n_samples": 8, "whole_samples": 0})  # all 8 samples
+    assert submit(learner, rollout(learner, whole), "slow").reason.startswith("bad_arrays")
+    for job, worker in zip(rest, ("w1", "w2"), strict=True):
+        assert submit(learner, rollout(learner, job), worker).status == "accepted"
+        learner.step(timeout=0.0)
+    assert learner.samples_total == 0  # s0 is still out
+    learner.clock.now += learner.config.service.lease_s + 1
+    learner.step(timeout=0.0)  # expires its lease
+    again = lease(learner, "fast")
+    assert again.job_id == slow.job_id == "it0:inst0:s0"
+    assert submit(learner, rollout(learner, again), "fast").status == "accepted"
+    learner.step(timeout=0.0)
+    assert learner.samples_total == 8
+    assert submit(learner, rollout(learner, slow), "slow").status == "duplicate"
+    learner.step(timeout=0.0)
+    assert learner.samples_total == 8 and len(learner.algo.updates) == 1
+
+
 def test_split_jobs_train_exactly_as_whole_ones(tmp_path):
     whole, _ = train_local(small_config("service.samples_per_job=null"), tmp_path / "whole")
     split, stats = train_local(small_config("service.samples_per_job=3"), tmp_path / "split")
