@@ -6,6 +6,7 @@ Messages still go through the codec as bytes, so this exercises everything but t
 from __future__ import annotations
 
 import threading
+import time
 from pathlib import Path
 
 from pigps.interfaces import RequestHandler
@@ -31,10 +32,13 @@ class LocalLink:
 
 
 def train_local(
-    config: RunConfig, run_dir: Path, workers: int = 2
+    config: RunConfig, run_dir: Path, workers: int = 2, all_live_first: bool = False
 ) -> tuple[Learner, list[WorkerStats]]:
-    """Run a whole training with `workers` worker threads; returns the learner and stats."""
+    """Run a whole training with `workers` worker threads; returns the learner and stats.
+    `all_live_first`: no job is leased before every worker has asked once (the first
+    iteration still opens before any has)."""
     learner = Learner(config, run_dir)
+    learner.paused = all_live_first
     stop = threading.Event()
     ids = [f"local-{i}" for i in range(workers)]
     pool = [Worker(LocalLink(learner, w), config.run_id, w, learner.public_key) for w in ids]
@@ -42,6 +46,12 @@ def train_local(
     threads = [threading.Thread(target=lambda w=w: stats.append(w.run(stop))) for w in pool]
     for t in threads:
         t.start()
+    deadline = time.monotonic() + 60
+    while learner.paused and len(learner.live_workers) < workers:
+        if time.monotonic() > deadline:
+            break  # start anyway: a worker that never asks is the run's to handle
+        time.sleep(0.01)
+    learner.paused = False
     try:
         learner.run(stop)
     finally:

@@ -1,7 +1,6 @@
 """The learner's handlers, fed bytes directly: acks, idempotence, hostile input."""
 
 import threading
-import time
 
 import msgpack
 import numpy as np
@@ -173,24 +172,7 @@ def test_auto_split_gives_each_live_worker_a_job_and_changes_no_number(tmp_path)
     config = small_config("service.audit_fraction=0")  # samples_per_job=auto, the default
 
     def train(run_dir, workers: int) -> tuple[Learner, int]:
-        learner = Learner(config, run_dir)
-        learner.paused = True  # until every worker has asked once
-        ids = [f"w{i}" for i in range(workers)]
-        pool = [Worker(LocalLink(learner, w), RUN, w, learner.public_key) for w in ids]
-        stop = threading.Event()
-        stats = []
-        threads = [threading.Thread(target=lambda w=w: stats.append(w.run(stop))) for w in pool]
-        for t in threads:
-            t.start()
-        while len(learner.live_workers) < workers:
-            time.sleep(0.01)
-        learner.paused = False
-        try:
-            learner.run(stop)
-        finally:
-            stop.set()
-            for t in threads:
-                t.join()
+        learner, stats = train_local(config, run_dir, workers, all_live_first=True)
         return learner, sum(s.jobs for s in stats)
 
     split, jobs = train(tmp_path / "auto", 6)
