@@ -7,8 +7,9 @@ Global-sampling iterations of the door's shape (5 instances x 10 samples) served
 fleets of real `Worker`s over Zenoh on loopback, their simulator the sleeper plugin of
 `bench_many_workers` (a job of 10 samples sleeps `job-s`, a piece in proportion), so
 the two cores carry the service and not MuJoCo. Each fleet runs `iterations` twice,
-one run after the other: one job per instance (the default) and the instances' samples
-split into jobs of ceil(10 x instances / workers) samples. Printed: the median
+one run after the other: one job per instance (`service.samples_per_job=null`) and the
+instances' samples split into jobs of ceil(10 x instances / workers) samples (what the
+default, `auto`, chooses where workers / instances is a whole number). Printed: the median
 iteration's wall-clock (from its policy's publication to the end of its one-step fit)
 over all but the first iteration (the fleet's start), and the ideal: the most jobs a
 worker must run, times a job's sleep.
@@ -22,6 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 import tempfile
 from pathlib import Path
 
@@ -40,8 +42,6 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=4)
     parser.add_argument("--out", type=Path, default=Path("runs/split-jobs"))
     args = parser.parse_args()
-    import sys
-
     import torch
 
     torch.set_num_threads(1)  # as `pigps learner` runs

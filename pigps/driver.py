@@ -53,12 +53,12 @@ def execute(sim: Simulator, request: RolloutRequest, policy: GlobalPolicy) -> Sa
     spec = sim.spec
     whole = request.whole_samples or request.n_samples
     noise = standard_noise(request.seed, whole, spec.T, spec.dU, request.noise_smoothing)
-    actor = request_actor(request, policy)
-    if whole == request.n_samples:
-        return sim.rollout(request.params, actor, noise)
     rows = slice(request.first_sample, request.first_sample + request.n_samples)
     if rows.stop > whole:
         raise ValueError(f"samples {rows.start}..{rows.stop} of a request of {whole}")
+    actor = request_actor(request, policy)
+    if whole == request.n_samples:
+        return sim.rollout(request.params, actor, noise)
     return sim.rollout(request.params, rows_of_whole(actor, whole, rows), noise[rows])
 
 
