@@ -57,6 +57,34 @@ class PolicyConfig(_Strict):
     )
 
 
+class LQRConfig(_Strict):
+    """The model-based local step (`local_step = "lqr"`, pigps.lqr.model_based_step)."""
+
+    epsilon: float = Field(
+        0.5,
+        gt=0,
+        description=(
+            "Bound on the mean per-step KL between a local controller and the one that "
+            "sampled it, under the fitted dynamics."
+        ),
+    )
+    cost_window: int = Field(
+        0,
+        ge=0,
+        description=(
+            "Each step's quadratic cost model is fitted to the samples of this many steps "
+            "either side too (10 samples alone barely constrain it). Only for a cost that "
+            "does not change over that many steps: the point mass's does, and diverges."
+        ),
+    )
+    prior_batches: int = Field(
+        3,
+        ge=1,
+        description="The instance's batches (this one and earlier) the dynamics prior is fitted to.",
+    )
+    components: int = Field(4, ge=1, description="Gaussians of the dynamics prior's mixture.")
+
+
 class AlgorithmConfig(_Strict):
     """MDGPS with PI² (paper Algorithm 1) and the simulated-comparison baselines."""
 
@@ -197,6 +225,17 @@ class AlgorithmConfig(_Strict):
             "afresh."
         ),
     )
+    local_step: Literal["pi2", "lqr"] = Field(
+        "pi2",
+        description=(
+            "The step of each local controller sampled on a fixed instance: pi2 (the paper) "
+            "or lqr, the earlier GPS step: dynamics and a quadratic cost fitted to the "
+            "samples, then a KL-constrained LQR step that also changes the feedback gains "
+            "(`lqr` below). lqr needs every iteration to sample the local controllers "
+            "(after_init local) and method pigps."
+        ),
+    )
+    lqr: LQRConfig = Field(default_factory=LQRConfig)
     seed: int = Field(0, ge=0, description="Seed of instances, noise and network initialisation.")
     policy: PolicyConfig = Field(default_factory=PolicyConfig)
 
@@ -208,6 +247,14 @@ class AlgorithmConfig(_Strict):
             raise ValueError("stale_sampling needs pi2_rounds 1: a later round needs the fit")
         if self.pi2_rounds > 1 and self.method == "reps":
             raise ValueError("pi2_rounds > 1 needs a PI² local step: method reps has none")
+        if self.local_step == "lqr":
+            if self.method != "pigps":
+                raise ValueError(f"local_step lqr needs method pigps, not {self.method}")
+            if self.after_init != "local" and self.init_iterations < self.iterations:
+                raise ValueError(
+                    "local_step lqr steps local controllers; global-policy samples have "
+                    "none to step from: set after_init local (or init_iterations = iterations)"
+                )
         if self.unbiased_covariance and self.covariance_about == "old_mean":
             raise ValueError(
                 "unbiased_covariance corrects the covariance about the new mean; about the "

@@ -12,6 +12,7 @@ Shapes: T steps, dX state, dU action, dXU = dX + dU; z = [x; u].
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -81,7 +82,8 @@ def forward(dyn: LinearDynamics, ctrl: LinearGaussianController) -> tuple[np.nda
         K = ctrl.K[t]
         mu[t] = np.concatenate([m, K @ m + ctrl.k[t]])
         SK = S @ K.T
-        sigma[t] = np.block([[S, SK], [SK.T, K @ SK + ctrl.C[t]]])
+        sigma[t, :dX, :dX], sigma[t, :dX, dX:] = S, SK
+        sigma[t, dX:, :dX], sigma[t, dX:, dX:] = SK.T, K @ SK + ctrl.C[t]
         if t < T - 1:
             m = dyn.F[t] @ mu[t] + dyn.f[t]
             S = dyn.F[t] @ sigma[t] @ dyn.F[t].T + dyn.cov[t]
@@ -116,26 +118,46 @@ def expected_kl(
     return np.maximum(0.5 * (trace + maha + spread - dU + logdet), 0.0)
 
 
+def _old_terms(old: LinearGaussianController) -> tuple[np.ndarray, np.ndarray]:
+    """-log p_old(u|x) = 0.5 z^T A_t z - b_t^T z + const in z = [x; u], with
+    P = C^-1: A [T, dXU, dXU] = [[K^T P K, -K^T P], [-P K, P]], b [T, dXU] = [-K^T P k, P k].
+    Returns (A, -b), the terms `backward` adds to the cost's at every temperature."""
+    P = np.linalg.inv(old.C)
+    A = np.stack(
+        [
+            np.block([[Ko.T @ Pt @ Ko, -Ko.T @ Pt], [-Pt @ Ko, Pt]])
+            for Ko, Pt in zip(old.K, P, strict=True)
+        ]
+    )
+    b = np.stack(
+        [
+            np.concatenate([Ko.T @ Pt @ ko, -Pt @ ko])
+            for Ko, ko, Pt in zip(old.K, old.k, P, strict=True)
+        ]
+    )
+    return A, b
+
+
 def backward(
     dyn: LinearDynamics,
     cost: QuadraticCost,
     old: LinearGaussianController,
     eta: float,
     reg: float = 1e-8,
+    old_terms: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> LinearGaussianController:
-    """The controller minimising E[cost]/eta - E[log p_old] - H under the dynamics."""
+    """The controller minimising E[cost]/eta - E[log p_old] - H under the dynamics.
+    old_terms: `_old_terms(old)`, if already computed (they do not depend on eta)."""
     T, dU, dX = old.K.shape
-    P = np.linalg.inv(old.C)
+    A, b = _old_terms(old) if old_terms is None else old_terms
     Vxx = np.zeros((dX, dX))
     Vx = np.zeros(dX)
     K = np.empty_like(old.K)
     k = np.empty_like(old.k)
     C = np.empty_like(old.C)
     for t in reversed(range(T)):
-        # -log p_old(u|x) = 0.5 (u - K x - k)^T P (u - K x - k) + const, in z = [x; u]
-        Ko, ko, Pt = old.K[t], old.k[t], P[t]
-        Q = cost.Cm[t] / eta + np.block([[Ko.T @ Pt @ Ko, -Ko.T @ Pt], [-Pt @ Ko, Pt]])
-        q = cost.cv[t] / eta + np.concatenate([Ko.T @ Pt @ ko, -Pt @ ko])
+        Q = cost.Cm[t] / eta + A[t]
+        q = cost.cv[t] / eta + b[t]
         if t < T - 1:
             F, f = dyn.F[t], dyn.f[t]
             Q = Q + F.T @ Vxx @ F
@@ -172,8 +194,10 @@ def kl_constrained_step(
     """Bisection on log eta (KL falls as eta grows) to the largest step within epsilon."""
     lo, hi = log_eta_range  # lo: greedy (KL large), hi: conservative (KL ~ 0)
 
+    terms = _old_terms(old)
+
     def solve(log_eta: float) -> tuple[LinearGaussianController, float, np.ndarray, np.ndarray]:
-        ctrl = backward(dyn, cost, old, float(np.exp(log_eta)))
+        ctrl = backward(dyn, cost, old, float(np.exp(log_eta)), old_terms=terms)
         mu, sigma = forward(dyn, ctrl)
         return ctrl, float(expected_kl(ctrl, old, mu, sigma).mean()), mu, sigma
 
@@ -194,6 +218,49 @@ def kl_constrained_step(
             hi, best = mid, candidate
     ctrl, kl, mu, sigma = best
     return LQRStep(ctrl, float(np.exp(hi)), kl, expected_cost(cost, mu, sigma))
+
+
+def fit_models(
+    batch: SampleBatch,
+    costs: np.ndarray,
+    history: Sequence[np.ndarray],
+    prior_batches: int,
+    components: int,
+    seed: int,
+    cost_window: int = 0,
+) -> tuple[LinearDynamics, QuadraticCost, list[np.ndarray]]:
+    """The linear dynamics (under a GMM prior fitted to this batch's and the earlier
+    `history`'s tuples, the last `prior_batches` batches) and the quadratic cost model of
+    `costs` [N, T]. history: each earlier batch's `tuples`, oldest first -> (dynamics,
+    cost, the history with this batch's tuples, at most `prior_batches` long)."""
+    history = [*history, tuples(batch.X, batch.U)][-prior_batches:]
+    prior = GaussianMixture(components, seed=seed).fit(np.concatenate(history))
+    dyn = fit_dynamics(batch.X, batch.U, prior)
+    cost = fit_quadratic_cost(batch.X, batch.U, costs, window=cost_window)
+    return dyn, cost, history
+
+
+def model_based_step(
+    controller: LinearGaussianController,
+    batch: SampleBatch,
+    costs: np.ndarray,
+    history: Sequence[np.ndarray],
+    epsilon: float,
+    cost_window: int,
+    prior_batches: int,
+    components: int,
+    seed: int,
+    bisection_steps: int = 20,
+) -> tuple[LQRStep, list[np.ndarray]]:
+    """One local step of the earlier GPS: fit the models (`fit_models`) to the samples
+    `batch` of `controller` with costs [N, T], then a KL-constrained LQR step of at most
+    `epsilon` from `controller` -> (the step, the instance's new history). Unlike a PI²
+    step it changes the feedback gains K as well; the bound is fixed (no adaptation).
+    """
+    dyn, cost, history = fit_models(
+        batch, costs, history, prior_batches, components, seed, cost_window
+    )
+    return kl_constrained_step(dyn, cost, controller, epsilon, steps=bisection_steps), history
 
 
 @dataclass
@@ -220,10 +287,9 @@ def lqr_optimiser(
     state = _LQRState()
 
     def step(controller: LinearGaussianController, batch: SampleBatch) -> LinearGaussianController:
-        state.history = [*state.history, tuples(batch.X, batch.U)][-prior_iterations:]
-        prior = GaussianMixture(components, seed=seed).fit(np.concatenate(state.history))
-        dyn = fit_dynamics(batch.X, batch.U, prior)
-        cost = fit_quadratic_cost(batch.X, batch.U, batch.costs)
+        dyn, cost, state.history = fit_models(
+            batch, batch.costs, state.history, prior_iterations, components, seed
+        )
         mu, sigma = forward(dyn, controller)
         current = expected_cost(cost, mu, sigma)
         predicted_gain = actual_gain = None

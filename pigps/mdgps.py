@@ -17,13 +17,14 @@ import numpy as np
 
 from pigps.config import AlgorithmConfig
 from pigps.lingauss import LinearGaussianController
+from pigps.lqr import model_based_step
 from pigps.pi2 import pi2_step, solve_temperatures, weighted_moments
 from pigps.policy import FitInterrupted, FitReport, GlobalPolicy
 from pigps.samples import SampleBatch
 from pigps.tasks.spec import TaskSpec
 
 # Checkpoint array names needed only to resume training, not to act (services.checkpoint).
-RESUME_ONLY = ("replay/",)
+RESUME_ONLY = ("replay/", "lqr/")
 
 Mode = Literal["local", "global"]
 Phase = Literal["init", "global", "global_fixed", "local"]
@@ -32,6 +33,7 @@ _INSTANCE_STREAM = 1
 _NOISE_STREAM = 2
 _FIT_STREAM = 3
 _VISION_STREAM = 4
+_LQR_STREAM = 5
 
 
 @dataclass(frozen=True)
@@ -108,6 +110,8 @@ class _Accepted:
     feedforward: np.ndarray | None = None  # [T, dU]: a global-mode step's k
     residual: LinearGaussianController | None = None  # what a global-mode round samples next
     replaced: LinearGaussianController | None = None  # a local step's controller before it
+    # An LQR step's instance history (`pigps.lqr.fit_models`) before it.
+    replaced_history: list[np.ndarray] | None = None
     frames: np.ndarray | None = None  # [M, H, W, 3] uint8, each row's image (end-to-end)
 
 
@@ -184,6 +188,8 @@ class MDGPS:
         self._params = self.fixed_instances  # this iteration's instances: [I, dP]
         self._rounds: list[dict[int, _Accepted]] = []  # this iteration's earlier rounds
         self._replay: list[list[_Accepted]] = []  # earlier iterations' training data
+        # local_step lqr: each fixed instance's recent (x, u, x') tuples, its dynamics prior.
+        self._lqr_history: list[list[np.ndarray]] = [[] for _ in self.local]
         # The last global-sampling iteration's PI² steps: poses [I, dP] and k [I, T, dU].
         self.last_steps: tuple[np.ndarray, np.ndarray] | None = None
 
@@ -328,8 +334,10 @@ class MDGPS:
         request = plan[instance]
         batch.check(self.spec, request.n_samples)
         before = self.local[request.instance] if request.mode == "local" else None
+        history = self._lqr_history[request.instance] if request.mode == "local" else None
         accepted = self._pi2(request, batch)
         accepted.replaced = before
+        accepted.replaced_history = history
         self._accepted[instance] = accepted
         return accepted.update
 
@@ -341,6 +349,8 @@ class MDGPS:
             raise ValueError(f"instance {instance} of round {self.round} was not submitted")
         if accepted.replaced is not None:
             self.local[accepted.update.instance] = accepted.replaced
+        if accepted.replaced_history is not None:
+            self._lqr_history[accepted.update.instance] = accepted.replaced_history
 
     def policy_of(self, version: int) -> GlobalPolicy:
         """The global policy of `version`: the current one, or during a stale-sampling
@@ -374,6 +384,8 @@ class MDGPS:
         else:
             kbar = batch.U - self.policy_of(request.policy_version).batch_mean_actions(batch.O)
 
+        if request.mode == "local" and cfg.local_step == "lqr":
+            return self._lqr(request, batch, costs)
         if cfg.method == "reps":
             # Episodic weights: one temperature for the whole trajectory, no local policy.
             temps = solve_temperatures(costs.sum(axis=1, keepdims=True), cfg.epsilon)
@@ -435,6 +447,43 @@ class MDGPS:
             residual=self._residual(result.k, C)
             if request.mode == "global" and cfg.method != "reps" and self.rounds > 1
             else None,
+        )
+
+    def _lqr(self, request: RolloutRequest, batch: SampleBatch, costs: np.ndarray) -> _Accepted:
+        """`local_step` lqr: the fixed instance's controller takes a model-based step;
+        the fit's targets are the new controller's mean actions at the samples' states."""
+        cfg, i = self.config, request.instance
+        N, T = batch.costs.shape
+        step, self._lqr_history[i] = model_based_step(
+            self.local[i],
+            batch,
+            costs,
+            self._lqr_history[i],
+            cfg.lqr.epsilon,
+            cfg.lqr.cost_window,
+            cfg.lqr.prior_batches,
+            cfg.lqr.components,
+            seed=derive_seed(cfg.seed, _LQR_STREAM, self.iteration, i),
+        )
+        self.local[i] = step.controller
+        C = step.controller.C
+        update = InstanceUpdate(
+            instance=i,
+            mean_cost=float(batch.costs.sum(axis=1).mean()),
+            success_rate=float(np.mean(batch.success)),
+            kl=np.full(T, step.kl),
+            eta=np.full(T, step.eta),
+            clamped_steps=int(step.kl > cfg.lqr.epsilon) * T,  # even the smallest step broke it
+        )
+        precision = np.broadcast_to(np.linalg.inv(C)[None], (N, T, *C.shape[1:]))
+        return _Accepted(
+            update=update,
+            O=batch.O.reshape(N * T, -1),
+            targets=step.controller.mean_actions(batch.X).reshape(N * T, -1),
+            precision=precision.reshape(N * T, *C.shape[1:]),
+            weights=np.ones(N * T),
+            covariance=C,
+            frames=_rows(batch.frames),
         )
 
     def _residual(self, k: np.ndarray, C: np.ndarray) -> LinearGaussianController:
@@ -570,6 +619,8 @@ class MDGPS:
                     arrays[f"replay/{k}/{i}/{name}"] = getattr(a, name)
                 if a.frames is not None:
                     arrays[f"replay/{k}/{i}/frames"] = a.frames
+        for i, history in enumerate(self._lqr_history):
+            arrays.update({f"lqr/{i}/{k}": z for k, z in enumerate(history)})
         if self.last_steps is not None:
             arrays["steps/params"], arrays["steps/feedforward"] = self.last_steps
         arrays["iteration"] = np.array(self.iteration)
@@ -603,6 +654,7 @@ class MDGPS:
                 i += 1
             self._replay.append(earlier)
             k += 1
+        self._lqr_history = [_numbered(arrays, f"lqr/{i}/") for i in range(len(self.local))]
         self.last_steps = None
         if "steps/params" in arrays:
             self.last_steps = (arrays["steps/params"], arrays["steps/feedforward"])
@@ -614,6 +666,14 @@ class MDGPS:
         self._ahead = self._stale = None
         self._accepted = {}
         self._rounds = []
+
+
+def _numbered(arrays: dict[str, np.ndarray], prefix: str) -> list[np.ndarray]:
+    """arrays[prefix + "0"], arrays[prefix + "1"], ... for as long as they go on."""
+    found = []
+    while f"{prefix}{len(found)}" in arrays:
+        found.append(arrays[f"{prefix}{len(found)}"])
+    return found
 
 
 def _rows(frames: np.ndarray | None) -> np.ndarray | None:

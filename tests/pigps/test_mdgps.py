@@ -520,3 +520,59 @@ def test_an_end_to_end_fit_needs_every_rows_image():
         algo.submit(r.instance, replace(b, frames=None))
     with pytest.raises(ValueError, match="image of every row"):
         algo.finish_iteration()
+
+
+def _lqr_algo(**overrides) -> MDGPS:
+    return _algo(local_step="lqr", after_init="local", **overrides)
+
+
+def test_lqr_local_step_changes_the_gains_within_its_bound_and_learns():
+    algo = _lqr_algo(iterations=4, lqr={"epsilon": 0.5})
+    start = [c.K.copy() for c in algo.local]
+    reports = train_in_process(algo, SIM)
+    assert all(not np.allclose(c.K, K0) for c, K0 in zip(algo.local, start, strict=True))
+    assert all(r.mean_kl <= 0.5 + 1e-6 for r in reports)
+    assert reports[-1].mean_cost < 0.5 * reports[0].mean_cost
+
+
+def test_lqr_retract_restores_the_controller_and_the_dynamics_history():
+    algo = _lqr_algo()
+    r = algo.plan()[0]
+    batch = execute(SIM, r, algo.policy)
+    before = algo.local[0]
+    first = algo.submit(0, batch)
+    after = algo.local[0]
+    # The fit's targets: the new controller's actions at the samples' states.
+    targets = after.mean_actions(batch.X).reshape(-1, SIM.spec.dU)
+    np.testing.assert_array_equal(algo._accepted[0].targets, targets)
+    algo.retract(0)
+    assert algo.local[0] is before and algo._lqr_history[0] == []
+    again = algo.submit(0, batch)  # the same batch again makes the same step
+    np.testing.assert_array_equal(algo.local[0].K, after.K)
+    assert again.kl[0] == first.kl[0]
+
+
+def test_lqr_histories_survive_a_checkpoint():
+    a = _lqr_algo(iterations=4)
+    train_in_process_one(a)
+    train_in_process_one(a)
+    arrays = a.state_arrays()
+    assert any(k.startswith("lqr/1/") for k in arrays)
+    b = _lqr_algo(iterations=4)
+    b.load_state_arrays(arrays)
+    assert [len(h) for h in b._lqr_history] == [2, 2]
+    ra, rb = train_in_process(a, SIM), train_in_process(b, SIM)
+    assert [x.mean_cost for x in ra] == [x.mean_cost for x in rb]
+    np.testing.assert_array_equal(a.local[0].K, b.local[0].K)
+
+
+@pytest.mark.parametrize(
+    "overrides, why",
+    [
+        (dict(after_init="global"), "after_init local"),
+        (dict(after_init="local", method="reps"), "method pigps"),
+    ],
+)
+def test_lqr_needs_local_sampling_and_pigps(overrides, why):
+    with pytest.raises(ValueError, match=why):
+        AlgorithmConfig(local_step="lqr", **overrides)
