@@ -80,7 +80,7 @@ class LQRConfig(_Strict):
     prior_batches: int = Field(
         3,
         ge=1,
-        description="The instance's batches (this one and earlier) the dynamics prior is fitted to.",
+        description="The instance's batches (this and earlier ones) its dynamics prior is fit to.",
     )
     components: int = Field(4, ge=1, description="Gaussians of the dynamics prior's mixture.")
 

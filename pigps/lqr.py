@@ -112,7 +112,7 @@ def expected_kl(
     mx, Sx = mu[:, :dX], sigma[:, :dX, :dX]
     mean_diff = np.einsum("tux,tx->tu", D, mx) + d
     maha = np.einsum("tu,tuv,tv->t", mean_diff, P, mean_diff)
-    spread = np.einsum("tux,tuv,tvy,tyx->t", D, P, D, Sx)
+    spread = np.einsum("txy,tyx->t", D.transpose(0, 2, 1) @ (P @ D), Sx)  # tr(D^T P D Sx)
     trace = np.einsum("tij,tji->t", P, new.C)
     logdet = np.linalg.slogdet(old.C)[1] - np.linalg.slogdet(new.C)[1]
     return np.maximum(0.5 * (trace + maha + spread - dU + logdet), 0.0)

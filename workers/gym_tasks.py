@@ -159,21 +159,26 @@ class GymSimulator:
         return why
 
 
-# Global policy sampling from the first iteration, as for the point mass: there are no
-# demonstrations. 20 iterations of 10 instances x 10 samples: Reacher's 100k steps.
-# Noise and damping chosen on Reacher's validation instances (docs/gymnasium.md): without
-# damping the exploration was gone by iteration 10 (validation return -11.9 against -9.1).
+# The earlier GPS setting: local controllers on fixed instances (reset seeds 0..19), each
+# taking a model-based LQR step an iteration (`algorithm.local_step`); 10 iterations of 20
+# instances x 10 samples: Reacher's 100k steps. Chosen on the validation instances of
+# Reacher and Pusher (docs/gymnasium.md): it beat global sampling from zero-started
+# controllers (one PI² step an instance) by 2.8 and 4.1 points of return, and PI² local
+# steps by 0.6 and 6.5. Noise and damping of the earlier preset: without damping the
+# exploration was gone by iteration 10 (validation return -11.9 against -9.1).
 PRESET = {
-    "task_options": {"fixed_instances": 4},
+    "task_options": {"fixed_instances": 20},
     "algorithm": {
         "n_samples": 10,
         "init_iterations": 0,
-        "iterations": 20,
-        "after_init": "global",
+        "iterations": 10,
+        "after_init": "local",
+        "local_step": "lqr",
+        "lqr": {"cost_window": 3},
         "instances_per_iteration": 10,
         "epsilon": 1.0,
-        "initial_variance": 0.3,
-        "noise_smoothing": 2.0,
+        "initial_variance": 0.03,
+        "noise_smoothing": 0.0,
         "covariance_damping": 2.0,
         "replay_iterations": 4,
         "policy": {"hidden": [64, 64], "steps": 500, "lr_init": 3e-3, "lr_global": 3e-3},

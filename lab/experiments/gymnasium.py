@@ -52,8 +52,28 @@ def steps_per_iteration(env_id: str, overrides: list[str]) -> int:
     from services.config import resolve_config
 
     config = resolve_config(None, overrides, f"gym:{env_id}")
-    a = config.algorithm
-    return a.instances_per_iteration * a.n_samples * config.task_definition().spec.T
+    a, task = config.algorithm, config.task_definition()
+    fixed = len(task.fixed_instances)
+    if a.init_iterations >= a.iterations or a.after_init == "local":
+        return fixed * a.n_samples * task.spec.T  # the fixed instances' controllers, one step
+    if a.after_init == "global_fixed":
+        sampled = fixed * a.pi2_rounds
+    else:
+        sampled = a.instances_per_iteration * a.pi2_rounds
+    if a.init_iterations > 0 and fixed != sampled:
+        raise ValueError(
+            f"{fixed} rollouts of {a.n_samples} an initialising iteration, then {sampled}: "
+            "a budget's iterations would differ in size; make them equal"
+        )
+    return sampled * a.n_samples * task.spec.T
+
+
+def pigps_label(env_id: str, overrides: list[str]) -> str:
+    """What the pigps method is with these overrides: PI-GPS, or GPS with the LQR step."""
+    from services.config import resolve_config
+
+    config = resolve_config(None, overrides, f"gym:{env_id}")
+    return "GPS, LQR local steps" if config.algorithm.local_step == "lqr" else METHODS["pigps"]
 
 
 def pigps_run(
@@ -91,6 +111,7 @@ def pigps_run(
     wall = sum(float(m["wall_s"]) for m in metrics)
     return {
         "method": "pigps",
+        "label": pigps_label(env_id, overrides),
         "seed": seed,
         "curve": curve,
         "wall_s": wall,
@@ -189,6 +210,7 @@ def summarise(result: dict) -> list[dict]:
         runs = [r for r in result["runs"] if r["method"] == method]
         if not runs:
             continue
+        label = runs[0].get("label", label)
         final = [r["curve"][-1] for r in runs]
         returns = np.array([f["return"] for f in final])
         rows.append(
@@ -219,6 +241,7 @@ def figure(result: dict, path: Path, zero: float | None = None) -> None:
         runs = [r for r in result["runs"] if r["method"] == method]
         if not runs:
             continue
+        label = runs[0].get("label", label)
         for r in runs:
             steps = [p["steps"] for p in r["curve"]]
             ax.plot(steps, [p["return"] for p in r["curve"]], color=colour, alpha=0.25, lw=0.8)
@@ -262,5 +285,6 @@ def write_report(result: dict, out: Path, docs: Path, command: str, name: str) -
         "per_iteration": steps_per_iteration(result["env"], result["overrides"])
         if any(r["method"] == "pigps" for r in result["runs"])
         else None,
+        "pigps_label": pigps_label(result["env"], result["overrides"]),
     }
     return reports.write_report("gymnasium.md.j2", data, docs, name, out)

@@ -9,6 +9,7 @@ from tests.integration.conftest import train_over_zenoh
 from workers.tasks import make_simulator
 
 SHORT = [
+    "task_options.fixed_instances=4",
     "algorithm.iterations=5",
     "algorithm.instances_per_iteration=4",
     "algorithm.n_samples=8",

@@ -126,7 +126,7 @@ def test_an_evaluation_of_a_gym_run_has_no_success_by_seed_range(tmp_path):
     from services.summary import evaluation_text
     from tests.conftest import SMALL
 
-    config = resolve_config(None, [*SMALL[:4], "algorithm.policy.steps=5"], REACHER)
+    config = resolve_config(None, [*SMALL, "algorithm.policy.steps=5"], REACHER)
     train_local(config, tmp_path)
     result = evaluate(tmp_path, 3, seed=4242)
     assert result["by_parameter"] is None and len(result["costs"]) == 3

@@ -6,6 +6,7 @@ import pytest
 from lab.experiments import gymnasium
 
 SMALL = [
+    "task_options.fixed_instances=2",  # the preset samples its local controllers on these
     "algorithm.instances_per_iteration=2",
     "algorithm.n_samples=4",
     "algorithm.policy.steps=20",
@@ -19,7 +20,26 @@ def test_pigps_is_evaluated_after_every_iteration_at_its_environment_steps(tmp_p
     assert all(p["return"] < 0 and 0 <= p["success"] <= 1 for p in run["curve"])
     assert len({p["return"] for p in run["curve"]}) == 3  # each checkpoint's own policy
     page = gymnasium.write_report(result, tmp_path, tmp_path, "cmd", "g").read_text()
-    assert "| PI-GPS | 1 | 1,200 |" in page and "400 environment steps per iteration" in page
+    assert "| GPS, LQR local steps | 1 | 1,200 |" in page  # the preset's local step
+    assert "400 environment steps per iteration" in page
+
+
+PI2_GLOBAL = ["algorithm.local_step=pi2", "algorithm.after_init=global"]
+
+
+def test_an_iteration_s_steps_follow_what_it_samples_and_pi2_is_pi_gps():
+    steps = gymnasium.steps_per_iteration
+    local = ["task_options.fixed_instances=3", "algorithm.n_samples=4"]
+    assert steps("Reacher-v5", local) == 3 * 4 * 50
+    assert steps("Reacher-v5", [*local, *PI2_GLOBAL, "algorithm.init_iterations=0"]) == (
+        10 * 4 * 50  # the preset's instances_per_iteration
+    )
+    rounds = [*PI2_GLOBAL, "algorithm.init_iterations=0", "algorithm.pi2_rounds=2"]
+    assert steps("Reacher-v5", [*local, *rounds]) == 2 * 10 * 4 * 50
+    with pytest.raises(ValueError, match="differ in size"):
+        steps("Reacher-v5", [*local, *PI2_GLOBAL, "algorithm.init_iterations=2"])
+    assert gymnasium.pigps_label("Reacher-v5", PI2_GLOBAL) == "PI-GPS"
+    assert gymnasium.pigps_label("Reacher-v5", []) == "GPS, LQR local steps"
 
 
 def test_the_evaluation_instances_are_the_others_split_and_never_validation():
