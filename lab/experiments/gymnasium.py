@@ -89,6 +89,7 @@ def pigps_run(
     iterations = budget // per_iteration
     if iterations < 1:
         raise ValueError(f"a budget of {budget} steps is less than one iteration's {per_iteration}")
+    label = pigps_label(env_id, overrides)
     run_dir = out / f"{env_id}-pigps-seed{seed}"
     run_overrides = [
         f"run_id=gym-{env_id}-pigps-{seed}",
@@ -98,7 +99,7 @@ def pigps_run(
     ]
     console = Console(stderr=True)
     metrics = train_run(
-        task, run_dir, run_overrides, workers, console, f"{task} PI-GPS seed {seed}"
+        task, run_dir, run_overrides, workers, console, f"{task} {label} seed {seed}"
     )
     instances = evaluation_instances()
     curve = []
@@ -111,7 +112,7 @@ def pigps_run(
     wall = sum(float(m["wall_s"]) for m in metrics)
     return {
         "method": "pigps",
-        "label": pigps_label(env_id, overrides),
+        "label": label,
         "seed": seed,
         "curve": curve,
         "wall_s": wall,

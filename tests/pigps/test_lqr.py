@@ -124,3 +124,31 @@ def test_lqr_optimiser_improves_a_linear_system_and_reports_its_predictions():
     assert history[-1].mean_cost < 0.5 * history[0].mean_cost
     assert len(trace) == 5 and trace[0]["predicted_gain"] is None
     assert all(t["predicted_gain"] is not None for t in trace[1:])
+
+
+def test_the_model_based_step_keeps_its_bound_and_a_short_history_and_pools_steps():
+    from pigps.lqr import fit_models, model_based_step
+    from pigps.samples import SampleBatch
+
+    Q = np.diag([1.0, 1.0, 0.1, 0.1])
+    ctrl = LinearGaussianController.constant(T, DX, DU, 0.5)
+    history: list[np.ndarray] = []
+    costs_seen = []
+    for it in range(4):
+        X, U = simulate(ctrl, 10, seed=it)
+        costs = np.einsum("nti,ij,ntj->nt", X, Q, X) + 0.01 * np.sum(U**2, axis=2)
+        batch = SampleBatch(X=X, U=U, O=X, costs=costs, success=np.zeros(10, dtype=bool))
+        costs_seen.append(costs.sum(axis=1).mean())
+        step, history = model_based_step(ctrl, batch, costs, history, 0.5, 0, 2, 2, seed=0)
+        assert step.kl <= 0.5 + 1e-9 and len(history) == min(it + 1, 2)
+        assert not np.allclose(step.controller.K, ctrl.K)  # the gains move too
+        ctrl = step.controller
+    assert costs_seen[-1] < 0.5 * costs_seen[0]
+    # A pooled cost model sees a step's neighbours: a cost only at the last step leaks.
+    last_only = np.zeros_like(costs)
+    last_only[:, -1] = np.sum(X[:, -1] ** 2, axis=1)
+    _, alone, _ = fit_models(batch, last_only, [], 2, 2, 0, cost_window=0)
+    _, pooled, _ = fit_models(batch, last_only, [], 2, 2, 0, cost_window=2)
+    # (alone: only the curvature floor of the clamp, 1e-6 in standardised units)
+    assert np.abs(pooled.Cm[T - 3]).max() > 100 * np.abs(alone.Cm[T - 3]).max()
+    assert np.abs(pooled.cv[T - 3]).max() > 100 * np.abs(alone.cv[T - 3]).max()
