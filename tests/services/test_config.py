@@ -42,7 +42,7 @@ def test_effective_config_round_trips(tmp_path):
 def test_pigps_config_prints_the_preset_described_and_it_loads_back(task, tmp_path):
     from typer.testing import CliRunner
 
-    from pigps.config import AlgorithmConfig
+    from pigps.config import AlgorithmConfig, LQRConfig
     from services.cli import app
     from services.presets import preset
 
@@ -50,6 +50,7 @@ def test_pigps_config_prints_the_preset_described_and_it_loads_back(task, tmp_pa
     assert out.exit_code == 0, out.output
     assert "# KL bound of each PI² step, per time step.\nepsilon = " in out.output
     assert "[algorithm.policy]" in out.output and "[task_options]" in out.output
+    assert "[algorithm.lqr]" in out.output  # a section of its own, as policy is
     path = tmp_path / "run.toml"
     path.write_text(out.output)
     expected = load_config(overrides=["algorithm.seed=3"], base=preset(task))
@@ -59,7 +60,9 @@ def test_pigps_config_prints_the_preset_described_and_it_loads_back(task, tmp_pa
         for line in out.output.splitlines()
         if (" = " in line and not line.startswith("# ")) or line.endswith("(unset)")
     }
-    assert set(AlgorithmConfig.model_fields) - {"policy"} <= described  # every one listed
+    sections = {"policy", "lqr"}
+    assert set(AlgorithmConfig.model_fields) - sections <= described  # every one listed
+    assert set(LQRConfig.model_fields) <= described
 
 
 def test_split_jobs_refuse_stale_sampling():
