@@ -119,9 +119,9 @@ def expected_kl(
 
 
 def _old_terms(old: LinearGaussianController) -> tuple[np.ndarray, np.ndarray]:
-    """-log p_old(u|x) = 0.5 z^T A_t z - b_t^T z + const in z = [x; u], with
-    P = C^-1: A [T, dXU, dXU] = [[K^T P K, -K^T P], [-P K, P]], b [T, dXU] = [-K^T P k, P k].
-    Returns (A, -b), the terms `backward` adds to the cost's at every temperature."""
+    """-log p_old(u|x) = 0.5 z^T A_t z + a_t^T z + const in z = [x; u], with P = C^-1:
+    A [T, dXU, dXU] = [[K^T P K, -K^T P], [-P K, P]], a [T, dXU] = [K^T P k, -P k].
+    Returns (A, a): what `backward` adds to the cost's terms at every temperature."""
     P = np.linalg.inv(old.C)
     A = np.stack(
         [

@@ -378,14 +378,14 @@ class MDGPS:
         costs = batch.costs
         if request.mode == "local":
             controller = self.local[request.instance]
-            kbar = controller.feedforward_samples(batch.X, batch.U)
             if cfg.kl_penalty > 0 and self.policy_trained:
                 costs = costs + self._kl_penalty(batch)
+            if cfg.local_step == "lqr":
+                return self._lqr(request, batch, costs)
+            kbar = controller.feedforward_samples(batch.X, batch.U)
         else:
             kbar = batch.U - self.policy_of(request.policy_version).batch_mean_actions(batch.O)
 
-        if request.mode == "local" and cfg.local_step == "lqr":
-            return self._lqr(request, batch, costs)
         if cfg.method == "reps":
             # Episodic weights: one temperature for the whole trajectory, no local policy.
             temps = solve_temperatures(costs.sum(axis=1, keepdims=True), cfg.epsilon)

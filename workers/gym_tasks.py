@@ -164,8 +164,8 @@ class GymSimulator:
 # instances x 10 samples: Reacher's 100k steps. Chosen on the validation instances of
 # Reacher and Pusher (docs/gymnasium.md): it beat global sampling from zero-started
 # controllers (one PI² step an instance) by 2.8 and 4.1 points of return, and PI² local
-# steps by 0.6 and 6.5. Noise and damping of the earlier preset: without damping the
-# exploration was gone by iteration 10 (validation return -11.9 against -9.1).
+# steps by 0.6 and 6.5. epsilon and covariance_damping act only on PI² steps
+# (`--set algorithm.local_step=pi2`); the LQR step's bound is `lqr.epsilon`.
 PRESET = {
     "task_options": {"fixed_instances": 20},
     "algorithm": {
