@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
-# Set up (scripts/setup.sh), lint, and run the whole test suite.
+# Set up (scripts/setup.sh), lint, and run the whole test suite on two processes
+# (pytest-xdist; the suite is CPU-bound: 698 s on one process, 554 s on two on the
+# 2-core machine). `PIGPS_TEST_PROCESSES=0` runs it in this process.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
 .venv/bin/ruff check .
 .venv/bin/ruff format --check .
-exec .venv/bin/python -m pytest -q "$@"
+exec .venv/bin/python -m pytest -q -n "${PIGPS_TEST_PROCESSES:-2}" --dist worksteal "$@"
