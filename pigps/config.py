@@ -83,6 +83,14 @@ class LQRConfig(_Strict):
         description="The instance's batches (this and earlier ones) its dynamics prior is fit to.",
     )
     components: int = Field(4, ge=1, description="Gaussians of the dynamics prior's mixture.")
+    adapt_bound: bool = Field(
+        False,
+        description=(
+            "Adapt each instance's bound between its steps (Levine & Abbeel 2014): epsilon "
+            "times a multiplier in [0.1, 10] that grows when the fitted models predicted "
+            "the last step's improvement and shrinks when they did not."
+        ),
+    )
 
 
 class AlgorithmConfig(_Strict):

@@ -240,6 +240,31 @@ def fit_models(
     return dyn, cost, history
 
 
+@dataclass(frozen=True)
+class StepBound:
+    """An instance's adapted KL bound (Levine & Abbeel 2014): epsilon x `multiplier`.
+    previous: the models' cost of the controller sampled before; predicted: what they
+    predicted for its successor (None before the first step)."""
+
+    multiplier: float = 1.0
+    previous: float | None = None
+    predicted: float | None = None
+
+
+def adapted_multiplier(bound: StepBound, current: float) -> float:
+    """The bound's multiplier after comparing the last step's predicted improvement with
+    the one realised: `current` is the new models' cost of the controller that step made.
+    A step that realised half its predicted gain keeps it, one that realised more grows
+    it, one that realised nothing halves it and a worse one shrinks it further; each
+    change is at most 10x either way, the multiplier stays in [0.1, 10]."""
+    if bound.predicted is None or bound.previous is None:
+        return bound.multiplier
+    predicted_gain = bound.previous - bound.predicted
+    actual_gain = bound.previous - current
+    change = np.clip(predicted_gain / (2.0 * max(1e-4, predicted_gain - actual_gain)), 0.1, 10.0)
+    return float(np.clip(bound.multiplier * change, 0.1, 10.0))
+
+
 def model_based_step(
     controller: LinearGaussianController,
     batch: SampleBatch,
@@ -251,24 +276,31 @@ def model_based_step(
     components: int,
     seed: int,
     bisection_steps: int = 20,
-) -> tuple[LQRStep, list[np.ndarray]]:
+    bound: StepBound | None = None,
+) -> tuple[LQRStep, list[np.ndarray], StepBound | None]:
     """One local step of the earlier GPS: fit the models (`fit_models`) to the samples
     `batch` of `controller` with costs [N, T], then a KL-constrained LQR step of at most
-    `epsilon` from `controller` -> (the step, the instance's new history). Unlike a PI²
-    step it changes the feedback gains K as well; the bound is fixed (no adaptation).
+    `epsilon` from `controller` -> (the step, the instance's new history, its new bound).
+    Unlike a PI² step it changes the feedback gains K as well. With `bound` (the
+    instance's `StepBound`) the step's bound is epsilon x its adapted multiplier;
+    without, it is epsilon and the bound returned is None.
     """
     dyn, cost, history = fit_models(
         batch, costs, history, prior_batches, components, seed, cost_window
     )
-    return kl_constrained_step(dyn, cost, controller, epsilon, steps=bisection_steps), history
+    if bound is None:
+        step = kl_constrained_step(dyn, cost, controller, epsilon, steps=bisection_steps)
+        return step, history, None
+    current = expected_cost(cost, *forward(dyn, controller))
+    multiplier = adapted_multiplier(bound, current)
+    step = kl_constrained_step(dyn, cost, controller, epsilon * multiplier, steps=bisection_steps)
+    return step, history, StepBound(multiplier, current, step.predicted_cost)
 
 
 @dataclass
 class _LQRState:
     history: list[np.ndarray] = field(default_factory=list)
-    multiplier: float = 1.0
-    predicted: float | None = None  # model's cost of the controller now being sampled
-    previous: float | None = None  # model's cost of the controller sampled before
+    bound: StepBound = field(default_factory=StepBound)
 
 
 def lqr_optimiser(
@@ -290,26 +322,23 @@ def lqr_optimiser(
         dyn, cost, state.history = fit_models(
             batch, batch.costs, state.history, prior_iterations, components, seed
         )
-        mu, sigma = forward(dyn, controller)
-        current = expected_cost(cost, mu, sigma)
+        current = expected_cost(cost, *forward(dyn, controller))
         predicted_gain = actual_gain = None
-        if state.predicted is not None and state.previous is not None:
-            predicted_gain = state.previous - state.predicted
-            actual_gain = state.previous - current
-            ratio = predicted_gain / (2.0 * max(1e-4, predicted_gain - actual_gain))
-            change = np.clip(ratio, 0.1, 10.0)
-            state.multiplier = float(np.clip(state.multiplier * change, 0.1, 10.0))
-        result = kl_constrained_step(dyn, cost, controller, epsilon * state.multiplier)
+        if state.bound.predicted is not None and state.bound.previous is not None:
+            predicted_gain = state.bound.previous - state.bound.predicted
+            actual_gain = state.bound.previous - current
+        multiplier = adapted_multiplier(state.bound, current)
+        result = kl_constrained_step(dyn, cost, controller, epsilon * multiplier)
         if trace is not None:
             trace.append(
                 {
-                    "multiplier": state.multiplier,
+                    "multiplier": multiplier,
                     "predicted_gain": predicted_gain,
                     "actual_gain": actual_gain,
                     "kl": result.kl,
                 }
             )
-        state.previous, state.predicted = current, result.predicted_cost
+        state.bound = StepBound(multiplier, current, result.predicted_cost)
         return result.controller
 
     return step

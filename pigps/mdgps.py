@@ -17,7 +17,7 @@ import numpy as np
 
 from pigps.config import AlgorithmConfig
 from pigps.lingauss import LinearGaussianController
-from pigps.lqr import model_based_step
+from pigps.lqr import StepBound, model_based_step
 from pigps.pi2 import pi2_step, solve_temperatures, weighted_moments
 from pigps.policy import FitInterrupted, FitReport, GlobalPolicy
 from pigps.samples import SampleBatch
@@ -112,6 +112,7 @@ class _Accepted:
     replaced: LinearGaussianController | None = None  # a local step's controller before it
     # An LQR step's instance history (`pigps.lqr.fit_models`) before it.
     replaced_history: list[np.ndarray] | None = None
+    replaced_bound: StepBound | None = None  # and its adapted bound (`lqr.adapt_bound`)
     frames: np.ndarray | None = None  # [M, H, W, 3] uint8, each row's image (end-to-end)
 
 
@@ -190,6 +191,7 @@ class MDGPS:
         self._replay: list[list[_Accepted]] = []  # earlier iterations' training data
         # local_step lqr: each fixed instance's recent (x, u, x') tuples, its dynamics prior.
         self._lqr_history: list[list[np.ndarray]] = [[] for _ in self.local]
+        self._lqr_bound: list[StepBound] = [StepBound() for _ in self.local]
         # The last global-sampling iteration's PI² steps: poses [I, dP] and k [I, T, dU].
         self.last_steps: tuple[np.ndarray, np.ndarray] | None = None
 
@@ -335,9 +337,11 @@ class MDGPS:
         batch.check(self.spec, request.n_samples)
         before = self.local[request.instance] if request.mode == "local" else None
         history = self._lqr_history[request.instance] if request.mode == "local" else None
+        bound = self._lqr_bound[request.instance] if request.mode == "local" else None
         accepted = self._pi2(request, batch)
         accepted.replaced = before
         accepted.replaced_history = history
+        accepted.replaced_bound = bound
         self._accepted[instance] = accepted
         return accepted.update
 
@@ -351,6 +355,8 @@ class MDGPS:
             self.local[accepted.update.instance] = accepted.replaced
         if accepted.replaced_history is not None:
             self._lqr_history[accepted.update.instance] = accepted.replaced_history
+        if accepted.replaced_bound is not None:
+            self._lqr_bound[accepted.update.instance] = accepted.replaced_bound
 
     def policy_of(self, version: int) -> GlobalPolicy:
         """The global policy of `version`: the current one, or during a stale-sampling
@@ -454,7 +460,7 @@ class MDGPS:
         the fit's targets are the new controller's mean actions at the samples' states."""
         cfg, i = self.config, request.instance
         N, T = batch.costs.shape
-        step, self._lqr_history[i] = model_based_step(
+        step, self._lqr_history[i], bound = model_based_step(
             self.local[i],
             batch,
             costs,
@@ -464,7 +470,11 @@ class MDGPS:
             cfg.lqr.prior_batches,
             cfg.lqr.components,
             seed=derive_seed(cfg.seed, _LQR_STREAM, self.iteration, i),
+            bound=self._lqr_bound[i] if cfg.lqr.adapt_bound else None,
         )
+        if bound is not None:
+            self._lqr_bound[i] = bound
+        epsilon = cfg.lqr.epsilon * self._lqr_bound[i].multiplier
         self.local[i] = step.controller
         C = step.controller.C
         update = InstanceUpdate(
@@ -473,7 +483,7 @@ class MDGPS:
             success_rate=float(np.mean(batch.success)),
             kl=np.full(T, step.kl),
             eta=np.full(T, step.eta),
-            clamped_steps=int(step.kl > cfg.lqr.epsilon) * T,  # even the smallest step broke it
+            clamped_steps=int(step.kl > epsilon) * T,  # even the smallest step broke it
         )
         precision = np.broadcast_to(np.linalg.inv(C)[None], (N, T, *C.shape[1:]))
         return _Accepted(
@@ -621,6 +631,10 @@ class MDGPS:
                     arrays[f"replay/{k}/{i}/frames"] = a.frames
         for i, history in enumerate(self._lqr_history):
             arrays.update({f"lqr/{i}/{k}": z for k, z in enumerate(history)})
+        if self.config.lqr.adapt_bound:  # [I, 3]: multiplier, previous, predicted (nan: none)
+            arrays["lqr/bound"] = np.array(
+                [[b.multiplier, _or_nan(b.previous), _or_nan(b.predicted)] for b in self._lqr_bound]
+            )
         if self.last_steps is not None:
             arrays["steps/params"], arrays["steps/feedforward"] = self.last_steps
         arrays["iteration"] = np.array(self.iteration)
@@ -655,6 +669,12 @@ class MDGPS:
             self._replay.append(earlier)
             k += 1
         self._lqr_history = [_numbered(arrays, f"lqr/{i}/") for i in range(len(self.local))]
+        self._lqr_bound = [
+            StepBound(float(m), _nan_or(p), _nan_or(q))
+            for m, p, q in arrays.get(
+                "lqr/bound", np.tile([1.0, np.nan, np.nan], (len(self.local), 1))
+            )
+        ]
         self.last_steps = None
         if "steps/params" in arrays:
             self.last_steps = (arrays["steps/params"], arrays["steps/feedforward"])
@@ -666,6 +686,14 @@ class MDGPS:
         self._ahead = self._stale = None
         self._accepted = {}
         self._rounds = []
+
+
+def _or_nan(x: float | None) -> float:
+    return np.nan if x is None else x
+
+
+def _nan_or(x: float) -> float | None:
+    return None if np.isnan(x) else float(x)
 
 
 def _numbered(arrays: dict[str, np.ndarray], prefix: str) -> list[np.ndarray]:

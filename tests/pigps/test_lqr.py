@@ -139,8 +139,8 @@ def test_the_model_based_step_keeps_its_bound_and_a_short_history_and_pools_step
         costs = np.einsum("nti,ij,ntj->nt", X, Q, X) + 0.01 * np.sum(U**2, axis=2)
         batch = SampleBatch(X=X, U=U, O=X, costs=costs, success=np.zeros(10, dtype=bool))
         costs_seen.append(costs.sum(axis=1).mean())
-        step, history = model_based_step(ctrl, batch, costs, history, 0.5, 0, 2, 2, seed=0)
-        assert step.kl <= 0.5 + 1e-9 and len(history) == min(it + 1, 2)
+        step, history, bound = model_based_step(ctrl, batch, costs, history, 0.5, 0, 2, 2, seed=0)
+        assert step.kl <= 0.5 + 1e-9 and len(history) == min(it + 1, 2) and bound is None
         assert not np.allclose(step.controller.K, ctrl.K)  # the gains move too
         ctrl = step.controller
     assert costs_seen[-1] < 0.5 * costs_seen[0]
@@ -152,3 +152,40 @@ def test_the_model_based_step_keeps_its_bound_and_a_short_history_and_pools_step
     # (alone: only the curvature floor of the clamp, 1e-6 in standardised units)
     assert np.abs(pooled.Cm[T - 3]).max() > 100 * np.abs(alone.Cm[T - 3]).max()
     assert np.abs(pooled.cv[T - 3]).max() > 100 * np.abs(alone.cv[T - 3]).max()
+
+
+def test_the_bound_grows_after_a_step_as_good_as_predicted_and_shrinks_after_a_bad_one():
+    from pigps.lqr import StepBound, adapted_multiplier
+
+    first = StepBound()
+    assert adapted_multiplier(first, 3.0) == 1.0  # nothing to compare with yet
+    bound = StepBound(multiplier=1.0, previous=10.0, predicted=8.0)  # predicted gain 2
+    assert adapted_multiplier(bound, 9.0) == pytest.approx(1.0)  # half of it: kept
+    assert adapted_multiplier(bound, 8.0) == 10.0  # all of it: grows, at most 10x
+    assert adapted_multiplier(bound, 10.0) == pytest.approx(0.5)  # none: halved
+    assert adapted_multiplier(bound, 12.0) == pytest.approx(0.25)  # worse: less still
+    assert adapted_multiplier(StepBound(0.2, 10.0, 8.0), 30.0) == 0.1  # floor
+    assert adapted_multiplier(StepBound(5.0, 10.0, 8.0), 8.0) == 10.0  # ceiling
+
+
+def test_an_adapted_step_keeps_the_adapted_bound_and_carries_its_state():
+    from pigps.lqr import StepBound, model_based_step
+    from pigps.samples import SampleBatch
+
+    Q = np.diag([1.0, 1.0, 0.1, 0.1])
+    ctrl = LinearGaussianController.constant(T, DX, DU, 0.5)
+    history: list[np.ndarray] = []
+    bound = StepBound()
+    multipliers = []
+    for it in range(4):
+        X, U = simulate(ctrl, 10, seed=it)
+        costs = np.einsum("nti,ij,ntj->nt", X, Q, X) + 0.01 * np.sum(U**2, axis=2)
+        batch = SampleBatch(X=X, U=U, O=X, costs=costs, success=np.zeros(10, dtype=bool))
+        step, history, bound = model_based_step(
+            ctrl, batch, costs, history, 0.5, 0, 2, 2, seed=0, bound=bound
+        )
+        assert bound is not None and bound.predicted == step.predicted_cost
+        assert step.kl <= 0.5 * bound.multiplier + 1e-9
+        multipliers.append(bound.multiplier)
+        ctrl = step.controller
+    assert multipliers[0] == 1.0 and len(set(multipliers[1:])) > 1  # it moves

@@ -535,32 +535,50 @@ def test_lqr_local_step_changes_the_gains_within_its_bound_and_learns():
     assert reports[-1].mean_cost < 0.5 * reports[0].mean_cost
 
 
-def test_lqr_retract_restores_the_controller_and_the_dynamics_history():
-    algo = _lqr_algo()
+def test_an_adapted_lqr_bound_moves_per_instance_and_each_step_keeps_it():
+    algo = _lqr_algo(iterations=4, lqr={"epsilon": 0.5, "adapt_bound": True})
+    reports = train_in_process(algo, SIM)
+    multipliers = [b.multiplier for b in algo._lqr_bound]
+    assert all(m != 1.0 and 0.1 <= m <= 10.0 for m in multipliers)
+    assert all(r.mean_kl <= 0.5 * 10.0 + 1e-6 for r in reports)
+    assert reports[-1].mean_cost < 0.5 * reports[0].mean_cost
+    fixed = train_in_process(_lqr_algo(iterations=4, lqr={"epsilon": 0.5}), SIM)
+    assert [r.mean_kl for r in fixed[1:]] != [r.mean_kl for r in reports[1:]]
+
+
+@pytest.mark.parametrize("adapt", [False, True])
+def test_lqr_retract_restores_the_controller_and_the_dynamics_history(adapt):
+    algo = _lqr_algo(lqr={"adapt_bound": adapt})
+    train_in_process_one(algo)  # a second step: the adapted bound has something to compare
     r = algo.plan()[0]
     batch = execute(SIM, r, algo.policy)
-    before = algo.local[0]
+    before, bound_before = algo.local[0], algo._lqr_bound[0]
     first = algo.submit(0, batch)
     after = algo.local[0]
+    assert (algo._lqr_bound[0] is not bound_before) == adapt
     # The fit's targets: the new controller's actions at the samples' states.
     targets = after.mean_actions(batch.X).reshape(-1, SIM.spec.dU)
     np.testing.assert_array_equal(algo._accepted[0].targets, targets)
     algo.retract(0)
-    assert algo.local[0] is before and algo._lqr_history[0] == []
+    assert algo.local[0] is before and len(algo._lqr_history[0]) == 1
+    assert algo._lqr_bound[0] is bound_before
     again = algo.submit(0, batch)  # the same batch again makes the same step
     np.testing.assert_array_equal(algo.local[0].K, after.K)
     assert again.kl[0] == first.kl[0]
 
 
-def test_lqr_histories_survive_a_checkpoint():
-    a = _lqr_algo(iterations=4)
+@pytest.mark.parametrize("adapt", [False, True])
+def test_lqr_histories_survive_a_checkpoint(adapt):
+    a = _lqr_algo(iterations=4, lqr={"adapt_bound": adapt})
     train_in_process_one(a)
     train_in_process_one(a)
     arrays = a.state_arrays()
     assert any(k.startswith("lqr/1/") for k in arrays)
-    b = _lqr_algo(iterations=4)
+    assert ("lqr/bound" in arrays) == adapt
+    b = _lqr_algo(iterations=4, lqr={"adapt_bound": adapt})
     b.load_state_arrays(arrays)
     assert [len(h) for h in b._lqr_history] == [2, 2]
+    assert b._lqr_bound == a._lqr_bound
     ra, rb = train_in_process(a, SIM), train_in_process(b, SIM)
     assert [x.mean_cost for x in ra] == [x.mean_cost for x in rb]
     np.testing.assert_array_equal(a.local[0].K, b.local[0].K)
