@@ -165,7 +165,9 @@ class GymSimulator:
 # Reacher and Pusher (docs/gymnasium.md): it beat global sampling from zero-started
 # controllers (one PI² step an instance) by 2.8 and 4.1 points of return, and PI² local
 # steps by 0.6 and 6.5. epsilon and covariance_damping act only on PI² steps
-# (`--set algorithm.local_step=pi2`); the LQR step's bound is `lqr.epsilon`.
+# (`--set algorithm.local_step=pi2`); the LQR step's bound is `lqr.epsilon`, 0.25 since
+# it beat 0.5 on both environments' validation instances (docs/variants_reacher_lqr.md,
+# docs/variants_pusher_lqr.md).
 PRESET = {
     "task_options": {"fixed_instances": 20},
     "algorithm": {
@@ -174,7 +176,7 @@ PRESET = {
         "iterations": 10,
         "after_init": "local",
         "local_step": "lqr",
-        "lqr": {"cost_window": 3},
+        "lqr": {"cost_window": 3, "epsilon": 0.25},
         "instances_per_iteration": 10,
         "epsilon": 1.0,
         "initial_variance": 0.03,
