@@ -250,6 +250,13 @@ class StepBound:
     previous: float | None = None
     predicted: float | None = None
 
+    def gains(self, current: float) -> tuple[float, float] | None:
+        """(predicted, realised) improvement of the last step, `current` being the new
+        models' cost of the controller it made; None before the first step."""
+        if self.predicted is None or self.previous is None:
+            return None
+        return self.previous - self.predicted, self.previous - current
+
 
 def adapted_multiplier(bound: StepBound, current: float) -> float:
     """The bound's multiplier after comparing the last step's predicted improvement with
@@ -257,10 +264,10 @@ def adapted_multiplier(bound: StepBound, current: float) -> float:
     A step that realised half its predicted gain keeps it, one that realised more grows
     it, one that realised nothing halves it and a worse one shrinks it further; each
     change is at most 10x either way, the multiplier stays in [0.1, 10]."""
-    if bound.predicted is None or bound.previous is None:
+    gains = bound.gains(current)
+    if gains is None:
         return bound.multiplier
-    predicted_gain = bound.previous - bound.predicted
-    actual_gain = bound.previous - current
+    predicted_gain, actual_gain = gains
     change = np.clip(predicted_gain / (2.0 * max(1e-4, predicted_gain - actual_gain)), 0.1, 10.0)
     return float(np.clip(bound.multiplier * change, 0.1, 10.0))
 
@@ -323,10 +330,7 @@ def lqr_optimiser(
             batch, batch.costs, state.history, prior_iterations, components, seed
         )
         current = expected_cost(cost, *forward(dyn, controller))
-        predicted_gain = actual_gain = None
-        if state.bound.predicted is not None and state.bound.previous is not None:
-            predicted_gain = state.bound.previous - state.bound.predicted
-            actual_gain = state.bound.previous - current
+        predicted_gain, actual_gain = state.bound.gains(current) or (None, None)
         multiplier = adapted_multiplier(state.bound, current)
         result = kl_constrained_step(dyn, cost, controller, epsilon * multiplier)
         if trace is not None:
