@@ -12,12 +12,16 @@ layers in float32 (the default) and, where the processor has it natively, in bfl
 (task option `vision_precision`), and observing only the pose head's estimate from the
 first image (task option `camera_input = "pose"`, the door preset's); labelled
 pre-training images rendered per second on one core; the bytes of one job on the wire
-with the feature points (as sent) against raw images.
+with the feature points (as sent) against raw images. With --digest: only the
+observation digests of a few camera jobs (`observation_digests`), to compare checkouts:
+`PYTHONPATH=OTHER_CHECKOUT python benchmarks/bench_vision.py --digest` runs this
+script on the other checkout's code.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import statistics
 import time
 
@@ -31,6 +35,7 @@ from pigps.vision import POSE_DIM, FeatureNet, inference_dtype
 from proto.arrays import WireArray
 from proto.codec import encode
 from proto.messages import TrajectoryBatch
+from workers.bottle import BottleTask
 from workers.camera import Camera
 from workers.door import DoorTask
 from workers.eyes import Eyes
@@ -90,14 +95,45 @@ def wire_bytes(batch, raw_images: bool, height: int, width: int) -> int:
     return len(encode(message))
 
 
+def observation_digests(height: int, width: int) -> dict[str, str]:
+    """sha256 of the observations of 4-sample camera jobs (door and bottle, plain and
+    randomised scenes) through seeded layers moved off their initial weights: equal
+    digests from two checkouts mean that their camera pipelines agree bit for bit."""
+    digests = {}
+    for name, make in (("door", DoorTask), ("bottle", BottleTask)):
+        for randomised in (False, True):
+            task = make()
+            net = FeatureNet(seed=2)
+            with torch.no_grad():
+                generator = torch.Generator().manual_seed(0)
+                for p in net.parameters():
+                    p.add_(0.1 * torch.randn(p.shape, generator=generator))
+            head = torch.nn.Linear(64, POSE_DIM)
+            task.use_vision(Eyes(task, net, height, width, head))
+            task.visual_randomisation = randomised
+            policy = GlobalPolicy.for_task(task.spec, (128, 128), False)
+            noise = np.random.default_rng(0).standard_normal((4, task.T, task.spec.dU))
+            batch = task.rollout(task.spec.instances.center, policy_actor(policy, 1.0), noise)
+            key = f"{name}, {'randomised' if randomised else 'plain'} scene"
+            digests[key] = hashlib.sha256(np.ascontiguousarray(batch.O).tobytes()).hexdigest()
+    return digests
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--samples", type=int, default=10)
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--height", type=int, default=64)
     parser.add_argument("--width", type=int, default=80)
+    parser.add_argument(
+        "--digest", action="store_true", help="print the camera jobs' observation digests only"
+    )
     args = parser.parse_args()
     torch.set_num_threads(1)  # as a worker runs it: one core
+    if args.digest:
+        for key, digest in observation_digests(args.height, args.width).items():
+            print(f"{key:<28} {digest}")
+        return
 
     state_task = DoorTask()
     precisions = ["float32"]

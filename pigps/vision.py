@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 import torch
@@ -65,6 +66,7 @@ class FeatureNet(nn.Module):
         finally:
             torch.random.set_rng_state(generator_state)
         self.blocks_n = blocks
+        self.frozen = False  # `freeze` sets it: then `frozen_maps` computes the maps
 
     def maps(self, images: torch.Tensor) -> torch.Tensor:
         """images: [B, 3, H, W] -> the final feature maps [B, 32, H', W'] (H' = ceil(H/2))."""
@@ -79,8 +81,38 @@ class FeatureNet(nn.Module):
         assert total is not None, "at least one block"
         return self.final(F.relu(total))
 
+    def frozen_maps(self, images: torch.Tensor) -> torch.Tensor:
+        """`maps` bit for bit, in fewer passes over full-resolution memory, for inference
+        only (in-place ReLUs, no gradients): the skip paths whose nearest-neighbour
+        upsampling to full resolution passes through the first block's grid are summed
+        on that grid (a quarter of the pixels) and upsampled once, the same additions in
+        the same order at every pixel (`_summed_on_first_grid`); the final 1x1
+        convolution is a matrix product that leaves its maps contiguous for the
+        soft-argmax, where the convolution left channels-last maps to copy."""
+        h = F.relu_(self.first(images))
+        size = h.shape[-2:]
+        paths = []
+        for conv, skip in zip(self.blocks, self.skips, strict=True):
+            h = F.max_pool2d(F.relu_(conv(h)), 2, ceil_mode=True)
+            paths.append(skip(h))
+        grid = paths[0].shape[-2:]
+        k = _summed_on_first_grid(tuple(size), tuple(tuple(p.shape[-2:]) for p in paths))
+        partial = paths[0]
+        for path in paths[1:k]:
+            partial.add_(F.interpolate(path, size=grid, mode="nearest"))
+        total = F.interpolate(partial, size=size, mode="nearest")
+        for path in paths[k:]:
+            total.add_(F.interpolate(path, size=size, mode="nearest"))
+        total = F.relu_(total)
+        B, K, H, W = total.shape
+        rows = total.permute(0, 2, 3, 1).reshape(B, H * W, K)  # a view of channels-last maps
+        weight = self.final.weight.reshape(-1, K)
+        out = torch.matmul(weight, rows.transpose(1, 2)).add_(self.final.bias[:, None])
+        return out.reshape(B, -1, H, W)
+
     def forward(self, images: torch.Tensor) -> torch.Tensor:
-        return spatial_soft_argmax(self.maps(images), self.log_temperature.exp())
+        maps = self.frozen_maps(images) if self.frozen else self.maps(images)
+        return spatial_soft_argmax(maps, self.log_temperature.exp())
 
     def freeze(self, precision: str = "float32") -> FeatureNet:
         """No more gradients into the vision layers (the paper's frozen conv layers); the
@@ -89,6 +121,7 @@ class FeatureNet(nn.Module):
         compute the same features."""
         for p in self.parameters():
             p.requires_grad_(False)
+        self.frozen = True
         dtype = inference_dtype(precision)
         return self.to(dtype=dtype, memory_format=torch.channels_last).eval()
 
@@ -124,6 +157,32 @@ class FeatureNet(nn.Module):
         self.load_state_dict(
             {k: torch.from_numpy(np.array(v, np.float32)) for k, v in arrays.items()}
         )
+
+
+def _nearest_sources(size_in: int, size_out: int) -> np.ndarray:
+    """The source index of each of size_out positions under torch's nearest-neighbour
+    upsampling from size_in (what `F.interpolate` computes, taken from it)."""
+    ramp = torch.arange(size_in, dtype=torch.float32).reshape(1, 1, size_in)
+    return F.interpolate(ramp, size=size_out, mode="nearest").reshape(-1).long().numpy()
+
+
+@lru_cache(maxsize=64)
+def _summed_on_first_grid(full: tuple[int, int], grids: tuple[tuple[int, int], ...]) -> int:
+    """How many of the skip paths (of sizes `grids`, in order) `frozen_maps` may sum on
+    the first one's grid before upsampling to `full`: the longest prefix whose every
+    pixel's source, upsampled directly, is that of the first grid's source of it (true
+    of factors of two: 64x80 gives 16x20, 8x10, 4x5 -> 3; the ceil-mode pooling's 2x3
+    is not)."""
+    first = grids[0]
+    for k, grid in enumerate(grids[1:], start=1):
+        for axis in (0, 1):
+            direct = _nearest_sources(grid[axis], full[axis])
+            through = _nearest_sources(grid[axis], first[axis])[
+                _nearest_sources(first[axis], full[axis])
+            ]
+            if not np.array_equal(direct, through):
+                return k
+    return len(grids)
 
 
 def to_tensor(frames: np.ndarray, device: torch.device | str = "cpu") -> torch.Tensor:

@@ -1,9 +1,10 @@
 """The camera a visuomotor policy sees: the over-the-shoulder view, rendered offscreen
 (EGL) into a buffer sized to the image, without multisampling, skybox, haze,
-reflections, shadows or textures, its primitives coarsely tessellated (one renderer
-per worker, reused for every frame). Measured by `python -m benchmarks.bench_vision`
-(docs/vision.md): the buffer and flags take a 64x80 frame from 16-35 ms to about 2 ms,
-the coarse primitives and no textures to about 0.4 ms.
+reflections, shadows or textures, its primitives coarsely tessellated and its floor a
+few quads (one renderer per worker, reused for every frame). Measured by `python -m
+benchmarks.bench_vision` (docs/vision.md): the buffer and flags take a 64x80 frame from
+16-35 ms to about 2 ms, the coarse primitives and no textures to about 0.6 ms, the
+floor's quads to about 0.4 ms.
 """
 
 from __future__ import annotations
@@ -30,9 +31,14 @@ _OFF = (
 
 
 @contextmanager
-def _render_settings(model: mujoco.MjModel, height: int, width: int) -> Iterator[None]:
+def _render_settings(
+    model: mujoco.MjModel, height: int, width: int, flat_planes: bool
+) -> Iterator[None]:
     """The offscreen buffer sized to the image, no multisampling, coarse primitives, while
-    inside; then as they were, for any other renderer of the model."""
+    inside (a renderer's context is made then); then as they were, for any other renderer
+    of the model. With `flat_planes`, finite planes are drawn as 2 x 2 quads instead of
+    their grid of `size[2]`-spaced cells (the floor's 32 x 32: a third of a frame's
+    rendering)."""
     q = model.vis.quality
     fields = (
         (model.vis.global_, "offheight", height),
@@ -43,13 +49,41 @@ def _render_settings(model: mujoco.MjModel, height: int, width: int) -> Iterator
         (q, "numquads", COARSE[2]),
     )
     saved = [getattr(owner, name) for owner, name, _ in fields]
+    planes = np.flatnonzero(
+        (model.geom_type == int(mujoco.mjtGeom.mjGEOM_PLANE))
+        & (model.geom_size[:, :2] > 0).all(axis=1)
+        & flat_planes
+    )
+    spacing = model.geom_size[planes, 2].copy()
     for owner, name, value in fields:
         setattr(owner, name, value)
+    # A spacing of the plane's larger half-size leaves one cell and two (padding) halves.
+    model.geom_size[planes, 2] = model.geom_size[planes, :2].max(axis=1)
     try:
         yield
     finally:
         for (owner, name, _), value in zip(fields, saved, strict=True):
             setattr(owner, name, value)
+        model.geom_size[planes, 2] = spacing
+
+
+def _looks(model: mujoco.MjModel) -> np.ndarray:
+    """What visual randomisation changes (colours, lights, cameras), as one array."""
+    h = model.vis.headlight
+    parts = (
+        model.geom_rgba, model.mat_rgba, model.light_dir, model.light_pos, model.light_diffuse,
+        model.light_ambient, model.light_specular, model.cam_pos, model.cam_quat,
+        h.ambient, h.diffuse, h.specular,
+    )  # fmt: skip
+    return np.concatenate([np.ravel(a) for a in parts])
+
+
+def _renderer(model: mujoco.MjModel, height: int, width: int, flat_planes: bool):
+    with _render_settings(model, height, width, flat_planes):
+        renderer = mujoco.Renderer(model, height=height, width=width)
+    for flag in _OFF:
+        renderer.scene.flags[flag] = 0
+    return renderer
 
 
 class Camera:
@@ -66,29 +100,41 @@ class Camera:
         height: int = DEFAULT_SIZE[0],
         width: int = DEFAULT_SIZE[1],
         name: str = "shoulder",
+        flat_planes: bool = True,
     ):
         if not (16 <= height <= 2048 and 16 <= width <= 2048):
             raise ValueError(f"camera image must be 16-2048 pixels a side, got {height}x{width}")
         self.model = model
         self.height, self.width = height, width
         self.camera_id = model.camera(name).id
-        with _render_settings(model, height, width):  # the buffer is made with the renderer
-            self.renderer = mujoco.Renderer(model, height=height, width=width)
-        for flag in _OFF:
-            self.renderer.scene.flags[flag] = 0
+        self.renderer = _renderer(model, height, width, flat_planes)
+        # The plain scene's floor is lit to saturation: its grid changes no pixel there
+        # (tests/workers/test_camera.py) but does under other lights and colours, which
+        # are drawn with the model's grid, by a second renderer made when first needed.
+        self._plain_looks = _looks(model) if flat_planes else None
+        self._gridded: mujoco.Renderer | None = None
         self._options = mujoco.MjvOption()
         self._options.flags[mujoco.mjtVisFlag.mjVIS_TEXTURE] = 0
 
     def frame(self, data: mujoco.MjData) -> np.ndarray:
         """-> [height, width, 3] uint8."""
-        self.renderer.update_scene(data, camera=self.camera_id, scene_option=self._options)
-        for flag in _OFF:
-            self.renderer.scene.flags[flag] = 0
-        return self.renderer.render().copy()
+        return self.frames([data])[0]
 
     def frames(self, datas: list[mujoco.MjData]) -> np.ndarray:
-        """-> [N, height, width, 3] uint8, one frame of each MjData."""
-        return np.stack([self.frame(d) for d in datas])
+        """-> [N, height, width, 3] uint8, one frame of each MjData (the scene's flags,
+        set once, persist: `update_scene` leaves them and `render` puts them back)."""
+        renderer = self.renderer
+        if self._plain_looks is not None and not np.array_equal(
+            _looks(self.model), self._plain_looks
+        ):
+            if self._gridded is None:
+                self._gridded = _renderer(self.model, self.height, self.width, False)
+            renderer = self._gridded
+        out = np.empty((len(datas), self.height, self.width, 3), np.uint8)
+        for data, image in zip(datas, out, strict=True):
+            renderer.update_scene(data, camera=self.camera_id, scene_option=self._options)
+            renderer.render(out=image)
+        return out
 
     def project(self, data: mujoco.MjData, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """points: [P, 3] world -> pixel coordinates [P, 2] (column, row from the top left)
@@ -117,6 +163,8 @@ class Camera:
     def close(self) -> None:
         """Free the GL context (from the thread that made it: EGL contexts are per thread)."""
         self.renderer.close()
+        if self._gridded is not None:
+            self._gridded.close()
 
     def __enter__(self) -> Camera:
         return self

@@ -86,6 +86,36 @@ def test_frozen_vision_layers_are_bit_unchanged_by_training_on_top_of_them():
     assert net.digest() == before
 
 
+@pytest.mark.parametrize(("H", "W", "on_first_grid"), [(64, 80, 3), (96, 128, 5)])
+def test_frozen_layers_compute_the_reference_maps_bit_for_bit(H, W, on_first_grid):
+    """`frozen_maps` (skip paths summed on the first block's grid where the upsampling
+    allows, the final 1x1 convolution as a matrix product) against `maps`, on layers
+    moved away from their initial weights, at batches of 1, 10 and 64."""
+    from pigps.vision import _summed_on_first_grid, spatial_soft_argmax
+
+    net = FeatureNet(seed=5)
+    with torch.no_grad():
+        generator = torch.Generator().manual_seed(0)
+        for p in net.parameters():
+            p.add_(0.1 * torch.randn(p.shape, generator=generator))
+    net.freeze()
+    assert net.frozen
+    rng = np.random.default_rng(1)
+    with torch.inference_mode():
+        for batch in (1, 10, 64):
+            images = torch.from_numpy(rng.random((batch, 3, H, W), dtype=np.float32))
+            images = images.contiguous(memory_format=torch.channels_last)
+            reference = net.maps(images)
+            fast = net.frozen_maps(images)
+            assert fast.is_contiguous()  # the soft-argmax copies nothing
+            assert torch.equal(fast, reference)
+            expected = spatial_soft_argmax(reference, net.log_temperature.exp())
+            assert torch.equal(net(images), expected)
+    full = (H // 2, W // 2)
+    grids = [((full[0] + 2**k - 1) // 2**k, (full[1] + 2**k - 1) // 2**k) for k in range(1, 6)]
+    assert _summed_on_first_grid(full, tuple(grids)) == on_first_grid
+
+
 def test_bfloat16_vision_layers_place_the_points_within_a_fifth_of_a_pixel_of_float32():
     import copy
 

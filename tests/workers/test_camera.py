@@ -141,3 +141,30 @@ def test_the_rasterizer_s_thread_count_changes_no_pixel(tmp_path):
         for threads in ("0", "2")
     }
     assert len(digests["0"]) == 64 and digests["0"] == digests["2"]
+
+
+def _randomised_table_view():
+    task = BottleTask(camera_view="table")
+    task.visual_randomisation = True
+    return task
+
+
+@pytest.mark.parametrize("make", [DoorTask, BottleTask, _randomised_table_view])
+def test_planes_drawn_as_few_quads_change_no_pixel(make):
+    """The camera draws the floor as 2 x 2 quads, not its grid of 32 x 32: the plain
+    scene's floor is lit to saturation, so the same frames, bit for bit, of the object at
+    random poses with the arm posed at random and of the task's rollouts; randomised
+    scenes (other lights and colours) are drawn with the model's grid."""
+    from workers.pose_data import render_batch
+
+    task = make()
+    frames, gridded = {}, {}
+    for flat in (True, False):
+        with Camera(task.model, flat_planes=flat) as camera:
+            frames[flat] = np.concatenate(
+                [render_batch(task, camera, kind, 5, 40)[0] for kind in ("objects", "task")]
+            )
+            gridded[flat] = camera._gridded is not None
+    assert frames[True].shape == (80, 64, 80, 3)
+    assert np.array_equal(frames[True], frames[False])
+    assert gridded[True] == task.visual_randomisation  # the quads draw every plain scene
