@@ -92,6 +92,9 @@ class Camera:
     The model's offscreen buffer is resized to the image and its multisampling turned
     off (rendering only: the physics is untouched). `data` must have its kinematics
     computed (`mj_forward`, or any `mj_step`): a freshly posed MjData renders garbage.
+    flat_planes: draw finite planes as a few quads while the model looks as it did when
+    the camera was made (its colours, lights and cameras; so make it outside a
+    `workers.visuals.randomised` scene); False: always with the model's grid.
     """
 
     def __init__(
