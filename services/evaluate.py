@@ -130,13 +130,31 @@ def evaluate(
     where they were (`pose_errors`, per pose): failures of seeing or of acting?
     `scenes` (SCENES): a camera run evaluated on plain or randomised scenes, not as it
     trained; ValueError for a run without a camera."""
-    from pigps.driver import evaluate_policy
-    from pigps.policy import one_torch_thread
+    from workers.tasks import close_simulator
 
     if scenes not in SCENES:
         raise ValueError(f"unknown scenes {scenes!r}; known: {', '.join(SCENES)}")
     config, policy = load_policy(run_dir, iteration)
     sim = run_simulator(run_dir, config, policy)
+    try:
+        return _evaluate(run_dir, sim, policy, poses, seed, iteration, demonstrated, scenes)
+    finally:
+        close_simulator(sim)
+
+
+def _evaluate(
+    run_dir: Path,
+    sim,
+    policy: GlobalPolicy,
+    poses: int,
+    seed: int,
+    iteration: int | None,
+    demonstrated: bool,
+    scenes: str,
+) -> dict:
+    from pigps.driver import evaluate_policy
+    from pigps.policy import one_torch_thread
+
     if scenes != "as-trained":
         if getattr(sim, "eyes", None) is None:
             raise ValueError(f"--scenes {scenes}: {run_dir} is not a camera run")
@@ -190,18 +208,22 @@ def replay(
     """Render the noiseless policy on `pose` (default: the task's nominal pose) to a GIF."""
     from pigps.actors import policy_actor
     from workers.render import render_rollout
+    from workers.tasks import close_simulator
 
     config, policy = load_policy(run_dir, iteration)
     sim = run_simulator(run_dir, config, policy)
-    if not hasattr(sim, "model"):
-        raise ValueError(f"task {config.task} has no MuJoCo scene to render")
-    pose = sim.nominal if pose is None else np.asarray(pose, dtype=np.float64)
-    if not sim.spec.instances.contains(pose):
-        space = sim.spec.instances
-        raise ValueError(
-            f"pose {pose.tolist()} is outside {space.low.tolist()}..{space.high.tolist()}"
-        )
-    return render_rollout(sim, pose, policy_actor(policy, 0.0), out, camera=camera)
+    try:
+        if not hasattr(sim, "model"):
+            raise ValueError(f"task {config.task} has no MuJoCo scene to render")
+        pose = sim.nominal if pose is None else np.asarray(pose, dtype=np.float64)
+        if not sim.spec.instances.contains(pose):
+            space = sim.spec.instances
+            raise ValueError(
+                f"pose {pose.tolist()} is outside {space.low.tolist()}..{space.high.tolist()}"
+            )
+        return render_rollout(sim, pose, policy_actor(policy, 0.0), out, camera=camera)
+    finally:
+        close_simulator(sim)
 
 
 def parse_pose(text: str) -> list[float]:

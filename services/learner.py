@@ -66,7 +66,7 @@ from services.provenance import record_environment
 from services.ratelimit import RateLimiter
 from services.tensorboard import TensorBoardScalars
 from workers.jobs import execute_job
-from workers.tasks import make_simulator, physics_of
+from workers.tasks import close_simulator, make_simulator, physics_of
 from workers.wire import job_from_request, request_from_job
 
 log = logging.getLogger("pigps.learner")
@@ -950,5 +950,8 @@ class Learner:
             self.done_event.set()
         while not stop.is_set() and not self.algo.done and not self.diverged:
             self.step()
+        if self._referee is not None:  # made by step(), on this thread
+            close_simulator(self._referee)
+            self._referee = None
         if self._scalars is not None:
             self._scalars.close()

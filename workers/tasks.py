@@ -106,6 +106,17 @@ def make_simulator(
     return sim
 
 
+def close_simulator(sim: Simulator) -> None:
+    """Free the GL context of a simulator that sees through a camera (its `eyes`).
+
+    Call it from the thread that made the simulator: an EGL context is current in the
+    thread that last rendered with it, and a finaliser run by whatever thread the garbage
+    collector happens to be on fails there with EGL_BAD_ACCESS."""
+    eyes = getattr(sim, "eyes", None)
+    if eyes is not None:
+        eyes.close()
+
+
 def state_only(options: BaseModel) -> BaseModel:
     """`options` observing the state: the simulator needs no vision layers (demonstrations,
     pre-training images)."""

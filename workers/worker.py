@@ -39,7 +39,7 @@ from proto.messages import (
 )
 from proto.signing import Verifier
 from workers.jobs import execute_job
-from workers.tasks import make_simulator
+from workers.tasks import close_simulator, make_simulator
 from workers.wire import request_from_job
 
 log = logging.getLogger("pigps.worker")
@@ -298,9 +298,9 @@ class Worker:
         finally:
             self._outbox.put(None)  # finish the pending submits first: nothing is dropped
             submitter.join()
-            for gl in (getattr(self.sim, "eyes", None), self._camera):
-                if gl is not None:  # a GL context is closed by the thread that made it
-                    gl.close()
+            close_simulator(self.sim)  # GL contexts: closed by the thread that made them
+            if self._camera is not None:
+                self._camera.close()
         return self.stats
 
     def _pull(self, stop: threading.Event, max_jobs: int | None) -> None:

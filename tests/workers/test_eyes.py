@@ -1,6 +1,10 @@
 """A worker's eyes: the observation is the camera's feature points (now and at the first
 step) and the robot state, computed by the worker exactly as the learner would."""
 
+import gc
+import sys
+import threading
+
 import mujoco
 import numpy as np
 import pytest
@@ -13,7 +17,7 @@ from pigps.vision import FeatureNet, features
 from workers.bottle import BottleTask
 from workers.door import DoorTask
 from workers.eyes import Eyes, load_vision
-from workers.tasks import make_simulator
+from workers.tasks import close_simulator, make_simulator
 
 
 @pytest.mark.parametrize("task_type", [DoorTask, BottleTask])
@@ -52,6 +56,7 @@ def test_a_rollout_observes_feature_points_and_the_state_never_the_pose():
     assert not np.allclose(batch.O[:, -1, :64], first)  # the arm moved in view
     assert eyes.timing.frames == 3 * task.T
     assert DX == 34
+    eyes.close()  # here, not in a finaliser on whatever thread collects it (EGL)
 
 
 def test_without_the_first_image_a_rollout_observes_only_the_current_features():
@@ -66,6 +71,7 @@ def test_without_the_first_image_a_rollout_observes_only_the_current_features():
     assert batch.O.shape == (2, task.T, spec.dO)
     np.testing.assert_array_equal(batch.O[:, :, 64 : 64 + DX], batch.X)
     assert not np.allclose(batch.O[:, -1, :64], batch.O[:, 0, :64])
+    task.eyes.close()
 
 
 def test_the_features_a_worker_computes_are_the_learner_s_for_the_same_image():
@@ -77,6 +83,7 @@ def test_the_features_a_worker_computes_are_the_learner_s_for_the_same_image():
     data = task.new_data(pose)
     on_worker = eyes.features([data])
     image = eyes.camera.frame(data)
+    eyes.close()
     learner_net = FeatureNet()
     learner_net.load_arrays({k[4:]: v for k, v in _vision_arrays(seed=5).items() if "net/" in k})
     np.testing.assert_array_equal(on_worker, features(learner_net.freeze(), image[None]))
@@ -118,6 +125,7 @@ def test_a_rollout_records_how_far_the_pose_head_saw_the_object_from_its_first_i
     noise = np.zeros((2, task.T, task.spec.dU))
     task.rollout(pose, controller_actor(task.demonstration(pose, 1.0)), noise)
     np.testing.assert_allclose(task.last_pose_errors, [0.03, 0.03], atol=1e-6)
+    task.eyes.close()
     state_based = DoorTask()
     state_based.rollout(pose, controller_actor(state_based.demonstration(pose, 1.0)), noise)
     assert state_based.last_pose_errors is None
@@ -142,8 +150,42 @@ def test_with_the_estimated_pose_a_rollout_observes_the_pose_the_head_reads(came
     for sample in batch.O:
         np.testing.assert_allclose(sample[:, -3:], np.tile(expected, (sim.T, 1)), atol=1e-5)
     assert sim.eyes.timing.frames == (2 * sim.T if features else 2)
+    sim.eyes.close()
     net, head = load_vision(arrays)
     with pytest.raises(ValueError, match="pose head"):
         Eyes(DoorTask(), net, 64, 80, camera_input="pose")
     with pytest.raises(ValueError, match="camera_input 'depth'"):
         Eyes(DoorTask(), net, 64, 80, head, camera_input="depth")
+
+
+@pytest.mark.parametrize("close", [True, False])
+def test_a_camera_simulator_closed_on_its_own_thread_leaves_its_finaliser_nothing(
+    close, monkeypatch
+):
+    """A worker's (or the learner's referee's) simulator renders on the thread that made
+    it; left to the garbage collector on another thread, its EGL context cannot be made
+    current there (EGL_BAD_ACCESS): close_simulator, on its own thread, frees it first."""
+    made = {}
+
+    def on_a_thread() -> None:
+        options = {"observation": "vision", "camera_input": "pose", "first_image": False}
+        sim = make_simulator("door", options, _vision_arrays())
+        pose = sim.spec.instances.center
+        sim.rollout(
+            pose, controller_actor(sim.demonstration(pose, 1.0)), np.zeros((1, sim.T, sim.spec.dU))
+        )
+        if close:
+            close_simulator(sim)
+        made["sim"] = sim
+
+    thread = threading.Thread(target=on_a_thread)
+    thread.start()
+    thread.join()
+    raised = []
+    monkeypatch.setattr(sys, "unraisablehook", lambda u: raised.append(repr(u.exc_value)))
+    del made["sim"]
+    gc.collect()
+    if close:
+        assert raised == []
+    else:  # the failure it prevents
+        assert any("EGL_BAD_ACCESS" in r for r in raised)

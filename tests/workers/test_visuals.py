@@ -34,6 +34,7 @@ def _first_frames(randomise: bool, seeds: list[int]) -> list[np.ndarray]:
     for seed in seeds:
         noise = np.random.default_rng(seed).standard_normal((1, task.T, task.spec.dU))
         firsts.append(task.rollout(pose, controller_actor(controller), noise).O[0, 0, :64])
+    task.eyes.close()  # here, not in a finaliser on whatever thread collects it (EGL)
     return firsts
 
 
