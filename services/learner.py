@@ -948,10 +948,12 @@ class Learner:
         self._stop = stop
         if self.algo.done:
             self.done_event.set()
-        while not stop.is_set() and not self.algo.done and not self.diverged:
-            self.step()
-        if self._referee is not None:  # made by step(), on this thread
-            close_simulator(self._referee)
-            self._referee = None
-        if self._scalars is not None:
-            self._scalars.close()
+        try:
+            while not stop.is_set() and not self.algo.done and not self.diverged:
+                self.step()
+        finally:
+            if self._referee is not None:  # made by step(), on this thread
+                close_simulator(self._referee)
+                self._referee = None
+            if self._scalars is not None:
+                self._scalars.close()
