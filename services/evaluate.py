@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from pigps.interfaces import Simulator
 from pigps.mdgps import derive_seed
 from pigps.policy import GlobalPolicy
 from services.checkpoint import load_vision_weights, read_arrays
@@ -144,7 +145,7 @@ def evaluate(
 
 def _evaluate(
     run_dir: Path,
-    sim,
+    sim: Simulator,
     policy: GlobalPolicy,
     poses: int,
     seed: int,
