@@ -167,7 +167,9 @@ class GymSimulator:
 # steps by 0.6 and 6.5. epsilon and covariance_damping act only on PI² steps
 # (`--set algorithm.local_step=pi2`); the LQR step's bound is `lqr.epsilon`, 0.25 since
 # it beat 0.5 on both environments' validation instances (docs/variants_reacher_lqr.md,
-# docs/variants_pusher_lqr.md).
+# docs/variants_pusher_lqr.md). The initial variance, 0.3 since it beat 0.03 on both
+# (docs/variants_reacher_variance.md, docs/variants_pusher_variance.md): an LQR step only
+# shrinks the noise, and its KL bound is measured in units of it.
 PRESET = {
     "task_options": {"fixed_instances": 20},
     "algorithm": {
@@ -179,7 +181,7 @@ PRESET = {
         "lqr": {"cost_window": 3, "epsilon": 0.25},
         "instances_per_iteration": 10,
         "epsilon": 1.0,
-        "initial_variance": 0.03,
+        "initial_variance": 0.3,
         "noise_smoothing": 0.0,
         "covariance_damping": 2.0,
         "replay_iterations": 4,
