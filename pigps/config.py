@@ -239,8 +239,9 @@ class AlgorithmConfig(_Strict):
             "The step of each local controller sampled on a fixed instance: pi2 (the paper) "
             "or lqr, the earlier GPS step: dynamics and a quadratic cost fitted to the "
             "samples, then a KL-constrained LQR step that also changes the feedback gains "
-            "(`lqr` below). lqr needs every iteration to sample the local controllers "
-            "(after_init local) and method pigps."
+            "(`lqr` below). On the global policy's samples the step starts from the "
+            "policy linearised about them (MDGPS's C-step) under a dynamics prior fitted "
+            "to the earlier iterations' tuples. lqr needs method pigps and pi2_rounds 1."
         ),
     )
     lqr: LQRConfig = Field(default_factory=LQRConfig)
@@ -258,11 +259,8 @@ class AlgorithmConfig(_Strict):
         if self.local_step == "lqr":
             if self.method != "pigps":
                 raise ValueError(f"local_step lqr needs method pigps, not {self.method}")
-            if self.after_init != "local" and self.init_iterations < self.iterations:
-                raise ValueError(
-                    "local_step lqr steps local controllers; global-policy samples have "
-                    "none to step from: set after_init local (or init_iterations = iterations)"
-                )
+            if self.pi2_rounds > 1:
+                raise ValueError("local_step lqr takes one step an iteration: pi2_rounds 1")
         if self.unbiased_covariance and self.covariance_about == "old_mean":
             raise ValueError(
                 "unbiased_covariance corrects the covariance about the new mean; about the "

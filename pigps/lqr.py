@@ -240,6 +240,70 @@ def fit_models(
     return dyn, cost, history
 
 
+def linearise_policy(
+    X: np.ndarray, actions: np.ndarray, C: np.ndarray, window: int = 2, ridge: float = 1e-3
+) -> LinearGaussianController:
+    """The linear-Gaussian controller N(K_t x + k_t, C_t) nearest, in least squares, to a
+    nonlinear policy whose mean actions at the sampled states X [N, T, dX] are `actions`
+    [N, T, dU]; C: [T, dU, dU]. Per step, a ridge regression (in standardised states) over
+    the samples of steps t-window..t+window, each step's samples about their own means
+    (so the slopes come from the spread within a step, whatever the steps' feedforward):
+    N samples alone rarely outnumber dX. k_t then matches step t's own mean action at its
+    mean state. A state column that did not vary gets no gain: the samples say nothing of
+    the policy along it.
+    """
+    _N, T, dX = X.shape
+    dU = actions.shape[2]
+    Xc = X - X.mean(axis=0)
+    Ac = actions - actions.mean(axis=0)
+    K = np.zeros((T, dU, dX))
+    k = np.zeros((T, dU))
+    for t in range(T):
+        lo, hi = max(0, t - window), min(T, t + window + 1)
+        x = Xc[:, lo:hi].reshape(-1, dX)
+        y = Ac[:, lo:hi].reshape(-1, dU)
+        std = np.sqrt(np.mean(x**2, axis=0))
+        varied = std > 1e-6 * max(std.max(), 1e-12)
+        scale = np.where(varied, std, 1.0)
+        xs = np.where(varied, x / scale, 0.0)
+        coef = np.linalg.solve(xs.T @ xs + ridge * len(x) * np.eye(dX), xs.T @ y)  # [dX, dU]
+        K[t] = np.where(varied[:, None], coef / scale[:, None], 0.0).T
+        k[t] = (actions[:, t] - X[:, t] @ K[t].T).mean(axis=0)
+    return LinearGaussianController(K=K, k=k, C=C)
+
+
+def shared_prior(
+    earlier: Sequence[np.ndarray], components: int, seed: int
+) -> GaussianMixture | None:
+    """The dynamics prior of instances that have no history of their own (sampled from the
+    global policy, each once): a GMM fitted to `earlier` iterations' tuples (each
+    [M, dX + dU + dX], all their instances'); None if there are none yet."""
+    if not earlier:
+        return None
+    return GaussianMixture(components, seed=seed).fit(np.concatenate(earlier))
+
+
+def step_under_prior(
+    controller: LinearGaussianController,
+    batch: SampleBatch,
+    costs: np.ndarray,
+    prior: GaussianMixture | None,
+    epsilon: float,
+    cost_window: int,
+    components: int,
+    seed: int,
+    bisection_steps: int = 20,
+) -> LQRStep:
+    """A KL-constrained LQR step of at most `epsilon` from `controller`, which sampled
+    `batch` (costs [N, T]), under dynamics fitted with `prior` (`shared_prior`); without
+    one, with a prior fitted to this batch's own tuples."""
+    if prior is None:
+        prior = GaussianMixture(components, seed=seed).fit(tuples(batch.X, batch.U))
+    dyn = fit_dynamics(batch.X, batch.U, prior)
+    cost = fit_quadratic_cost(batch.X, batch.U, costs, window=cost_window)
+    return kl_constrained_step(dyn, cost, controller, epsilon, steps=bisection_steps)
+
+
 @dataclass(frozen=True)
 class StepBound:
     """An instance's adapted KL bound (Levine & Abbeel 2014): epsilon x `multiplier`.

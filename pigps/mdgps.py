@@ -16,8 +16,15 @@ from typing import Literal
 import numpy as np
 
 from pigps.config import AlgorithmConfig
+from pigps.dynamics import GaussianMixture, tuples
 from pigps.lingauss import LinearGaussianController
-from pigps.lqr import StepBound, model_based_step
+from pigps.lqr import (
+    StepBound,
+    linearise_policy,
+    model_based_step,
+    shared_prior,
+    step_under_prior,
+)
 from pigps.pi2 import pi2_step, solve_temperatures, weighted_moments
 from pigps.policy import FitInterrupted, FitReport, GlobalPolicy
 from pigps.samples import SampleBatch
@@ -114,6 +121,8 @@ class _Accepted:
     replaced_history: list[np.ndarray] | None = None
     replaced_bound: StepBound | None = None  # and its adapted bound (`lqr.adapt_bound`)
     frames: np.ndarray | None = None  # [M, H, W, 3] uint8, each row's image (end-to-end)
+    # local_step lqr: the batch's (x, u, x') tuples, for the prior of later global steps.
+    lqr_tuples: np.ndarray | None = None
 
 
 def _replayed(
@@ -192,6 +201,10 @@ class MDGPS:
         # local_step lqr: each fixed instance's recent (x, u, x') tuples, its dynamics prior.
         self._lqr_history: list[list[np.ndarray]] = [[] for _ in self.local]
         self._lqr_bound: list[StepBound] = [StepBound() for _ in self.local]
+        # local_step lqr with global sampling: the last iterations' tuples, each of all its
+        # instances (the prior of instances with no history), and that prior, by iteration.
+        self._lqr_shared: list[np.ndarray] = []
+        self._shared_prior: tuple[int, GaussianMixture | None] | None = None
         # The last global-sampling iteration's PI² steps: poses [I, dP] and k [I, T, dU].
         self.last_steps: tuple[np.ndarray, np.ndarray] | None = None
 
@@ -389,6 +402,8 @@ class MDGPS:
             if cfg.local_step == "lqr":
                 return self._lqr(request, batch, costs)
             kbar = controller.feedforward_samples(batch.X, batch.U)
+        elif cfg.local_step == "lqr":
+            return self._lqr_global(request, batch, costs)
         else:
             kbar = batch.U - self.policy_of(request.policy_version).batch_mean_actions(batch.O)
 
@@ -494,6 +509,67 @@ class MDGPS:
             weights=np.ones(N * T),
             covariance=C,
             frames=_rows(batch.frames),
+            lqr_tuples=tuples(batch.X, batch.U) if self._keeps_shared_history else None,
+        )
+
+    def _lqr_global(
+        self, request: RolloutRequest, batch: SampleBatch, costs: np.ndarray
+    ) -> _Accepted:
+        """`local_step` lqr on the global policy's samples (MDGPS's C-step, Montgomery &
+        Levine 2016): the policy linearised about the samples is the controller they came
+        from; an LQR step of at most `lqr.epsilon` from it under dynamics fitted with the
+        prior of the earlier iterations' tuples (no instance has a history of its own);
+        the fit's targets are the new controller's mean actions at the samples' states."""
+        cfg, i = self.config, request.instance
+        N, T = batch.costs.shape
+        policy = self.policy_of(request.policy_version)
+        sampled = linearise_policy(
+            batch.X, policy.batch_mean_actions(batch.O), np.array(self._sampling_cov(request, T))
+        )
+        if self._shared_prior is None or self._shared_prior[0] != self.iteration:
+            seed = derive_seed(cfg.seed, _LQR_STREAM, self.iteration)
+            self._shared_prior = (
+                self.iteration,
+                shared_prior(self._lqr_shared, cfg.lqr.components, seed),
+            )
+        step = step_under_prior(
+            sampled,
+            batch,
+            costs,
+            self._shared_prior[1],
+            cfg.lqr.epsilon,
+            cfg.lqr.cost_window,
+            cfg.lqr.components,
+            seed=derive_seed(cfg.seed, _LQR_STREAM, self.iteration, i),
+        )
+        C = step.controller.C
+        update = InstanceUpdate(
+            instance=i,
+            mean_cost=float(batch.costs.sum(axis=1).mean()),
+            success_rate=float(np.mean(batch.success)),
+            kl=np.full(T, step.kl),
+            eta=np.full(T, step.eta),
+            clamped_steps=int(step.kl > cfg.lqr.epsilon) * T,
+        )
+        precision = np.broadcast_to(np.linalg.inv(C)[None], (N, T, *C.shape[1:]))
+        return _Accepted(
+            update=update,
+            O=batch.O.reshape(N * T, -1),
+            targets=step.controller.mean_actions(batch.X).reshape(N * T, -1),
+            precision=precision.reshape(N * T, *C.shape[1:]),
+            weights=np.ones(N * T),
+            covariance=C,
+            frames=_rows(batch.frames),
+            lqr_tuples=tuples(batch.X, batch.U),
+        )
+
+    @property
+    def _keeps_shared_history(self) -> bool:
+        """local_step lqr with some iteration sampling the global policy: the steps of
+        its instances need the earlier iterations' tuples."""
+        cfg = self.config
+        return cfg.local_step == "lqr" and any(
+            self._mode(self.phase(it)) == "global" for it in range(cfg.iterations)
         )
 
     def _residual(self, k: np.ndarray, C: np.ndarray) -> LinearGaussianController:
@@ -546,6 +622,9 @@ class MDGPS:
         )
         if cfg.replay_iterations > 0:
             self._replay = [*self._replay, accepted][-cfg.replay_iterations :]
+        if self._keeps_shared_history:
+            this = np.concatenate([a.lqr_tuples for a in accepted])
+            self._lqr_shared = [*self._lqr_shared, this][-cfg.lqr.prior_batches :]
         self.last_steps = None
         if all(a.feedforward is not None for a in accepted):
             plan = self.plan()
@@ -631,6 +710,7 @@ class MDGPS:
                     arrays[f"replay/{k}/{i}/frames"] = a.frames
         for i, history in enumerate(self._lqr_history):
             arrays.update({f"lqr/{i}/{k}": z for k, z in enumerate(history)})
+        arrays.update({f"lqr/shared/{k}": z for k, z in enumerate(self._lqr_shared)})
         if self.config.lqr.adapt_bound:  # [I, 3]: multiplier, previous, predicted (nan: none)
             arrays["lqr/bound"] = np.array(
                 [[b.multiplier, _or_nan(b.previous), _or_nan(b.predicted)] for b in self._lqr_bound]
@@ -669,6 +749,8 @@ class MDGPS:
             self._replay.append(earlier)
             k += 1
         self._lqr_history = [_numbered(arrays, f"lqr/{i}/") for i in range(len(self.local))]
+        self._lqr_shared = _numbered(arrays, "lqr/shared/")
+        self._shared_prior = None
         self._lqr_bound = [
             StepBound(float(m), _nan_or(p), _nan_or(q))
             for m, p, q in arrays.get(

@@ -189,3 +189,62 @@ def test_an_adapted_step_keeps_the_adapted_bound_and_carries_its_state():
         multipliers.append(bound.multiplier)
         ctrl = step.controller
     assert multipliers[0] == 1.0 and len(set(multipliers[1:])) > 1  # it moves
+
+
+def test_linearising_a_linear_policy_recovers_its_gains_and_feedforward():
+    from pigps.lqr import linearise_policy
+
+    rng = np.random.default_rng(0)
+    K = rng.normal(size=(T, DU, DX))
+    k = rng.normal(size=(T, DU))
+    C = np.tile(0.1 * np.eye(DU), (T, 1, 1))
+    # Gains that change from step to step: a window of 0 needs N > dX samples a step.
+    X = rng.normal(size=(40, T, DX))
+    actions = np.einsum("tux,ntx->ntu", K, X) + k
+    lin = linearise_policy(X, actions, C, window=0, ridge=1e-9)
+    np.testing.assert_allclose(lin.K, K, atol=1e-5)
+    np.testing.assert_allclose(lin.k, k, atol=1e-5)
+    np.testing.assert_array_equal(lin.C, C)
+    # One gain for all steps: 6 samples a step suffice once steps are pooled.
+    shared = np.broadcast_to(K[0], K.shape)
+    X = rng.normal(size=(6, T, DX))
+    lin = linearise_policy(X, np.einsum("tux,ntx->ntu", shared, X) + k, C, ridge=1e-9)
+    np.testing.assert_allclose(lin.K, shared, atol=1e-5)
+    np.testing.assert_allclose(lin.k, k, atol=1e-5)
+
+
+def test_a_constant_state_column_gets_no_gain():
+    from pigps.lqr import linearise_policy
+
+    rng = np.random.default_rng(1)
+    X = rng.normal(size=(20, T, DX))
+    X[..., 1] = 3.0
+    actions = 2.0 * X[..., :DU] + 1.0
+    lin = linearise_policy(X, actions, np.tile(np.eye(DU), (T, 1, 1)), ridge=1e-9)
+    assert np.all(lin.K[:, :, 1] == 0.0)
+    np.testing.assert_allclose(lin.mean_actions(X), actions, atol=1e-5)
+
+
+def test_a_step_under_a_shared_prior_keeps_its_bound_and_improves():
+    from pigps.lqr import shared_prior, step_under_prior
+    from pigps.samples import SampleBatch
+
+    Q = np.diag([1.0, 1.0, 0.1, 0.1])
+    ctrl = LinearGaussianController.constant(T, DX, DU, 0.5)
+
+    def batch_of(seed, n=5):
+        X, U = simulate(ctrl, n, seed=seed)
+        costs = np.einsum("nti,ij,ntj->nt", X, Q, X) + 0.01 * np.sum(U**2, axis=2)
+        return SampleBatch(X=X, U=U, O=X, costs=costs, success=np.zeros(n, dtype=bool))
+
+    assert shared_prior([], 4, seed=0) is None
+    earlier = [tuples(b.X, b.U) for b in (batch_of(10, 20), batch_of(11, 20))]
+    prior = shared_prior(earlier, 4, seed=0)
+    batch = batch_of(0)
+    for p in (None, prior):
+        step = step_under_prior(ctrl, batch, batch.costs, p, 0.5, 0, 4, seed=0)
+        assert step.kl <= 0.5 + 1e-6
+        X, _ = simulate(step.controller, 50, seed=99)
+        X0, _ = simulate(ctrl, 50, seed=99)
+        cost = lambda X: np.einsum("nti,ij,ntj->n", X, Q, X).mean()  # noqa: E731
+        assert cost(X) < 0.8 * cost(X0)

@@ -584,13 +584,78 @@ def test_lqr_histories_survive_a_checkpoint(adapt):
     np.testing.assert_array_equal(a.local[0].K, b.local[0].K)
 
 
+def _lqr_global_algo(**overrides) -> MDGPS:
+    return _algo(local_step="lqr", after_init="global", iterations=4, **overrides)
+
+
+def test_lqr_steps_on_global_samples_start_from_the_linearised_policy_and_learn():
+    # The same two instances every iteration (global_fixed), so that costs compare.
+    algo = _algo(
+        local_step="lqr",
+        after_init="global_fixed",
+        iterations=5,
+        lqr={"epsilon": 0.5},
+        policy=PolicyConfig(steps=200),
+    )
+    reports = train_in_process(algo, SIM)
+    assert [r.phase for r in reports] == ["init"] + ["global_fixed"] * 4
+    assert all(r.mean_kl <= 0.5 + 1e-6 for r in reports)
+    assert reports[-1].mean_cost < 0.1 * reports[0].mean_cost
+    # The prior of instances without a history: the last prior_batches iterations'
+    # tuples, each of every instance.
+    per_sample = SIM.spec.T - 1
+    assert [len(z) for z in algo._lqr_shared] == [2 * 10 * per_sample] * 3
+
+
+def test_a_global_lqr_steps_targets_are_its_controllers_actions_within_the_bound():
+    from pigps.lqr import linearise_policy
+
+    algo = _lqr_global_algo()
+    train_in_process_one(algo)
+    r = algo.plan()[0]
+    assert r.mode == "global"
+    batch = execute(SIM, r, algo.policy)
+    update = algo.submit(0, batch)
+    accepted = algo._accepted[0]
+    assert update.kl[0] <= algo.config.lqr.epsilon + 1e-6 and update.kl[0] > 1e-3
+    # The step moved the controls away from the policy's own mean actions...
+    own = algo.policy.batch_mean_actions(batch.O).reshape(accepted.targets.shape)
+    assert not np.allclose(accepted.targets, own)
+    # ... and its noise is tighter than the policy's (LQR only shrinks it).
+    sampled = linearise_policy(
+        batch.X, own.reshape(batch.U.shape), np.array(algo._sampling_cov(r, SIM.spec.T))
+    )
+    assert np.all(np.linalg.eigvalsh(sampled.C - accepted.covariance) > -1e-9)
+    algo.retract(0)
+    again = algo.submit(0, batch)  # no instance state: the same batch, the same step
+    np.testing.assert_array_equal(algo._accepted[0].targets, accepted.targets)
+    assert again.kl[0] == update.kl[0]
+
+
+def test_the_shared_dynamics_history_survives_a_checkpoint_and_local_runs_keep_none():
+    a = _lqr_global_algo()
+    train_in_process_one(a)
+    train_in_process_one(a)
+    arrays = a.state_arrays()
+    assert "lqr/shared/1" in arrays and "lqr/shared/2" not in arrays
+    b = _lqr_global_algo()
+    b.load_state_arrays(arrays)
+    ra, rb = train_in_process(a, SIM), train_in_process(b, SIM)
+    assert [x.mean_cost for x in ra] == [x.mean_cost for x in rb]
+    for name, w in a.policy.to_arrays().items():
+        np.testing.assert_array_equal(w, b.policy.to_arrays()[name])
+    local = _lqr_algo(iterations=2)
+    train_in_process(local, SIM)
+    assert local._lqr_shared == []
+
+
 @pytest.mark.parametrize(
     "overrides, why",
     [
-        (dict(after_init="global"), "after_init local"),
         (dict(after_init="local", method="reps"), "method pigps"),
+        (dict(after_init="global", pi2_rounds=2), "pi2_rounds 1"),
     ],
 )
-def test_lqr_needs_local_sampling_and_pigps(overrides, why):
+def test_lqr_needs_pigps_and_one_round(overrides, why):
     with pytest.raises(ValueError, match=why):
         AlgorithmConfig(local_step="lqr", **overrides)
