@@ -167,6 +167,15 @@ class AlgorithmConfig(_Strict):
         ),
     )
     initial_variance: float = Field(1.0, gt=0, description="Initial global-policy variance.")
+    policy_noise_floor: float = Field(
+        0.0,
+        ge=0,
+        description=(
+            "Minimum eigenvalue of the global policy's covariance after each fit (0: none). "
+            "The policy's noise is the local steps' mean covariance, which an LQR step only "
+            "shrinks; a floor keeps global sampling exploring."
+        ),
+    )
     replay_iterations: int = Field(
         0,
         ge=0,

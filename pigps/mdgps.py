@@ -25,7 +25,7 @@ from pigps.lqr import (
     shared_prior,
     step_under_prior,
 )
-from pigps.pi2 import pi2_step, solve_temperatures, weighted_moments
+from pigps.pi2 import floor_covariance, pi2_step, solve_temperatures, weighted_moments
 from pigps.policy import FitInterrupted, FitReport, GlobalPolicy
 from pigps.samples import SampleBatch
 from pigps.tasks.spec import TaskSpec
@@ -604,6 +604,8 @@ class MDGPS:
         if self.iteration + 1 == cfg.init_iterations and cfg.after_init != "local":
             # Paper V-C: more exploration once new random instances are sampled.
             self.policy.cov = self.policy.cov * cfg.global_noise_scale
+        if cfg.policy_noise_floor > 0:
+            self.policy.cov = floor_covariance(self.policy.cov, cfg.policy_noise_floor)
         updates = [a.update for a in first]  # what the sampled policy itself did
         report = IterationReport(
             iteration=self.iteration,

@@ -659,3 +659,12 @@ def test_the_shared_dynamics_history_survives_a_checkpoint_and_local_runs_keep_n
 def test_lqr_needs_pigps_and_one_round(overrides, why):
     with pytest.raises(ValueError, match=why):
         AlgorithmConfig(local_step="lqr", **overrides)
+
+
+def test_a_policy_noise_floor_keeps_the_global_policys_covariance_above_it():
+    plain, floored = _lqr_global_algo(), _lqr_global_algo(policy_noise_floor=0.5)
+    for algo in (plain, floored):
+        train_in_process_one(algo)
+        train_in_process_one(algo)
+    assert np.linalg.eigvalsh(plain.policy.cov).min() < 0.5
+    assert np.linalg.eigvalsh(floored.policy.cov).min() >= 0.5 - 1e-9
