@@ -662,9 +662,9 @@ def test_lqr_needs_pigps_and_one_round(overrides, why):
 
 
 def test_a_policy_noise_floor_keeps_the_global_policys_covariance_above_it():
-    plain, floored = _lqr_global_algo(), _lqr_global_algo(policy_noise_floor=0.5)
+    plain, floored = _lqr_global_algo(), _lqr_global_algo(policy_noise_floor=2.0)
     for algo in (plain, floored):
         train_in_process_one(algo)
         train_in_process_one(algo)
-    assert np.linalg.eigvalsh(plain.policy.cov).min() < 0.5
-    assert np.linalg.eigvalsh(floored.policy.cov).min() >= 0.5 - 1e-9
+    assert np.linalg.eigvalsh(plain.policy.cov).min() < 2.0
+    assert np.linalg.eigvalsh(floored.policy.cov).min() >= 2.0 - 1e-9
