@@ -1,5 +1,7 @@
 """A Gymnasium environment trained as a pigps task through two workers over Zenoh."""
 
+import pytest
+
 from lab.experiments.gymnasium import evaluation_instances
 from pigps.driver import evaluate_policy
 from proto.settings import ZenohSettings
@@ -17,8 +19,17 @@ SHORT = [
 ]
 
 
-def test_a_cut_down_reacher_run_beats_its_initial_policy(tmp_path, endpoint):
-    config = resolve_config(None, SHORT, "gym:Reacher-v5")
+# MDGPS's C-step on the global policy's samples: new instances every iteration.
+GLOBAL_LQR = [
+    "algorithm.after_init=global",
+    "algorithm.init_iterations=0",
+    "algorithm.policy_noise_floor=0.01",
+]
+
+
+@pytest.mark.parametrize("sampling", [[], GLOBAL_LQR], ids=["preset", "global-lqr"])
+def test_a_cut_down_reacher_run_beats_its_initial_policy(tmp_path, endpoint, sampling):
+    config = resolve_config(None, [*SHORT, *sampling], "gym:Reacher-v5")
     learner = Learner(config, tmp_path)
     start = {k: v.copy() for k, v in learner.algo.policy.to_arrays().items()}
     stats = train_over_zenoh(
