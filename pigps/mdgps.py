@@ -19,6 +19,7 @@ from pigps.config import AlgorithmConfig
 from pigps.dynamics import GaussianMixture, tuples
 from pigps.lingauss import LinearGaussianController
 from pigps.lqr import (
+    LQRStep,
     StepBound,
     linearise_policy,
     model_based_step,
@@ -474,7 +475,6 @@ class MDGPS:
         """`local_step` lqr: the fixed instance's controller takes a model-based step;
         the fit's targets are the new controller's mean actions at the samples' states."""
         cfg, i = self.config, request.instance
-        N, T = batch.costs.shape
         step, self._lqr_history[i], bound = model_based_step(
             self.local[i],
             batch,
@@ -491,26 +491,7 @@ class MDGPS:
             self._lqr_bound[i] = bound
         epsilon = cfg.lqr.epsilon * self._lqr_bound[i].multiplier
         self.local[i] = step.controller
-        C = step.controller.C
-        update = InstanceUpdate(
-            instance=i,
-            mean_cost=float(batch.costs.sum(axis=1).mean()),
-            success_rate=float(np.mean(batch.success)),
-            kl=np.full(T, step.kl),
-            eta=np.full(T, step.eta),
-            clamped_steps=int(step.kl > epsilon) * T,  # even the smallest step broke it
-        )
-        precision = np.broadcast_to(np.linalg.inv(C)[None], (N, T, *C.shape[1:]))
-        return _Accepted(
-            update=update,
-            O=batch.O.reshape(N * T, -1),
-            targets=step.controller.mean_actions(batch.X).reshape(N * T, -1),
-            precision=precision.reshape(N * T, *C.shape[1:]),
-            weights=np.ones(N * T),
-            covariance=C,
-            frames=_rows(batch.frames),
-            lqr_tuples=tuples(batch.X, batch.U) if self._keeps_shared_history else None,
-        )
+        return _lqr_accepted(i, batch, step, epsilon, self._keeps_shared_history)
 
     def _lqr_global(
         self, request: RolloutRequest, batch: SampleBatch, costs: np.ndarray
@@ -521,7 +502,7 @@ class MDGPS:
         prior of the earlier iterations' tuples (no instance has a history of its own);
         the fit's targets are the new controller's mean actions at the samples' states."""
         cfg, i = self.config, request.instance
-        N, T = batch.costs.shape
+        T = batch.costs.shape[1]
         policy = self.policy_of(request.policy_version)
         sampled = linearise_policy(
             batch.X, policy.batch_mean_actions(batch.O), np.array(self._sampling_cov(request, T))
@@ -542,26 +523,7 @@ class MDGPS:
             cfg.lqr.components,
             seed=derive_seed(cfg.seed, _LQR_STREAM, self.iteration, i),
         )
-        C = step.controller.C
-        update = InstanceUpdate(
-            instance=i,
-            mean_cost=float(batch.costs.sum(axis=1).mean()),
-            success_rate=float(np.mean(batch.success)),
-            kl=np.full(T, step.kl),
-            eta=np.full(T, step.eta),
-            clamped_steps=int(step.kl > cfg.lqr.epsilon) * T,
-        )
-        precision = np.broadcast_to(np.linalg.inv(C)[None], (N, T, *C.shape[1:]))
-        return _Accepted(
-            update=update,
-            O=batch.O.reshape(N * T, -1),
-            targets=step.controller.mean_actions(batch.X).reshape(N * T, -1),
-            precision=precision.reshape(N * T, *C.shape[1:]),
-            weights=np.ones(N * T),
-            covariance=C,
-            frames=_rows(batch.frames),
-            lqr_tuples=tuples(batch.X, batch.U),
-        )
+        return _lqr_accepted(i, batch, step, cfg.lqr.epsilon, keep_tuples=True)
 
     @property
     def _keeps_shared_history(self) -> bool:
@@ -786,6 +748,35 @@ def _numbered(arrays: dict[str, np.ndarray], prefix: str) -> list[np.ndarray]:
     while f"{prefix}{len(found)}" in arrays:
         found.append(arrays[f"{prefix}{len(found)}"])
     return found
+
+
+def _lqr_accepted(
+    instance: int, batch: SampleBatch, step: LQRStep, epsilon: float, keep_tuples: bool
+) -> _Accepted:
+    """An LQR step's outcome and training rows: the targets are the new controller's mean
+    actions at the samples' states; `keep_tuples` keeps the batch's (x, u, x') tuples
+    for the prior of later global-sampling steps."""
+    N, T = batch.costs.shape
+    C = step.controller.C
+    update = InstanceUpdate(
+        instance=instance,
+        mean_cost=float(batch.costs.sum(axis=1).mean()),
+        success_rate=float(np.mean(batch.success)),
+        kl=np.full(T, step.kl),
+        eta=np.full(T, step.eta),
+        clamped_steps=int(step.kl > epsilon) * T,  # even the smallest step broke it
+    )
+    precision = np.broadcast_to(np.linalg.inv(C)[None], (N, T, *C.shape[1:]))
+    return _Accepted(
+        update=update,
+        O=batch.O.reshape(N * T, -1),
+        targets=step.controller.mean_actions(batch.X).reshape(N * T, -1),
+        precision=precision.reshape(N * T, *C.shape[1:]),
+        weights=np.ones(N * T),
+        covariance=C,
+        frames=_rows(batch.frames),
+        lqr_tuples=tuples(batch.X, batch.U) if keep_tuples else None,
+    )
 
 
 def _rows(frames: np.ndarray | None) -> np.ndarray | None:
