@@ -228,13 +228,16 @@ def fit_models(
     components: int,
     seed: int,
     cost_window: int = 0,
+    prior: GaussianMixture | None = None,
 ) -> tuple[LinearDynamics, QuadraticCost, list[np.ndarray]]:
     """The linear dynamics (under a GMM prior fitted to this batch's and the earlier
-    `history`'s tuples, the last `prior_batches` batches) and the quadratic cost model of
-    `costs` [N, T]. history: each earlier batch's `tuples`, oldest first -> (dynamics,
-    cost, the history with this batch's tuples, at most `prior_batches` long)."""
+    `history`'s tuples, the last `prior_batches` batches, or under `prior` if one is
+    given) and the quadratic cost model of `costs` [N, T]. history: each earlier batch's
+    `tuples`, oldest first -> (dynamics, cost, the history with this batch's tuples, at
+    most `prior_batches` long)."""
     history = [*history, tuples(batch.X, batch.U)][-prior_batches:]
-    prior = GaussianMixture(components, seed=seed).fit(np.concatenate(history))
+    if prior is None:
+        prior = GaussianMixture(components, seed=seed).fit(np.concatenate(history))
     dyn = fit_dynamics(batch.X, batch.U, prior)
     cost = fit_quadratic_cost(batch.X, batch.U, costs, window=cost_window)
     return dyn, cost, history
@@ -297,10 +300,7 @@ def step_under_prior(
     """A KL-constrained LQR step of at most `epsilon` from `controller`, which sampled
     `batch` (costs [N, T]), under dynamics fitted with `prior` (`shared_prior`); without
     one, with a prior fitted to this batch's own tuples."""
-    if prior is None:
-        prior = GaussianMixture(components, seed=seed).fit(tuples(batch.X, batch.U))
-    dyn = fit_dynamics(batch.X, batch.U, prior)
-    cost = fit_quadratic_cost(batch.X, batch.U, costs, window=cost_window)
+    dyn, cost, _ = fit_models(batch, costs, [], 1, components, seed, cost_window, prior)
     return kl_constrained_step(dyn, cost, controller, epsilon, steps=bisection_steps)
 
 
