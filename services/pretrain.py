@@ -46,6 +46,7 @@ def dataset_key(config: RunConfig) -> dict:
     options.pop("vision_precision", None)
     options.pop("first_image", None)
     options.pop("camera_input", None)
+    options.pop("camera_steps", None)
     return {
         "format": 1,
         "task": config.task,

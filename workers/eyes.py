@@ -8,7 +8,8 @@ arm), then the robot state: o = [f_t (64), f_0 (64), x (34)], never the object's
 pose that the pose head reads from each sample's first image follows x (where the
 state-based observation has the true pose); with "pose" o = [x, that pose].
 With the task option `relative_points` the hand's points relative to the grasp follow,
-the grasp placed where the pose head predicts the object from the first image.
+the grasp placed where the pose head predicts the object from the first image. With
+`camera_steps` K the camera looks at steps 0..K-1 only; f_t is then f_(K-1) for t >= K.
 
 Where the vision layers are trained end-to-end, the eyes see through the policy's own
 (`see_through`) and keep each step's images for the learner (`keep_frames`).
@@ -50,6 +51,7 @@ class Eyes:
     precision: the vision layers' number format (`pigps.vision.inference_dtype`).
     first_image: whether the observation holds the first image's features too.
     camera_input: "features", "features+pose" or "pose" (the task option).
+    camera_steps: the camera looks at the first camera_steps steps only (None: every step).
     """
 
     def __init__(
@@ -62,9 +64,12 @@ class Eyes:
         precision: str = "float32",
         first_image: bool = True,
         camera_input: str = "features",
+        camera_steps: int | None = None,
     ):
         if camera_input not in CAMERA_INPUTS:
             raise ValueError(f"camera_input {camera_input!r}: one of {', '.join(CAMERA_INPUTS)}")
+        if camera_steps is not None and camera_steps < 1:
+            raise ValueError(f"camera_steps must be at least 1, got {camera_steps}")
         if (task.relative_points or camera_input != "features") and head is None:
             raise ValueError("relative points or an estimated pose need the pose head")
         self.task = task
@@ -77,6 +82,8 @@ class Eyes:
         self.head = head
         self.first_image = first_image
         self.camera_input = camera_input
+        self.camera_steps = camera_steps
+        self._last: np.ndarray | None = None  # the last image's features, with camera_steps
         self.camera = Camera(task.model, height, width)
         self.timing = EyesTiming()
         self._first: np.ndarray | None = None
@@ -104,8 +111,15 @@ class Eyes:
         sees_features = self.camera_input != "pose"
         if t == 0:
             self._frames = []
-        if t == 0 or sees_features:
+        looks = self.camera_steps is None or t < self.camera_steps
+        if t == 0 or (sees_features and looks):
             f = self.features(datas).astype(np.float64)
+            self._last = f
+        elif sees_features:  # past camera_steps: the last image's, and its frames again
+            assert self._last is not None, "a rollout observes t = 0 first"
+            f = self._last
+            if self.keep_frames:
+                self._frames.append(self._frames[-1])
         if t == 0:
             self._first = f
             self.first_object_points = self.predicted_points(f)[:, :9].reshape(-1, 3, 3)

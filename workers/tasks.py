@@ -101,6 +101,7 @@ def make_simulator(
             chosen.vision_precision,
             chosen.first_image,
             chosen.camera_input,
+            chosen.camera_steps,
         )
         sim.use_vision(eyes)
     return sim

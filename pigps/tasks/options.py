@@ -69,6 +69,18 @@ class ArmOptions(TaskOptionsModel):
             "of the policy; `first_image` does not apply)."
         ),
     )
+    camera_steps: int | None = Field(
+        None,
+        ge=1,
+        description=(
+            "Camera runs with feature points: the camera looks at the first camera_steps "
+            "steps of an episode only, and the policy sees that last image's feature points "
+            "from then on (None: a new image every step). Once the hand holds the object, "
+            "the current image shows the effect of the policy's own actions (the bottle "
+            "still on the table), which a fitted policy can key on in place of the time "
+            "and so hold still for good; the first steps' images guide the reach."
+        ),
+    )
     visual_randomisation: bool = Field(
         False,
         description=(

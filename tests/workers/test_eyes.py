@@ -74,6 +74,41 @@ def test_without_the_first_image_a_rollout_observes_only_the_current_features():
     task.eyes.close()
 
 
+def test_with_camera_steps_the_camera_looks_at_the_first_steps_only():
+    """camera_steps K: f_t is the image's of step t up to K - 1 and that of K - 1 after, the
+    same for every sample's own image; K images a rollout are rendered, not T; the same
+    rollout looking at every step agrees with it up to step K - 1. Kept frames (the
+    end-to-end fit's) repeat the last image, so the learner recomputes the same features."""
+    options = {"observation": "vision", "first_image": False, "relative_points": True}
+    arrays = _vision_arrays()  # one pose head for both (its weights are drawn unseeded)
+    looked = make_simulator("bottle", options, arrays)
+    sim = make_simulator("bottle", {**options, "camera_steps": 7}, arrays)
+    assert sim.spec.dO == looked.spec.dO == 64 + DX + 9
+    pose = sim.spec.instances.center
+    noise = np.random.default_rng(2).standard_normal((2, sim.T, sim.spec.dU))
+    controller = sim.demonstration(pose, 1.0)
+    sim.eyes.keep_frames = True
+    batch = sim.rollout(pose, controller_actor(controller), noise)
+    every = looked.rollout(pose, controller_actor(controller), noise)
+    np.testing.assert_array_equal(batch.X, every.X)  # the demonstration's actions
+    np.testing.assert_array_equal(batch.O[:, :7], every.O[:, :7])
+    assert not np.allclose(batch.O[:, 6, :64], batch.O[:, 5, :64])  # the arm moves in view
+    for t in range(7, sim.T):
+        np.testing.assert_array_equal(batch.O[:, t, :64], batch.O[:, 6, :64])
+    np.testing.assert_array_equal(batch.O[:, :, 64:], every.O[:, :, 64:])  # state, points
+    assert not np.allclose(every.O[:, -1, :64], every.O[:, 6, :64])
+    assert sim.eyes.timing.frames == 2 * 7
+    frames = batch.frames
+    assert frames.shape[:2] == (2, sim.T)
+    np.testing.assert_array_equal(frames[:, -1], frames[:, 6])
+    np.testing.assert_array_equal(features(sim.eyes.net, frames[:, -1]), batch.O[:, -1, :64])
+    for s in (sim, looked):
+        s.eyes.close()
+    net, head = load_vision(_vision_arrays())
+    with pytest.raises(ValueError, match="camera_steps"):
+        Eyes(BottleTask(), net, 64, 80, head, camera_steps=0)
+
+
 def test_the_features_a_worker_computes_are_the_learner_s_for_the_same_image():
     task = BottleTask()
     worker_net, _ = load_vision(_vision_arrays(seed=5))

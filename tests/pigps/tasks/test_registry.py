@@ -86,6 +86,7 @@ def test_options_fill_in_every_default_and_check_the_rest():
         "observation": "state",
         "first_image": True,
         "camera_input": "features",
+        "camera_steps": None,
         "visual_randomisation": False,
         "camera_height": 64,
         "camera_width": 80,
