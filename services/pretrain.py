@@ -47,6 +47,8 @@ def dataset_key(config: RunConfig) -> dict:
     options.pop("first_image", None)
     options.pop("camera_input", None)
     options.pop("camera_steps", None)
+    if not options.get("bottle_label", False):  # the images of before the option had none
+        options.pop("bottle_label", None)
     return {
         "format": 1,
         "task": config.task,

@@ -46,6 +46,15 @@ CAMERAS = {
     "table": aimed_camera("shoulder", SHOULDER_POS, np.array([0.43, -0.03, 0.35]), 30),
 }
 
+# bottle_label: the bottle's two narrow ends (normal to its long side, x) in yellow, 1 mm
+# proud of the box, visual only (no contact, no mass: the physics is the same bit for bit).
+_LABEL = "".join(
+    f'<geom type="box" size="0.0005 {HALF[1] - 0.001} {HALF[2] - 0.001}" '
+    f'pos="{side * (HALF[0] + 0.0005)} 0 0" rgba=".95 .85 .1 1" contype="0" conaffinity="0" '
+    'mass="0"/>'
+    for side in (-1, 1)
+)
+
 _OBJECTS = f"""
 <body name="table" pos="0.5 0.05 {TABLE_TOP / 2}">
   <geom type="box" size="0.3 0.42 {TABLE_TOP / 2}" rgba=".55 .45 .35 1"
@@ -59,6 +68,7 @@ _OBJECTS = f"""
         friction="1.2 0.01 0.001" condim="4" rgba=".2 .45 .85 1"/>
   <geom type="cylinder" size="0.012 0.02" pos="0 0 {HALF[2] + 0.02}" mass="0.02"
         rgba=".9 .9 .9 1"/>
+  {{label}}
 </body>
 """
 
@@ -83,11 +93,16 @@ class BottleTask(ArmTask):
         hand_yaw_follow: float = 1.0,
         camera_view: str = "shoulder",
         final_l1_weight: float = 0.0,
+        label: bool = False,
     ):
         if camera_view not in CAMERAS:
             raise ValueError(f"camera_view {camera_view!r}: one of {sorted(CAMERAS)}")
         super().__init__(
-            scene_xml(_OBJECTS, finger_gap=finger_gap, shoulder=CAMERAS[camera_view]),
+            scene_xml(
+                _OBJECTS.replace("{label}", _LABEL if label else ""),
+                finger_gap=finger_gap,
+                shoulder=CAMERAS[camera_view],
+            ),
             demo_pauses,
             relative_points,
         )

@@ -137,6 +137,14 @@ class BottleOptions(ArmOptions):
             "docs/vision.md measures both)."
         ),
     )
+    bottle_label: bool = Field(
+        False,
+        description=(
+            "Camera runs: the bottle's two narrow ends coloured yellow (visual only: no "
+            "mass, no contact), so that its turn shows in the image; at 64x80 the one-colour "
+            "bottle's yaw is not seen (docs/vision.md)."
+        ),
+    )
 
 
 # The built-in tasks' options (a plugin's are its own `TaskOptionsModel`).

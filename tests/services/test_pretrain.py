@@ -42,6 +42,10 @@ def test_the_images_depend_on_the_camera_not_on_how_the_policy_uses_them():
     assert key("task_options.final_l1_weight=10") == plain  # the cost is not in the images
     table = key("task_options.camera_view=table")
     assert table["camera"] != plain["camera"]
+    assert key("task_options.camera_steps=50") == plain  # which images the policy sees
+    # The label is in the images; off, the key is the one from before the option.
+    assert "bottle_label" not in plain["task_options"]
+    assert key("task_options.bottle_label=true")["task_options"]["bottle_label"] is True
 
 
 def test_pretraining_writes_weights_metrics_and_figure_and_reuses_the_images(tmp_path):

@@ -112,3 +112,35 @@ def test_the_final_l1_term_adds_the_ramp_of_each_axis_points_distance():
     np.testing.assert_allclose(plain.costs(readings, last, U, plain.nominal), 100 * 3 * offsets**2)
     mid = plain.T // 2  # only the final step carries the term
     np.testing.assert_array_equal(sharp.costs(readings, mid, U, plain.nominal), 0.0)
+
+
+def test_the_label_changes_what_the_camera_sees_and_nothing_of_the_physics():
+    """bottle_label: two visual-only geoms; masses, inertias, a noisy rollout's states and
+    costs are the same bit for bit, and the camera sees a few of the bottle's pixels turn
+    yellow (red and green over blue), nothing else."""
+    from workers.camera import Camera
+
+    plain, labelled = BottleTask(), BottleTask(label=True)
+    assert labelled.model.ngeom == plain.model.ngeom + 2
+    np.testing.assert_array_equal(labelled.model.body_mass, plain.model.body_mass)
+    np.testing.assert_array_equal(labelled.model.body_inertia, plain.model.body_inertia)
+    pose = np.array([0.55, -0.2, 0.7])
+    noise = np.random.default_rng(4).standard_normal((2, plain.T, plain.spec.dU))
+    runs = [
+        t.rollout(pose, controller_actor(t.demonstration(pose, 1.0)), noise)
+        for t in (plain, labelled)
+    ]
+    np.testing.assert_array_equal(runs[0].X, runs[1].X)
+    np.testing.assert_array_equal(runs[0].costs, runs[1].costs)
+
+    def image(task: BottleTask) -> np.ndarray:
+        task.apply_instance(pose)
+        data = task.new_data(pose)
+        with Camera(task.model, 64, 80) as camera:
+            return camera.frame(data).astype(int)
+
+    before, after = image(plain), image(labelled)
+    changed = np.any(before != after, axis=-1)
+    assert 0 < changed.sum() < 0.02 * changed.size  # a few of the bottle's pixels
+    yellow = after[changed]
+    assert np.all(yellow[:, 0] > yellow[:, 2]) and np.all(yellow[:, 1] > yellow[:, 2])
