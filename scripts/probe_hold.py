@@ -63,6 +63,8 @@ def main() -> None:
     parser.add_argument("--poses", type=int, default=6)
     args = parser.parse_args()
     evaluation = json.loads(args.evaluation.read_text())
+    if not evaluation.get("outcomes"):
+        raise SystemExit(f"{args.evaluation} says nothing of how rollouts ended (an arm task's)")
     steps = [int(s) for s in args.steps.split(",")]
     found = probe(args.run_dir, evaluation, steps, args.poses)
     print("shoulder torque (joint 2, N m; negative lifts): as the policy sees the image / with")

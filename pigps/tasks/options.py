@@ -141,8 +141,8 @@ class BottleOptions(ArmOptions):
         False,
         description=(
             "Camera runs: the bottle's two narrow ends coloured yellow (visual only: no "
-            "mass, no contact), so that its turn shows in the image; at 64x80 the one-colour "
-            "bottle's yaw is not seen (docs/vision.md)."
+            "mass, no contact), for its turn to show in the image; at 64x80 the pose head "
+            "sees the yaw no better with it (docs/vision.md)."
         ),
     )
 
