@@ -4,7 +4,9 @@ Run: python scripts/probe_hold.py RUN_DIR EVAL_JSON [--steps 80,100,120] [--pose
 
 EVAL_JSON is a `pigps eval RUN_DIR ...` result of the same run (its poses and how each
 rollout ended). For up to `--poses` poses that ended "still held" and as many that ended
-"placed", the noiseless policy is rolled out again; at each of `--steps` it is asked for
+"placed", the noiseless policy is rolled out again (printed: the first step its finger
+force closes the hand, and the first step the bottle is 2 cm above where it started,
+from the rollout's actions replayed); at each of `--steps` it is asked for
 its action on the state it reached twice: as it is, and with the current image's 64
 feature points at the fit's normalisation mean (what the policy saw on average). Printed:
 the shoulder's torque (joint 2; negative lifts the hand) both ways, per pose and step,
@@ -18,19 +20,37 @@ import argparse
 import json
 from pathlib import Path
 
+import mujoco
 import numpy as np
 
 from pigps.actors import policy_actor
 from pigps.policy import one_torch_thread
 from services.evaluate import load_policy, run_simulator
+from workers.mjcf import SUBSTEPS
 from workers.tasks import close_simulator
 
 SHOULDER = 1  # the action's index of joint 2
+FINGER = 7  # the finger force's (positive closes)
 FEATURES = 64  # the current image's feature points lead a camera observation
 
 
+def first_lift(sim, pose: np.ndarray, U: np.ndarray, height: float = 0.02) -> int | None:
+    """The first step after which the bottle is `height` above its start, replaying one
+    rollout's actions U: [T, dU] as `ArmTask._rollout` steps them; None if never."""
+    data = sim.new_data(pose)
+    start = data.xpos[sim.bottle][2]
+    for t, u in enumerate(U):
+        data.ctrl[:] = np.clip(u, sim.ctrl_lo, sim.ctrl_hi)
+        mujoco.mj_step(sim.model, data, nstep=SUBSTEPS)
+        sim.after_step(data)
+        if data.xpos[sim.bottle][2] > start + height:
+            return t
+    return None
+
+
 def probe(run_dir: Path, evaluation: dict, steps: list[int], poses: int) -> dict[str, list]:
-    """-> {"still held" | "placed": [(pose index, step, torque as is, torque at the mean)]}."""
+    """-> {"still held" | "placed": [(pose index, step, torque as is, torque at the mean)]};
+    prints each pose's closing and lifting steps."""
     config, policy = load_policy(run_dir)
     if config.task_options.observation != "vision" or config.task_options.camera_input == "pose":
         raise SystemExit(f"{run_dir} is not a camera run that sees feature points")
@@ -44,6 +64,12 @@ def probe(run_dir: Path, evaluation: dict, steps: list[int], poses: int) -> dict
                     pose = np.asarray(evaluation["instances"][i])
                     noise = np.zeros((1, sim.T, sim.spec.dU))
                     batch = sim.rollout(pose, policy_actor(policy, 0.0), noise)
+                    closes = np.flatnonzero(batch.U[0, :, FINGER] > 0)
+                    print(
+                        f"  {outcome:10s} pose {i:3d}: the hand closes at step "
+                        f"{closes[0] if len(closes) else None}, the bottle 2 cm up at step "
+                        f"{first_lift(sim, pose, batch.U[0])}"
+                    )
                     for t in steps:
                         o = batch.O[0, t].copy()
                         as_is = policy.mean_actions(o[None], np.array([t]))[0, SHOULDER]
