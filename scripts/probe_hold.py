@@ -20,13 +20,11 @@ import argparse
 import json
 from pathlib import Path
 
-import mujoco
 import numpy as np
 
 from pigps.actors import policy_actor
 from pigps.policy import one_torch_thread
 from services.evaluate import load_policy, run_simulator
-from workers.mjcf import SUBSTEPS
 from workers.tasks import close_simulator
 
 SHOULDER = 1  # the action's index of joint 2
@@ -36,13 +34,11 @@ FEATURES = 64  # the current image's feature points lead a camera observation
 
 def first_lift(sim, pose: np.ndarray, U: np.ndarray, height: float = 0.02) -> int | None:
     """The first step after which the bottle is `height` above its start, replaying one
-    rollout's actions U: [T, dU] as `ArmTask._rollout` steps them; None if never."""
+    rollout's actions U: [T, dU] one control step each; None if never."""
     data = sim.new_data(pose)
     start = data.xpos[sim.bottle][2]
     for t, u in enumerate(U):
-        data.ctrl[:] = np.clip(u, sim.ctrl_lo, sim.ctrl_hi)
-        mujoco.mj_step(sim.model, data, nstep=SUBSTEPS)
-        sim.after_step(data)
+        sim.step(data, u)
         if data.xpos[sim.bottle][2] > start + height:
             return t
     return None
@@ -52,6 +48,8 @@ def probe(run_dir: Path, evaluation: dict, steps: list[int], poses: int) -> dict
     """-> {"still held" | "placed": [(pose index, step, torque as is, torque at the mean)]};
     prints each pose's closing and lifting steps."""
     config, policy = load_policy(run_dir)
+    if config.task != "bottle":
+        raise SystemExit(f"{run_dir} is a {config.task} run: the probe is of the bottle's lift")
     if config.task_options.observation != "vision" or config.task_options.camera_input == "pose":
         raise SystemExit(f"{run_dir} is not a camera run that sees feature points")
     sim = run_simulator(run_dir, config, policy)
@@ -92,6 +90,8 @@ def main() -> None:
     if not evaluation.get("outcomes"):
         raise SystemExit(f"{args.evaluation} says nothing of how rollouts ended (an arm task's)")
     steps = [int(s) for s in args.steps.split(",")]
+    if not all(0 <= t < 200 for t in steps) or args.poses < 1:
+        raise SystemExit("--steps are steps of the bottle's 200 (0-199); --poses at least 1")
     found = probe(args.run_dir, evaluation, steps, args.poses)
     print("shoulder torque (joint 2, N m; negative lifts): as the policy sees the image / with")
     print("the current image's feature points at the fit's mean")
