@@ -195,6 +195,17 @@ class AlgorithmConfig(_Strict):
     continuation_start: float = Field(
         1.0, gt=0, le=1, description="Fraction of the instance range at the first global iteration."
     )
+    continuation_end: float = Field(
+        1.0,
+        ge=1,
+        le=2,
+        description=(
+            "Fraction of the instance range the area reaches once the continuation is over "
+            "(from then on every global iteration draws from it). Above 1, training poses "
+            "also come from beyond the range that evaluation draws from, so that its edges "
+            "lie inside the area the policy trained on."
+        ),
+    )
     continuation_around: Literal["centre", "demonstrated"] = Field(
         "centre",
         description=(

@@ -175,6 +175,12 @@ class MDGPS:
                     f"controller shape (T, dU, dX)={(c.T, c.dU, c.dX)} does not fit task "
                     f"{(spec.T, spec.dU, spec.dX)}"
                 )
+        if config.continuation_end > 1 and not spec.instances.ordered:
+            raise ValueError(
+                f"algorithm.continuation_end={config.continuation_end}: the instances of "
+                f"{spec.name} ({', '.join(spec.instances.names)}) only name instances, so "
+                "there is no area beyond their range to train on"
+            )
         self.config = config
         self.spec = spec
         self.fixed_instances = fixed_instances
@@ -230,10 +236,11 @@ class MDGPS:
             return self.fixed_instances
         cfg = self.config
         g = iteration - cfg.init_iterations
-        fraction = 1.0
+        fraction = cfg.continuation_end
         if cfg.continuation_iterations > 0:
             ramp = min(1.0, g / cfg.continuation_iterations)
-            fraction = cfg.continuation_start + (1.0 - cfg.continuation_start) * ramp
+            start, end = cfg.continuation_start, cfg.continuation_end
+            fraction = start + (end - start) * ramp
         rng = np.random.default_rng(derive_seed(cfg.seed, _INSTANCE_STREAM, iteration))
         space, n = self.spec.instances, cfg.instances_per_iteration
         if cfg.continuation_around == "demonstrated":

@@ -34,7 +34,8 @@ class InstanceSpace:
         return 0.5 * (self.low + self.high)
 
     def sample(self, rng: np.random.Generator, n: int, fraction: float = 1.0) -> np.ndarray:
-        """n instances from the box shrunk to `fraction` of its size about its centre -> [n, dP]."""
+        """n instances from the box scaled to `fraction` of its size about its centre (above 1,
+        grown beyond it) -> [n, dP]."""
         half = 0.5 * fraction * (self.high - self.low)
         return self.center + rng.uniform(-1.0, 1.0, size=(n, len(self.names))) * half
 
@@ -45,7 +46,8 @@ class InstanceSpace:
 
         Each is a uniform sample of the box pulled toward a random anchor:
         a + fraction (u - a). At fraction 0 they are the anchors, at 1 the box uniformly;
-        in between, boxes shrunk to `fraction` about each anchor (inside the box).
+        in between, boxes shrunk to `fraction` about each anchor (inside the box); above 1,
+        reaching beyond the box by (fraction - 1) of its distance from the anchor.
         """
         anchors = np.atleast_2d(np.asarray(anchors, dtype=np.float64))
         a = anchors[rng.integers(0, len(anchors), size=n)]

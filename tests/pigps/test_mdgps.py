@@ -237,6 +237,37 @@ def test_continuation_about_the_demonstrated_instances():
     assert (np.abs(around - space.center) <= 0.05 * span + 1e-12).all()
 
 
+def test_continuation_can_end_beyond_the_range():
+    space = SIM.spec.instances
+    span = space.high - space.low
+
+    def params_by_iteration(**overrides) -> list[np.ndarray]:
+        algo = _algo(init_iterations=1, iterations=4, instances_per_iteration=40, **overrides)
+        seen = []
+        while algo.iteration < 3:
+            seen.append(np.stack([r.params for r in algo.plan()]))
+            train_in_process_one(algo)
+        return seen
+
+    grown = params_by_iteration(
+        continuation_iterations=1, continuation_start=0.5, continuation_end=1.5
+    )
+    assert (np.abs(grown[1] - space.center) <= 0.25 * span + 1e-12).all()  # the start
+    beyond = np.abs(grown[2] - space.center) / span  # the end: 1.5x the range
+    assert (beyond <= 0.75 + 1e-12).all() and (beyond > 0.5).any()
+    at_once = params_by_iteration(continuation_end=1.5)  # no continuation: the end at once
+    assert (np.abs(at_once[1] - space.center) / span > 0.5).any()
+    plain = params_by_iteration()
+    assert all(space.contains(p) for p in plain[1:])
+    with pytest.raises(ValueError, match=r"continuation_end=1\.2.*only name instances"):
+        MDGPS(
+            AlgorithmConfig(continuation_end=1.2),
+            replace(SIM.spec, instances=replace(space, ordered=False)),
+            GOAL[None],
+            [SIM.initial_controller(1.0)],
+        )
+
+
 def test_an_interrupted_fit_restores_the_policy_and_the_iteration_finishes_identically():
     from pigps.policy import FitInterrupted
 
