@@ -82,6 +82,45 @@ def success_by_parameter(
     return table
 
 
+def success_at_edges(
+    instances: np.ndarray, success: np.ndarray, space, within: float = 0.1
+) -> dict[str, dict]:
+    """Success near the range's faces against inside it: a pose is at an edge if any of its
+    parameters lies within `within` of its range from the range's low or high end.
+
+    instances: [P, dP] poses, success: [P] bool -> {"within": within, "edge": {"poses",
+    "success_rate"}, "inside": {...}} (success_rate None where there is no pose).
+    """
+    instances = np.atleast_2d(np.asarray(instances, dtype=np.float64))
+    success = np.asarray(success, dtype=bool)
+    if not 0 < within < 0.5 or instances.shape != (len(success), len(space.names)):
+        raise ValueError(
+            f"edges within {within} of poses {instances.shape}, success {success.shape}"
+        )
+    u = (instances - space.low) / (space.high - space.low)
+    edge = (np.minimum(u, 1.0 - u) < within).any(axis=1)
+
+    def cell(mask: np.ndarray) -> dict:
+        rate = float(success[mask].mean()) if mask.any() else None
+        return {"poses": int(mask.sum()), "success_rate": rate}
+
+    return {"within": within, "edge": cell(edge), "inside": cell(~edge)}
+
+
+def format_at_edges(table: dict[str, dict]) -> str:
+    """`within a tenth of the range's edges 65% (48), inside 94% (52)`."""
+
+    def rate(c: dict) -> str:
+        return (
+            "-" if c["success_rate"] is None else f"{c['success_rate']:.0%}"
+        ) + f" ({c['poses']})"
+
+    return (
+        f"success within {table['within']:.0%} of the range's edges (any parameter) "
+        f"{rate(table['edge'])}, inside {rate(table['inside'])}"
+    )
+
+
 def format_by_parameter(table: dict[str, list[dict]]) -> str:
     """One line per parameter: `yaw  -1.05..-0.35 42% (26)  ...` (no pose in a bin: -)."""
     lines = []
@@ -179,6 +218,7 @@ def _evaluate(
     cost = np.concatenate([r[1] for r in results])
     space = sim.spec.instances
     by_parameter = success_by_parameter(test, success, space) if space.ordered else None
+    at_edges = success_at_edges(test, success, space) if space.ordered else None
     failed = [o for o, ok in zip(outcomes, success, strict=False) if not ok]
     return {
         "run_dir": str(run_dir),
@@ -193,6 +233,7 @@ def _evaluate(
         "costs": cost.tolist(),
         "instances": test.tolist(),
         "by_parameter": by_parameter,
+        "at_edges": at_edges,
         "outcomes": outcomes or None,
         "failures": dict(Counter(failed)) if outcomes else None,
         "pose_errors": pose_errors or None,

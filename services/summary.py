@@ -56,7 +56,7 @@ def eval_file_name(
 def evaluation_text(result: dict, where: str, path: Path, by_parameter: bool = True) -> str:
     """An `evaluate` result: success, failures by outcome and, on random poses, by pose
     parameter (services.evaluate.format_by_parameter)."""
-    from services.evaluate import format_by_parameter
+    from services.evaluate import format_at_edges, format_by_parameter
 
     lines = [
         f"success {result['success_rate']:.1%} on {result['poses']} {where}; "
@@ -69,6 +69,8 @@ def evaluation_text(result: dict, where: str, path: Path, by_parameter: bool = T
     if by_parameter and result["by_parameter"]:  # None: the instances are not poses
         lines.append("success by pose parameter (equal thirds of its range, poses in brackets):")
         lines.append(format_by_parameter(result["by_parameter"]))
+        if result.get("at_edges"):  # absent from evaluations written before it
+            lines.append(format_at_edges(result["at_edges"]))
     return "\n".join(lines)
 
 

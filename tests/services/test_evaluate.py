@@ -4,7 +4,12 @@ import numpy as np
 import pytest
 
 from pigps.tasks.spec import InstanceSpace
-from services.evaluate import format_by_parameter, success_by_parameter
+from services.evaluate import (
+    format_at_edges,
+    format_by_parameter,
+    success_at_edges,
+    success_by_parameter,
+)
 
 SPACE = InstanceSpace(("x", "yaw"), low=[0.0, -1.0], high=[1.0, 1.0])
 
@@ -44,6 +49,20 @@ def test_an_empty_bin_has_no_rate_and_bad_shapes_are_refused():
         success_by_parameter(np.zeros((2, 3)), np.zeros(2, bool), SPACE)
     with pytest.raises(ValueError, match="bins"):
         success_by_parameter(np.zeros((2, 2)), np.zeros(2, bool), SPACE, bins=0)
+
+
+def test_success_near_the_range_s_edges_is_told_apart_from_inside():
+    poses = np.array([[0.05, 0.0], [0.5, 0.95], [0.5, 0.0], [0.3, -0.5], [0.95, -0.95]])
+    success = np.array([False, True, True, True, False])
+    table = success_at_edges(poses, success, SPACE)
+    assert table["edge"] == {"poses": 3, "success_rate": pytest.approx(1 / 3)}
+    assert table["inside"] == {"poses": 2, "success_rate": 1.0}
+    assert format_at_edges(table).endswith("edges (any parameter) 33% (3), inside 100% (2)")
+    nothing_inside = success_at_edges(poses[:1], success[:1], SPACE)
+    assert nothing_inside["inside"] == {"poses": 0, "success_rate": None}
+    assert "inside - (0)" in format_at_edges(nothing_inside)
+    with pytest.raises(ValueError, match="edges within"):
+        success_at_edges(poses, success, SPACE, within=0.5)
 
 
 def test_the_pose_head_s_error_is_told_apart_on_successes_and_failures():
