@@ -42,6 +42,17 @@ class PolicyConfig(_Strict):
             "most 1/min_obs_std."
         ),
     )
+    failed_weight: float = Field(
+        1.0,
+        ge=0,
+        le=1,
+        description=(
+            "Weight in the fit of the rows of PI-GPS's samples that failed the task's success "
+            "test, against 1 for those that succeeded (1: every optimised control equally, "
+            "the paper). Below 1, the policy imitates less of what it did on rollouts that "
+            "failed, such as holding a grasped bottle still."
+        ),
+    )
     vision_training: Literal["frozen", "end-to-end"] = Field(
         "frozen",
         description=(

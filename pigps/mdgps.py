@@ -454,6 +454,8 @@ class MDGPS:
 
         # PI-GPS fits every optimised control equally; the baselines reuse P_it.
         sample_weights = np.ones((N, T)) if cfg.method == "pigps" else weights * N
+        if cfg.method == "pigps" and cfg.policy.failed_weight != 1:
+            sample_weights[~np.asarray(batch.success, dtype=bool)] = cfg.policy.failed_weight
         precision = np.broadcast_to(np.linalg.inv(C)[None], (N, T, *C.shape[1:]))
         update = InstanceUpdate(
             instance=request.instance,

@@ -699,3 +699,26 @@ def test_a_policy_noise_floor_keeps_the_global_policys_covariance_above_it():
         train_in_process_one(algo)
     assert np.linalg.eigvalsh(plain.policy.cov).min() < 2.0
     assert np.linalg.eigvalsh(floored.policy.cov).min() >= 2.0 - 1e-9
+
+
+def test_failed_samples_weigh_less_in_the_fit_with_failed_weight():
+    from dataclasses import replace as with_
+
+    def accepted_weights(failed_weight: float) -> tuple[np.ndarray, np.ndarray, MDGPS]:
+        algo = _algo(policy=PolicyConfig(steps=20, failed_weight=failed_weight))
+        request = algo.plan()[0]
+        batch = execute(SIM, request, algo.policy)
+        success = np.arange(batch.n) % 3 == 0  # a third succeed, whatever the task says
+        algo.submit(0, with_(batch, success=success))
+        for r in algo.plan()[1:]:
+            algo.submit(r.instance, execute(SIM, r, algo.policy))
+        return algo._accepted[0].weights.reshape(batch.n, -1), success, algo
+
+    weights, success, quarter = accepted_weights(0.25)
+    assert (weights[success] == 1).all() and (weights[~success] == 0.25).all()
+    plain, _, equal = accepted_weights(1.0)
+    assert (plain == 1).all()
+    quarter.finish_iteration()
+    equal.finish_iteration()
+    O = np.ones((2, SIM.spec.dO))
+    assert not np.allclose(quarter.policy.mean_actions(O), equal.policy.mean_actions(O))
