@@ -47,9 +47,10 @@ class PolicyConfig(_Strict):
         ge=0,
         le=1,
         description=(
-            "Weight in the fit of the rows of PI-GPS's samples that failed the task's success "
-            "test, against 1 for those that succeeded (1: every optimised control equally, "
-            "the paper). Below 1, the policy imitates less of what it did on rollouts that "
+            "Weight in the fit of the rows of samples that failed the task's success test, "
+            "against 1 for those that succeeded, for PI-GPS's PI² steps (the LQR step's rows "
+            "and the baselines' weights are untouched). 1: every optimised control equally, "
+            "the paper. Below 1, the policy imitates less of what it did on rollouts that "
             "failed, such as holding a grasped bottle still."
         ),
     )

@@ -97,7 +97,8 @@ def success_at_edges(
         raise ValueError(
             f"edges within {within} of poses {instances.shape}, success {success.shape}"
         )
-    u = (instances - space.low) / (space.high - space.low)
+    span = space.high - space.low
+    u = np.divide(instances - space.low, span, out=np.full(instances.shape, 0.5), where=span > 0)
     edge = (np.minimum(u, 1.0 - u) < within).any(axis=1)
 
     def cell(mask: np.ndarray) -> dict:
@@ -108,7 +109,7 @@ def success_at_edges(
 
 
 def format_at_edges(table: dict[str, dict]) -> str:
-    """`within a tenth of the range's edges 65% (48), inside 94% (52)`."""
+    """`success within 10% of the range's edges (any parameter) 65% (48), inside 94% (52)`."""
 
     def rate(c: dict) -> str:
         return (

@@ -63,6 +63,9 @@ def test_success_near_the_range_s_edges_is_told_apart_from_inside():
     assert "inside - (0)" in format_at_edges(nothing_inside)
     with pytest.raises(ValueError, match="edges within"):
         success_at_edges(poses, success, SPACE, within=0.5)
+    flat = InstanceSpace(("x", "z"), low=[0.0, 2.0], high=[1.0, 2.0])  # z never varies
+    table = success_at_edges(np.array([[0.5, 2.0], [0.0, 2.0]]), np.array([True, False]), flat)
+    assert table["inside"]["poses"] == 1 and table["edge"]["poses"] == 1
 
 
 def test_the_pose_head_s_error_is_told_apart_on_successes_and_failures():
