@@ -262,9 +262,6 @@ def main() -> None:
     import torch
 
     torch.set_num_threads(1)  # as `pigps learner` runs (service.fit_threads)
-    from pigps.policy import warm_up_optimiser
-
-    warm_up_optimiser()  # a learner pays it while its workers start, not in the first row
     args.out.mkdir(parents=True, exist_ok=True)
     site = install_sleeper(Path(tempfile.mkdtemp()))
     sys.path.insert(0, str(site))

@@ -28,7 +28,6 @@ import time
 from pathlib import Path
 
 from pigps.driver import execute
-from pigps.policy import warm_up_optimiser
 from proto.session import open_session, zenoh_config
 from proto.settings import ZenohSettings
 from services.config import RunConfig, load_config, save_config
@@ -111,7 +110,6 @@ def over_zenoh(config: RunConfig, workers: int, run_dir: Path | None = None) -> 
         while len(learner.live_workers) < workers:
             time.sleep(0.05)
         time.sleep(1.0)  # let every worker finish its hello and policy fetch
-        warm_up_optimiser()  # what a run's learner does while its first rollouts run
         learner.paused = False
         learner.run(stop)
     finally:

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 from torch import nn
+from torch.optim.adam import adam as adam_step
 
 from pigps.tasks.spec import TaskSpec
 from pigps.vision import FEATURE_MAPS, FeatureNet, features, to_tensor
@@ -24,11 +25,45 @@ class FitInterrupted(Exception):
     """A fit stopped on request before its last step (the policy is then half-trained)."""
 
 
-def warm_up_optimiser() -> None:
-    """Pay now what the process's first Adam pays on construction: torch imports its
-    compiler stack (torch._dynamo) then, about a second on one core. A learner calls this
-    while it waits for rollouts, so that its first fit does not."""
-    torch.optim.Adam([torch.zeros(1, requires_grad=True)])
+class Adam:
+    """torch.optim.Adam (its defaults, no weight decay) bit for bit, through torch's own
+    functional step (`torch.optim.adam.adam`): the Optimizer class imports torch's
+    compiler stack (torch._dynamo) on first use, 1.2 s of a core that a learner's first
+    fit paid beside its workers' rollouts, and the functional step does not."""
+
+    def __init__(self, params: Iterable[torch.nn.Parameter], lr: float):
+        self.params = list(params)
+        self.lr = lr
+        self.exp_avgs = [
+            torch.zeros_like(p, memory_format=torch.preserve_format) for p in self.params
+        ]
+        self.exp_avg_sqs = [
+            torch.zeros_like(p, memory_format=torch.preserve_format) for p in self.params
+        ]
+        self.steps = [torch.tensor(0.0, dtype=torch.float32) for _ in self.params]
+
+    def zero_grad(self) -> None:
+        for p in self.params:
+            p.grad = None
+
+    @torch.no_grad()
+    def step(self) -> None:
+        live = [i for i, p in enumerate(self.params) if p.grad is not None]
+        adam_step(
+            [self.params[i] for i in live],
+            [self.params[i].grad for i in live],
+            [self.exp_avgs[i] for i in live],
+            [self.exp_avg_sqs[i] for i in live],
+            [],
+            [self.steps[i] for i in live],
+            amsgrad=False,
+            beta1=0.9,
+            beta2=0.999,
+            lr=self.lr,
+            weight_decay=0.0,
+            eps=1e-8,
+            maximize=False,
+        )
 
 
 @contextlib.contextmanager
@@ -228,7 +263,7 @@ class GlobalPolicy:
 
         before = objective()
         gen = torch.Generator().manual_seed(seed)
-        opt = torch.optim.Adam(self.net.parameters(), lr=lr)
+        opt = Adam(self.net.parameters(), lr=lr)
         losses = []
         train = held = None
         if patience > 0 and M >= 10:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import textwrap
 import tomllib
 from pathlib import Path
@@ -100,13 +101,15 @@ class ServiceConfig(BaseModel):
             "tensorboard, at the environment steps sampled so far (needs .[tensorboard])."
         ),
     )
-    fit_threads: int = Field(
-        1,
-        ge=1,
+    fit_threads: Annotated[int, Field(ge=1)] | Literal["auto"] = Field(
+        "auto",
         description=(
-            "Torch intra-op threads of the `pigps learner` process (its supervised fit). "
-            "One, so that learners sharing a host do not oversubscribe it; on an idle host "
-            "a second thread changed the fit's speed by -8% to +11% (docs/benchmarks.md)."
+            "Torch intra-op threads of the `pigps learner` process (its supervised fit); "
+            "the fit's weights are the same at 1 and 2. 'auto': 2 on a host of 2 or more "
+            "cores, as the workers wait while the learner fits (the door run 1.48-1.50x "
+            "its rollout time against 1.54-1.56x at 1, docs/benchmarks.md), but 1 with "
+            "stale sampling, whose fit runs beside the rollouts. Set 1 for learners that "
+            "share a host."
         ),
     )
     samples_per_job: Annotated[int, Field(ge=1)] | Literal["auto"] | None = Field(
@@ -224,6 +227,12 @@ class RunConfig(BaseModel):
     def task_definition(self) -> TaskDefinition:
         """The run's task as the algorithm sees it: spec, fixed instances, controllers."""
         return task_definition(self.task, self.task_options, self.algorithm.initial_variance)
+
+    def fit_thread_count(self) -> int:
+        """The learner's torch threads under service.fit_threads."""
+        if self.service.fit_threads != "auto":
+            return int(self.service.fit_threads)
+        return 1 if self.algorithm.stale_sampling else min(2, os.cpu_count() or 1)
 
     def may_split_jobs(self) -> bool:
         """Whether service.samples_per_job=auto may split this run's jobs: not a camera

@@ -70,6 +70,33 @@ def samples_per_job(
     return -(-n_samples // pieces)
 
 
+def round_split(
+    setting: int | str | None, workers: int, instances: int, n_samples: int, may_split: bool
+) -> list[int | None]:
+    """The most samples a job has, per instance of a round (plan order; None: whole).
+
+    As `samples_per_job`; and where 'auto' keeps whole jobs although the instances do
+    not share out evenly (5 on 2 workers run as 3 jobs and 2, one worker idle for a
+    job's time), the last `instances % workers` instances are split so that each worker
+    gets one piece of them beside its whole jobs: 5 instances on 2 workers as 2 whole
+    jobs and half an instance each. Only where every worker has a whole job, the
+    remainder divides the workers (one piece a worker: none pays a job's fixed cost
+    twice) and the samples split into exactly that many pieces. The pieces draw the
+    whole request's noise, so the run's numbers are those of whole jobs."""
+    uniform = samples_per_job(setting, workers, instances, n_samples, may_split)
+    split: list[int | None] = [uniform] * instances
+    if setting != "auto" or uniform is not None or not may_split or workers < 2:
+        return split
+    whole, rest = divmod(instances, workers)
+    if whole == 0 or rest == 0 or workers % rest:
+        return split
+    pieces = workers // rest
+    per_job = -(-n_samples // pieces)
+    if len(split_samples(n_samples, per_job)) != pieces:  # 10 samples make no 6 pieces
+        return split
+    return split[: instances - rest] + [per_job] * rest
+
+
 def split_request(request: RolloutRequest, per_job: int | None) -> list[RolloutRequest]:
     """An instance's request as the jobs that run it: itself where `per_job` is None,
     else pieces of at most `per_job` samples (`RolloutRequest.first_sample`), which
@@ -127,6 +154,11 @@ class JobBoard:
     @property
     def complete(self) -> bool:
         return len(self._done) == len(self._ids)
+
+    @property
+    def untouched(self) -> bool:
+        """No job of the round has been leased yet."""
+        return not self._holders and not self._done
 
     def queued(self, jid: str) -> bool:
         """Whether `jid` waits for a lease (never leased, or re-queued)."""

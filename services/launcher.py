@@ -30,7 +30,7 @@ from proto.settings import ZenohSettings
 from services.checkpoint import DEMOS, VISION
 from services.config import RunConfig, save_config
 from services.credentials import client_side, load_verifier, make_bundle
-from services.jobs import samples_per_job, split_samples
+from services.jobs import round_split, split_samples
 from services.transport import StatusRefused, query_status
 
 log = logging.getLogger("pigps.launcher")
@@ -45,12 +45,17 @@ def free_port() -> int:
 
 
 def local_config(config: RunConfig, port: int) -> RunConfig:
-    """The run's config with the learner listening on, and the workers connecting to, `port`."""
+    """The run's config with the learner listening on, and the workers connecting to, `port`.
+
+    The workers start before the learner listens (during the demonstrations), so on the
+    loopback they try every 100 ms: with the retry's usual doubling to 1 s they joined
+    0.3-0.6 s after the learner was up."""
     endpoint = f"tcp/127.0.0.1:{port}"
+    worker = {"connect": [endpoint], "connect_retry_max_ms": 100}
     return config.model_copy(
         update={
             "learner_zenoh": config.learner_zenoh.model_copy(update={"listen": [endpoint]}),
-            "worker_zenoh": config.worker_zenoh.model_copy(update={"connect": [endpoint]}),
+            "worker_zenoh": config.worker_zenoh.model_copy(update=worker),
         }
     )
 
@@ -139,8 +144,8 @@ def jobs_per_round(config: RunConfig, workers: int) -> int:
     """The jobs of a global-sampling round with `workers` live (`Learner._samples_per_job`)."""
     instances, n = config.algorithm.instances_per_iteration, config.algorithm.n_samples
     setting = config.service.samples_per_job
-    per_job = samples_per_job(setting, workers, instances, n, config.may_split_jobs())
-    return instances * (1 if per_job is None else len(split_samples(n, per_job)))
+    split = round_split(setting, workers, instances, n, config.may_split_jobs())
+    return sum(1 if most is None else len(split_samples(n, most)) for most in split)
 
 
 def launch(

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from pigps.mdgps import MDGPS, RESUME_ONLY, IterationReport, RolloutRequest
-from pigps.policy import FitInterrupted, one_torch_thread, warm_up_optimiser
+from pigps.policy import FitInterrupted, one_torch_thread
 from pigps.samples import SampleBatch
 from pigps.vision import features
 from proto.arrays import pack_arrays
@@ -60,7 +60,7 @@ from services.checkpoint import (
 )
 from services.config import RunConfig, save_config
 from services.credentials import run_signer
-from services.jobs import JobBoard, Outcome, idle_wait_s, job_id, samples_per_job, split_request
+from services.jobs import JobBoard, Outcome, idle_wait_s, job_id, round_split, split_request
 from services.logs import RejectionLog
 from services.provenance import record_environment
 from services.ratelimit import RateLimiter
@@ -104,6 +104,17 @@ def divergence(reports: list[IterationReport], factor: float, iterations: int) -
         f"diverging: mean cost {costs} in iterations {recent[0].iteration}-"
         f"{recent[-1].iteration}, over {factor:g}x the initialisation's {baseline:.3g}"
     )
+
+
+def _describe_split(per_job: list[int | None]) -> str:
+    """A round's split for the log: "all an instance's", "at most 5", or "all an
+    instance's, the last 1 instance's at most 5"."""
+    split = [most for most in per_job if most is not None]
+    if not split:
+        return "all an instance's"
+    if len(split) == len(per_job):
+        return f"at most {max(split)}"
+    return f"all an instance's, the last {len(split)} instances' at most {max(split)}"
 
 
 @dataclass
@@ -178,7 +189,6 @@ class Learner:
             self.algo.policy.attach_vision(net, bool(config.task_options.first_image))
         self._start = (instances, controllers)  # what a redone first iteration starts from
         self.failed_fits = 0  # fits that raised in a row (`_redo_iteration`)
-        self._optimiser_warm = False  # `warm_up_optimiser` ran (at the first idle moment)
         self.limits = Limits(
             max_message_bytes=int(config.service.max_message_mb * 1024 * 1024),
             max_array_bytes=int(config.service.max_message_mb * 1024 * 1024),
@@ -225,7 +235,8 @@ class Learner:
         self._stale_jobs: set[str] = set()
         self._stop = threading.Event()  # set by run(); step() alone never stops a fit
         self._round_rows: list[dict] = []  # instances.csv rows of this iteration's done rounds
-        self._split_as: int | None = None  # the last round's samples_per_job (logged)
+        self._split_as: list[int | None] | None = None  # the last round's split (logged)
+        self._plan: list[RolloutRequest] | None = None  # the round's requests, unsplit
         self._open_iteration()
 
     # -- lifecycle -------------------------------------------------------------------
@@ -293,33 +304,48 @@ class Learner:
                 return
             if plan is None:
                 plan = self.algo.plan()
-            per_job = self._samples_per_job(plan)
-            if per_job != self._split_as:  # said when it changes, not every round
-                self._split_as = per_job
-                log.info(
-                    "jobs of %s samples from iteration %d on (service.samples_per_job=%s, "
-                    "%d workers live)",
-                    "all an instance's" if per_job is None else f"at most {per_job}",
-                    plan[0].iteration,
-                    self.config.service.samples_per_job,
-                    len(self._live()),
-                )
-            pieces = [piece for r in plan for piece in split_request(r, per_job)]
-            self._jobs = {self._job_id(r): self._job(r) for r in pieces}
-            self.board = JobBoard(
+            self._lay_out(plan)
+
+    def _lay_out(self, plan: list[RolloutRequest]) -> None:
+        """The round's jobs for the workers live now: split, encoded, on a fresh board.
+        Called with the lock held."""
+        self._plan = plan
+        per_job = self._samples_per_job(plan)
+        if per_job != self._split_as:  # said when it changes, not every round
+            self._split_as = per_job
+            log.info(
+                "jobs of %s samples from iteration %d on (service.samples_per_job=%s, "
+                "%d workers live)",
+                _describe_split(per_job),
                 plan[0].iteration,
-                {jid: job.instance for jid, job in self._jobs.items()},
-                self.config.service.lease_s,
-                plan[0].round,
+                self.config.service.samples_per_job,
+                len(self._live()),
             )
-            self._job_bytes = {jid: self.signer.seal(job) for jid, job in self._jobs.items()}
-            seed = (self.config.algorithm.seed, plan[0].iteration, plan[0].round)
-            self._to_audit = choose(self._jobs, self.config.service.audit_fraction, seed)
-            self._sources: dict[str, str] = {}  # accepted job id -> the worker that ran it
-            self._pieces = Counter(job.instance for job in self._jobs.values())  # jobs each
-            self._arrived: dict[int, dict[str, _Arrival]] = {}  # instance -> job id -> piece
-            self._stepped: dict[int, int] = {}  # PI²-stepped instance -> its samples
-            self.audits.clear()
+        pieces = [
+            piece for r, most in zip(plan, per_job, strict=True) for piece in split_request(r, most)
+        ]
+        self._jobs = {self._job_id(r): self._job(r) for r in pieces}
+        self.board = JobBoard(
+            plan[0].iteration,
+            {jid: job.instance for jid, job in self._jobs.items()},
+            self.config.service.lease_s,
+            plan[0].round,
+        )
+        self._job_bytes = {jid: self.signer.seal(job) for jid, job in self._jobs.items()}
+        seed = (self.config.algorithm.seed, plan[0].iteration, plan[0].round)
+        self._to_audit = choose(self._jobs, self.config.service.audit_fraction, seed)
+        self._sources: dict[str, str] = {}  # accepted job id -> the worker that ran it
+        self._pieces = Counter(job.instance for job in self._jobs.values())  # jobs each
+        self._arrived: dict[int, dict[str, _Arrival]] = {}  # instance -> job id -> piece
+        self._stepped: dict[int, int] = {}  # PI²-stepped instance -> its samples
+        self.audits.clear()
+
+    def _resplit(self) -> None:
+        """Lay the round out again if the fleet has changed the split since it opened and
+        no job of it has been leased: the first iteration opens before any worker asks.
+        Called with the lock held."""
+        if self._samples_per_job(self._plan) != self._split_as:
+            self._lay_out(self._plan)
 
     def _open_ahead(self) -> None:
         """With stale_sampling, before a fit: open the next iteration's board, whose jobs
@@ -350,12 +376,13 @@ class Learner:
                 elif board.is_done(jid):
                     self._stale_jobs.discard(jid)
 
-    def _samples_per_job(self, plan: list[RolloutRequest]) -> int | None:
-        """How many samples a job of this round has at most (`services.jobs.
-        samples_per_job`, with the workers live now). Called with the lock held."""
+    def _samples_per_job(self, plan: list[RolloutRequest]) -> list[int | None]:
+        """How many samples a job of each of this round's instances has at most
+        (`services.jobs.round_split`, with the workers live now). Called with the lock
+        held."""
         n = max(r.n_samples for r in plan)
         setting, may_split = self.config.service.samples_per_job, self.config.may_split_jobs()
-        return samples_per_job(setting, len(self._live()), len(plan), n, may_split)
+        return round_split(setting, len(self._live()), len(plan), n, may_split)
 
     def _job_id(self, r: RolloutRequest) -> str:
         """A piece of an instance's samples (`split_request`) is named by its first."""
@@ -445,6 +472,8 @@ class Learner:
                 audit = self.audits.lease(worker, self.clock())
                 if audit is not None:
                     return audit
+            if not busy and self.board.untouched and self._plan is not None:
+                self._resplit()
             jid = None if busy else self.board.lease(worker, self.clock())
             if jid is None:
                 return self._wait_reply(len(self._live()))
@@ -711,9 +740,6 @@ class Learner:
         try:
             item = self._inbox.get(timeout=timeout)
         except queue.Empty:
-            if not self._optimiser_warm:
-                warm_up_optimiser()
-                self._optimiser_warm = True
             return None
         if isinstance(item, _Dispute):
             arrival = self._settle(item)

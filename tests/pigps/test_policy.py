@@ -1,7 +1,11 @@
+import subprocess
+import sys
+
 import numpy as np
 import pytest
+import torch
 
-from pigps.policy import GlobalPolicy
+from pigps.policy import Adam, GlobalPolicy, build_mlp
 
 
 def test_fit_reduces_the_precision_weighted_loss():
@@ -241,3 +245,32 @@ def test_the_normalisation_floors_each_columns_deviation_at_min_obs_std():
         policy.fit(O, *args, lr=1e-3, steps=1, batch_size=8, seed=0, min_obs_std=floor)
         assert policy.obs_scale[1] == pytest.approx(1 / floor)
         assert policy.obs_scale[0] == pytest.approx(1 / O[:, 0].std())
+
+
+def test_our_adam_is_torchs_bit_for_bit():
+    torch.manual_seed(0)
+    ours, theirs = build_mlp(5, 3, (16, 16)), build_mlp(5, 3, (16, 16))
+    theirs.load_state_dict(ours.state_dict())
+    opts = Adam(ours.parameters(), lr=3e-3), torch.optim.Adam(theirs.parameters(), lr=3e-3)
+    for _ in range(200):
+        x = torch.randn(32, 5)
+        for net, opt in zip((ours, theirs), opts, strict=True):
+            opt.zero_grad()
+            (net(x) ** 2).sum().backward()
+            opt.step()
+    for a, b in zip(ours.parameters(), theirs.parameters(), strict=True):
+        assert torch.equal(a, b)
+    assert not torch.equal(ours[0].weight, build_mlp(5, 3, (16, 16))[0].weight)  # it moved
+
+
+def test_a_fit_in_a_fresh_process_does_not_import_torchs_compiler_stack():
+    # torch.optim's Optimizer imports torch._dynamo on first use: ~1.2 s of a core.
+    code = (
+        "import sys, numpy as np; from pigps.policy import GlobalPolicy; "
+        "p = GlobalPolicy(3, 2, (8,), 1.0, seed=0); r = np.random.default_rng(0); "
+        "p.fit(r.normal(size=(50, 3)), r.normal(size=(50, 2)), np.ones((50, 2, 2)) * np.eye(2), "
+        "np.ones(50), lr=1e-3, steps=5, batch_size=10, seed=0); "
+        "print('torch._dynamo' in sys.modules)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"

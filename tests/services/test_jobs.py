@@ -9,6 +9,7 @@ from services.jobs import (
     Outcome,
     idle_wait_s,
     job_id,
+    round_split,
     samples_per_job,
     split_request,
     split_samples,
@@ -40,6 +41,28 @@ def test_auto_gives_each_instance_a_piece_per_worker_it_has():
     assert samples_per_job("auto", 50, 5, 10, may_split=False) is None  # camera, stale
     assert samples_per_job(None, 50, 5, 10, True) is None
     assert samples_per_job(3, 1, 5, 10, True) == 3  # a number is kept, whatever the fleet
+
+
+def test_auto_splits_the_instances_left_over_once_each_worker_has_whole_jobs():
+    whole = [None] * 5
+    assert round_split("auto", 2, 5, 10, True) == [None] * 4 + [5]  # 2 whole + half each
+    assert round_split("auto", 4, 5, 10, True) == [None] * 4 + [3]  # 1 whole + 3, 3, 2, 2
+    assert round_split("auto", 4, 6, 10, True) == [None] * 4 + [5, 5]  # 2 left for 4
+    assert round_split("auto", 3, 5, 10, True) == whole  # 2 left for 3: 2 pieces a worker
+    assert round_split("auto", 5, 5, 10, True) == whole  # shares out evenly
+    assert round_split("auto", 8, 5, 10, True) == whole  # no worker has a whole job
+    assert round_split("auto", 1, 5, 10, True) == whole
+    assert round_split("auto", 4, 5, 3, True) == whole  # 4 pieces of 3 samples: none
+    assert round_split("auto", 2, 5, 10, may_split=False) == whole  # camera, stale
+    assert round_split(None, 2, 5, 10, True) == whole
+    assert round_split(3, 2, 5, 10, True) == [3] * 5  # a number is kept
+    assert round_split("auto", 10, 5, 10, True) == [5] * 5  # as samples_per_job
+    for workers in range(1, 12):
+        for instances in range(1, 12):
+            split = round_split("auto", workers, instances, 10, True)
+            pieces = [1 if m is None else len(split_samples(10, m)) for m in split]
+            if any(m is not None for m in split) and workers < instances:
+                assert sum(pieces) % workers == 0  # every worker the same number of jobs
 
 
 def test_a_request_split_into_jobs_names_its_pieces_and_their_whole():

@@ -167,8 +167,9 @@ def test_split_jobs_train_exactly_as_whole_ones(tmp_path):
 
 
 def test_auto_split_gives_each_live_worker_a_job_and_changes_no_number(tmp_path):
-    # 6 workers for 3 instances of 8 samples: pieces of 4 once they have asked (iteration
-    # 0 opens before any worker does, so its jobs are whole).
+    # 6 workers for 3 instances of 8 samples: pieces of 4; iteration 0's 2 instances in
+    # pieces of 3, 3, 2 (it opens before any worker asks, and is laid out again once they
+    # have, before its first lease).
     config = small_config("service.audit_fraction=0")  # samples_per_job=auto, the default
 
     def train(run_dir, workers: int) -> tuple[Learner, int]:
@@ -176,11 +177,18 @@ def test_auto_split_gives_each_live_worker_a_job_and_changes_no_number(tmp_path)
         return learner, sum(s.jobs for s in stats)
 
     split, jobs = train(tmp_path / "auto", 6)
-    assert jobs == 2 + 2 * 3 + 2 * 3
+    assert jobs == 2 * 3 + 2 * 3 + 2 * 3
     never = small_config("service.audit_fraction=0", "service.samples_per_job=null")
     whole, _ = train_local(never, tmp_path / "whole", 6)
     assert [r.mean_cost for r in split.reports] == [r.mean_cost for r in whole.reports]
-    assert train(tmp_path / "few", 5)[1] == 2 + 3 + 3  # 5 // 3: one job per instance
+    assert train(tmp_path / "few", 5)[1] == 2 * 2 + 3 + 3  # 5 // 3: one job per instance
+    # 3 instances on 2 workers: one whole job each, the third instance halved.
+    halved, jobs = train(tmp_path / "two", 2)
+    assert jobs == 2 + 4 + 4
+    assert [r.mean_cost for r in halved.reports] == [r.mean_cost for r in whole.reports]
+    ours, theirs = halved.algo.policy.to_arrays(), whole.algo.policy.to_arrays()
+    for name in theirs:
+        np.testing.assert_array_equal(ours[name], theirs[name], err_msg=name)
 
 
 def give_back(learner, job: RolloutJob, worker="w0", **override) -> Ack:
@@ -281,7 +289,7 @@ def test_stale_iteration_submit_is_a_duplicate_after_training(tmp_path):
 def test_local_wiring_trains_and_resumes_from_checkpoints(tmp_path):
     learner, stats = train_local(small_config(), tmp_path)
     assert learner.algo.done and learner.samples_total == 8 * (2 + 3 + 3)
-    assert sum(s.jobs for s in stats) == 2 + 3 + 3
+    assert sum(s.jobs for s in stats) == 2 + 4 + 4  # 2 workers: the third instance halved
     rows = read_instances(tmp_path)  # each instance's pose and PI² step, per iteration
     assert [(int(r["iteration"]), int(r["instance"])) for r in rows] == [
         (0, 0),
@@ -345,7 +353,8 @@ def test_a_stop_during_the_fit_ends_it_without_a_checkpoint_or_metrics_row(tmp_p
 
 
 def test_pi2_rounds_lease_a_second_round_before_the_fit(tmp_path):
-    learner = Learner(small_config("algorithm.pi2_rounds=2"), tmp_path, clock=Clock())
+    whole_jobs = "service.samples_per_job=null"  # 3 instances on 2 live workers: no split
+    learner = Learner(small_config("algorithm.pi2_rounds=2", whole_jobs), tmp_path, Clock())
     for i, job in enumerate([lease(learner, f"w{i}") for i in range(2)]):  # one round
         assert submit(learner, rollout(learner, job), f"w{i}").status == "accepted"
     while learner.algo.iteration == 0:
@@ -373,7 +382,8 @@ def test_pi2_rounds_lease_a_second_round_before_the_fit(tmp_path):
 def test_pi2_rounds_train_locally_and_log_every_round(tmp_path):
     learner, stats = train_local(small_config("algorithm.pi2_rounds=2"), tmp_path)
     assert learner.algo.done and learner.samples_total == 8 * (2 + 2 * 3 + 2 * 3)
-    assert sum(s.jobs for s in stats) == 2 + 2 * 3 + 2 * 3
+    # 2 workers: each round's third instance runs as two halves.
+    assert sum(s.jobs for s in stats) == 2 + 2 * 4 + 2 * 4
     rows = read_instances(tmp_path)
     assert [(int(r["iteration"]), int(r["round"])) for r in rows[:8]] == [
         (0, 0),
