@@ -118,8 +118,11 @@ class ServiceConfig(BaseModel):
             "Split each instance's samples into jobs of at most this many, so that more "
             "workers than instances share an iteration; the learner joins the pieces "
             "before the PI² step, which sees the very same samples. 'auto': "
-            "floor(live workers / instances) jobs an instance once that is 2 or more "
-            "(state-based runs without stale sampling). null: one job per instance."
+            "floor(live workers / instances) jobs an instance once that is 2 or more, "
+            "and with fewer workers than instances the instances left over once each "
+            "has its whole jobs split into a piece a worker where they can be (5 on 2 "
+            "workers: 2 whole jobs and half an instance each); state-based runs without "
+            "stale sampling. null: one job per instance."
         ),
     )
 

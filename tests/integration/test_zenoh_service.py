@@ -52,8 +52,10 @@ def test_training_over_zenoh_equals_the_in_process_driver(tmp_path, endpoint, ro
     )
     assert learner.algo.done
     assert all(s.jobs > 0 for s in stats), "both workers must have served jobs"
-    pieces = 3 if per_job else 1
-    assert sum(s.jobs for s in stats) == pieces * (2 + rounds * (3 + 3))  # init: 1 round
+    # Init: 1 round of 2 instances. Then 3 instances a round: with samples_per_job=auto,
+    # the default, the 2 workers (both live from iteration 1 on) halve the third.
+    global_jobs = 3 * 3 if per_job else 2 + 2
+    assert sum(s.jobs for s in stats) == (3 if per_job else 1) * 2 + rounds * 2 * global_jobs
 
     alg = config.algorithm
     task = config.task_definition()

@@ -62,7 +62,7 @@ def test_honest_workers_agree_with_each_other_and_with_the_learner(tmp_path):
     key = learner.public_key
     _train(learner, [Worker(LocalLink(learner, w), config.run_id, w, key) for w in ("a", "b")])
     assert learner.algo.done and learner.quarantined == set()
-    assert learner.audits.run == sum(r.samples for r in learner.reports) // 8
+    assert learner.audits.run == 2 + 4 + 4  # a job each; each round's third instance halved
     assert learner.audits.refereed == 0
 
 
