@@ -67,16 +67,21 @@ class Adam:
 
 
 @contextlib.contextmanager
-def one_torch_thread() -> Iterator[None]:
-    """Run torch on one thread inside: workers do, and a rollout repeats bit for bit only
-    at the same thread count (the door's do not at 2), so whoever checks a worker's
-    rollout by running it again must run it so."""
+def torch_threads(n: int) -> Iterator[None]:
+    """Run torch on `n` intra-op threads inside, and as before after."""
     before = torch.get_num_threads()
-    torch.set_num_threads(1)
+    torch.set_num_threads(n)
     try:
         yield
     finally:
         torch.set_num_threads(before)
+
+
+def one_torch_thread() -> contextlib.AbstractContextManager[None]:
+    """Run torch on one thread inside: workers do, and a rollout repeats bit for bit only
+    at the same thread count (the door's do not at 2), so whoever checks a worker's
+    rollout by running it again must run it so."""
+    return torch_threads(1)
 
 
 def build_mlp(d_in: int, d_out: int, hidden: Sequence[int]) -> nn.Sequential:

@@ -146,7 +146,7 @@ def learner(
 
     cfg = load_run_config(config, set_)
     setup_logging(log_level, run_dir / "learner.log" if log_file else None)
-    torch.set_num_threads(cfg.fit_thread_count())
+    torch.set_num_threads(1)  # PI² steps beside the rollouts; the fit: fit_thread_count()
     learner = serve_learner(cfg, run_dir, stop_event(), credentials)
     raise typer.Exit(0 if learner.algo.done else 1)
 

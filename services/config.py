@@ -104,12 +104,11 @@ class ServiceConfig(BaseModel):
     fit_threads: Annotated[int, Field(ge=1)] | Literal["auto"] = Field(
         "auto",
         description=(
-            "Torch intra-op threads of the `pigps learner` process (its supervised fit); "
-            "the fit's weights are the same at 1 and 2. 'auto': 2 on a host of 2 or more "
-            "cores, as the workers wait while the learner fits (the door run 1.48-1.50x "
-            "its rollout time against 1.54-1.56x at 1, docs/benchmarks.md), but 1 with "
-            "stale sampling, whose fit runs beside the rollouts. Set 1 for learners that "
-            "share a host."
+            "Torch intra-op threads of the learner's supervised fit (the rest of the "
+            "learner runs on one); the fit's weights are the same at 1 and 2. 'auto': 2 "
+            "on a host of 2 or more cores, as the workers wait while the learner fits, "
+            "but 1 with stale sampling, whose fit runs beside the rollouts. Set 1 for "
+            "learners that share a host."
         ),
     )
     samples_per_job: Annotated[int, Field(ge=1)] | Literal["auto"] | None = Field(

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from pigps.mdgps import MDGPS, RESUME_ONLY, IterationReport, RolloutRequest
-from pigps.policy import FitInterrupted, one_torch_thread
+from pigps.policy import FitInterrupted, one_torch_thread, torch_threads
 from pigps.samples import SampleBatch
 from pigps.vision import features
 from proto.arrays import pack_arrays
@@ -793,7 +793,10 @@ class Learner:
             self.algo.iteration, names, self.algo.updates, self.algo.round
         )
         try:
-            report = self.algo.finish_iteration(should_stop=self._stop.is_set)
+            # The fit alone gets service.fit_threads: the workers wait on it, while the PI²
+            # steps run beside their rollouts (at 2 threads they slowed them by a tenth).
+            with torch_threads(self.config.fit_thread_count()):
+                report = self.algo.finish_iteration(should_stop=self._stop.is_set)
         except FitInterrupted:
             log.info(
                 "stopped during the fit of iteration %d: it is redone on resume",
