@@ -145,6 +145,7 @@ def measure(
             f"algorithm.instances_per_iteration={jobs}",
             "algorithm.n_samples=10",
             "algorithm.policy.steps=1",
+            "service.samples_per_job=null",  # one job an instance, as measured before
             "service.audit_fraction=0",
             f'learner_zenoh.listen=["{endpoint}"]',
             f'worker_zenoh.connect=["{endpoint}"]',

@@ -57,6 +57,7 @@ def door_config(jobs: int, samples: int, port: int, *overrides: str) -> RunConfi
             f"algorithm.instances_per_iteration={jobs}",
             f"algorithm.n_samples={samples}",
             "algorithm.policy.steps=1",
+            "service.samples_per_job=null",  # one job an instance, as the baseline
             f'learner_zenoh.listen=["{endpoint}"]',
             f'worker_zenoh.connect=["{endpoint}"]',
             *overrides,

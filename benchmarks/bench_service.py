@@ -47,6 +47,7 @@ def _config(instances: int, samples: int, port: int) -> RunConfig:
             f"algorithm.instances_per_iteration={instances}",
             f"algorithm.n_samples={samples}",
             "algorithm.policy.steps=1",
+            "service.samples_per_job=null",  # one job an instance, as the baseline
             f'learner_zenoh.listen=["{endpoint}"]',
             f'worker_zenoh.connect=["{endpoint}"]',
         ]
