@@ -9,10 +9,11 @@ Run: python -m benchmarks.bench_service [--instances 24 --samples 100 --workers 
    the share of throughput the service keeps (target >= 0.95).
 2. Broadcast latency. The learner's publisher puts a 1 MB and an 8 MB policy message;
    the time until every worker session has it, median over repeats.
-3. Join latency (`--join`, alone). A worker started 3 s before its learner (as the
+3. Join latency (`--join`, alone). A worker started 2-3 s before its learner (as the
    launcher starts them, during the demonstrations): from the learner's session opening
    to the worker's first answered query, with Zenoh's own reconnect schedule and with
-   `ZenohSettings.connect_retry_max_ms`, median of 3.
+   `ZenohSettings.connect_retry_max_ms` at 1 s and at 100 ms (pigps train's workers), the
+   mean over 5 head starts between 2 and 3 s (where in its retry schedule it is).
 """
 
 from __future__ import annotations
@@ -197,9 +198,18 @@ def main() -> None:
     parser.add_argument("--join", action="store_true", help="only the join latency (3.)")
     args = parser.parse_args()
     if args.join:
-        for name, ms in (("Zenoh's own retry", None), ("connect_retry_max_ms 1000", 1000)):
-            lat = statistics.median(join_latency(ms) for _ in range(3))
-            print(f"worker started 3 s before the learner, {name}: joins {lat:.2f} s after it")
+        retries = (
+            ("Zenoh's own retry", None),
+            ("connect_retry_max_ms 1000", 1000),
+            ("connect_retry_max_ms 100 (pigps train's workers)", 100),
+        )
+        heads = (2.0, 2.25, 2.5, 2.75, 3.0)  # how long before: where in its retry schedule
+        for name, ms in retries:
+            lat = statistics.mean(join_latency(ms, head) for head in heads)
+            print(
+                f"worker started 2-3 s before the learner, {name}: joins {lat:.2f} s after it "
+                "(mean of 5 head starts)"
+            )
         return
     config = _config(args.instances, args.samples, free_port())
     single = without_transport(config, 1)
