@@ -310,12 +310,24 @@ def named_task(path: Path | None, overrides: list[str] | None) -> str | None:
     return task if isinstance(task, str) else None
 
 
+CAMERA_RUNS = "camera_runs"  # a preset's settings for camera runs (load_config)
+
+
 def load_config(
     path: Path | None = None, overrides: list[str] | None = None, base: dict | None = None
 ) -> RunConfig:
-    """Defaults <- `base` <- the file (TOML or YAML) <- KEY=VALUE overrides."""
+    """Defaults <- `base` <- the file (TOML or YAML) <- KEY=VALUE overrides.
+
+    A preset's `camera_runs` tree (`base`) is what changes for a camera run: it applies,
+    under the file and the overrides, where they leave `task_options.observation` at
+    "vision"."""
     tree: dict[str, Any] = json.loads(json.dumps(base or {}))
-    _merge(tree, _user_tree(path, overrides))
+    camera = tree.pop(CAMERA_RUNS, None)
+    user = _user_tree(path, overrides)
+    _merge(tree, user)
+    if camera and tree.get("task_options", {}).get("observation") == "vision":
+        _merge(tree, camera)
+        _merge(tree, user)  # the user's own settings still win
     return RunConfig.model_validate(tree)
 
 
@@ -333,9 +345,7 @@ def resolve_config(
     if task is not None and named is not None and named != task:
         raise ValueError(f"the config names task {named!r}, the command {task!r}")
     task = task or named or RunConfig.model_fields["task"].default
-    base = preset(task)  # ValueError naming the installed tasks
-    _merge(base, tree)
-    return RunConfig.model_validate(base)
+    return load_config(path, overrides, base=preset(task))  # ValueError: unknown task
 
 
 def config_errors(exc: ValidationError) -> str:

@@ -1,5 +1,7 @@
 """The built-in tasks' presets: the config tree `pigps train TASK` starts from, under the
-user's file and overrides (each task plugin carries its own; workers/tasks.py)."""
+user's file and overrides (each task plugin carries its own; workers/tasks.py). A
+preset's `camera_runs` tree is what changes for camera runs (task_options.observation =
+"vision"; services.config.load_config)."""
 
 from __future__ import annotations
 
@@ -59,6 +61,9 @@ PRESETS: dict[str, dict] = {
                 "batch_size": 512,
             },
         },
+        # Camera runs fit 250 steps: with 125 their policies placed 93.0% of the
+        # validation poses against 98.3% (3 seeds, docs/variants_door_vision_steps.md).
+        "camera_runs": {"algorithm": {"policy": {"steps": 250}}},
     },
     "bottle": {
         "task": "bottle",

@@ -44,7 +44,6 @@ CAMERA_RUN = [
     "algorithm.init_iterations=1",
     "algorithm.instances_per_iteration=2",
     "algorithm.replay_iterations=0",
-    "algorithm.policy.steps=250",  # the preset's 125 learn too little from 2 x 3 samples
     "vision.object_images=60",
     "vision.task_images=40",
     "vision.epochs=1",

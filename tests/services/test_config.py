@@ -1,7 +1,7 @@
 import pytest
 from pydantic import ValidationError
 
-from services.config import load_config, parse_override
+from services.config import load_config, parse_override, resolve_config
 
 
 def test_file_then_overrides(tmp_path):
@@ -109,3 +109,14 @@ def test_end_to_end_vision_training_needs_a_camera_policy_on_feature_points_alon
     ]:
         with pytest.raises(ValidationError, match=why):
             load_config(overrides=[*wrong, e2e])
+
+
+def test_a_presets_camera_runs_settings_apply_to_camera_runs_under_the_users_own():
+    camera = "task_options.observation=vision"
+    assert resolve_config(task="door").algorithm.policy.steps == 125
+    assert resolve_config(overrides=[camera], task="door").algorithm.policy.steps == 250
+    mine = resolve_config(overrides=[camera, "algorithm.policy.steps=90"], task="door")
+    assert mine.algorithm.policy.steps == 90
+    base = {"task": "door", "camera_runs": {"algorithm": {"epsilon": 0.25}}}
+    assert load_config(base=base).algorithm.epsilon == 1.0  # a state run: not applied
+    assert load_config(overrides=[camera], base=base).algorithm.epsilon == 0.25
