@@ -155,10 +155,19 @@ class JobBoard:
     def complete(self) -> bool:
         return len(self._done) == len(self._ids)
 
-    @property
-    def untouched(self) -> bool:
-        """No job of the round has been leased yet."""
-        return not self._holders and not self._done
+    def never_leased(self, jid: str) -> bool:
+        return jid in self._ids and jid not in self._holders
+
+    def replace(self, old: Sequence[str], new: Mapping[str, int]) -> None:
+        """Jobs never leased (`old`) become `new` (job id -> instance), queued last: an
+        instance laid out again for another fleet."""
+        if not all(self.never_leased(jid) for jid in old):
+            raise ValueError(f"only jobs never leased can be replaced: {list(old)}")
+        for jid in old:
+            del self._ids[jid]
+            self._queue.remove(jid)
+        self._ids.update(new)
+        self._queue += list(new)
 
     def queued(self, jid: str) -> bool:
         """Whether `jid` waits for a lease (never leased, or re-queued)."""

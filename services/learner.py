@@ -341,11 +341,36 @@ class Learner:
         self.audits.clear()
 
     def _resplit(self) -> None:
-        """Lay the round out again if the fleet has changed the split since it opened and
-        no job of it has been leased: the first iteration opens before any worker asks.
-        Called with the lock held."""
-        if self._samples_per_job(self._plan) != self._split_as:
-            self._lay_out(self._plan)
+        """Lay out again, for the workers live now, each of the round's instances whose
+        split they change and whose jobs none has leased yet: a round opens before the
+        workers ask (the first iteration's before any has joined, and the first to join
+        takes a job before the second has). Called with the lock held."""
+        wanted = self._samples_per_job(self._plan)
+        if wanted == self._split_as:
+            return
+        board, split = self.board, list(self._split_as)
+        for k, request in enumerate(self._plan):
+            old = [jid for jid, job in self._jobs.items() if job.instance == request.instance]
+            if wanted[k] == split[k] or not all(board.never_leased(jid) for jid in old):
+                continue
+            new = {self._job_id(r): self._job(r) for r in split_request(request, wanted[k])}
+            board.replace(old, {jid: job.instance for jid, job in new.items()})
+            for jid in old:
+                del self._jobs[jid], self._job_bytes[jid]
+            self._jobs.update(new)
+            self._job_bytes.update({jid: self.signer.seal(job) for jid, job in new.items()})
+            split[k] = wanted[k]
+        if split != self._split_as:
+            self._split_as = split
+            log.info(
+                "iteration %d laid out again for %d workers: jobs of %s samples",
+                request.iteration,
+                len(self._live()),
+                _describe_split(split),
+            )
+            seed = (self.config.algorithm.seed, request.iteration, request.round)
+            self._to_audit = choose(self._jobs, self.config.service.audit_fraction, seed)
+            self._pieces = Counter(job.instance for job in self._jobs.values())
 
     def _open_ahead(self) -> None:
         """With stale_sampling, before a fit: open the next iteration's board, whose jobs
@@ -472,7 +497,7 @@ class Learner:
                 audit = self.audits.lease(worker, self.clock())
                 if audit is not None:
                     return audit
-            if not busy and self.board.untouched and self._plan is not None:
+            if not busy and self._plan is not None:
                 self._resplit()
             jid = None if busy else self.board.lease(worker, self.clock())
             if jid is None:

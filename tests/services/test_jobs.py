@@ -156,3 +156,25 @@ def test_idle_workers_together_poll_at_the_rate_asked_within_bounds():
     assert idle_wait_s(50, 100.0) == 0.5  # 50 workers / 0.5 s = 100 requests a second
     assert idle_wait_s(10_000, 100.0) == MAX_WAIT_S
     assert idle_wait_s(50, 25.0) == MAX_WAIT_S
+
+
+def test_jobs_never_leased_can_be_replaced_and_queue_last():
+    board = JobBoard(0, [0, 1, 2], lease_s=10.0)
+    assert board.lease("w0", 0.0) == "it0:inst0"
+    with pytest.raises(ValueError, match="never leased"):
+        board.replace(["it0:inst0"], {"it0:inst0:s0": 0})
+    board.replace(["it0:inst1"], {"it0:inst1:s0": 1, "it0:inst1:s5": 1})
+    assert [board.lease("w1", 0.0) for _ in range(3)] == [
+        "it0:inst2",
+        "it0:inst1:s0",
+        "it0:inst1:s5",
+    ]
+    assert board.instance_of("it0:inst1:s5") == 1 and board.instance_of("it0:inst1") is None
+    for jid, w in (
+        ("it0:inst0", "w0"),
+        ("it0:inst2", "w1"),
+        ("it0:inst1:s0", "w1"),
+        ("it0:inst1:s5", "w1"),
+    ):
+        assert board.complete_job(jid, w) == Outcome.ACCEPTED
+    assert board.complete

@@ -191,6 +191,24 @@ def test_auto_split_gives_each_live_worker_a_job_and_changes_no_number(tmp_path)
         np.testing.assert_array_equal(ours[name], theirs[name], err_msg=name)
 
 
+def test_an_instance_no_worker_has_taken_is_laid_out_again_when_a_worker_joins(tmp_path):
+    learner = Learner(small_config("service.audit_fraction=0"), tmp_path, Clock())
+    for job in [lease(learner, "w0") for _ in range(2)]:  # iteration 0: w0 alone
+        assert submit(learner, rollout(learner, job)).status == "accepted"
+    while learner.algo.iteration == 0:
+        learner.step(timeout=0.1)
+    first = lease(learner, "w0")  # iteration 1 opened for w0 alone: 3 whole jobs
+    assert first.job_id == "it1:inst0"
+    # w1 asks: of the instances nobody has taken, the last is halved for the 2 workers.
+    jobs = [first, lease(learner, "w1"), lease(learner, "w0"), lease(learner, "w1")]
+    assert [j.job_id for j in jobs] == ["it1:inst0", "it1:inst1", "it1:inst2:s0", "it1:inst2:s4"]
+    for job, worker in zip(jobs, ("w0", "w1", "w0", "w1"), strict=True):
+        assert submit(learner, rollout(learner, job), worker).status == "accepted"
+    while learner.algo.iteration == 1:
+        learner.step(timeout=0.1)
+    assert learner.reports[1].samples == 3 * 8
+
+
 def give_back(learner, job: RolloutJob, worker="w0", **override) -> Ack:
     fields = dict(
         run_id=RUN,
