@@ -41,7 +41,10 @@ class ServiceConfig(BaseModel):
     linger_s: float = Field(
         2.0,
         ge=0,
-        description="How long the learner keeps answering 'done' after the last iteration.",
+        description=(
+            "How long at most the learner keeps answering 'done' after the last "
+            "iteration; it stops sooner once every worker has left."
+        ),
     )
     divergence_factor: float = Field(
         100.0,

@@ -708,6 +708,12 @@ class Learner:
             del self._seen[worker]
         return self._tokens | set(self._seen)
 
+    @property
+    def workers_connected(self) -> bool:
+        """Whether any worker still holds its liveliness token (has not left)."""
+        with self._lock:
+            return bool(self._tokens)
+
     def worker_joined(self, worker: str) -> None:
         with self._lock:
             self._tokens.add(worker)

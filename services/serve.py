@@ -5,6 +5,7 @@ from __future__ import annotations
 import logging
 import signal
 import threading
+import time
 from pathlib import Path
 
 from services.config import RunConfig
@@ -24,6 +25,17 @@ def stop_on_signals(stop: threading.Event) -> None:
 
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
+
+
+def linger(learner: Learner, stop: threading.Event, most_s: float) -> None:
+    """After the last iteration: keep answering 'done' until every worker has heard it
+    and left (its liveliness token gone), for `most_s` at most (a worker without a
+    token, or one that is slow to ask)."""
+    deadline = time.monotonic() + most_s
+    while learner.workers_connected:
+        left = deadline - time.monotonic()
+        if left <= 0 or stop.wait(min(0.05, left)):
+            return
 
 
 def serve_learner(
@@ -53,10 +65,10 @@ def serve_learner(
             log.info(
                 "training done after %d iterations; run dir %s", learner.algo.iteration, run_dir
             )
-            stop.wait(config.service.linger_s)  # let idle workers hear 'done'
+            linger(learner, stop, config.service.linger_s)
         elif learner.diverged:
             log.error("run %s stopped: %s", config.run_id, learner.warning)
-            stop.wait(config.service.linger_s)  # the workers hear 'done' too
+            linger(learner, stop, config.service.linger_s)
     finally:
         server.close()
     return learner
