@@ -384,7 +384,7 @@ class GlobalPolicy:
         mean = torch.from_numpy(self.obs_mean.astype(np.float32))
         scale = torch.from_numpy(self.obs_scale.astype(np.float32))
         gen = torch.Generator().manual_seed(seed)
-        opt = torch.optim.Adam([*self.net.parameters(), *self.vision.parameters()], lr=lr)
+        opt = Adam([*self.net.parameters(), *self.vision.parameters()], lr=lr)
         batch = min(batch_size, M)
         losses = []
         self.vision.train()

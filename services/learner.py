@@ -108,7 +108,7 @@ def divergence(reports: list[IterationReport], factor: float, iterations: int) -
 
 def _describe_split(per_job: list[int | None]) -> str:
     """A round's split for the log: "all an instance's", "at most 5", or "all an
-    instance's, the last 1 instance's at most 5"."""
+    instance's, the last 1 instances' at most 5"."""
     split = [most for most in per_job if most is not None]
     if not split:
         return "all an instance's"
