@@ -33,6 +33,7 @@ from tests.conftest import ask
 from tests.integration.conftest import train_over_zenoh
 from workers.demos import record_run_demos
 from workers.jobs import execute_job
+from workers.tasks import close_simulator
 from workers.wire import request_from_job
 
 CAMERA_RUN = [
@@ -77,7 +78,9 @@ def test_a_camera_run_trains_over_zenoh_on_feature_points(camera_run, endpoint):
     # network, seeing the same feature points, does not.
     trained = evaluate(run_dir, 0, demonstrated=True)
     poses = np.array(trained["instances"])
-    before, _ = evaluate_policy(run_simulator(run_dir, config), untrained, poses)
+    sim = run_simulator(run_dir, config)
+    before, _ = evaluate_policy(sim, untrained, poses)
+    close_simulator(sim)  # its GL context here, not in a finaliser on another thread
     assert trained["success_rate"] > before.mean()
     # The same policy on randomised scenes (the visual-randomisation ablation's test):
     # other colours, light and camera, so the pose head reads the door otherwise.
@@ -166,6 +169,7 @@ def test_end_to_end_vision_layers_train_with_the_policy_and_travel_with_it(
     assert config_back.end_to_end() and policy.vision.digest() == trained
     sim = run_simulator(run_dir, config_back, policy)
     assert sim.eyes.net_digest == trained
+    close_simulator(sim)
     result = evaluate(run_dir, 0, demonstrated=True)
     assert result["poses"] == 2
     # A batch of an end-to-end job without its images is refused before it counts.
@@ -194,6 +198,7 @@ def test_end_to_end_vision_layers_train_with_the_policy_and_travel_with_it(
     sim = run_simulator(fresh, e2e, learner.algo.policy)
     policy = learner.algo.policy_of(job.policy_version)
     real = execute_job(sim, request_from_job(job, sim.spec), policy, frames=True)
+    close_simulator(sim)
     wire = {k: WireArray.of(v) for k, v in real.to_arrays().items()}
     mirrored = WireArray.of(np.ascontiguousarray(real.frames[:, :, :, ::-1]))
     lie = TrajectoryBatch(**fields, **{**wire, "frames": mirrored})
