@@ -49,7 +49,8 @@ def local_config(config: RunConfig, port: int) -> RunConfig:
 
     The workers start before the learner listens (during the demonstrations), so on the
     loopback they try every 100 ms: with the retry's usual doubling to 1 s they joined
-    0.3-0.6 s after the learner was up."""
+    0.32 s after the learner opened, on average (`python -m benchmarks.bench_service
+    --join`), against 0.06 s."""
     endpoint = f"tcp/127.0.0.1:{port}"
     worker = {"connect": [endpoint], "connect_retry_max_ms": 100}
     return config.model_copy(
@@ -141,7 +142,7 @@ def _describe(status: Status | None) -> str:
 
 
 def jobs_per_round(config: RunConfig, workers: int) -> int:
-    """The jobs of a global-sampling round with `workers` live (`Learner._samples_per_job`)."""
+    """The jobs of a global-sampling round with `workers` live (`Learner._round_split`)."""
     instances, n = config.algorithm.instances_per_iteration, config.algorithm.n_samples
     setting = config.service.samples_per_job
     split = round_split(setting, workers, instances, n, config.may_split_jobs())

@@ -310,7 +310,8 @@ class Learner:
         """The round's jobs for the workers live now: split, encoded, on a fresh board.
         Called with the lock held."""
         self._plan = plan
-        per_job = self._samples_per_job(plan)
+        self._split_tried: list[int | None] | None = None  # `_resplit`'s last attempt
+        per_job = self._round_split(plan)
         if per_job != self._split_as:  # said when it changes, not every round
             self._split_as = per_job
             log.info(
@@ -345,12 +346,16 @@ class Learner:
         split they change and whose jobs none has leased yet: a round opens before the
         workers ask (the first iteration's before any has joined, and the first to join
         takes a job before the second has). Called with the lock held."""
-        wanted = self._samples_per_job(self._plan)
-        if wanted == self._split_as:
+        wanted = self._round_split(self._plan)
+        if wanted in (self._split_as, self._split_tried):  # asked on every job request
             return
+        self._split_tried = wanted
         board, split = self.board, list(self._split_as)
+        jobs_of: dict[int, list[str]] = {}
+        for jid, job in self._jobs.items():
+            jobs_of.setdefault(job.instance, []).append(jid)
         for k, request in enumerate(self._plan):
-            old = [jid for jid, job in self._jobs.items() if job.instance == request.instance]
+            old = jobs_of[request.instance]
             if wanted[k] == split[k] or not all(board.never_leased(jid) for jid in old):
                 continue
             new = {self._job_id(r): self._job(r) for r in split_request(request, wanted[k])}
@@ -401,7 +406,7 @@ class Learner:
                 elif board.is_done(jid):
                     self._stale_jobs.discard(jid)
 
-    def _samples_per_job(self, plan: list[RolloutRequest]) -> list[int | None]:
+    def _round_split(self, plan: list[RolloutRequest]) -> list[int | None]:
         """How many samples a job of each of this round's instances has at most
         (`services.jobs.round_split`, with the workers live now). Called with the lock
         held."""

@@ -50,9 +50,9 @@ PRESETS: dict[str, dict] = {
             # Fit on the last 4 iterations' optimised controls too: with only 5 new poses
             # per iteration, each fit alone forgets the poses before.
             "replay_iterations": 4,
-            # 125 steps of 512 rows, not 2,000 of 64: fits 6-7x faster and validation
-            # success no lower (docs/variants_door_fit.md, docs/variants_door_steps.md,
-            # 3 seeds each).
+            # 125 steps of 512 rows, not 2,000 of 64: fits of 3 s a run against 17 s and
+            # validation success no lower (docs/variants_door_fit.md,
+            # docs/variants_door_steps.md, 3 seeds each).
             "policy": {
                 "hidden": [128, 128],
                 "lr_init": 5e-3,
