@@ -1,6 +1,6 @@
 """The learner's supervised fit at 1 and 2 torch threads, and where a fit's time goes.
 
-Run: python -m benchmarks.bench_fit [--breakdown]
+Run: python -m benchmarks.bench_fit [--breakdown | --closed]
 
 `GlobalPolicy.fit` with the door and bottle presets' networks and batch sizes on
 random data of a run's shapes (the fit's speed depends on the shapes, not the values),
@@ -11,6 +11,10 @@ learner's thread count is `service.fit_threads` (default 1).
 of a fresh process (torch imports its compiler stack then), and per step the minibatch
 forward and backward against Adam's update, at batch sizes 64 and 512, with torch's
 default Adam and its fused one.
+
+`--closed` times whole fits of the door and bottle presets (their steps, batch, network
+and a full replay's rows, on `service.fit_threads`' 2 threads) with the fit's `closed`
+diagnostic on every row against on the evenly spaced rows it uses, alternating.
 """
 
 from __future__ import annotations
@@ -23,6 +27,7 @@ import time
 import numpy as np
 import torch
 
+from pigps import policy as policy_module
 from pigps.policy import GlobalPolicy
 from pigps.tasks.registry import task_definition
 from services.presets import preset
@@ -33,6 +38,7 @@ CASES = {  # name: (preset, hidden, batch size, time input, rows)
     "bottle preset (2 x 256, batch 512)": ("bottle", (256, 256), 512, True, 100_000),
     "bottle, old preset (2 x 256, batch 64)": ("bottle", (256, 256), 64, True, 100_000),
     "bottle, batch 256 (2 x 256)": ("bottle", (256, 256), 256, True, 100_000),
+    "bottle, 2 x 128 (batch 512)": ("bottle", (128, 128), 512, True, 100_000),
 }
 DU, T, STEPS, ROUNDS = 8, 200, 400, 3
 
@@ -107,11 +113,58 @@ def breakdown() -> None:
             )
 
 
+PRESET_FITS = {  # name: (preset, hidden, batch, time input, a full replay's rows, steps)
+    "door preset": ("door", (128, 128), 512, False, 25_000, 125),
+    "bottle preset": ("bottle", (256, 256), 512, True, 50_000, 750),
+}
+
+
+def fit_s(task: str, hidden: tuple[int, ...], batch: int, time_input: bool, rows: int,
+          steps: int) -> tuple[float, float]:  # fmt: skip
+    """Seconds of one fit of random data of the shapes, and its `closed`."""
+    rng = np.random.default_rng(0)
+    dO = observation_size(task)
+    policy = GlobalPolicy(dO, DU, hidden, 1.0, 0, T if time_input else None)
+    O, Y = rng.normal(size=(rows, dO)), rng.normal(size=(rows, DU))
+    precision = np.broadcast_to(np.eye(DU), (rows, DU, DU))
+    t = np.tile(np.arange(T), rows // T)
+    start = time.perf_counter()
+    report = policy.fit(
+        O, Y, precision, np.ones(rows), t=t, lr=1e-3, steps=steps, batch_size=batch, seed=0
+    )
+    return time.perf_counter() - start, report.closed
+
+
+def closed_cost() -> None:
+    torch.set_num_threads(2)
+    sampled_rows = policy_module._CLOSED_ROWS
+    for name, case in PRESET_FITS.items():
+        best = {"every row": np.inf, "sampled rows": np.inf}
+        closed = {}
+        for _ in range(ROUNDS + 2):
+            for how, cap in (("every row", 10**9), ("sampled rows", sampled_rows)):
+                policy_module._CLOSED_ROWS = cap
+                seconds, closed[how] = fit_s(*case)
+                best[how] = min(best[how], seconds)
+        policy_module._CLOSED_ROWS = sampled_rows
+        print(
+            f"{name} ({case[4]:,} rows, {case[5]} steps of {case[2]}), 2 threads: "
+            f"closed on every row {best['every row']:.3f} s a fit (closed "
+            f"{closed['every row']:.4f}), on {sampled_rows:,} at most "
+            f"{best['sampled rows']:.3f} s (closed {closed['sampled rows']:.4f}): "
+            f"{best['sampled rows'] / best['every row']:.2f}x"
+        )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--breakdown", action="store_true", help="where a fit's time goes")
-    if parser.parse_args().breakdown:
+    parser.add_argument("--closed", action="store_true", help="the closed diagnostic's cost")
+    args = parser.parse_args()
+    if args.breakdown:
         return breakdown()
+    if args.closed:
+        return closed_cost()
     for name, case in CASES.items():
         best = {1: 0.0, 2: 0.0}
         weights: dict[int, list[np.ndarray]] = {}

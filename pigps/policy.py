@@ -19,6 +19,9 @@ _VISION_PREFIX = "vision."  # an end-to-end policy's own vision layers
 MIN_OBS_STD = 1e-3  # the default floor of the normalisation's standard deviations
 _STOP_CHECK_STEPS = 50  # how often a fit asks whether to stop
 _MIN_IMPROVEMENT = 1e-3  # a held-out score this much below the best counts as progress
+# The `closed` diagnostic's rows at most: evenly spaced rows of a larger fit. On all the
+# rows its two forward passes were ~13% of a door fit (py-spy).
+_CLOSED_ROWS = 8192
 
 
 class FitInterrupted(Exception):
@@ -97,8 +100,9 @@ def build_mlp(d_in: int, d_out: int, hidden: Sequence[int]) -> nn.Sequential:
 @dataclass(frozen=True)
 class FitReport:
     """Losses of the first and last 10% of gradient steps (mean), the step count, and
-    the share of the objective on the whole data that the fit removed (1: the targets are
-    reached; 0: nothing gained; NaN without data that the old network missed)."""
+    the share of the objective on the fit's data that the fit removed (1: the targets are
+    reached; 0: nothing gained; NaN without data that the old network missed), measured
+    on every row of a fit of up to 8,192 rows and on evenly spaced rows of a larger one."""
 
     initial_loss: float
     final_loss: float
@@ -266,7 +270,8 @@ class GlobalPolicy:
             with torch.no_grad():
                 return float(_weighted_loss(y[rows] - self.net(z[rows]), lam[rows], w[rows]))
 
-        before = objective()
+        sampled = slice(None, None, -(-M // _CLOSED_ROWS))  # every row up to _CLOSED_ROWS
+        before = objective(sampled)
         gen = torch.Generator().manual_seed(seed)
         opt = Adam(self.net.parameters(), lr=lr)
         losses = []
@@ -297,7 +302,7 @@ class GlobalPolicy:
             initial_loss=float(np.mean(losses[:tenth])) if losses else 0.0,
             final_loss=float(np.mean(losses[-tenth:])) if losses else 0.0,
             steps=len(losses),
-            closed=1.0 - objective() / before if before > 0 else float("nan"),
+            closed=1.0 - objective(sampled) / before if before > 0 else float("nan"),
         )
 
     def _objective_tensors(

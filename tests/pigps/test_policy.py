@@ -22,6 +22,36 @@ def test_fit_reduces_the_precision_weighted_loss():
     assert err < 0.1
 
 
+def _closed_on_all_rows(policy: GlobalPolicy, before: GlobalPolicy, O, targets) -> float:
+    """The share of the unit-precision objective on every row that a fit removed."""
+    err = lambda p: np.mean(np.sum((targets - p.mean_actions(O)) ** 2, axis=1))  # noqa: E731
+    return 1.0 - err(policy) / err(before)
+
+
+@pytest.mark.parametrize("rows", [3000, 40_000])
+def test_the_closed_diagnostic_is_the_fits_share_of_its_objective(rows: int):
+    """On every row of a fit up to 8,192 rows; on evenly spaced ones of a larger fit,
+    which estimate the share on all of them."""
+    rng = np.random.default_rng(0)
+    O = rng.normal(size=(rows, 3))
+    targets = np.stack([np.sin(O[:, 0]), O[:, 1] * O[:, 2]], axis=1)
+    policy = GlobalPolicy(3, 2, (40, 40), 1.0, seed=0)
+    policy.obs_mean, policy.obs_scale = O.mean(axis=0), 1.0 / O.std(axis=0)
+    policy.normaliser_fitted = True
+    start = policy.copy()
+    report = policy.fit(
+        O, targets, np.broadcast_to(np.eye(2), (rows, 2, 2)), np.ones(rows),
+        lr=5e-3, steps=100, batch_size=64, seed=0,
+    )  # fmt: skip
+    exact = _closed_on_all_rows(policy, start, O, targets)
+    assert 0.3 < exact < 1.0
+    if rows <= 8192:
+        assert report.closed == pytest.approx(exact, abs=1e-5)
+    else:
+        assert report.closed != pytest.approx(exact, abs=1e-7)  # a subset's estimate...
+        assert report.closed == pytest.approx(exact, abs=0.02)  # ... of the same share
+
+
 def test_zero_weight_samples_are_ignored():
     O = np.linspace(-1, 1, 200)[:, None]
     targets = np.where(O > 0, 1.0, -5.0)
