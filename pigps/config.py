@@ -54,6 +54,18 @@ class PolicyConfig(_Strict):
             "failed, such as holding a grasped bottle still."
         ),
     )
+    feature_dropout: float = Field(
+        0.0,
+        ge=0,
+        lt=1,
+        description=(
+            "Camera runs with feature points: the share of each minibatch's rows whose "
+            "current-image feature points the fit replaces by their mean, so that the "
+            "policy learns its actions from the state and the time as well as from the "
+            "image (a policy that keys on the image alone may wait for the picture of a "
+            "lifted bottle before it lifts). 0: off, the paper."
+        ),
+    )
     vision_training: Literal["frozen", "end-to-end"] = Field(
         "frozen",
         description=(

@@ -181,6 +181,12 @@ class MDGPS:
                 f"{spec.name} ({', '.join(spec.instances.names)}) only name instances, so "
                 "there is no area beyond their range to train on"
             )
+        if config.policy.feature_dropout > 0 and spec.image_columns == 0:
+            raise ValueError(
+                f"algorithm.policy.feature_dropout={config.policy.feature_dropout}: "
+                f"{spec.name}'s observation has no camera feature points (a camera run "
+                'with task_options.observation = "vision" and feature points has)'
+            )
         self.config = config
         self.spec = spec
         self.fixed_instances = fixed_instances
@@ -315,7 +321,9 @@ class MDGPS:
     @property
     def round_complete(self) -> bool:
         """Every instance of this round is in (`next_round`, or the fit if it is the last)."""
-        return not self.done and not self.pending
+        # Counted, not listed: the learner asks after every batch, and `pending` is
+        # linear in the round's instances (thousands in a many-worker run).
+        return not self.done and len(self._accepted) == len(self.plan())
 
     @property
     def rounds(self) -> int:
@@ -648,6 +656,8 @@ class MDGPS:
             should_stop=should_stop,
             patience=cfg.policy.patience,
             min_obs_std=cfg.policy.min_obs_std,
+            dropout_columns=self.spec.image_columns,
+            dropout=cfg.policy.feature_dropout,
         )
         if frames is None or cfg.policy.vision_steps == 0:
             return fit, None

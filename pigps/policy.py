@@ -241,6 +241,8 @@ class GlobalPolicy:
         should_stop: Callable[[], bool] | None = None,
         patience: int = 0,
         min_obs_std: float = MIN_OBS_STD,
+        dropout_columns: int = 0,
+        dropout: float = 0.0,
     ) -> FitReport:
         """Minimise mean_m w_m (mu_m - f(o_m))^T Lambda_m (mu_m - f(o_m)) with Adam.
 
@@ -255,8 +257,14 @@ class GlobalPolicy:
         With `patience` > 0 a random tenth of the rows is held out and scored every 50
         steps: the fit stops once that many scores in a row fail to improve on the best
         by 0.1%, and keeps the network of the best score; `steps` is then a ceiling.
+
+        With `dropout` > 0 that share of each minibatch's rows (drawn from a generator of
+        their own, so the minibatches are those of the fit without it) has its first
+        `dropout_columns` observation columns set to their mean (0 once normalised).
         """
         M = O.shape[0]
+        if dropout > 0 and not 0 < dropout_columns <= self.dO:
+            raise ValueError(f"fit: dropout needs 1 to {self.dO} columns, got {dropout_columns}")
         y, lam, w = self._objective_tensors(O, targets, precision, weights)
         if not self.normaliser_fitted:
             self.obs_mean = O.mean(axis=0)
@@ -281,6 +289,7 @@ class GlobalPolicy:
             held, train = order[: M // 10], order[M // 10 :]
         stopper = _EarlyStop(patience, self.net) if held is not None else None
         batch = min(batch_size, M if train is None else len(train))
+        hiding = torch.Generator().manual_seed(seed + 1) if dropout > 0 else None
         for step in range(steps):
             if step % _STOP_CHECK_STEPS == 0:
                 if should_stop is not None and should_stop():
@@ -290,7 +299,10 @@ class GlobalPolicy:
             idx = torch.randint(0, M if train is None else len(train), (batch,), generator=gen)
             if train is not None:
                 idx = train[idx]
-            loss = _weighted_loss(y[idx] - self.net(z[idx]), lam[idx], w[idx])
+            zb = z[idx]  # a copy: indexing by a tensor gathers
+            if hiding is not None:
+                zb[torch.rand(batch, generator=hiding) < dropout, :dropout_columns] = 0.0
+            loss = _weighted_loss(y[idx] - self.net(zb), lam[idx], w[idx])
             opt.zero_grad()
             loss.backward()
             opt.step()

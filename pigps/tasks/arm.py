@@ -70,11 +70,12 @@ def arm_spec(
     adds the pose the pose head sees, "pose" observes only that), widened by the relative
     hand points."""
     spec = SPECS[name]
-    dO = spec.dO
+    dO, image_columns = spec.dO, 0
     if observation == "vision" and camera_input != "pose":
         dO = VISION_DO - FEATURE_POINTS_DIM * (not first_image)
         dO += POSE_PARAMS * (camera_input == "features+pose")
-    return replace(spec, dO=dO + RELATIVE_POINTS_DIM * relative_points)
+        image_columns = FEATURE_POINTS_DIM
+    return replace(spec, dO=dO + RELATIVE_POINTS_DIM * relative_points, image_columns=image_columns)
 
 
 DEMO_SPREAD = 0.6

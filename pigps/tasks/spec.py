@@ -61,7 +61,8 @@ class InstanceSpace:
 
 @dataclass(frozen=True)
 class TaskSpec:
-    """T control steps; state x: [dX], action u: [dU], policy observation o: [dO]."""
+    """T control steps; state x: [dX], action u: [dU], policy observation o: [dO], whose
+    first `image_columns` are the current camera image's feature points (0: none)."""
 
     name: str
     T: int
@@ -69,3 +70,4 @@ class TaskSpec:
     dU: int
     dO: int
     instances: InstanceSpace
+    image_columns: int = 0

@@ -722,3 +722,15 @@ def test_failed_samples_weigh_less_in_the_fit_with_failed_weight():
     equal.finish_iteration()
     O = np.ones((2, SIM.spec.dO))
     assert not np.allclose(quarter.policy.mean_actions(O), equal.policy.mean_actions(O))
+
+
+def test_feature_dropout_needs_an_observation_with_feature_points():
+    from pigps.tasks.arm import FEATURE_POINTS_DIM, arm_spec
+
+    with pytest.raises(ValueError, match=r"feature_dropout=0\.3.*no camera feature points"):
+        _algo(policy=PolicyConfig(steps=20, feature_dropout=0.3))
+    assert arm_spec("bottle", observation="vision", first_image=False).image_columns == (
+        FEATURE_POINTS_DIM
+    )
+    assert arm_spec("bottle", observation="vision", camera_input="pose").image_columns == 0
+    assert arm_spec("door").image_columns == 0

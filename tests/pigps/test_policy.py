@@ -304,3 +304,45 @@ def test_a_fit_in_a_fresh_process_does_not_import_torchs_compiler_stack():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def _shortcut_fit(dropout: float) -> float:
+    """Targets that column 1 causes and column 0 copies (a shortcut, as the image of a
+    lifted bottle is of the lift): the error with column 0 at its mean after the fit."""
+    rng = np.random.default_rng(0)
+    cause = rng.uniform(-1, 1, size=2000)
+    O = np.stack([cause, cause, rng.normal(size=2000)], axis=1)
+    targets = np.sin(3 * cause)[:, None]
+    policy = GlobalPolicy(3, 1, (32, 32), 1.0, seed=0)
+    policy.fit(
+        O, targets, np.ones((2000, 1, 1)), np.ones(2000),
+        lr=5e-3, steps=600, batch_size=64, seed=0, dropout_columns=1, dropout=dropout,
+    )  # fmt: skip
+    hidden = O.copy()
+    hidden[:, 0] = policy.obs_mean[0]
+    return float(np.mean((policy.mean_actions(hidden) - targets) ** 2))
+
+
+def test_feature_dropout_teaches_the_fit_to_act_without_the_hidden_columns():
+    plain, dropped = _shortcut_fit(0.0), _shortcut_fit(0.5)
+    assert dropped < 0.05 < plain  # without the shortcut column only the dropout fit acts
+
+
+def test_feature_dropout_leaves_the_minibatches_and_needs_columns():
+    rng = np.random.default_rng(1)
+    O, Y = rng.normal(size=(300, 4)), rng.normal(size=(300, 2))
+    args = (O, Y, np.broadcast_to(np.eye(2), (300, 2, 2)), np.ones(300))
+    kwargs = dict(lr=1e-2, steps=30, batch_size=32, seed=3)
+    plain, covered = GlobalPolicy(4, 2, (8,), 1.0, seed=0), GlobalPolicy(4, 2, (8,), 1.0, seed=0)
+    plain.fit(*args, **kwargs)
+    # Hiding columns that are constant at their mean changes no input: the same fit.
+    O_const = O.copy()
+    O_const[:, :2] = 0.0
+    a, b = GlobalPolicy(4, 2, (8,), 1.0, seed=0), GlobalPolicy(4, 2, (8,), 1.0, seed=0)
+    a.fit(O_const, *args[1:], **kwargs)
+    b.fit(O_const, *args[1:], **kwargs, dropout_columns=2, dropout=0.5)
+    np.testing.assert_array_equal(a.mean_actions(O_const), b.mean_actions(O_const))
+    covered.fit(*args, **kwargs, dropout_columns=2, dropout=0.5)
+    assert not np.array_equal(plain.mean_actions(O), covered.mean_actions(O))
+    with pytest.raises(ValueError, match="dropout needs 1 to 4 columns"):
+        GlobalPolicy(4, 2, (8,), 1.0, seed=0).fit(*args, **kwargs, dropout=0.5)
