@@ -63,7 +63,8 @@ class PolicyConfig(_Strict):
             "current-image feature points the fit replaces by their mean, so that the "
             "policy learns its actions from the state and the time as well as from the "
             "image (a policy that keys on the image alone may wait for the picture of a "
-            "lifted bottle before it lifts). 0: off, the paper."
+            "lifted bottle before it lifts). No effect where the observation holds none "
+            "(state-based runs, camera_input = pose). 0: off, the paper."
         ),
     )
     vision_training: Literal["frozen", "end-to-end"] = Field(

@@ -181,12 +181,6 @@ class MDGPS:
                 f"{spec.name} ({', '.join(spec.instances.names)}) only name instances, so "
                 "there is no area beyond their range to train on"
             )
-        if config.policy.feature_dropout > 0 and spec.image_columns == 0:
-            raise ValueError(
-                f"algorithm.policy.feature_dropout={config.policy.feature_dropout}: "
-                f"{spec.name}'s observation has no camera feature points (a camera run "
-                'with task_options.observation = "vision" and feature points has)'
-            )
         self.config = config
         self.spec = spec
         self.fixed_instances = fixed_instances
@@ -657,7 +651,7 @@ class MDGPS:
             patience=cfg.policy.patience,
             min_obs_std=cfg.policy.min_obs_std,
             dropout_columns=self.spec.image_columns,
-            dropout=cfg.policy.feature_dropout,
+            dropout=cfg.policy.feature_dropout if self.spec.image_columns else 0.0,
         )
         if frames is None or cfg.policy.vision_steps == 0:
             return fit, None

@@ -127,5 +127,10 @@ PRESETS: dict[str, dict] = {
                 "time_input": True,
             },
         },
+        # Camera runs hide the current image's feature points from 3 in 10 of each
+        # minibatch's rows: their policies waited with the bottle grasped for an image of
+        # it lifted. On validation poses 76.3% against 69.3% (seeds 0-3, each +6 to +8
+        # points, the same vision layers; docs/vision.md, "Hiding the image").
+        "camera_runs": {"algorithm": {"policy": {"feature_dropout": 0.3}}},
     },
 }

@@ -724,11 +724,14 @@ def test_failed_samples_weigh_less_in_the_fit_with_failed_weight():
     assert not np.allclose(quarter.policy.mean_actions(O), equal.policy.mean_actions(O))
 
 
-def test_feature_dropout_needs_an_observation_with_feature_points():
+def test_feature_dropout_hides_nothing_where_the_observation_has_no_feature_points():
     from pigps.tasks.arm import FEATURE_POINTS_DIM, arm_spec
 
-    with pytest.raises(ValueError, match=r"feature_dropout=0\.3.*no camera feature points"):
-        _algo(policy=PolicyConfig(steps=20, feature_dropout=0.3))
+    plain, dropped = _algo(), _algo(policy=PolicyConfig(steps=20, feature_dropout=0.3))
+    for algo in (plain, dropped):
+        train_in_process_one(algo)
+    O = np.random.default_rng(0).normal(size=(5, SIM.spec.dO))
+    np.testing.assert_array_equal(plain.policy.mean_actions(O), dropped.policy.mean_actions(O))
     assert arm_spec("bottle", observation="vision", first_image=False).image_columns == (
         FEATURE_POINTS_DIM
     )

@@ -117,6 +117,9 @@ def test_a_presets_camera_runs_settings_apply_to_camera_runs_under_the_users_own
     assert resolve_config(overrides=[camera], task="door").algorithm.policy.steps == 250
     mine = resolve_config(overrides=[camera, "algorithm.policy.steps=90"], task="door")
     assert mine.algorithm.policy.steps == 90
+    bottle = resolve_config(overrides=[camera], task="bottle").algorithm.policy
+    assert bottle.feature_dropout == 0.3 and bottle.steps == 750
+    assert resolve_config(task="bottle").algorithm.policy.feature_dropout == 0.0
     base = {"task": "door", "camera_runs": {"algorithm": {"epsilon": 0.25}}}
     assert load_config(base=base).algorithm.epsilon == 1.0  # a state run: not applied
     assert load_config(overrides=[camera], base=base).algorithm.epsilon == 0.25
