@@ -130,7 +130,7 @@ PRESETS: dict[str, dict] = {
         # Camera runs hide the current image's feature points from 3 in 10 of each
         # minibatch's rows: their policies waited with the bottle grasped for an image of
         # it lifted. On validation poses 76.3% against 69.3% (seeds 0-3, each +6 to +8
-        # points, the same vision layers; docs/vision.md, "Hiding the image").
+        # points, the same vision layers; docs/vision.md, "Hiding the image: feature dropout").
         "camera_runs": {"algorithm": {"policy": {"feature_dropout": 0.3}}},
     },
 }
