@@ -20,7 +20,7 @@ MIN_OBS_STD = 1e-3  # the default floor of the normalisation's standard deviatio
 _STOP_CHECK_STEPS = 50  # how often a fit asks whether to stop
 _MIN_IMPROVEMENT = 1e-3  # a held-out score this much below the best counts as progress
 # The `closed` diagnostic's rows at most: evenly spaced rows of a larger fit. On all the
-# rows its two forward passes were ~13% of a door fit (py-spy).
+# rows its two forward passes were a tenth of a door fit (bench_fit --closed).
 _CLOSED_ROWS = 8192
 
 
