@@ -49,10 +49,10 @@ def observation_size(task: str) -> int:
     return task_definition(task, options, 1.0).spec.dO
 
 
-def steps_per_s(
-    task: str, hidden: tuple[int, ...], batch: int, time_input: bool, rows: int
-) -> tuple[float, list[np.ndarray]]:
-    """Adam steps per second of one fit, and the fitted weights."""
+def timed_fit(
+    task: str, hidden: tuple[int, ...], batch: int, time_input: bool, rows: int, steps: int
+) -> tuple[float, GlobalPolicy, float]:
+    """One fit of random data of a run's shapes -> its seconds, the policy, its `closed`."""
     rng = np.random.default_rng(0)
     dO = observation_size(task)
     policy = GlobalPolicy(dO, DU, hidden, 1.0, 0, T if time_input else None)
@@ -60,9 +60,18 @@ def steps_per_s(
     precision = np.broadcast_to(np.eye(DU), (rows, DU, DU))
     t = np.tile(np.arange(T), rows // T)
     start = time.perf_counter()
-    policy.fit(O, Y, precision, np.ones(rows), t=t, lr=1e-3, steps=STEPS, batch_size=batch, seed=0)
-    rate = STEPS / (time.perf_counter() - start)
-    return rate, [p.detach().numpy().copy() for p in policy.net.parameters()]
+    report = policy.fit(
+        O, Y, precision, np.ones(rows), t=t, lr=1e-3, steps=steps, batch_size=batch, seed=0
+    )
+    return time.perf_counter() - start, policy, report.closed
+
+
+def steps_per_s(
+    task: str, hidden: tuple[int, ...], batch: int, time_input: bool, rows: int
+) -> tuple[float, list[np.ndarray]]:
+    """Adam steps per second of one fit, and the fitted weights."""
+    seconds, policy, _ = timed_fit(task, hidden, batch, time_input, rows, STEPS)
+    return STEPS / seconds, [p.detach().numpy().copy() for p in policy.net.parameters()]
 
 
 def first_adam_s() -> float:
@@ -119,22 +128,6 @@ PRESET_FITS = {  # name: (preset, hidden, batch, time input, a full replay's row
 }
 
 
-def fit_s(task: str, hidden: tuple[int, ...], batch: int, time_input: bool, rows: int,
-          steps: int) -> tuple[float, float]:  # fmt: skip
-    """Seconds of one fit of random data of the shapes, and its `closed`."""
-    rng = np.random.default_rng(0)
-    dO = observation_size(task)
-    policy = GlobalPolicy(dO, DU, hidden, 1.0, 0, T if time_input else None)
-    O, Y = rng.normal(size=(rows, dO)), rng.normal(size=(rows, DU))
-    precision = np.broadcast_to(np.eye(DU), (rows, DU, DU))
-    t = np.tile(np.arange(T), rows // T)
-    start = time.perf_counter()
-    report = policy.fit(
-        O, Y, precision, np.ones(rows), t=t, lr=1e-3, steps=steps, batch_size=batch, seed=0
-    )
-    return time.perf_counter() - start, report.closed
-
-
 def closed_cost() -> None:
     torch.set_num_threads(2)
     sampled_rows = policy_module._CLOSED_ROWS
@@ -144,7 +137,7 @@ def closed_cost() -> None:
         for _ in range(ROUNDS + 2):
             for how, cap in (("every row", 10**9), ("sampled rows", sampled_rows)):
                 policy_module._CLOSED_ROWS = cap
-                seconds, closed[how] = fit_s(*case)
+                seconds, _, closed[how] = timed_fit(*case)
                 best[how] = min(best[how], seconds)
         policy_module._CLOSED_ROWS = sampled_rows
         print(
