@@ -1,7 +1,7 @@
 """Many workers: what the learner sustains, and its lease latency, with 2 to 128 workers.
 
 Run: python -m benchmarks.bench_many_workers [--workers 2,8,32,128] [--jobs-per-worker 6]
-     [--job-s 0.17] [--compare-meshed] [--out runs/many-workers]
+     [--job-s 0.17] [--compare-meshed] [--compare-shm] [--out runs/many-workers]
 
 Each worker is a real `Worker` with its own Zenoh session (16 to a host process), on
 loopback, serving one iteration of `workers x jobs-per-worker` jobs of 10 samples (at
@@ -15,8 +15,9 @@ Zenoh threads; not the fit) and of the worker host processes, with their shares 
 core; how long after the last accepted batch the last PI² step came; and each `jobs`
 request's round trip at the workers (p50, p99). The ideal rate is workers / job-s jobs
 a second. `--compare-meshed` measures each fleet again as Zenoh's defaults had it
-(`MESHED`). Goal (issue 31): >= 2,000 trajectories/s and lease p99 <= 10 ms with 128
-workers, the cost per job flat. Writes OUT/many_workers.json and .png.
+(`MESHED`), `--compare-shm` with Zenoh's shared-memory transport on (`SHARED_MEMORY`).
+Goal (issue 31): >= 2,000 trajectories/s and lease p99 <= 10 ms with 128 workers, the
+cost per job flat. Writes OUT/many_workers.json and .png.
 """
 
 from __future__ import annotations
@@ -121,6 +122,10 @@ MESHED = [
     "service.idle_polls_per_s=1e9",
 ]
 
+# Zenoh's default, off in pigps's sessions since: its 16 MB pool per session, locked in
+# memory, cost the 128 workers of one host 11-14 CPU ms a job against 2.6-3.2.
+SHARED_MEMORY = ["learner_zenoh.shared_memory=true", "worker_zenoh.shared_memory=true"]
+
 
 def measure(
     n: int, jobs: int, job_s: float, site: Path, extra: Sequence[str] = (), iterations: int = 1
@@ -224,7 +229,7 @@ def plot(rows: list[dict], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, (ax_rate, ax_cost) = plt.subplots(1, 2, figsize=(9, 3.5))
-    for variant, style in (("pigps", "o-"), ("meshed", "s:")):
+    for variant, style in (("pigps", "o-"), ("meshed", "s:"), ("shm", "^--")):
         mine = [r for r in rows if r["variant"] == variant]
         if not mine:
             continue
@@ -259,6 +264,11 @@ def main() -> None:
         action="store_true",
         help="Also measure each fleet as Zenoh's defaults had it (MESHED), in the same run.",
     )
+    parser.add_argument(
+        "--compare-shm",
+        action="store_true",
+        help="Also measure each fleet with Zenoh's shared memory on (SHARED_MEMORY).",
+    )
     args = parser.parse_args()
     import torch
 
@@ -268,6 +278,7 @@ def main() -> None:
     sys.path.insert(0, str(site))
     rows = []
     variants = [("pigps", [])] + ([("meshed", MESHED)] if args.compare_meshed else [])
+    variants += [("shm", SHARED_MEMORY)] if args.compare_shm else []
     for n in (int(x) for x in args.workers.split(",")):
         jobs = max(n * args.jobs_per_worker, args.least_jobs)
         for variant, extra in variants:

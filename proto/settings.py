@@ -43,6 +43,15 @@ class ZenohSettings(BaseModel):
             "or cut off from it, gets through. Zenoh's own default is 4000."
         ),
     )
+    shared_memory: bool = Field(
+        False,
+        description=(
+            "Zenoh's shared-memory transport (its default): messages over 3 KB between "
+            "sessions on one host go through a 16 MB pool each session locks in memory. "
+            "Off: 128 workers on one host cost 2.6-3.2 CPU ms a job against 11-14 "
+            "(docs/benchmarks.md)."
+        ),
+    )
     max_message_bytes: int = Field(
         256 * 1024 * 1024, ge=1024, description="Largest message a link accepts."
     )
@@ -70,6 +79,7 @@ class ZenohSettings(BaseModel):
             ("transport/link/tx/lease", json.dumps(self.lease_ms)),
             ("transport/link/tx/keep_alive", json.dumps(4)),
             ("transport/link/rx/max_message_size", json.dumps(self.max_message_bytes)),
+            ("transport/shared_memory/enabled", json.dumps(self.shared_memory)),
         ]
         if self.listen or self.config_file is None:
             # Even none: Zenoh's default has a peer listen on every interface.

@@ -54,3 +54,27 @@ def test_workers_reach_their_learner_and_not_each_other():
     finally:
         for session in [*workers, learner]:
             session.close()
+
+
+def test_shared_memory_is_off_unless_asked_for_and_large_messages_arrive_either_way():
+    # Zenoh's default locks a 16 MB pool per session: 128 workers on one host paid
+    # 11-14 CPU ms a job for it (benchmarks/bench_many_workers --compare-shm).
+    for shared in (False, True):
+        conf = zenoh_config(ZenohSettings(shared_memory=shared))
+        assert json.loads(conf.get_json("transport/shared_memory/enabled")) is shared
+        endpoint = free_endpoint()
+        server = open_session(ZenohSettings(listen=[endpoint], shared_memory=shared))
+        client = open_session(ZenohSettings(connect=[endpoint], shared_memory=shared))
+        payload = bytes(range(256)) * 4096  # 1 MB: above the 3 KB shared-memory threshold
+        queryable = server.declare_queryable(
+            "t/echo", lambda q: q.reply(q.key_expr, q.payload.to_bytes()[::-1])
+        )
+        try:
+            deadline, replies = time.monotonic() + 10, []
+            while not replies and time.monotonic() < deadline:
+                replies = [r.ok.payload.to_bytes() for r in client.get("t/echo", payload=payload)]
+            assert replies == [payload[::-1]]
+        finally:
+            queryable.undeclare()
+            client.close()
+            server.close()
