@@ -194,6 +194,7 @@ class Learner:
             max_array_bytes=int(config.service.max_message_mb * 1024 * 1024),
         )
         self._lock = threading.Lock()
+        self._judge_lock = threading.Lock()  # the physics judge may be a simulator
         self._inbox: queue.Queue[_Arrival] = queue.Queue()
         self.rejected: Counter[str] = Counter()
         self.rejections = RejectionLog(log)
@@ -532,35 +533,32 @@ class Learner:
             return Ack(run_id=self.config.run_id, job_id=msg.job_id, status=status, reason=reason)
 
         with self._lock:
-            board = self.board
-            if worker in self.quarantined:
-                return ack("rejected", "quarantined: an audit found this worker's batches wrong")
-            if board is None or msg.iteration < board.iteration:
-                return ack("duplicate", "stale: iteration already trained")
-            if msg.iteration > board.iteration:
-                return ack("rejected", "future_iteration")
+            refusal = self._refusal(msg, worker)
+            if refusal is not None:
+                return ack(*refusal)
+            job = self._jobs[audited_id(msg.job_id) or msg.job_id]
+        # Judged without the lock: leases and the PI² steps go on meanwhile (a gym
+        # task's judge replays the batch, as long as the rollout took).
+        with self._judge_lock:
+            arrays, why = self._judge(msg, job)
+        with self._lock:
+            refusal = self._refusal(msg, worker)  # the run may have moved on meanwhile
+            if refusal is not None:
+                return ack(*refusal)
             audited = audited_id(msg.job_id)
             jid = audited or msg.job_id
-            if jid in self._earlier_rounds:
-                return ack("duplicate", "stale: PI² round already done")
-            instance = board.instance_of(jid)
-            job = self._jobs.get(jid)
-            if instance is None or job is None or instance != msg.instance:
-                return ack("rejected", "unknown_job")
-            if msg.policy_version != job.policy_version:
+            if self._jobs[jid] is not job:  # laid out again while it was judged
                 return ack("rejected", "policy_version")
+            board = self.board
+            assert board is not None
+            instance = board.instance_of(jid)
+            assert instance is not None
             audit = self.audits.get(jid) if audited else None
-            if audited and audit is None:
-                return ack("duplicate", "stale: audit already settled")
-            if audit is not None and audit.holder != worker:
-                return ack("rejected", "not_holder: the audit is leased to another worker")
-            if not audited and not board.held_by(jid, worker):
-                return ack("rejected", "not_holder: the job was never leased to this worker")
-            arrays, why = self._judge(msg, job)
             if why:
                 if arrays is not None:  # it broke no rule of the wire, only of physics
                     self._refused_again(jid, worker, arrays, why)
                 return ack("rejected", why)
+            assert arrays is not None
             if audit is not None:  # the same job run again: it must be the same batch
                 self.audits.close(jid)
                 self.audits.run += 1
@@ -593,6 +591,35 @@ class Learner:
                 self._inbox.put(arrival)
         self.last_accept_at = self.clock()
         return ack("accepted")
+
+    def _refusal(self, msg: TrajectoryBatch, worker: str) -> tuple[str, str] | None:
+        """Why the run takes no batch for `msg`'s job from `worker` now, as an ack's
+        (status, reason); None if it may (call with the lock held)."""
+        board = self.board
+        if worker in self.quarantined:
+            return "rejected", "quarantined: an audit found this worker's batches wrong"
+        if board is None or msg.iteration < board.iteration:
+            return "duplicate", "stale: iteration already trained"
+        if msg.iteration > board.iteration:
+            return "rejected", "future_iteration"
+        audited = audited_id(msg.job_id)
+        jid = audited or msg.job_id
+        if jid in self._earlier_rounds:
+            return "duplicate", "stale: PI² round already done"
+        instance = board.instance_of(jid)
+        job = self._jobs.get(jid)
+        if instance is None or job is None or instance != msg.instance:
+            return "rejected", "unknown_job"
+        if msg.policy_version != job.policy_version:
+            return "rejected", "policy_version"
+        audit = self.audits.get(jid) if audited else None
+        if audited and audit is None:
+            return "duplicate", "stale: audit already settled"
+        if audit is not None and audit.holder != worker:
+            return "rejected", "not_holder: the audit is leased to another worker"
+        if not audited and not board.held_by(jid, worker):
+            return "rejected", "not_holder: the job was never leased to this worker"
+        return None
 
     def _judge(self, msg: TrajectoryBatch, job: RolloutJob) -> tuple[dict | None, str]:
         """The batch's arrays if they may be a rollout of `job`; else None and why."""

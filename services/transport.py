@@ -2,7 +2,8 @@
 
 Zenoh callbacks never block: they hand queries and liveliness events to our own
 queues, drained by our threads (a blocked callback would stall Zenoh's own threads and,
-with congestion control BLOCK, get a slow peer's link closed).
+with congestion control BLOCK, get a slow peer's link closed). Batches (`results`) have
+a queue and threads of their own: a lease never waits behind a burst of them.
 """
 
 from __future__ import annotations
@@ -32,9 +33,11 @@ class LearnerServer:
     """Serves a `Learner` over Zenoh until `close()`."""
 
     def __init__(self, learner: Learner, settings: ZenohSettings, threads: int = 2):
+        """`threads`: how many decode and judge batches; one more serves the rest."""
         self.learner = learner
         self.keys = Keys(learner.config.run_id)
-        self._queries: queue.Queue = queue.Queue()
+        self._queries: queue.Queue = queue.Queue()  # leases, hellos, policies, status
+        self._batches: queue.Queue = queue.Queue()
         self._events: queue.Queue = queue.Queue()
         self._stop = threading.Event()
         self.session = open_session(settings)
@@ -55,9 +58,14 @@ class LearnerServer:
             self.keys.workers, lambda sample: self._events.put(sample), history=True
         )
         self._threads = [
-            threading.Thread(target=self._serve, name=f"pigps-serve-{i}", daemon=True)
+            threading.Thread(
+                target=self._serve, args=(self._batches,), name=f"pigps-batches-{i}", daemon=True
+            )
             for i in range(threads)
         ] + [
+            threading.Thread(
+                target=self._serve, args=(self._queries,), name="pigps-serve", daemon=True
+            ),
             threading.Thread(target=self._membership, name="pigps-members", daemon=True),
             threading.Thread(target=self._publish_loop, name="pigps-publish", daemon=True),
         ]
@@ -67,15 +75,17 @@ class LearnerServer:
         log.info("learner serving %s on %s", self.keys.root, settings.listen or settings.connect)
 
     def _enqueue(self, endpoint: str) -> Callable[[zenoh.Query], None]:
+        into = self._batches if endpoint == "results" else self._queries
+
         def callback(query: zenoh.Query) -> None:
-            self._queries.put((endpoint, query))
+            into.put((endpoint, query))
 
         return callback
 
-    def _serve(self) -> None:
+    def _serve(self, queries: queue.Queue) -> None:
         while not self._stop.is_set():
             try:
-                endpoint, query = self._queries.get(timeout=0.1)
+                endpoint, query = queries.get(timeout=0.1)
             except queue.Empty:
                 continue
             payload = query.payload.to_bytes() if query.payload is not None else b""

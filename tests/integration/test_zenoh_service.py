@@ -272,3 +272,51 @@ def test_stale_sampling_runs_the_next_iteration_during_the_fit(tmp_path, endpoin
     assert stale[0] == 0  # initialisation samples the local controllers
     assert sum(stale) > 0
     assert all(s <= alg.instances_per_iteration for s in stale)
+
+
+def test_a_lease_is_answered_while_every_batch_thread_is_busy(tmp_path, endpoint):
+    # Batches have their own queue and threads: a burst of them (here two, held in the
+    # judge) never keeps a worker waiting for its next job.
+    from proto.messages import JobRequest, NoJob, RolloutJob
+    from proto.signing import Verifier
+    from tests.conftest import ask
+    from tests.services.test_learner import HeldJudge, rollout
+
+    learner = Learner(small_config(), tmp_path)
+    held = learner.physics = HeldJudge(learner.physics)
+    server = _serve(learner, endpoint)
+    client = open_session(ZenohSettings(connect=[endpoint]))
+    keys, run = Keys(learner.config.run_id), learner.config.run_id
+    uploads: list[threading.Thread] = []
+
+    def ask_over_zenoh(name: str, message, worker: str, timeout: float) -> list[bytes]:
+        key = keys.request_key(name, worker)
+        replies = client.get(key, payload=encode(message), timeout=timeout)
+        return [r.ok.payload.to_bytes() for r in replies if r.ok is not None]
+
+    try:
+        jobs = [ask(learner, "jobs", JobRequest(run_id=run), (RolloutJob,), w) for w in "ab"]
+        uploads += [
+            threading.Thread(target=ask_over_zenoh, args=("results", rollout(learner, j), w, 20))
+            for j, w in zip(jobs, "ab", strict=True)
+        ]
+        for t in uploads:
+            t.start()
+        deadline = time.monotonic() + 10
+        while server._batches.qsize() and time.monotonic() < deadline:
+            time.sleep(0.01)  # both batches taken by their threads
+        assert held.judging.wait(10)
+        started = time.monotonic()
+        replies: list[bytes] = []
+        while not replies and time.monotonic() - started < 5:
+            replies = ask_over_zenoh("jobs", JobRequest(run_id=run), "c", 1.0)
+        assert replies, "no lease answered while the batches were judged"
+        reply = Verifier(learner.public_key).open(replies[0], (NoJob,), run)
+        assert reply.reason == "wait"  # both jobs are out
+    finally:
+        held.release.set()
+        for t in uploads:
+            t.join(20)
+        client.close()
+        server.close()
+    assert learner._inbox.qsize() == 2

@@ -666,3 +666,46 @@ def test_tensorboard_events_hold_every_iteration_at_its_environment_steps(tmp_pa
     )
     train_local(small_config(), tmp_path.parent / "off")
     assert not (tmp_path.parent / "off" / "tensorboard").exists()
+
+
+class HeldJudge:
+    """The learner's physics judge, held at each batch until `release` is set."""
+
+    def __init__(self, physics):
+        self.physics, self.judging, self.release = physics, threading.Event(), threading.Event()
+
+    def implausible(self, *args):
+        self.judging.set()
+        assert self.release.wait(10), "never released"
+        return self.physics.implausible(*args)
+
+
+def _submit_in_thread(learner, batch, worker) -> tuple[threading.Thread, list]:
+    acks: list = []
+    thread = threading.Thread(target=lambda: acks.append(submit(learner, batch, worker)))
+    thread.start()
+    return thread, acks
+
+
+def test_leases_go_on_while_a_batch_is_judged(learner):
+    held = learner.physics = HeldJudge(learner.physics)
+    first = lease(learner, "w0")
+    thread, acks = _submit_in_thread(learner, rollout(learner, first), "w0")
+    assert held.judging.wait(10)
+    assert lease(learner, "w1").job_id != first.job_id  # not held behind the judge
+    held.release.set()
+    thread.join(10)
+    assert [a.status for a in acks] == ["accepted"] and learner._inbox.qsize() == 1
+
+
+def test_a_worker_quarantined_while_its_batch_is_judged_gets_it_refused(learner):
+    # An audit settled by the compute thread meanwhile: the judged batch must not count.
+    held = learner.physics = HeldJudge(learner.physics)
+    job = lease(learner, "liar")
+    thread, acks = _submit_in_thread(learner, rollout(learner, job), "liar")
+    assert held.judging.wait(10)
+    learner._quarantine("liar", "an audited job")
+    held.release.set()
+    thread.join(10)
+    assert acks[0].status == "rejected" and acks[0].reason.startswith("quarantined")
+    assert learner._inbox.qsize() == 0
