@@ -112,7 +112,7 @@ class _Accepted:
     update: InstanceUpdate
     O: np.ndarray  # [M, dO]
     targets: np.ndarray  # [M, dU]
-    precision: np.ndarray  # [M, dU, dU]
+    precision: np.ndarray  # [T, dU, dU]: each row's, by its time step
     weights: np.ndarray  # [M]
     covariance: np.ndarray  # [T, dU, dU]
     feedforward: np.ndarray | None = None  # [T, dU]: a global-mode step's k
@@ -135,14 +135,12 @@ def _replayed(
 ) -> _Accepted:
     """Training data of an earlier iteration, rebuilt from its checkpointed arrays."""
     T = covariance.shape[0]
-    n = O.shape[0] // T
-    precision = np.broadcast_to(np.linalg.inv(covariance)[None], (n, *covariance.shape))
     empty = np.zeros(T)
     return _Accepted(
         update=InstanceUpdate(-1, 0.0, 0.0, empty, empty, 0),
         O=O,
         targets=targets,
-        precision=precision.reshape(n * T, *covariance.shape[1:]),
+        precision=np.linalg.inv(covariance),
         weights=weights,
         covariance=covariance,
         frames=frames,
@@ -458,7 +456,6 @@ class MDGPS:
         sample_weights = np.ones((N, T)) if cfg.method == "pigps" else weights * N
         if cfg.method == "pigps" and cfg.policy.failed_weight != 1:
             sample_weights[~np.asarray(batch.success, dtype=bool)] = cfg.policy.failed_weight
-        precision = np.broadcast_to(np.linalg.inv(C)[None], (N, T, *C.shape[1:]))
         update = InstanceUpdate(
             instance=request.instance,
             mean_cost=float(batch.costs.sum(axis=1).mean()),
@@ -471,7 +468,7 @@ class MDGPS:
             update=update,
             O=batch.O.reshape(N * T, -1),
             targets=targets.reshape(N * T, -1),
-            precision=precision.reshape(N * T, *C.shape[1:]),
+            precision=np.linalg.inv(C),
             weights=sample_weights.reshape(N * T),
             covariance=C,
             frames=_rows(batch.frames),
@@ -628,7 +625,7 @@ class MDGPS:
         policy = self.policy
         O = np.concatenate([a.O for a in data])
         targets = np.concatenate([a.targets for a in data])
-        precision = np.concatenate([a.precision for a in data])
+        precision = _row_precisions(data, T)
         weights = np.concatenate([a.weights for a in data])
         frames = None
         if policy.vision is not None:
@@ -779,17 +776,28 @@ def _lqr_accepted(
         eta=np.full(T, step.eta),
         clamped_steps=int(step.kl > epsilon) * T,  # even the smallest step broke it
     )
-    precision = np.broadcast_to(np.linalg.inv(C)[None], (N, T, *C.shape[1:]))
     return _Accepted(
         update=update,
         O=batch.O.reshape(N * T, -1),
         targets=step.controller.mean_actions(batch.X).reshape(N * T, -1),
-        precision=precision.reshape(N * T, *C.shape[1:]),
+        precision=np.linalg.inv(C),
         weights=np.ones(N * T),
         covariance=C,
         frames=_rows(batch.frames),
         lqr_tuples=tuples(batch.X, batch.U) if keep_tuples else None,
     )
+
+
+def _row_precisions(data: list[_Accepted], T: int) -> np.ndarray:
+    """Each accepted batch's [T, dU, dU] precisions, one per row of its [M = n T] rows
+    (sample-major, as its O and targets) -> [sum M, dU, dU], copied once."""
+    counts = [len(a.O) // T for a in data]
+    out = np.empty((sum(counts), *data[0].precision.shape))
+    start = 0
+    for a, n in zip(data, counts, strict=True):
+        out[start : start + n] = a.precision
+        start += n
+    return out.reshape(-1, *out.shape[2:])
 
 
 def _rows(frames: np.ndarray | None) -> np.ndarray | None:

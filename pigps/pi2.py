@@ -173,13 +173,27 @@ def _bisect(
 ) -> np.ndarray:
     """log eta per column with KL <= epsilon, within the bracket [lo, hi] ([T] each)
     where KL(lo) > epsilon >= KL(hi): the high side of the final bracket."""
+    neg_d, log_n = -d, np.log(d.shape[0])
     for _ in range(steps):
         mid = 0.5 * (lo + hi)
-        _, kl_mid = _weights_and_kl(d, mid)
-        above = kl_mid > epsilon
+        above = _kl_unclipped(d, neg_d, mid, log_n) > epsilon
         lo = np.where(above, mid, lo)
         hi = np.where(above, hi, mid)
     return hi
+
+
+def _kl_unclipped(
+    d: np.ndarray, neg_d: np.ndarray, log_eta: np.ndarray, log_n: np.ndarray
+) -> np.ndarray:
+    """`_weights_and_kl`'s kl before its clip at 0, the same floats, in one buffer: the
+    bisection's inner loop, which only compares it with epsilon > 0. neg_d: -d."""
+    inv_eta = np.exp(-log_eta)
+    e = np.multiply(neg_d, inv_eta)
+    np.exp(e, out=e)
+    Z = e.sum(axis=0)
+    np.divide(e, Z, out=e)
+    np.multiply(e, d, out=e)
+    return log_n - inv_eta * np.sum(e, axis=0) - np.log(Z)
 
 
 def floor_covariance(C: np.ndarray, floor: float) -> np.ndarray:

@@ -737,3 +737,25 @@ def test_feature_dropout_hides_nothing_where_the_observation_has_no_feature_poin
     )
     assert arm_spec("bottle", observation="vision", camera_input="pose").image_columns == 0
     assert arm_spec("door").image_columns == 0
+
+
+def test_each_fit_row_gets_the_precision_of_its_time_step():
+    from pigps.mdgps import _replayed, _row_precisions
+
+    rng = np.random.default_rng(0)
+    T, dU = 4, 2
+    data = []
+    for n in (3, 1):
+        A = rng.normal(size=(T, dU, dU))
+        cov = A @ A.transpose(0, 2, 1) + np.eye(dU)
+        data.append(
+            _replayed(rng.normal(size=(n * T, 5)), np.zeros((n * T, dU)), np.ones(n * T), cov)
+        )
+    rows = _row_precisions(data, T)
+    assert rows.shape == (4 * T, dU, dU)
+    start = 0
+    for a in data:  # sample-major rows: sample i's step t is row i T + t
+        n = len(a.O) // T
+        expected = np.tile(np.linalg.inv(a.covariance), (n, 1, 1))
+        np.testing.assert_array_equal(rows[start : start + n * T], expected)
+        start += n * T

@@ -330,3 +330,17 @@ def test_a_non_finite_cost_is_named_by_its_sample_and_time_step():
     costs[2, 4] = np.nan
     with pytest.raises(ValueError, match="sample 2, time step 4"):
         pi2_step(np.zeros((4, 6, 2)), costs, 1.0, 1e-6)
+
+
+@given(
+    arrays(np.float64, (6, 5), elements=st.floats(0, 1e3)),
+    arrays(np.float64, (5,), elements=st.floats(-30, 30)),
+)
+@settings(max_examples=50, deadline=None)
+def test_the_bisections_kl_is_the_weights_kl_to_the_last_bit(S, log_eta):
+    from pigps.pi2 import _kl_unclipped, _weights_and_kl
+
+    d = S - S.min(axis=0, keepdims=True)
+    _, kl = _weights_and_kl(d, log_eta)
+    fast = _kl_unclipped(d, -d, log_eta, np.log(d.shape[0]))
+    np.testing.assert_array_equal(np.maximum(fast, 0.0), kl)
