@@ -311,7 +311,9 @@ class Learner:
         """The round's jobs for the workers live now: split, encoded, on a fresh board.
         Called with the lock held."""
         self._plan = plan
+        self._plan_samples = max(r.n_samples for r in plan)
         self._split_tried: list[int | None] | None = None  # `_resplit`'s last attempt
+        self._split_for = len(self._live())  # the live workers `_resplit` last saw
         per_job = self._round_split(plan)
         if per_job != self._split_as:  # said when it changes, not every round
             self._split_as = per_job
@@ -347,6 +349,10 @@ class Learner:
         split they change and whose jobs none has leased yet: a round opens before the
         workers ask (the first iteration's before any has joined, and the first to join
         takes a job before the second has). Called with the lock held."""
+        live = len(self._live())
+        if live == self._split_for:  # asked on every job request: O(1) unless it changed
+            return
+        self._split_for = live
         wanted = self._round_split(self._plan)
         if wanted in (self._split_as, self._split_tried):  # asked on every job request
             return
@@ -411,7 +417,7 @@ class Learner:
         """How many samples a job of each of this round's instances has at most
         (`services.jobs.round_split`, with the workers live now). Called with the lock
         held."""
-        n = max(r.n_samples for r in plan)
+        n = self._plan_samples if plan is self._plan else max(r.n_samples for r in plan)
         setting, may_split = self.config.service.samples_per_job, self.config.may_split_jobs()
         return round_split(setting, len(self._live()), len(plan), n, may_split)
 
