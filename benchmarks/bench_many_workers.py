@@ -1,15 +1,17 @@
 """Many workers: what the learner sustains, and its lease latency, with 2 to 128 workers.
 
 Run: python -m benchmarks.bench_many_workers [--workers 2,8,32,128] [--jobs-per-worker 6]
-     [--job-s 0.17] [--compare-meshed] [--compare-shm] [--out runs/many-workers]
+     [--job-s 0.17] [--job-jitter 0] [--repeats 1] [--compare-meshed] [--compare-shm]
+     [--out runs/many-workers]
 
 Each worker is a real `Worker` with its own Zenoh session (16 to a host process), on
 loopback, serving one iteration of `workers x jobs-per-worker` jobs of 10 samples (at
 least `least-jobs`). The simulator is `benchmarks/sleeper_task.py`, installed as a task
 plugin: the door's dimensions (a 10-sample batch is 0.6 MB on the wire), a rollout that
-sleeps the door's per-job time, so the 2 cores are not spent simulating. Measured from
-the first lease until the last batch is PI²-stepped (not only accepted: a learner that
-accepts faster than it steps falls behind): jobs/s and trajectories/s; the CPU time per
+sleeps the door's per-job time (all alike, or spread by `--job-jitter`), so the 2 cores
+are not spent simulating. Measured from the first lease until the last batch is
+PI²-stepped (not only accepted: a learner that accepts faster than it steps falls
+behind): jobs/s and trajectories/s; the CPU time per
 job over that phase of the learner process (decoding, checks, PI² steps, leases, its
 Zenoh threads; not the fit) and of the worker host processes, with their shares of one
 core; how long after the last accepted batch the last PI² step came; and each `jobs`
@@ -17,7 +19,8 @@ request's round trip at the workers (p50, p99). The ideal rate is workers / job-
 a second. `--compare-meshed` measures each fleet again as Zenoh's defaults had it
 (`MESHED`), `--compare-shm` with Zenoh's shared-memory transport on (`SHARED_MEMORY`).
 Goal (issue 31): >= 2,000 trajectories/s and lease p99 <= 10 ms with 128 workers, the
-cost per job flat. Writes OUT/many_workers.json and .png.
+cost per job flat. `--repeats R` measures each fleet R times in turn (the plot shows the
+medians). Writes OUT/many_workers.json and .png.
 """
 
 from __future__ import annotations
@@ -34,6 +37,7 @@ import tempfile
 import threading
 import time
 from collections.abc import Sequence
+from itertools import product
 from pathlib import Path
 
 import numpy as np
@@ -128,7 +132,13 @@ SHARED_MEMORY = ["learner_zenoh.shared_memory=true", "worker_zenoh.shared_memory
 
 
 def measure(
-    n: int, jobs: int, job_s: float, site: Path, extra: Sequence[str] = (), iterations: int = 1
+    n: int,
+    jobs: int,
+    job_s: float,
+    site: Path,
+    extra: Sequence[str] = (),
+    iterations: int = 1,
+    job_jitter: float = 0.0,
 ) -> dict:
     """`iterations` > 1: the rates are the whole run's (and its fits'); "iteration_wall_s"
     lists each iteration's wall-clock, from its policy's publication to its fit's end."""
@@ -144,6 +154,7 @@ def measure(
             "task=sleeper",
             f"run_id=many{n}",
             f"task_options.job_s={job_s}",
+            f"task_options.job_jitter={job_jitter}",
             f"algorithm.iterations={iterations}",
             "algorithm.init_iterations=0",
             "algorithm.after_init=global",
@@ -209,6 +220,7 @@ def measure(
         "jobs_per_s": jobs / wall,
         "trajectories_per_s": 10 * jobs / wall,
         "job_s": job_s,
+        "job_jitter": job_jitter,
         "ideal_jobs_per_s": n / job_s,
         "step_lag_s": lag,
         "learner_cpu_ms_per_job": 1000 * cpu / jobs,
@@ -233,10 +245,14 @@ def plot(rows: list[dict], path: Path) -> None:
         mine = [r for r in rows if r["variant"] == variant]
         if not mine:
             continue
-        n = [r["workers"] for r in mine]
-        ax_rate.plot(n, [r["trajectories_per_s"] for r in mine], style, label=variant)
+        n = sorted({r["workers"] for r in mine})
+
+        def median(key: str, mine=mine, n=n) -> list[float]:  # over a fleet's repeats
+            return [float(np.median([r[key] for r in mine if r["workers"] == k])) for k in n]
+
+        ax_rate.plot(n, median("trajectories_per_s"), style, label=variant)
         for who, colour in (("learner", "C0"), ("workers", "C1")):
-            cost = [r[f"{who}_cpu_ms_per_job"] for r in mine]
+            cost = median(f"{who}_cpu_ms_per_job")
             ax_cost.plot(n, cost, style, color=colour, label=f"{who}, {variant}")
     n = sorted({r["workers"] for r in rows})
     ax_rate.plot(n, [10 * k / rows[0]["job_s"] for k in n], "k--", label="workers / job time")
@@ -258,11 +274,20 @@ def main() -> None:
     parser.add_argument("--jobs-per-worker", type=int, default=6)
     parser.add_argument("--least-jobs", type=int, default=60, help="At least this many a run.")
     parser.add_argument("--job-s", type=float, default=0.17)
+    parser.add_argument(
+        "--job-jitter",
+        type=float,
+        default=0.0,
+        help="Each job sleeps job-s times 1 +- up to this (uniform); 0: all alike.",
+    )
     parser.add_argument("--out", type=Path, default=Path("runs/many-workers"))
     parser.add_argument(
         "--compare-meshed",
         action="store_true",
         help="Also measure each fleet as Zenoh's defaults had it (MESHED), in the same run.",
+    )
+    parser.add_argument(
+        "--repeats", type=int, default=1, help="Measure each fleet this many times, in turn."
     )
     parser.add_argument(
         "--compare-shm",
@@ -281,8 +306,9 @@ def main() -> None:
     variants += [("shm", SHARED_MEMORY)] if args.compare_shm else []
     for n in (int(x) for x in args.workers.split(",")):
         jobs = max(n * args.jobs_per_worker, args.least_jobs)
-        for variant, extra in variants:
-            rows.append({"variant": variant, **measure(n, jobs, args.job_s, site, extra)})
+        for repeat, (variant, extra) in product(range(args.repeats), variants):
+            r = measure(n, jobs, args.job_s, site, extra, job_jitter=args.job_jitter)
+            rows.append({"variant": variant, "repeat": repeat, **r})
             r = rows[-1]
             print(
                 f"{variant:>6} {n:4d} workers: {r['trajectories_per_s']:5.0f} trajectories/s "

@@ -22,17 +22,22 @@ SPEC = TaskSpec(name="sleeper", T=100, dX=34, dU=8, dO=37, instances=SPACE)
 
 class SleeperOptions(TaskOptionsModel):
     job_s: float = Field(0.17, ge=0, description="Seconds a job of 10 samples sleeps.")
+    job_jitter: float = Field(
+        0.0, ge=0, le=1, description="Each job sleeps job_s times 1 +- up to this, uniformly."
+    )
 
 
 class Sleeper:
     spec = SPEC
 
-    def __init__(self, job_s: float):
-        self.job_s = job_s
+    def __init__(self, job_s: float, job_jitter: float = 0.0):
+        self.job_s, self.job_jitter = job_s, job_jitter
+        self._timing = np.random.default_rng()  # the pauses only: no result depends on it
 
     def rollout(self, params, actor, noise):
         n = noise.shape[0]
-        time.sleep(self.job_s * n / 10)
+        stretch = 1.0 + self.job_jitter * self._timing.uniform(-1.0, 1.0)
+        time.sleep(self.job_s * n / 10 * stretch)
         X, O = np.zeros((n, SPEC.T, SPEC.dX)), np.zeros((n, SPEC.T, SPEC.dO))
         costs = np.square(noise).sum(axis=2)  # something for PI² to weigh
         return SampleBatch(X=X, U=noise.copy(), O=O, costs=costs, success=np.zeros(n, bool))
@@ -51,5 +56,5 @@ TASK = TaskPlugin(
     summary="Benchmark task: the door's shapes, rollouts that sleep (benchmarks/).",
     options=SleeperOptions,
     define=define,
-    simulator=lambda options: Sleeper(options.job_s),
+    simulator=lambda options: Sleeper(options.job_s, options.job_jitter),
 )
