@@ -20,7 +20,8 @@ a second. `--compare-meshed` measures each fleet again as Zenoh's defaults had i
 (`MESHED`), `--compare-shm` with Zenoh's shared-memory transport on (`SHARED_MEMORY`).
 Goal (issue 31): >= 2,000 trajectories/s and lease p99 <= 10 ms with 128 workers, the
 cost per job flat. `--repeats R` measures each fleet R times in turn (the plot shows the
-medians). Writes OUT/many_workers.json and .png.
+medians). Each measurement's learner runs in a process of its own. Writes
+OUT/many_workers.json and .png.
 """
 
 from __future__ import annotations
@@ -234,6 +235,33 @@ def measure(
     }
 
 
+def measure_apart(n: int, jobs: int, job_s: float, site: Path, extra: Sequence[str], jitter: float):
+    """`measure` in a learner process of its own: a fleet measured after others in one
+    process paid for what they left (sessions' threads and memory; 128 workers ran at
+    910-1,034 trajectories/s after the smaller fleets, 2,529-2,700 alone)."""
+    spec = {"n": n, "jobs": jobs, "job_s": job_s, "site": str(site), "extra": list(extra)}
+    command = [sys.executable, "-m", "benchmarks.bench_many_workers", "--measure"]
+    run = subprocess.run(
+        [*command, json.dumps({**spec, "job_jitter": jitter})],
+        stdout=subprocess.PIPE,
+        text=True,
+        check=True,
+        cwd=HERE.parent,
+    )
+    return json.loads(run.stdout.splitlines()[-1])
+
+
+def measure_here(spec: dict) -> None:
+    """The `--measure` process: one `measure` of `spec`, printed as JSON."""
+    import torch
+
+    torch.set_num_threads(1)  # as `pigps learner` runs (service.fit_threads)
+    sys.path.insert(0, spec["site"])
+    site = Path(spec.pop("site"))
+    n, jobs, job_s = spec.pop("n"), spec.pop("jobs"), spec.pop("job_s")
+    print(json.dumps(measure(n, jobs, job_s, site, **spec)), flush=True)
+
+
 def plot(rows: list[dict], path: Path) -> None:
     import matplotlib
 
@@ -269,6 +297,9 @@ def main() -> None:
     if sys.argv[1:2] == ["--host"]:
         host(sys.argv[2], sys.argv[3], sys.argv[4:])
         return
+    if sys.argv[1:2] == ["--measure"]:
+        measure_here(json.loads(sys.argv[2]))
+        return
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--workers", default="2,8,32,128")
     parser.add_argument("--jobs-per-worker", type=int, default=6)
@@ -295,19 +326,15 @@ def main() -> None:
         help="Also measure each fleet with Zenoh's shared memory on (SHARED_MEMORY).",
     )
     args = parser.parse_args()
-    import torch
-
-    torch.set_num_threads(1)  # as `pigps learner` runs (service.fit_threads)
     args.out.mkdir(parents=True, exist_ok=True)
     site = install_sleeper(Path(tempfile.mkdtemp()))
-    sys.path.insert(0, str(site))
     rows = []
     variants = [("pigps", [])] + ([("meshed", MESHED)] if args.compare_meshed else [])
     variants += [("shm", SHARED_MEMORY)] if args.compare_shm else []
     for n in (int(x) for x in args.workers.split(",")):
         jobs = max(n * args.jobs_per_worker, args.least_jobs)
         for repeat, (variant, extra) in product(range(args.repeats), variants):
-            r = measure(n, jobs, args.job_s, site, extra, job_jitter=args.job_jitter)
+            r = measure_apart(n, jobs, args.job_s, site, extra, args.job_jitter)
             rows.append({"variant": variant, "repeat": repeat, **r})
             r = rows[-1]
             print(
