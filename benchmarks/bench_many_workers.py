@@ -251,6 +251,22 @@ def measure_apart(n: int, jobs: int, job_s: float, site: Path, extra: Sequence[s
     return json.loads(run.stdout.splitlines()[-1])
 
 
+def host_speed_ms() -> float:
+    """This host's speed just now: CPU ms of one PI² dual of a 10-sample door batch
+    (`pigps.pi2.solve_temperatures`, [10, 100]), the best of 5 x 100. The host's speed
+    varied 2x between runs minutes apart; rows are comparable through it."""
+    from pigps.pi2 import cost_to_go, solve_temperatures
+
+    S = cost_to_go(np.random.default_rng(0).random((10, 100)))
+    best = float("inf")
+    for _ in range(5):
+        start = time.process_time()
+        for _ in range(100):
+            solve_temperatures(S, 1.0)
+        best = min(best, (time.process_time() - start) * 10)
+    return best
+
+
 def measure_here(spec: dict) -> None:
     """The `--measure` process: one `measure` of `spec`, printed as JSON."""
     import torch
@@ -259,7 +275,8 @@ def measure_here(spec: dict) -> None:
     sys.path.insert(0, spec["site"])
     site = Path(spec.pop("site"))
     n, jobs, job_s = spec.pop("n"), spec.pop("jobs"), spec.pop("job_s")
-    print(json.dumps(measure(n, jobs, job_s, site, **spec)), flush=True)
+    speed = host_speed_ms()
+    print(json.dumps({**measure(n, jobs, job_s, site, **spec), "host_dual_ms": speed}))
 
 
 def plot(rows: list[dict], path: Path) -> None:
@@ -344,7 +361,8 @@ def main() -> None:
                 f"core), workers {r['workers_cpu_ms_per_job']:.1f} "
                 f"({100 * r['workers_core_share']:.0f}%); lease p50 {r['lease_p50_ms']:.1f} ms "
                 f"p99 {r['lease_p99_ms']:.1f} ms; last PI² step {r['step_lag_s']:.2f} s after "
-                f"the last accept; hosts whose workers never heard 'done': {r['hosts_hung']}",
+                f"the last accept; hosts whose workers never heard 'done': {r['hosts_hung']}; "
+                f"host: a PI² dual {r['host_dual_ms']:.3f} ms",
                 flush=True,
             )
     (args.out / "many_workers.json").write_text(json.dumps(rows, indent=1))
