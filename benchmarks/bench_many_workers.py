@@ -128,7 +128,7 @@ MESHED = [
 ]
 
 # Zenoh's default, off in pigps's sessions since: its 16 MB pool per session, locked in
-# memory, cost the 128 workers of one host 11-14 CPU ms a job against 2.6-3.2.
+# memory, cost the 128 workers of one host 10-17 CPU ms a job against 4-7.
 SHARED_MEMORY = ["learner_zenoh.shared_memory=true", "worker_zenoh.shared_memory=true"]
 
 

@@ -48,7 +48,7 @@ class ZenohSettings(BaseModel):
         description=(
             "Zenoh's shared-memory transport (its default): messages over 3 KB between "
             "sessions on one host go through a 16 MB pool each session locks in memory. "
-            "Off: 128 workers on one host cost 2.6-3.2 CPU ms a job against 11-14 "
+            "Off: 128 workers on one host cost 4-7 CPU ms a job against 10-17 "
             "(docs/benchmarks.md)."
         ),
     )

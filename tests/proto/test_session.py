@@ -58,7 +58,7 @@ def test_workers_reach_their_learner_and_not_each_other():
 
 def test_shared_memory_is_off_unless_asked_for_and_large_messages_arrive_either_way():
     # Zenoh's default locks a 16 MB pool per session: 128 workers on one host paid
-    # 11-14 CPU ms a job for it (benchmarks/bench_many_workers --compare-shm).
+    # 10-17 CPU ms a job for it, against 4-7 (benchmarks/bench_many_workers --compare-shm).
     for shared in (False, True):
         conf = zenoh_config(ZenohSettings(shared_memory=shared))
         assert json.loads(conf.get_json("transport/shared_memory/enabled")) is shared
