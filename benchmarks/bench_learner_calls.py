@@ -108,9 +108,10 @@ def measure_here(checkout: str, site: str) -> None:
 
 def measure_in(checkout: Path, site: Path) -> dict:
     command = [sys.executable, str(Path(__file__).resolve()), "--child", str(checkout), str(site)]
-    run = subprocess.run(
-        command, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, check=True
-    )
+    run = subprocess.run(command, capture_output=True, text=True)
+    if run.returncode != 0:
+        tail = "\n".join(run.stderr.strip().splitlines()[-5:])
+        sys.exit(f"measuring {checkout} failed:\n{tail}")
     return json.loads(run.stdout.splitlines()[-1])
 
 
@@ -122,6 +123,10 @@ def main() -> None:
     parser.add_argument("--against", type=Path, help="Another checkout, measured in turn.")
     parser.add_argument("--rounds", type=int, default=2)
     args = parser.parse_args()
+    if args.against is not None and not (args.against / "pigps" / "mdgps.py").is_file():
+        parser.error(f"--against {args.against}: not a pigps checkout (no pigps/mdgps.py)")
+    if args.rounds < 1:
+        parser.error("--rounds must be at least 1")
     from benchmarks.bench_many_workers import install_sleeper
 
     site = install_sleeper(Path(tempfile.mkdtemp()))

@@ -236,9 +236,8 @@ def measure(
 
 
 def measure_apart(n: int, jobs: int, job_s: float, site: Path, extra: Sequence[str], jitter: float):
-    """`measure` in a learner process of its own: a fleet measured after others in one
-    process paid for what they left (sessions' threads and memory; 128 workers ran at
-    910-1,034 trajectories/s after the smaller fleets, 2,529-2,700 alone)."""
+    """`measure` in a learner process of its own, so that no measurement inherits an
+    earlier one's sessions, threads or memory."""
     spec = {"n": n, "jobs": jobs, "job_s": job_s, "site": str(site), "extra": list(extra)}
     command = [sys.executable, "-m", "benchmarks.bench_many_workers", "--measure"]
     run = subprocess.run(

@@ -314,7 +314,7 @@ class Learner:
         self._plan_samples = max(r.n_samples for r in plan)
         self._split_tried: list[int | None] | None = None  # `_resplit`'s last attempt
         self._split_for = len(self._live())  # the live workers `_resplit` last saw
-        per_job = self._round_split(plan)
+        per_job = self._round_split()
         if per_job != self._split_as:  # said when it changes, not every round
             self._split_as = per_job
             log.info(
@@ -353,8 +353,8 @@ class Learner:
         if live == self._split_for:  # asked on every job request: O(1) unless it changed
             return
         self._split_for = live
-        wanted = self._round_split(self._plan)
-        if wanted in (self._split_as, self._split_tried):  # asked on every job request
+        wanted = self._round_split()
+        if wanted in (self._split_as, self._split_tried):
             return
         self._split_tried = wanted
         board, split = self.board, list(self._split_as)
@@ -413,13 +413,13 @@ class Learner:
                 elif board.is_done(jid):
                     self._stale_jobs.discard(jid)
 
-    def _round_split(self, plan: list[RolloutRequest]) -> list[int | None]:
-        """How many samples a job of each of this round's instances has at most
-        (`services.jobs.round_split`, with the workers live now). Called with the lock
-        held."""
-        n = self._plan_samples if plan is self._plan else max(r.n_samples for r in plan)
+    def _round_split(self) -> list[int | None]:
+        """How many samples a job of each of this round's instances (`_plan`) has at
+        most (`services.jobs.round_split`, with the workers live now). Called with the
+        lock held."""
         setting, may_split = self.config.service.samples_per_job, self.config.may_split_jobs()
-        return round_split(setting, len(self._live()), len(plan), n, may_split)
+        live, n = len(self._live()), self._plan_samples
+        return round_split(setting, live, len(self._plan), n, may_split)
 
     def _job_id(self, r: RolloutRequest) -> str:
         """A piece of an instance's samples (`split_request`) is named by its first."""
