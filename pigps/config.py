@@ -108,6 +108,16 @@ class LQRConfig(_Strict):
         description="The instance's batches (this and earlier ones) its dynamics prior is fit to.",
     )
     components: int = Field(4, ge=1, description="Gaussians of the dynamics prior's mixture.")
+    prior: Literal["instance", "shared"] = Field(
+        "instance",
+        description=(
+            "What a fixed instance's dynamics prior is fitted to. instance: its own last "
+            "prior_batches batches. shared: every instance's tuples of the last "
+            "prior_batches iterations, one mixture an iteration (the prior the GPS work "
+            "fits over all its conditions); an instance's own history until the first "
+            "iteration ends. Global-sampling steps always use the shared one."
+        ),
+    )
     adapt_bound: bool = Field(
         False,
         description=(

@@ -348,16 +348,19 @@ def model_based_step(
     seed: int,
     bisection_steps: int = 20,
     bound: StepBound | None = None,
+    prior: GaussianMixture | None = None,
 ) -> tuple[LQRStep, list[np.ndarray], StepBound | None]:
     """One local step of the earlier GPS: fit the models (`fit_models`) to the samples
     `batch` of `controller` with costs [N, T], then a KL-constrained LQR step of at most
     `epsilon` from `controller` -> (the step, the instance's new history, its new bound).
     Unlike a PI² step it changes the feedback gains K as well. With `bound` (the
     instance's `StepBound`) the step's bound is epsilon x its adapted multiplier;
-    without, it is epsilon and the bound returned is None.
+    without, it is epsilon and the bound returned is None. With `prior` (`shared_prior`)
+    the dynamics are fitted under it instead of under a mixture of `history`, which is
+    still extended.
     """
     dyn, cost, history = fit_models(
-        batch, costs, history, prior_batches, components, seed, cost_window
+        batch, costs, history, prior_batches, components, seed, cost_window, prior
     )
     if bound is None:
         step = kl_constrained_step(dyn, cost, controller, epsilon, steps=bisection_steps)

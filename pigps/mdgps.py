@@ -494,6 +494,7 @@ class MDGPS:
             cfg.lqr.components,
             seed=derive_seed(cfg.seed, _LQR_STREAM, self.iteration, i),
             bound=self._lqr_bound[i] if cfg.lqr.adapt_bound else None,
+            prior=self._iteration_prior() if cfg.lqr.prior == "shared" else None,
         )
         if bound is not None:
             self._lqr_bound[i] = bound
@@ -515,17 +516,11 @@ class MDGPS:
         sampled = linearise_policy(
             batch.X, policy.batch_mean_actions(batch.O), np.array(self._sampling_cov(request, T))
         )
-        if self._shared_prior is None or self._shared_prior[0] != self.iteration:
-            seed = derive_seed(cfg.seed, _LQR_STREAM, self.iteration)
-            self._shared_prior = (
-                self.iteration,
-                shared_prior(self._lqr_shared, cfg.lqr.components, seed),
-            )
         step = step_under_prior(
             sampled,
             batch,
             costs,
-            self._shared_prior[1],
+            self._iteration_prior(),
             cfg.lqr.epsilon,
             cfg.lqr.cost_window,
             cfg.lqr.components,
@@ -533,13 +528,26 @@ class MDGPS:
         )
         return _lqr_accepted(i, batch, step, cfg.lqr.epsilon, keep_tuples=True)
 
+    def _iteration_prior(self) -> GaussianMixture | None:
+        """The dynamics prior fitted to every instance's tuples of the last
+        `lqr.prior_batches` iterations, once an iteration; None in the first."""
+        if self._shared_prior is None or self._shared_prior[0] != self.iteration:
+            cfg = self.config
+            seed = derive_seed(cfg.seed, _LQR_STREAM, self.iteration)
+            self._shared_prior = (
+                self.iteration,
+                shared_prior(self._lqr_shared, cfg.lqr.components, seed),
+            )
+        return self._shared_prior[1]
+
     @property
     def _keeps_shared_history(self) -> bool:
-        """local_step lqr with some iteration sampling the global policy: the steps of
-        its instances need the earlier iterations' tuples."""
+        """local_step lqr with a shared prior, or with some iteration sampling the global
+        policy: the steps need the earlier iterations' tuples of every instance."""
         cfg = self.config
-        return cfg.local_step == "lqr" and any(
-            self._mode(self.phase(it)) == "global" for it in range(cfg.iterations)
+        return cfg.local_step == "lqr" and (
+            cfg.lqr.prior == "shared"
+            or any(self._mode(self.phase(it)) == "global" for it in range(cfg.iterations))
         )
 
     def _residual(self, k: np.ndarray, C: np.ndarray) -> LinearGaussianController:

@@ -615,6 +615,40 @@ def test_lqr_histories_survive_a_checkpoint(adapt):
     np.testing.assert_array_equal(a.local[0].K, b.local[0].K)
 
 
+def _iterate(algo: MDGPS):
+    for r in algo.plan():
+        algo.submit(r.instance, execute(SIM, r, algo.policy))
+    return algo.finish_iteration()
+
+
+def test_a_shared_lqr_prior_pools_every_instance_and_its_steps_learn():
+    from pigps.dynamics import GaussianMixture
+
+    shared = _lqr_algo(iterations=4, lqr={"epsilon": 0.5, "prior": "shared"})
+    plain = _lqr_algo(iterations=4, lqr={"epsilon": 0.5})
+    # The first iteration has no shared prior yet: each instance's own, as with instance.
+    first, plain_first = _iterate(shared), _iterate(plain)
+    assert first.mean_kl == plain_first.mean_kl and first.mean_cost == plain_first.mean_cost
+    per_sample = SIM.spec.T - 1
+    assert [len(z) for z in shared._lqr_shared] == [2 * 10 * per_sample]
+    seen: list[GaussianMixture | None] = []
+    prior = shared._iteration_prior
+
+    def recorded() -> GaussianMixture | None:
+        seen.append(prior())
+        return seen[-1]
+
+    shared._iteration_prior = recorded  # type: ignore[method-assign]
+    reports = [first] + [_iterate(shared) for _ in range(3)]
+    # One mixture an iteration, fitted to every instance's tuples, used by each step.
+    assert len(seen) == 2 * 3 and all(isinstance(g, GaussianMixture) for g in seen)
+    assert seen[0] is seen[1] and seen[1] is not seen[2]
+    assert all(r.mean_kl <= 0.5 + 1e-6 for r in reports)
+    assert reports[-1].mean_cost < 0.5 * reports[0].mean_cost
+    plain_reports = [_iterate(plain) for _ in range(3)]
+    assert [r.mean_kl for r in plain_reports] != [r.mean_kl for r in reports[1:]]
+
+
 def _lqr_global_algo(**overrides) -> MDGPS:
     return _algo(local_step="lqr", after_init="global", iterations=4, **overrides)
 
