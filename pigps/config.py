@@ -108,6 +108,15 @@ class LQRConfig(_Strict):
         description="The instance's batches (this and earlier ones) its dynamics prior is fit to.",
     )
     components: int = Field(4, ge=1, description="Gaussians of the dynamics prior's mixture.")
+    cost_state: Literal["current", "next"] = Field(
+        "current",
+        description=(
+            "Which state the task's cost of step t is of. current: x_t (the cost model is "
+            "fitted in [x_t, u_t]). next: x_{t+1}, the state the step leads to, as "
+            "Gymnasium's MuJoCo rewards are: fitted in [x_{t+1}, u_t] and carried back "
+            "through the fitted dynamics, which couples state and action in its curvature."
+        ),
+    )
     prior: Literal["instance", "shared"] = Field(
         "instance",
         description=(

@@ -72,6 +72,57 @@ def fit_quadratic_cost(
     return QuadraticCost(Cm, cv, c0)
 
 
+def fold_next_state_cost(
+    next_cost: QuadraticCost, last: QuadraticCost, dyn: LinearDynamics
+) -> QuadraticCost:
+    """A cost model in z_t = [x_t; u_t] from one in w_t = [x_{t+1}; u_t] (a task whose cost
+    of step t is of the state the step leads to), through the fitted dynamics
+    x_{t+1} = F_t z_t + f_t + noise: w = A z + b, A = [F_t; 0 I], b = [f_t; 0], so
+    E[l] = 0.5 z^T A^T H A z + (A^T (H b + g))^T z + 0.5 b^T H b + g^T b + c + 0.5 tr(H_xx cov_t).
+    next_cost: [T-1] steps in w; last: the last step's model in z (no x_T was recorded)
+    -> [T] steps in z. Through F the curvature couples state and action, which a diagonal
+    fit in z cannot.
+    """
+    T1, dXU, _ = next_cost.Cm.shape
+    dX = dyn.F.shape[1]
+    Cm = np.empty((T1 + 1, dXU, dXU))
+    cv = np.empty((T1 + 1, dXU))
+    c0 = np.empty(T1 + 1)
+    for t in range(T1):
+        A = np.zeros((dXU, dXU))
+        A[:dX] = dyn.F[t]
+        A[dX:, dX:] = np.eye(dXU - dX)
+        b = np.concatenate([dyn.f[t], np.zeros(dXU - dX)])
+        H, g = next_cost.Cm[t], next_cost.cv[t]
+        Cm[t] = A.T @ H @ A
+        cv[t] = A.T @ (H @ b + g)
+        noise = 0.5 * np.trace(H[:dX, :dX] @ dyn.cov[t])
+        c0[t] = 0.5 * b @ H @ b + g @ b + next_cost.c0[t] + noise
+    Cm[T1], cv[T1], c0[T1] = last.Cm[-1], last.cv[-1], last.c0[-1]
+    return QuadraticCost(0.5 * (Cm + Cm.transpose(0, 2, 1)), cv, c0)
+
+
+def fit_cost(
+    X: np.ndarray,
+    U: np.ndarray,
+    costs: np.ndarray,
+    dyn: LinearDynamics,
+    window: int = 0,
+    cost_state: str = "current",
+    ridge: float = 1e-2,
+) -> QuadraticCost:
+    """The quadratic cost model of costs [N, T] in z_t = [x_t; u_t]. cost_state "current":
+    fitted in z_t (`fit_quadratic_cost`); "next": the cost of step t is of x_{t+1} and
+    u_t, fitted there and carried back through `dyn` (`fold_next_state_cost`)."""
+    current = fit_quadratic_cost(X, U, costs, window=window, ridge=ridge)
+    if cost_state == "current":
+        return current
+    if cost_state != "next":
+        raise ValueError(f"cost_state must be 'current' or 'next', not {cost_state!r}")
+    ahead = fit_quadratic_cost(X[:, 1:], U[:, :-1], costs[:, :-1], window=window, ridge=ridge)
+    return fold_next_state_cost(ahead, current, dyn)
+
+
 def forward(dyn: LinearDynamics, ctrl: LinearGaussianController) -> tuple[np.ndarray, np.ndarray]:
     """The trajectory distribution: mu [T, dXU], sigma [T, dXU, dXU]."""
     T, dU, dX = ctrl.K.shape
@@ -229,17 +280,19 @@ def fit_models(
     seed: int,
     cost_window: int = 0,
     prior: GaussianMixture | None = None,
+    cost_state: str = "current",
 ) -> tuple[LinearDynamics, QuadraticCost, list[np.ndarray]]:
     """The linear dynamics (under a GMM prior fitted to this batch's and the earlier
     `history`'s tuples, the last `prior_batches` batches, or under `prior` if one is
-    given) and the quadratic cost model of `costs` [N, T]. history: each earlier batch's
+    given) and the quadratic cost model of `costs` [N, T] (`fit_cost`, of `cost_state`
+    "current" or "next"). history: each earlier batch's
     `tuples`, oldest first -> (dynamics, cost, the history with this batch's tuples, at
     most `prior_batches` long)."""
     history = [*history, tuples(batch.X, batch.U)][-prior_batches:]
     if prior is None:
         prior = GaussianMixture(components, seed=seed).fit(np.concatenate(history))
     dyn = fit_dynamics(batch.X, batch.U, prior)
-    cost = fit_quadratic_cost(batch.X, batch.U, costs, window=cost_window)
+    cost = fit_cost(batch.X, batch.U, costs, dyn, cost_window, cost_state)
     return dyn, cost, history
 
 
@@ -296,11 +349,12 @@ def step_under_prior(
     components: int,
     seed: int,
     bisection_steps: int = 20,
+    cost_state: str = "current",
 ) -> LQRStep:
     """A KL-constrained LQR step of at most `epsilon` from `controller`, which sampled
     `batch` (costs [N, T]), under dynamics fitted with `prior` (`shared_prior`); without
     one, with a prior fitted to this batch's own tuples."""
-    dyn, cost, _ = fit_models(batch, costs, [], 1, components, seed, cost_window, prior)
+    dyn, cost, _ = fit_models(batch, costs, [], 1, components, seed, cost_window, prior, cost_state)
     return kl_constrained_step(dyn, cost, controller, epsilon, steps=bisection_steps)
 
 
@@ -349,6 +403,7 @@ def model_based_step(
     bisection_steps: int = 20,
     bound: StepBound | None = None,
     prior: GaussianMixture | None = None,
+    cost_state: str = "current",
 ) -> tuple[LQRStep, list[np.ndarray], StepBound | None]:
     """One local step of the earlier GPS: fit the models (`fit_models`) to the samples
     `batch` of `controller` with costs [N, T], then a KL-constrained LQR step of at most
@@ -357,10 +412,10 @@ def model_based_step(
     instance's `StepBound`) the step's bound is epsilon x its adapted multiplier;
     without, it is epsilon and the bound returned is None. With `prior` (`shared_prior`)
     the dynamics are fitted under it instead of under a mixture of `history`, which is
-    still extended.
+    still extended. `cost_state`: `fit_cost`'s.
     """
     dyn, cost, history = fit_models(
-        batch, costs, history, prior_batches, components, seed, cost_window, prior
+        batch, costs, history, prior_batches, components, seed, cost_window, prior, cost_state
     )
     if bound is None:
         step = kl_constrained_step(dyn, cost, controller, epsilon, steps=bisection_steps)

@@ -495,6 +495,7 @@ class MDGPS:
             seed=derive_seed(cfg.seed, _LQR_STREAM, self.iteration, i),
             bound=self._lqr_bound[i] if cfg.lqr.adapt_bound else None,
             prior=self._iteration_prior() if cfg.lqr.prior == "shared" else None,
+            cost_state=cfg.lqr.cost_state,
         )
         if bound is not None:
             self._lqr_bound[i] = bound
@@ -525,6 +526,7 @@ class MDGPS:
             cfg.lqr.cost_window,
             cfg.lqr.components,
             seed=derive_seed(cfg.seed, _LQR_STREAM, self.iteration, i),
+            cost_state=cfg.lqr.cost_state,
         )
         return _lqr_accepted(i, batch, step, cfg.lqr.epsilon, keep_tuples=True)
 

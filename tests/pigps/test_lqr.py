@@ -104,6 +104,50 @@ def test_quadratic_cost_fit_matches_a_quadratic_cost():
     np.testing.assert_allclose(model.c0[2], 2.0, atol=0.1)
 
 
+def _next_state_costs(X, U, Q, R):
+    """A cost of the state each step leads to: c_t = x_{t+1}^T Q x_{t+1} + u_t^T R u_t
+    (noise-free true dynamics); [N, T-1]."""
+    X1 = X[:, :-1] @ A.T + U[:, :-1] @ B.T
+    return np.einsum("nti,ij,ntj->nt", X1, Q, X1) + np.einsum(
+        "nti,ij,ntj->nt", U[:, :-1], R, U[:, :-1]
+    )
+
+
+def test_a_next_state_cost_folded_through_the_dynamics_predicts_the_cost():
+    from pigps.lqr import fit_cost
+
+    rng = np.random.default_rng(4)
+    X = rng.normal(size=(40, 6, DX))
+    U = rng.normal(size=(40, 6, DU))
+    for t in range(5):  # noise-free
+        X[:, t + 1] = X[:, t] @ A.T + U[:, t] @ B.T
+    Q, R = np.diag([1.0, 2.0, 0.5, 0.5]), 0.1 * np.eye(DU)
+    costs = np.concatenate([_next_state_costs(X, U, Q, R), np.zeros((40, 1))], axis=1)
+    dyn = LinearDynamics(
+        np.tile(F_TRUE, (5, 1, 1)), np.zeros((5, DX)), np.zeros((5, DX, DX)), X0, np.eye(DX)
+    )
+    Z = np.concatenate([X, U], axis=2)
+
+    def residual(model):
+        predicted = (
+            0.5 * np.einsum("nti,tij,ntj->nt", Z, model.Cm, Z)
+            + np.einsum("nti,ti->nt", Z, model.cv)
+            + model.c0
+        )
+        return np.abs(predicted - costs)[:, :-1].max()
+
+    folded = fit_cost(X, U, costs, dyn, cost_state="next", ridge=1e-6)
+    # The true cost in z is z^T A^T diag(Q, R) A z: state and action coupled through B.
+    true = np.block([[A, B], [np.zeros((DU, DX)), np.eye(DU)]])
+    H = 2 * np.block([[Q, np.zeros((DX, DU))], [np.zeros((DU, DX)), R]])
+    np.testing.assert_allclose(folded.Cm[2], true.T @ H @ true, rtol=1e-3, atol=1e-6)
+    assert residual(folded) < 1e-3
+    # A diagonal fit in z cannot hold the coupling.
+    assert residual(fit_cost(X, U, costs, dyn, ridge=1e-6)) > 0.1
+    with pytest.raises(ValueError, match="cost_state"):
+        fit_cost(X, U, costs, dyn, cost_state="later")
+
+
 def test_lqr_optimiser_improves_a_linear_system_and_reports_its_predictions():
     from pigps.local import optimise_local
     from pigps.lqr import lqr_optimiser

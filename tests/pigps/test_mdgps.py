@@ -649,6 +649,23 @@ def test_a_shared_lqr_prior_pools_every_instance_and_its_steps_learn():
     assert [r.mean_kl for r in plain_reports] != [r.mean_kl for r in reports[1:]]
 
 
+@pytest.mark.parametrize("after_init", ["local", "global_fixed"])
+def test_lqr_steps_with_a_next_state_cost_model_learn_and_differ(after_init):
+    def run(cost_state: str):
+        algo = _algo(
+            local_step="lqr",
+            after_init=after_init,
+            iterations=4,
+            lqr={"epsilon": 0.5, "cost_state": cost_state},
+        )
+        return [_iterate(algo) for _ in range(4)]
+
+    folded, plain = run("next"), run("current")
+    assert all(r.mean_kl <= 0.5 + 1e-6 for r in folded)
+    assert folded[-1].mean_cost < 0.5 * folded[0].mean_cost
+    assert [r.mean_kl for r in folded] != [r.mean_kl for r in plain]
+
+
 def _lqr_global_algo(**overrides) -> MDGPS:
     return _algo(local_step="lqr", after_init="global", iterations=4, **overrides)
 
