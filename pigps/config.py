@@ -117,6 +117,15 @@ class LQRConfig(_Strict):
             "through the fitted dynamics, which couples state and action in its curvature."
         ),
     )
+    noise_floor: float = Field(
+        0.0,
+        ge=0,
+        description=(
+            "Minimum eigenvalue of a fixed instance's controller covariance after each LQR "
+            "step (0: none). The step only shrinks the noise, and its bound is measured in "
+            "units of it, so without a floor exploration and the steps' reach both fade."
+        ),
+    )
     prior: Literal["instance", "shared"] = Field(
         "instance",
         description=(

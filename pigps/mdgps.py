@@ -499,6 +499,9 @@ class MDGPS:
         )
         if bound is not None:
             self._lqr_bound[i] = bound
+        if cfg.lqr.noise_floor > 0:
+            floored = floor_covariance(step.controller.C, cfg.lqr.noise_floor)
+            step = replace(step, controller=replace(step.controller, C=floored))
         epsilon = cfg.lqr.epsilon * self._lqr_bound[i].multiplier
         self.local[i] = step.controller
         return _lqr_accepted(i, batch, step, epsilon, self._keeps_shared_history)

@@ -666,6 +666,21 @@ def test_lqr_steps_with_a_next_state_cost_model_learn_and_differ(after_init):
     assert [r.mean_kl for r in folded] != [r.mean_kl for r in plain]
 
 
+def test_an_lqr_noise_floor_keeps_the_local_controllers_exploring():
+    plain = _lqr_algo(iterations=4, lqr={"epsilon": 0.5})
+    floored = _lqr_algo(iterations=4, lqr={"epsilon": 0.5, "noise_floor": 0.4})
+    reports = {id(a): [_iterate(a) for _ in range(3)] for a in (plain, floored)}
+    assert min(np.linalg.eigvalsh(c.C).min() for c in plain.local) < 0.4
+    assert min(np.linalg.eigvalsh(c.C).min() for c in floored.local) >= 0.4 - 1e-9
+    # The fit's rows carry the floored noise; the floored controllers still learn.
+    for r in floored.plan():
+        floored.submit(r.instance, execute(SIM, r, floored.policy))
+    for i, accepted in floored._accepted.items():
+        np.testing.assert_array_equal(accepted.covariance, floored.local[i].C)
+    costs = [r.mean_cost for r in reports[id(floored)]]
+    assert costs[-1] < 0.5 * costs[0]
+
+
 def _lqr_global_algo(**overrides) -> MDGPS:
     return _algo(local_step="lqr", after_init="global", iterations=4, **overrides)
 
