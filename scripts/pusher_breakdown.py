@@ -1,6 +1,7 @@
 """Where a `gym:Pusher-v5` run's return goes: reaching the object, pushing it, effort.
 
 Run: python scripts/pusher_breakdown.py RUN_DIR [--episodes 30] [--iteration K]
+     python scripts/pusher_breakdown.py --ppo STEPS [--seed S] [--episodes 30]
 
 RUN_DIR is a run of `pigps train gym:Pusher-v5`. Printed, noiseless, for the global
 policy and for zero actions on the first --episodes validation instances (`pigps eval`'s
@@ -10,6 +11,10 @@ reward_dist, the object's distance to the goal; reward_near, half the fingertip'
 distance to the object; reward_ctrl, the effort), the closest the fingertip came to the
 object, how far the object moved, its distance to the goal at the start and the end,
 and the local controllers' mean noise variance per action dimension.
+
+With --ppo, instead of a run: Stable-Baselines3's PPO with its defaults (as `pigps
+experiment gym` trains it, one torch thread; `pip install -e .[bench]`) trained for STEPS
+environment steps from --seed, then its deterministic policy on the same instances.
 """
 
 from __future__ import annotations
@@ -66,27 +71,58 @@ def summary(name: str, rows: list[dict[str, float]]) -> str:
     )
 
 
+def validation_seeds(n: int) -> list[int]:
+    split = SPLITS["validation"]
+    return [reset_seed(p) for p in evaluation_poses(SEED_SPACE, split.poses, split.seed)][:n]
+
+
+def ppo_breakdown(steps: int, seed: int, episodes: int) -> None:
+    try:
+        import stable_baselines3
+    except ImportError:
+        raise SystemExit("--ppo needs Stable-Baselines3: pip install -e .[bench]") from None
+    import torch
+
+    torch.set_num_threads(1)
+    model = stable_baselines3.PPO(
+        "MlpPolicy", gym.make("Pusher-v5"), seed=seed, device="cpu", verbose=0
+    )
+    model.learn(steps)
+    env = gym.make("Pusher-v5")
+    rows = [
+        episode(env, s, lambda t, o: model.predict(o, deterministic=True)[0])
+        for s in validation_seeds(episodes)
+    ]
+    print(summary(f"PPO, {steps:,} steps, seed {seed}, validation instances", rows))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("run_dir", type=Path)
+    parser.add_argument("run_dir", type=Path, nargs="?")
     parser.add_argument("--episodes", type=int, default=30)
     parser.add_argument("--iteration", type=int, default=None)
+    parser.add_argument("--ppo", type=int, default=None, metavar="STEPS")
+    parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
+    if args.ppo is not None:
+        ppo_breakdown(args.ppo, args.seed, args.episodes)
+        return
+    if args.run_dir is None:
+        parser.error("give a RUN_DIR or --ppo STEPS")
     config, policy = load_policy(args.run_dir, args.iteration)
     if config.task != "gym:Pusher-v5":
         raise SystemExit(f"{args.run_dir} is a {config.task} run, not gym:Pusher-v5")
     arrays = load_file(str(checkpoint_path(args.run_dir, args.iteration)))
     env = gym.make("Pusher-v5")
-    split = SPLITS["validation"]
-    seeds = [reset_seed(p) for p in evaluation_poses(SEED_SPACE, split.poses, split.seed)]
+    seeds = validation_seeds(args.episodes)
     with one_torch_thread():
         rows = [
             episode(env, s, lambda t, o: policy.mean_actions(o[None].astype(np.float64), t)[0])
-            for s in seeds[: args.episodes]
+            for s in seeds
         ]
     print(summary("global policy, validation instances", rows))
     still = np.zeros(env.action_space.shape)
-    zero = [episode(env, s, lambda t, o: still) for s in seeds[: args.episodes]]
+    zero = [episode(env, s, lambda t, o: still) for s in seeds]
     print(summary("zero actions, the same instances", zero))
     log = np.genfromtxt(args.run_dir / "instances.csv", delimiter=",", names=True, ndmin=1)
     first = log[log["iteration"] == log["iteration"].min()]  # the fixed instances' seeds
