@@ -114,13 +114,15 @@ def fit_cost(
     """The quadratic cost model of costs [N, T] in z_t = [x_t; u_t]. cost_state "current":
     fitted in z_t (`fit_quadratic_cost`); "next": the cost of step t is of x_{t+1} and
     u_t, fitted there and carried back through `dyn` (`fold_next_state_cost`)."""
-    current = fit_quadratic_cost(X, U, costs, window=window, ridge=ridge)
     if cost_state == "current":
-        return current
+        return fit_quadratic_cost(X, U, costs, window=window, ridge=ridge)
     if cost_state != "next":
         raise ValueError(f"cost_state must be 'current' or 'next', not {cost_state!r}")
     ahead = fit_quadratic_cost(X[:, 1:], U[:, :-1], costs[:, :-1], window=window, ridge=ridge)
-    return fold_next_state_cost(ahead, current, dyn)
+    # The last step has no x_T: its model stays in z, fitted to the steps its window pools.
+    tail = slice(-(window + 1), None)
+    last = fit_quadratic_cost(X[:, tail], U[:, tail], costs[:, tail], window=window, ridge=ridge)
+    return fold_next_state_cost(ahead, last, dyn)
 
 
 def forward(dyn: LinearDynamics, ctrl: LinearGaussianController) -> tuple[np.ndarray, np.ndarray]:
