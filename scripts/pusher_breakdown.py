@@ -12,9 +12,10 @@ distance to the object; reward_ctrl, the effort), the closest the fingertip came
 object, how far the object moved, its distance to the goal at the start and the end,
 and the local controllers' mean noise variance per action dimension.
 
-With --ppo, instead of a run: Stable-Baselines3's PPO with its defaults (as `pigps
-experiment gym` trains it, one torch thread; `pip install -e .[bench]`) trained for STEPS
-environment steps from --seed, then its deterministic policy on the same instances.
+With --ppo, instead of a run: Stable-Baselines3's PPO with its defaults, trained for STEPS
+environment steps from --seed as `pigps experiment gym` trains it (one torch thread, the
+same chunks; `pip install -e .[bench]`), then its deterministic policy on the same
+instances.
 """
 
 from __future__ import annotations
@@ -82,12 +83,18 @@ def ppo_breakdown(steps: int, seed: int, episodes: int) -> None:
     except ImportError:
         raise SystemExit("--ppo needs Stable-Baselines3: pip install -e .[bench]") from None
     import torch
+    from rich.progress import track
+
+    from lab.experiments.gymnasium import CURVE_POINTS
 
     torch.set_num_threads(1)
     model = stable_baselines3.PPO(
         "MlpPolicy", gym.make("Pusher-v5"), seed=seed, device="cpu", verbose=0
     )
-    model.learn(steps)
+    # In the report's chunks (`lab.experiments.gymnasium.sb3_run` evaluates between them):
+    # PPO collects whole rollouts, so one learn(steps) would train differently.
+    for k in track(range(1, CURVE_POINTS + 1), description=f"PPO, {steps:,} steps"):
+        model.learn(steps * k // CURVE_POINTS - model.num_timesteps, reset_num_timesteps=False)
     env = gym.make("Pusher-v5")
     rows = [
         episode(env, s, lambda t, o: model.predict(o, deterministic=True)[0])
@@ -104,12 +111,19 @@ def main() -> None:
     parser.add_argument("--ppo", type=int, default=None, metavar="STEPS")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
+    if not 1 <= args.episodes <= SPLITS["validation"].poses:
+        parser.error(f"--episodes must be 1-{SPLITS['validation'].poses}, the validation split")
+    if args.ppo is not None and args.ppo < 1:
+        parser.error("--ppo STEPS must be at least 1")
     if args.ppo is not None:
         ppo_breakdown(args.ppo, args.seed, args.episodes)
         return
     if args.run_dir is None:
         parser.error("give a RUN_DIR or --ppo STEPS")
-    config, policy = load_policy(args.run_dir, args.iteration)
+    try:
+        config, policy = load_policy(args.run_dir, args.iteration)
+    except FileNotFoundError as exc:
+        raise SystemExit(str(exc)) from None
     if config.task != "gym:Pusher-v5":
         raise SystemExit(f"{args.run_dir} is a {config.task} run, not gym:Pusher-v5")
     arrays = load_file(str(checkpoint_path(args.run_dir, args.iteration)))
@@ -127,12 +141,13 @@ def main() -> None:
     log = np.genfromtxt(args.run_dir / "instances.csv", delimiter=",", names=True, ndmin=1)
     first = log[log["iteration"] == log["iteration"].min()]  # the fixed instances' seeds
     local, variance = [], []
+    noiseless = np.zeros((1, *env.action_space.shape))
     for i, seed in zip(first["instance"].astype(int), first["reset_seed"], strict=True):
         prefix = f"local/{i}/"
         c = LinearGaussianController.from_arrays(
             {k[len(prefix) :]: v for k, v in arrays.items() if k.startswith(prefix)}
         )
-        local.append(episode(env, int(seed), lambda t, o, c=c: c.K[t] @ o + c.k[t]))
+        local.append(episode(env, int(seed), lambda t, o, c=c: c.act(t, o[None], noiseless)[0]))
         variance.append(np.trace(c.C, axis1=1, axis2=2).mean() / c.C.shape[1])
     print(summary("local controllers, their own instances", local))
     print(f"local controllers' noise variance: {np.mean(variance):.4f} per action dimension")
