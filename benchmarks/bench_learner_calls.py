@@ -5,8 +5,10 @@ Run: python -m benchmarks.bench_learner_calls [--against DIR] [--rounds 2]
 Times, without Zenoh and without workers, on the sleeper task's shapes (the door's: 10
 samples of 100 steps, dU 8): the PI² dual of one batch (`solve_temperatures` on [10,
 100] costs, ms a call, best of 5 x 200), the learner's PI² step of a batch (`MDGPS.submit`
-of 300 global-sampling batches, CPU ms a batch, best of 3) and a lease (`Learner.handle`
-of a `jobs` request with 3,000 jobs on the board, 128 workers, µs a request). With
+of 300 global-sampling batches, CPU ms a batch, best of 3), a lease (`Learner.handle`
+of a `jobs` request with 3,000 jobs on the board, 128 workers, µs a request) and a
+batch's accept (`Learner.handle` of a `results` request: decoding, the checks and the
+signed ack, without its PI² step; CPU ms a batch of 300, best of 3). With
 `--against DIR` (another checkout, e.g. a `git worktree` of an earlier commit) each
 round measures both, one after the other, each in a process of its own that imports
 `pigps`, `services` and `workers` from its checkout: a ratio measured in one run.
@@ -95,6 +97,47 @@ def lease_us(site: Path) -> float:
     return 1e6 * (time.perf_counter() - start) / LEASES
 
 
+def accept_ms(site: Path) -> float:
+    """CPU ms of `Learner.handle` of one `results` request: decoding, the checks, the
+    accept and its signed ack (the PI² step is the compute thread's: not run here)."""
+    from proto.arrays import WireArray
+    from proto.codec import decode, encode
+    from proto.messages import JobRequest, RolloutJob, Signed, TrajectoryBatch
+    from services.learner import Learner
+    from workers.jobs import execute_job
+    from workers.tasks import make_simulator
+    from workers.wire import request_from_job
+
+    sim = make_simulator("sleeper", {"job_s": 0})
+    best = float("inf")
+    for _ in range(3):
+        learner = Learner(_config(JOBS, site), Path(tempfile.mkdtemp()))
+        learner.worker_joined("w0")
+        ask = encode(JobRequest(run_id="calls"))
+        payloads = []
+        for _ in range(JOBS):
+            signed = decode(learner.handle("jobs", ask, "w0"), (Signed,), "calls")
+            job = decode(signed.body, (RolloutJob,), "calls")
+            batch = execute_job(sim, request_from_job(job, sim.spec), learner.algo.policy)
+            message = TrajectoryBatch(
+                run_id="calls",
+                policy_version=job.policy_version,
+                job_id=job.job_id,
+                iteration=job.iteration,
+                instance=job.instance,
+                rollout_s=0.0,
+                env_steps=batch.n * sim.spec.T,
+                **{k: WireArray.of(v) for k, v in batch.to_arrays().items()},
+            )
+            payloads.append(encode(message))
+        start = time.process_time()
+        for payload in payloads:
+            learner.handle("results", payload, "w0")
+        best = min(best, 1e3 * (time.process_time() - start) / JOBS)
+        assert learner.rejected.total() == 0, learner.rejected
+    return best
+
+
 def measure_here(checkout: str, site: str) -> None:
     """The child: every call timed with `checkout`'s code, printed as JSON."""
     sys.path.insert(0, checkout)
@@ -103,6 +146,7 @@ def measure_here(checkout: str, site: str) -> None:
     torch.set_num_threads(1)
     row = {"dual_ms": dual_ms(), "submit_ms": submit_ms(Path(site))}
     row["lease_us"] = lease_us(Path(site))
+    row["accept_ms"] = accept_ms(Path(site))
     print(json.dumps(row), flush=True)
 
 
@@ -136,7 +180,8 @@ def main() -> None:
             r = measure_in(path.resolve(), site)
             print(
                 f"round {rnd + 1}, {name:>7} ({path}): PI² dual {r['dual_ms']:.3f} ms, "
-                f"submit {r['submit_ms']:.3f} CPU ms a batch, lease {r['lease_us']:.1f} µs",
+                f"submit {r['submit_ms']:.3f} CPU ms a batch, lease {r['lease_us']:.1f} µs, "
+                f"accept {r['accept_ms']:.3f} CPU ms a batch",
                 flush=True,
             )
 

@@ -2,7 +2,7 @@
 
 Run: python -m benchmarks.bench_many_workers [--workers 2,8,32,128] [--jobs-per-worker 6]
      [--job-s 0.17] [--job-jitter 0] [--repeats 1] [--compare-meshed] [--compare-shm]
-     [--out runs/many-workers]
+     [--compare-serve-threads K] [--out runs/many-workers]
 
 Each worker is a real `Worker` with its own Zenoh session (16 to a host process), on
 loopback, serving one iteration of `workers x jobs-per-worker` jobs of 10 samples (at
@@ -17,7 +17,10 @@ Zenoh threads; not the fit) and of the worker host processes, with their shares 
 core; how long after the last accepted batch the last PI² step came; and each `jobs`
 request's round trip at the workers (p50, p99). The ideal rate is workers / job-s jobs
 a second. `--compare-meshed` measures each fleet again as Zenoh's defaults had it
-(`MESHED`), `--compare-shm` with Zenoh's shared-memory transport on (`SHARED_MEMORY`).
+(`MESHED`), `--compare-shm` with Zenoh's shared-memory transport on (`SHARED_MEMORY`),
+`--compare-serve-threads K` with K threads serving the learner's leases and other
+requests. Each row also gives, at the learner, how long a lease waited in its queue and
+how long until its reply (p50, p99, from our Zenoh callback), and a batch's reply.
 Goal (issue 31): >= 2,000 trajectories/s and lease p99 <= 10 ms with 128 workers, the
 cost per job flat. `--repeats R` measures each fleet R times in turn (the plot shows the
 medians). Each measurement's learner runs in a process of its own. Writes
@@ -140,6 +143,7 @@ def measure(
     extra: Sequence[str] = (),
     iterations: int = 1,
     job_jitter: float = 0.0,
+    serve_threads: int | None = None,
 ) -> dict:
     """`iterations` > 1: the rates are the whole run's (and its fits'); "iteration_wall_s"
     lists each iteration's wall-clock, from its policy's publication to its fit's end."""
@@ -173,7 +177,8 @@ def measure(
     path = save_config(config, run_dir / "cfg")
     learner = Learner(config, run_dir)
     learner.paused = True  # the clock starts once every worker is up
-    server = LearnerServer(learner, config.learner_zenoh)
+    threads = {} if serve_threads is None else {"serve_threads": serve_threads}
+    server = LearnerServer(learner, config.learner_zenoh, **threads)
     env = {**os.environ, "PYTHONPATH": f"{site}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
     ids = [f"w{i}" for i in range(n)]
     command = [sys.executable, "-m", "benchmarks.bench_many_workers", "--host", str(path)]
@@ -193,12 +198,15 @@ def measure(
         time.sleep(1.0)  # every worker past its hello and policy fetch
         runner = threading.Thread(target=learner.run, args=(threading.Event(),))
         hosts_cpu = sum(process_cpu_s(h.pid) for h in hosts)
+        served = {e: len(server.service_times[e]) for e in ("jobs", "results")}
         cpu, learner.paused = time.process_time(), False
         runner.start()
         while learner.samples_total < 10 * jobs * iterations:  # the rollout phase's CPU only
             time.sleep(0.001)
         cpu, stepped_at = time.process_time() - cpu, learner.clock()
         hosts_cpu = sum(process_cpu_s(h.pid) for h in hosts) - hosts_cpu
+        # At the learner: each request from its arrival at our callback to its reply.
+        inside = {e: list(server.service_times[e])[k:] for e, k in served.items()}
         runner.join()
         heard = [host_times(h, HOST_TIMEOUT_S) for h in hosts]
         latencies = [x for times, _ in heard for x in times]
@@ -231,14 +239,29 @@ def measure(
         "lease_p50_ms": 1000 * float(np.percentile(latencies, 50)),
         "lease_p99_ms": 1000 * float(np.percentile(latencies, 99)),
         "requests": len(latencies),
+        **{
+            f"{e}_{part}_p{q}_ms": 1000 * float(np.percentile([t[i] for t in times], q))
+            for e, times in inside.items()
+            for i, part in enumerate(("queued", "served"))
+            for q in (50, 99)
+        },
         "hosts_hung": hung,
     }
 
 
-def measure_apart(n: int, jobs: int, job_s: float, site: Path, extra: Sequence[str], jitter: float):
+def measure_apart(
+    n: int,
+    jobs: int,
+    job_s: float,
+    site: Path,
+    extra: Sequence[str],
+    jitter: float,
+    serve_threads: int | None = None,
+):
     """`measure` in a learner process of its own, so that no measurement inherits an
     earlier one's sessions, threads or memory."""
     spec = {"n": n, "jobs": jobs, "job_s": job_s, "site": str(site), "extra": list(extra)}
+    spec["serve_threads"] = serve_threads
     command = [sys.executable, "-m", "benchmarks.bench_many_workers", "--measure"]
     run = subprocess.run(
         [*command, json.dumps({**spec, "job_jitter": jitter})],
@@ -285,7 +308,8 @@ def plot(rows: list[dict], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     fig, (ax_rate, ax_cost) = plt.subplots(1, 2, figsize=(9, 3.5))
-    for variant, style in (("pigps", "o-"), ("meshed", "s:"), ("shm", "^--")):
+    variants = dict.fromkeys(r["variant"] for r in rows)
+    for variant, style in zip(variants, ("o-", "s:", "^--", "v-."), strict=False):
         mine = [r for r in rows if r["variant"] == variant]
         if not mine:
             continue
@@ -341,16 +365,27 @@ def main() -> None:
         action="store_true",
         help="Also measure each fleet with Zenoh's shared memory on (SHARED_MEMORY).",
     )
+    parser.add_argument(
+        "--compare-serve-threads",
+        type=int,
+        metavar="K",
+        help="Also measure each fleet with K threads serving the learner's requests "
+        "(services.transport.SERVE_THREADS by default).",
+    )
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     site = install_sleeper(Path(tempfile.mkdtemp()))
     rows = []
-    variants = [("pigps", [])] + ([("meshed", MESHED)] if args.compare_meshed else [])
-    variants += [("shm", SHARED_MEMORY)] if args.compare_shm else []
+    variants = [("pigps", [], None)] + ([("meshed", MESHED, None)] if args.compare_meshed else [])
+    variants += [("shm", SHARED_MEMORY, None)] if args.compare_shm else []
+    k = args.compare_serve_threads
+    if k is not None and k < 1:
+        parser.error("--compare-serve-threads must be at least 1")
+    variants += [(f"serve{k}", [], k)] if k is not None else []
     for n in (int(x) for x in args.workers.split(",")):
         jobs = max(n * args.jobs_per_worker, args.least_jobs)
-        for repeat, (variant, extra) in product(range(args.repeats), variants):
-            r = measure_apart(n, jobs, args.job_s, site, extra, args.job_jitter)
+        for repeat, (variant, extra, serve) in product(range(args.repeats), variants):
+            r = measure_apart(n, jobs, args.job_s, site, extra, args.job_jitter, serve)
             rows.append({"variant": variant, "repeat": repeat, **r})
             r = rows[-1]
             print(
@@ -361,7 +396,11 @@ def main() -> None:
                 f"({100 * r['workers_core_share']:.0f}%); lease p50 {r['lease_p50_ms']:.1f} ms "
                 f"p99 {r['lease_p99_ms']:.1f} ms; last PI² step {r['step_lag_s']:.2f} s after "
                 f"the last accept; hosts whose workers never heard 'done': {r['hosts_hung']}; "
-                f"host: a PI² dual {r['host_dual_ms']:.3f} ms",
+                f"host: a PI² dual {r['host_dual_ms']:.3f} ms; at the learner, a lease "
+                f"queued p50/p99 {r['jobs_queued_p50_ms']:.1f}/{r['jobs_queued_p99_ms']:.1f} "
+                f"ms, replied {r['jobs_served_p50_ms']:.1f}/{r['jobs_served_p99_ms']:.1f} ms, "
+                f"a batch replied {r['results_served_p50_ms']:.1f}/"
+                f"{r['results_served_p99_ms']:.1f} ms",
                 flush=True,
             )
     (args.out / "many_workers.json").write_text(json.dumps(rows, indent=1))

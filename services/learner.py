@@ -194,7 +194,7 @@ class Learner:
             max_array_bytes=int(config.service.max_message_mb * 1024 * 1024),
         )
         self._lock = threading.Lock()
-        self._judge_lock = threading.Lock()  # the physics judge may be a simulator
+        self._judge_lock = threading.Lock()  # see _judge
         self._inbox: queue.Queue[_Arrival] = queue.Queue()
         self.rejected: Counter[str] = Counter()
         self.rejections = RejectionLog(log)
@@ -545,8 +545,7 @@ class Learner:
             job = self._jobs[audited_id(msg.job_id) or msg.job_id]
         # Judged without the lock: leases and the PI² steps go on meanwhile (a gym
         # task's judge replays the batch, as long as the rollout took).
-        with self._judge_lock:
-            arrays, why = self._judge(msg, job)
+        arrays, why = self._judge(msg, job)
         with self._lock:
             refusal = self._refusal(msg, worker)  # the run may have moved on meanwhile
             if refusal is not None:
@@ -648,9 +647,10 @@ class Learner:
             return None, f"implausible_values: {absurd}"
         X, U, O, costs, success = (arrays[k] for k in ("X", "U", "O", "costs", "success"))
         params = job.params.numpy().astype(np.float64)
-        impossible = self.physics.implausible(params, X, U, costs, success, O)
-        if job.frames and not impossible:
-            impossible = self._unseen(job, arrays)
+        with self._judge_lock:  # the physics judge may be a simulator, the vision a net
+            impossible = self.physics.implausible(params, X, U, costs, success, O)
+            if job.frames and not impossible:
+                impossible = self._unseen(job, arrays)
         if impossible:
             return arrays, f"impossible: {'; '.join(impossible)}"
         return arrays, ""

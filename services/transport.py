@@ -3,7 +3,8 @@
 Zenoh callbacks never block: they hand queries and liveliness events to our own
 queues, drained by our threads (a blocked callback would stall Zenoh's own threads and,
 with congestion control BLOCK, get a slow peer's link closed). Batches (`results`) have
-a queue and threads of their own: a lease never waits behind a burst of them.
+a queue and threads of their own: a lease never waits behind a burst of them; the other
+requests have several threads, so that one slow request does not hold up the next.
 """
 
 from __future__ import annotations
@@ -11,6 +12,8 @@ from __future__ import annotations
 import logging
 import queue
 import threading
+import time
+from collections import deque
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
@@ -28,18 +31,35 @@ if TYPE_CHECKING:  # the router and `pigps status` need no learner (nor torch)
 
 log = logging.getLogger("pigps.transport")
 
+SERVICE_TIMES_KEPT = 100_000  # per endpoint: what `service_times` remembers
+# A lease takes the learner well under a millisecond, but its reply and the query's end
+# wait on the interpreter lock beside the batches and the PI² steps: with one thread, 128
+# workers' leases queued 107-185 ms at the p99, with three 23-42 ms (docs/benchmarks.md,
+# "Where a lease waits").
+SERVE_THREADS = 3
+
 
 class LearnerServer:
     """Serves a `Learner` over Zenoh until `close()`."""
 
-    def __init__(self, learner: Learner, settings: ZenohSettings, threads: int = 2):
-        """`threads`: how many decode and judge batches; one more serves the rest."""
+    def __init__(
+        self,
+        learner: Learner,
+        settings: ZenohSettings,
+        threads: int = 2,
+        serve_threads: int = SERVE_THREADS,
+    ):
+        """`threads`: how many decode and judge batches; `serve_threads` serve the rest."""
         self.learner = learner
         self.keys = Keys(learner.config.run_id)
         self._queries: queue.Queue = queue.Queue()  # leases, hellos, policies, status
         self._batches: queue.Queue = queue.Queue()
         self._events: queue.Queue = queue.Queue()
         self._stop = threading.Event()
+        # endpoint -> the latest requests' (seconds queued, seconds from arrival to reply)
+        self.service_times: dict[str, deque[tuple[float, float]]] = {
+            endpoint: deque(maxlen=SERVICE_TIMES_KEPT) for endpoint in ENDPOINTS
+        }
         self.session = open_session(settings)
         # DROP, not BLOCK: a frozen worker must not stall the learner's publication
         # (BLOCK waits on a full queue). Nothing depends on the push arriving: a worker
@@ -57,15 +77,12 @@ class LearnerServer:
         self._liveliness = self.session.liveliness().declare_subscriber(
             self.keys.workers, lambda sample: self._events.put(sample), history=True
         )
+        serve = [(self._batches, f"pigps-batches-{i}") for i in range(threads)]
+        serve += [(self._queries, f"pigps-serve-{i}") for i in range(serve_threads)]
         self._threads = [
-            threading.Thread(
-                target=self._serve, args=(self._batches,), name=f"pigps-batches-{i}", daemon=True
-            )
-            for i in range(threads)
+            threading.Thread(target=self._serve, args=(q,), name=name, daemon=True)
+            for q, name in serve
         ] + [
-            threading.Thread(
-                target=self._serve, args=(self._queries,), name="pigps-serve", daemon=True
-            ),
             threading.Thread(target=self._membership, name="pigps-members", daemon=True),
             threading.Thread(target=self._publish_loop, name="pigps-publish", daemon=True),
         ]
@@ -78,16 +95,17 @@ class LearnerServer:
         into = self._batches if endpoint == "results" else self._queries
 
         def callback(query: zenoh.Query) -> None:
-            into.put((endpoint, query))
+            into.put((endpoint, query, time.perf_counter()))
 
         return callback
 
     def _serve(self, queries: queue.Queue) -> None:
         while not self._stop.is_set():
             try:
-                endpoint, query = queries.get(timeout=0.1)
+                endpoint, query, arrived = queries.get(timeout=0.1)
             except queue.Empty:
                 continue
+            taken = time.perf_counter()
             payload = query.payload.to_bytes() if query.payload is not None else b""
             # Who asks is the key's last chunk, which access control ties to a credential.
             sender = self.keys.sender_of(endpoint, str(query.key_expr))
@@ -97,6 +115,8 @@ class LearnerServer:
                 log.warning("could not reply on %s: %s", endpoint, exc)
             finally:
                 query.drop()
+                replied = time.perf_counter()
+                self.service_times[endpoint].append((taken - arrived, replied - arrived))
 
     def _membership(self) -> None:
         while not self._stop.is_set():

@@ -320,3 +320,48 @@ def test_a_lease_is_answered_while_every_batch_thread_is_busy(tmp_path, endpoint
         client.close()
         server.close()
     assert learner._inbox.qsize() == 2
+
+
+def test_a_lease_is_answered_while_a_request_is_held_and_each_is_timed(tmp_path, endpoint):
+    # Several threads serve the requests other than batches: one slow request (here a
+    # status held in the learner) does not keep the next worker from its job. Each
+    # request's wait in the queue and its time to the reply are kept per endpoint.
+    from proto.messages import JobRequest, RolloutJob, StatusRequest
+    from proto.signing import Verifier
+
+    learner = Learner(small_config(), tmp_path)
+    held, release = threading.Event(), threading.Event()
+    handle = learner.handle
+
+    def slow_status(endpoint_name, payload, sender=None):
+        if endpoint_name == "status":
+            held.set()
+            assert release.wait(10), "never released"
+        return handle(endpoint_name, payload, sender)
+
+    learner.handle = slow_status
+    server = _serve(learner, endpoint)
+    client = open_session(ZenohSettings(connect=[endpoint]))
+    keys, run = Keys(learner.config.run_id), learner.config.run_id
+    status = threading.Thread(
+        target=lambda: list(client.get(keys.status, payload=encode(StatusRequest(run_id=run))))
+    )
+    try:
+        status.start()
+        assert held.wait(10)
+        replies = client.get(
+            keys.request_key("jobs", "w0"), payload=encode(JobRequest(run_id=run)), timeout=5
+        )
+        answers = [r.ok.payload.to_bytes() for r in replies if r.ok is not None]
+        assert answers, "no lease answered while a status request was held"
+        job = Verifier(learner.public_key).open(answers[0], (RolloutJob,), run)
+        assert job.job_id.startswith("it0:")
+    finally:
+        release.set()
+        status.join(10)
+        client.close()
+        server.close()
+    times = {e: list(server.service_times[e]) for e in ("jobs", "status")}
+    assert len(times["jobs"]) == 1 and len(times["status"]) == 1
+    assert all(0 <= queued <= replied for queued, replied in times["jobs"] + times["status"])
+    assert times["status"][0][1] > times["jobs"][0][1]  # the held one took longer

@@ -1,6 +1,7 @@
 """The learner's handlers, fed bytes directly: acks, idempotence, hostile input."""
 
 import threading
+import time
 
 import msgpack
 import numpy as np
@@ -696,6 +697,29 @@ def test_leases_go_on_while_a_batch_is_judged(learner):
     held.release.set()
     thread.join(10)
     assert [a.status for a in acks] == ["accepted"] and learner._inbox.qsize() == 1
+
+
+def test_batches_are_decoded_side_by_side_but_judged_one_at_a_time(learner):
+    # The physics judge may be a simulator (a gym task's replays the batch): never two
+    # batches in it at once. Decoding and the value checks need no such care.
+    held = learner.physics = HeldJudge(learner.physics)
+    entered = []
+    judge = held.implausible
+    held.implausible = lambda *args: entered.append(threading.get_ident()) or judge(*args)
+    workers = ("w0", "w1")
+    jobs = [lease(learner, w) for w in workers]
+    submits = [
+        _submit_in_thread(learner, rollout(learner, j), w)
+        for j, w in zip(jobs, workers, strict=True)
+    ]
+    assert held.judging.wait(10)
+    time.sleep(0.2)  # the second batch, decoded by now, waits at the judge
+    assert len(entered) == 1
+    held.release.set()
+    for thread, _ in submits:
+        thread.join(10)
+    assert len(entered) == 2 and learner._inbox.qsize() == 2
+    assert all(acks[0].status == "accepted" for _, acks in submits)
 
 
 def test_a_worker_quarantined_while_its_batch_is_judged_gets_it_refused(learner):
