@@ -18,9 +18,9 @@ core; how long after the last accepted batch the last PI² step came; and each `
 request's round trip at the workers (p50, p99). The ideal rate is workers / job-s jobs
 a second. `--compare-meshed` measures each fleet again as Zenoh's defaults had it
 (`MESHED`), `--compare-shm` with Zenoh's shared-memory transport on (`SHARED_MEMORY`),
-`--compare-serve-threads K` with K threads serving the learner's leases and other
-requests. Each row also gives, at the learner, how long a lease waited in its queue and
-how long until its reply (p50, p99, from our Zenoh callback), and a batch's reply.
+`--compare-serve-threads K` with K threads answering the learner's leases. Each row
+also gives, at the learner, a lease's and a batch's time from the thread taking it to
+its reply (p50, p99; `LearnerServer.service_times`).
 Goal (issue 31): >= 2,000 trajectories/s and lease p99 <= 10 ms with 128 workers, the
 cost per job flat. `--repeats R` measures each fleet R times in turn (the plot shows the
 medians). Each measurement's learner runs in a process of its own. Writes
@@ -205,7 +205,7 @@ def measure(
             time.sleep(0.001)
         cpu, stepped_at = time.process_time() - cpu, learner.clock()
         hosts_cpu = sum(process_cpu_s(h.pid) for h in hosts) - hosts_cpu
-        # At the learner: each request from its arrival at our callback to its reply.
+        # At the learner: each request from our thread taking it to its reply.
         inside = {e: list(server.service_times[e])[k:] for e, k in served.items()}
         runner.join()
         heard = [host_times(h, HOST_TIMEOUT_S) for h in hosts]
@@ -240,9 +240,8 @@ def measure(
         "lease_p99_ms": 1000 * float(np.percentile(latencies, 99)),
         "requests": len(latencies),
         **{
-            f"{e}_{part}_p{q}_ms": 1000 * float(np.percentile([t[i] for t in times], q))
+            f"{e}_served_p{q}_ms": 1000 * float(np.percentile(times, q))
             for e, times in inside.items()
-            for i, part in enumerate(("queued", "served"))
             for q in (50, 99)
         },
         "hosts_hung": hung,
@@ -396,10 +395,9 @@ def main() -> None:
                 f"({100 * r['workers_core_share']:.0f}%); lease p50 {r['lease_p50_ms']:.1f} ms "
                 f"p99 {r['lease_p99_ms']:.1f} ms; last PI² step {r['step_lag_s']:.2f} s after "
                 f"the last accept; hosts whose workers never heard 'done': {r['hosts_hung']}; "
-                f"host: a PI² dual {r['host_dual_ms']:.3f} ms; at the learner, a lease "
-                f"queued p50/p99 {r['jobs_queued_p50_ms']:.1f}/{r['jobs_queued_p99_ms']:.1f} "
-                f"ms, replied {r['jobs_served_p50_ms']:.1f}/{r['jobs_served_p99_ms']:.1f} ms, "
-                f"a batch replied {r['results_served_p50_ms']:.1f}/"
+                f"host: a PI² dual {r['host_dual_ms']:.3f} ms; at the learner, from taking "
+                f"it to the reply: a lease p50/p99 {r['jobs_served_p50_ms']:.1f}/"
+                f"{r['jobs_served_p99_ms']:.1f} ms, a batch {r['results_served_p50_ms']:.1f}/"
                 f"{r['results_served_p99_ms']:.1f} ms",
                 flush=True,
             )

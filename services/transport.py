@@ -1,10 +1,12 @@
 """The learner side's only Zenoh module: queryables, policy publication, membership, router.
 
-Zenoh callbacks never block: they hand queries and liveliness events to our own
-queues, drained by our threads (a blocked callback would stall Zenoh's own threads and,
-with congestion control BLOCK, get a slow peer's link closed). Batches (`results`) have
-a queue and threads of their own: a lease never waits behind a burst of them; the other
-requests have several threads, so that one slow request does not hold up the next.
+Queries wait in Zenoh's own bounded channels, one an endpoint, drained by our threads:
+Zenoh's threads never run Python, so they never wait on the interpreter lock (nor block:
+a full channel drops its oldest query, whose asker gets no reply and asks again; a
+blocked Zenoh thread would stall the link and, with congestion control BLOCK, get a
+slow peer's link closed). Each endpoint has threads of its own: a lease never waits
+behind a burst of batches nor behind a slow status request. Liveliness events, rare,
+still come by a callback that only queues them.
 """
 
 from __future__ import annotations
@@ -14,7 +16,6 @@ import queue
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import zenoh
@@ -32,11 +33,13 @@ if TYPE_CHECKING:  # the router and `pigps status` need no learner (nor torch)
 log = logging.getLogger("pigps.transport")
 
 SERVICE_TIMES_KEPT = 100_000  # per endpoint: what `service_times` remembers
-# A lease takes the learner well under a millisecond, but its reply and the query's end
-# wait on the interpreter lock beside the batches and the PI² steps: with one thread, 128
-# workers' leases queued 107-185 ms at the p99, with three 23-42 ms (docs/benchmarks.md,
-# "Where a lease waits").
+# Threads answering leases: a lease takes the learner well under a millisecond, but its
+# reply and the query's end wait on the interpreter lock beside the batches and the PI²
+# steps; with one thread, 128 workers' leases queued 107-185 ms at the p99, with three
+# 23-42 ms (docs/benchmarks.md, "Where a lease waits").
 SERVE_THREADS = 3
+REQUESTS_QUEUED = 4096  # per endpoint, before the oldest is dropped
+BATCHES_QUEUED = 512  # 0.6 MB each for the door: at most about 300 MB waiting
 
 
 class LearnerServer:
@@ -52,12 +55,10 @@ class LearnerServer:
         """`threads`: how many decode and judge batches; `serve_threads` serve the rest."""
         self.learner = learner
         self.keys = Keys(learner.config.run_id)
-        self._queries: queue.Queue = queue.Queue()  # leases, hellos, policies, status
-        self._batches: queue.Queue = queue.Queue()
         self._events: queue.Queue = queue.Queue()
         self._stop = threading.Event()
-        # endpoint -> the latest requests' (seconds queued, seconds from arrival to reply)
-        self.service_times: dict[str, deque[tuple[float, float]]] = {
+        # endpoint -> the latest requests' seconds from taking them to the reply
+        self.service_times: dict[str, deque[float]] = {
             endpoint: deque(maxlen=SERVICE_TIMES_KEPT) for endpoint in ENDPOINTS
         }
         self.session = open_session(settings)
@@ -68,20 +69,30 @@ class LearnerServer:
             self.keys.policy, congestion_control=zenoh.CongestionControl.DROP
         )
         self._outgoing: queue.Queue[bytes] = queue.Queue()
-        self._queryables = [
-            self.session.declare_queryable(
-                self.keys.serving_key(endpoint), self._enqueue(endpoint), complete=True
+        # Each endpoint's queries wait in a Zenoh channel, not a Python callback: Zenoh's
+        # threads never wait on the interpreter lock, and our threads wait in `recv`
+        # without it. A full channel drops its oldest query (the asker times out and asks
+        # again) rather than block Zenoh's threads.
+        self._queryables = {
+            endpoint: self.session.declare_queryable(
+                self.keys.serving_key(endpoint),
+                zenoh.handlers.RingChannel(
+                    BATCHES_QUEUED if endpoint == "results" else REQUESTS_QUEUED
+                ),
+                complete=True,
             )
             for endpoint in ENDPOINTS
-        ]
+        }
         self._liveliness = self.session.liveliness().declare_subscriber(
             self.keys.workers, lambda sample: self._events.put(sample), history=True
         )
-        serve = [(self._batches, f"pigps-batches-{i}") for i in range(threads)]
-        serve += [(self._queries, f"pigps-serve-{i}") for i in range(serve_threads)]
+        counts = {e: 1 for e in ENDPOINTS} | {"results": threads, "jobs": serve_threads}
         self._threads = [
-            threading.Thread(target=self._serve, args=(q,), name=name, daemon=True)
-            for q, name in serve
+            threading.Thread(
+                target=self._serve, args=(endpoint,), name=f"pigps-{endpoint}-{i}", daemon=True
+            )
+            for endpoint, count in counts.items()
+            for i in range(count)
         ] + [
             threading.Thread(target=self._membership, name="pigps-members", daemon=True),
             threading.Thread(target=self._publish_loop, name="pigps-publish", daemon=True),
@@ -91,20 +102,13 @@ class LearnerServer:
         learner.on_policy = self.publish
         log.info("learner serving %s on %s", self.keys.root, settings.listen or settings.connect)
 
-    def _enqueue(self, endpoint: str) -> Callable[[zenoh.Query], None]:
-        into = self._batches if endpoint == "results" else self._queries
-
-        def callback(query: zenoh.Query) -> None:
-            into.put((endpoint, query, time.perf_counter()))
-
-        return callback
-
-    def _serve(self, queries: queue.Queue) -> None:
-        while not self._stop.is_set():
+    def _serve(self, endpoint: str) -> None:
+        channel = self._queryables[endpoint].handler
+        while True:
             try:
-                endpoint, query, arrived = queries.get(timeout=0.1)
-            except queue.Empty:
-                continue
+                query = channel.recv()
+            except zenoh.ZError:  # undeclared: closing
+                return
             taken = time.perf_counter()
             payload = query.payload.to_bytes() if query.payload is not None else b""
             # Who asks is the key's last chunk, which access control ties to a credential.
@@ -115,8 +119,7 @@ class LearnerServer:
                 log.warning("could not reply on %s: %s", endpoint, exc)
             finally:
                 query.drop()
-                replied = time.perf_counter()
-                self.service_times[endpoint].append((taken - arrived, replied - arrived))
+                self.service_times[endpoint].append(time.perf_counter() - taken)
 
     def _membership(self) -> None:
         while not self._stop.is_set():
@@ -148,10 +151,10 @@ class LearnerServer:
 
     def close(self) -> None:
         self._stop.set()
+        for q in self._queryables.values():
+            q.undeclare()  # ends each serving thread's `recv`, once its request is answered
         for t in self._threads:
             t.join(timeout=2.0)
-        for q in self._queryables:
-            q.undeclare()
         self._liveliness.undeclare()
         self._publisher.undeclare()
         self.session.close()

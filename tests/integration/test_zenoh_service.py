@@ -302,10 +302,8 @@ def test_a_lease_is_answered_while_every_batch_thread_is_busy(tmp_path, endpoint
         ]
         for t in uploads:
             t.start()
-        deadline = time.monotonic() + 10
-        while server._batches.qsize() and time.monotonic() < deadline:
-            time.sleep(0.01)  # both batches taken by their threads
         assert held.judging.wait(10)
+        time.sleep(0.2)  # the other batch taken by the other thread, waiting at the judge
         started = time.monotonic()
         replies: list[bytes] = []
         while not replies and time.monotonic() - started < 5:
@@ -323,9 +321,9 @@ def test_a_lease_is_answered_while_every_batch_thread_is_busy(tmp_path, endpoint
 
 
 def test_a_lease_is_answered_while_a_request_is_held_and_each_is_timed(tmp_path, endpoint):
-    # Several threads serve the requests other than batches: one slow request (here a
-    # status held in the learner) does not keep the next worker from its job. Each
-    # request's wait in the queue and its time to the reply are kept per endpoint.
+    # Each endpoint has threads of its own: one slow request (here a status held in the
+    # learner) does not keep the next worker from its job. Each request's time from its
+    # taking to its reply is kept per endpoint.
     from proto.messages import JobRequest, RolloutJob, StatusRequest
     from proto.signing import Verifier
 
@@ -363,5 +361,52 @@ def test_a_lease_is_answered_while_a_request_is_held_and_each_is_timed(tmp_path,
         server.close()
     times = {e: list(server.service_times[e]) for e in ("jobs", "status")}
     assert len(times["jobs"]) == 1 and len(times["status"]) == 1
-    assert all(0 <= queued <= replied for queued, replied in times["jobs"] + times["status"])
-    assert times["status"][0][1] > times["jobs"][0][1]  # the held one took longer
+    assert 0 < times["jobs"][0] < times["status"][0]  # the held one took longer
+
+
+def test_a_full_batch_channel_drops_its_oldest_batch_and_never_blocks(
+    tmp_path, endpoint, monkeypatch
+):
+    # The learner's queues are bounded: batches that find the channel full push out the
+    # oldest waiting one, whose sender gets no reply (and sends again), and Zenoh's own
+    # threads never wait; leases are answered throughout.
+    import services.transport as transport
+    from proto.messages import JobRequest, RolloutJob
+    from tests.conftest import ask
+    from tests.services.test_learner import HeldJudge, rollout
+
+    monkeypatch.setattr(transport, "BATCHES_QUEUED", 2)
+    learner = Learner(small_config(), tmp_path)
+    held = learner.physics = HeldJudge(learner.physics)
+    server = LearnerServer(learner, ZenohSettings(listen=[endpoint]), threads=1)
+    client = open_session(ZenohSettings(connect=[endpoint]))
+    keys, run = Keys(learner.config.run_id), learner.config.run_id
+    answered: dict[int, int] = {}
+
+    def send(i: int, payload: bytes) -> None:
+        replies = client.get(keys.request_key("results", "a"), payload=payload, timeout=10)
+        answered[i] = sum(r.ok is not None for r in replies)
+
+    try:
+        job = ask(learner, "jobs", JobRequest(run_id=run), (RolloutJob,), "a")
+        batch = encode(rollout(learner, job))
+        first = threading.Thread(target=send, args=(0, batch))
+        first.start()
+        assert held.judging.wait(10)  # the one batch thread is held in the judge
+        later = []
+        for i in range(1, 5):  # the same batch again: duplicates once the first counts
+            later.append(threading.Thread(target=send, args=(i, batch)))
+            later[-1].start()
+            time.sleep(0.2)
+        lease = client.get(
+            keys.request_key("jobs", "b"), payload=encode(JobRequest(run_id=run)), timeout=5
+        )
+        assert any(r.ok is not None for r in lease), "no lease while the batches waited"
+    finally:
+        held.release.set()
+        for t in [first, *later]:
+            t.join(20)
+        client.close()
+        server.close()
+    assert answered == {0: 1, 1: 0, 2: 0, 3: 1, 4: 1}  # the two oldest waiting were dropped
+    assert learner._inbox.qsize() == 1  # counted once
