@@ -2,7 +2,7 @@
 
 Run: python -m benchmarks.bench_many_workers [--workers 2,8,32,128] [--jobs-per-worker 6]
      [--job-s 0.17] [--job-jitter 0] [--repeats 1] [--compare-meshed] [--compare-shm]
-     [--compare-serve-threads K] [--out runs/many-workers]
+     [--compare-serve-threads K] [--compare-pi2-process] [--out runs/many-workers]
 
 Each worker is a real `Worker` with its own Zenoh session (16 to a host process), on
 loopback, serving one iteration of `workers x jobs-per-worker` jobs of 10 samples (at
@@ -18,7 +18,8 @@ core; how long after the last accepted batch the last PI² step came; and each `
 request's round trip at the workers (p50, p99). The ideal rate is workers / job-s jobs
 a second. `--compare-meshed` measures each fleet again as Zenoh's defaults had it
 (`MESHED`), `--compare-shm` with Zenoh's shared-memory transport on (`SHARED_MEMORY`),
-`--compare-serve-threads K` with K threads answering the learner's leases. Each row
+`--compare-serve-threads K` with K threads answering the learner's leases,
+`--compare-pi2-process` with the PI² steps in a child process (`service.pi2_process`). Each row
 also gives, at the learner, a lease's and a batch's time from the thread taking it to
 its reply (p50, p99; `LearnerServer.service_times`).
 Goal (issue 31): >= 2,000 trajectories/s and lease p99 <= 10 ms with 128 workers, the
@@ -365,6 +366,11 @@ def main() -> None:
         help="Also measure each fleet with Zenoh's shared memory on (SHARED_MEMORY).",
     )
     parser.add_argument(
+        "--compare-pi2-process",
+        action="store_true",
+        help="Also measure each fleet with the PI² steps in a child process (service.pi2_process).",
+    )
+    parser.add_argument(
         "--compare-serve-threads",
         type=int,
         metavar="K",
@@ -377,6 +383,8 @@ def main() -> None:
     rows = []
     variants = [("pigps", [], None)] + ([("meshed", MESHED, None)] if args.compare_meshed else [])
     variants += [("shm", SHARED_MEMORY, None)] if args.compare_shm else []
+    apart = ["service.pi2_process=true"]
+    variants += [("pi2proc", apart, None)] if args.compare_pi2_process else []
     k = args.compare_serve_threads
     if k is not None and k < 1:
         parser.error("--compare-serve-threads must be at least 1")

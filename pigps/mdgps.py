@@ -26,7 +26,13 @@ from pigps.lqr import (
     shared_prior,
     step_under_prior,
 )
-from pigps.pi2 import floor_covariance, pi2_step, solve_temperatures, weighted_moments
+from pigps.pi2 import (
+    PI2Result,
+    floor_covariance,
+    pi2_step,
+    solve_temperatures,
+    weighted_moments,
+)
 from pigps.policy import FitInterrupted, FitReport, GlobalPolicy
 from pigps.samples import SampleBatch
 from pigps.tasks.spec import TaskSpec
@@ -181,6 +187,9 @@ class MDGPS:
             )
         self.config = config
         self.spec = spec
+        # Where the PI² steps run: `pi2_step` here, or a stand-in with its signature and
+        # numbers (the service's child process, services/pi2_process.py).
+        self.pi2_runner: Callable[..., PI2Result] = pi2_step
         self.fixed_instances = fixed_instances
         self.local = list(initial_controllers)
         self.policy = GlobalPolicy.for_task(
@@ -432,7 +441,7 @@ class MDGPS:
             epsilon = cfg.epsilon
             if request.mode == "local" and cfg.local_epsilon is not None:
                 epsilon = cfg.local_epsilon
-            result = pi2_step(
+            result = self.pi2_runner(
                 kbar,
                 costs,
                 epsilon,

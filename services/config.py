@@ -38,6 +38,14 @@ class ServiceConfig(BaseModel):
     )
     query_timeout_s: float = Field(30.0, gt=0, description="Timeout of one worker request.")
     max_message_mb: float = Field(64.0, gt=0, description="Largest message the learner decodes.")
+    pi2_process: bool = Field(
+        False,
+        description=(
+            "Run the learner's PI² steps in a child process, so that they leave the "
+            "interpreter lock to the threads that answer leases and take batches (the "
+            "same numbers; for many workers: docs/benchmarks.md)."
+        ),
+    )
     linger_s: float = Field(
         2.0,
         ge=0,

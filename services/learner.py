@@ -62,6 +62,7 @@ from services.config import RunConfig, save_config
 from services.credentials import run_signer
 from services.jobs import JobBoard, Outcome, idle_wait_s, job_id, round_split, split_request
 from services.logs import RejectionLog
+from services.pi2_process import Pi2Process
 from services.provenance import record_environment
 from services.ratelimit import RateLimiter
 from services.tensorboard import TensorBoardScalars
@@ -188,6 +189,9 @@ class Learner:
             net, _ = load_vision(load_vision_weights(run_dir)[0])
             self.algo.policy.attach_vision(net, bool(config.task_options.first_image))
         self._start = (instances, controllers)  # what a redone first iteration starts from
+        self._pi2_process = Pi2Process() if config.service.pi2_process else None
+        if self._pi2_process is not None:
+            self.algo.pi2_runner = self._pi2_process
         self.failed_fits = 0  # fits that raised in a row (`_redo_iteration`)
         self.limits = Limits(
             max_message_bytes=int(config.service.max_message_mb * 1024 * 1024),
@@ -1014,6 +1018,8 @@ class Learner:
             return
         alg, spec = self.config.algorithm, self.spec
         self.algo = MDGPS(alg, spec, *self._start)
+        if self._pi2_process is not None:
+            self.algo.pi2_runner = self._pi2_process
         arrays = load_latest(self.run_dir)
         if arrays is not None:
             self.algo.load_state_arrays(arrays)
@@ -1050,6 +1056,8 @@ class Learner:
             while not stop.is_set() and not self.algo.done and not self.diverged:
                 self.step()
         finally:
+            if self._pi2_process is not None:  # started by the first PI² step
+                self._pi2_process.close()
             if self._referee is not None:  # made by step(), on this thread
                 close_simulator(self._referee)
                 self._referee = None
