@@ -39,7 +39,9 @@ SERVICE_TIMES_KEPT = 100_000  # per endpoint: what `service_times` remembers
 # 23-42 ms (docs/benchmarks.md, "Where a lease waits").
 SERVE_THREADS = 3
 REQUESTS_QUEUED = 4096  # per endpoint, before the oldest is dropped
-BATCHES_QUEUED = 512  # 0.6 MB each for the door: at most about 300 MB waiting
+# Batches waiting: a worker has one out at a time, and a door batch is 0.6 MB, a camera
+# run's with images 16 MB: at most 4 GB waiting, however many workers send.
+BATCHES_QUEUED = 256
 
 
 class LearnerServer:
