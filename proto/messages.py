@@ -138,6 +138,7 @@ class ImageJob(Message):
     count: Annotated[int, Field(ge=1, le=1000)]
     height: Annotated[int, Field(ge=16, le=2048)]
     width: Annotated[int, Field(ge=16, le=2048)]
+    samples: Annotated[int, Field(ge=0, le=16)] = 0  # the camera's multisamples a pixel
 
 
 class ImageBatch(Message):

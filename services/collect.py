@@ -79,6 +79,7 @@ class ImageCollector:
                 count=count,
                 height=height,
                 width=width,
+                samples=int(getattr(self.options, "camera_samples", 0)),
             )
             for i, (_task, _options, kind, seed, count, height, width) in enumerate(jobs)
         }

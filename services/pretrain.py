@@ -49,6 +49,8 @@ def dataset_key(config: RunConfig) -> dict:
     options.pop("camera_steps", None)
     if not options.get("bottle_label", False):  # the images of before the option had none
         options.pop("bottle_label", None)
+    if not options.get("camera_samples", 0):  # nor multisampling
+        options.pop("camera_samples", None)
     return {
         "format": 1,
         "task": config.task,
@@ -60,6 +62,11 @@ def dataset_key(config: RunConfig) -> dict:
         "task_images": v.task_images,
         "seed": vision_seed(config),
     }
+
+
+def camera_samples(options: object) -> int:
+    """The task options' camera multisamples a pixel (0 for a task without the option)."""
+    return int(getattr(options, "camera_samples", 0))
 
 
 def dataset_dir(data_root: Path, key: dict) -> Path:
@@ -74,8 +81,9 @@ def _render(job: tuple) -> tuple[np.ndarray, np.ndarray]:
     from workers.tasks import make_simulator, read_options, state_only
 
     task, options, kind, seed, count, height, width = job
-    sim = make_simulator(task, state_only(read_options(task, options)))
-    with Camera(sim.model, height, width) as camera:
+    chosen = state_only(read_options(task, options))
+    sim = make_simulator(task, chosen)
+    with Camera(sim.model, height, width, samples=camera_samples(chosen)) as camera:
         return render_batch(sim, camera, kind, seed, count)
 
 
@@ -266,7 +274,9 @@ def plot_held_out(config: RunConfig, net, head, images: np.ndarray, labels: np.n
     n = min(n, len(images))
     fig, axes = plt.subplots(1, n, figsize=(2.2 * n, 2.2), dpi=110, squeeze=False)
     options = config.task_options
-    with Camera(sim.model, options.camera_height, options.camera_width) as camera:
+    with Camera(
+        sim.model, options.camera_height, options.camera_width, samples=camera_samples(options)
+    ) as camera:
         for ax, image, true, guess in zip(axes[0], images[:n], labels[:n], predicted, strict=True):
             ax.imshow(image)
             for points, marker in ((true, "o"), (guess, "x")):

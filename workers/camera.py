@@ -32,9 +32,10 @@ _OFF = (
 
 @contextmanager
 def _render_settings(
-    model: mujoco.MjModel, height: int, width: int, flat_planes: bool
+    model: mujoco.MjModel, height: int, width: int, flat_planes: bool, samples: int = 0
 ) -> Iterator[None]:
-    """The offscreen buffer sized to the image, no multisampling, coarse primitives, while
+    """The offscreen buffer sized to the image, `samples` multisamples a pixel (none by
+    default), coarse primitives, while
     inside (a renderer's context is made then); then as they were, for any other renderer
     of the model. With `flat_planes`, finite planes are drawn as 2 x 2 quads instead of
     their grid of `size[2]`-spaced cells (the floor's 32 x 32: a third of a frame's
@@ -43,7 +44,7 @@ def _render_settings(
     fields = (
         (model.vis.global_, "offheight", height),
         (model.vis.global_, "offwidth", width),
-        (q, "offsamples", 0),
+        (q, "offsamples", samples),
         (q, "numslices", COARSE[0]),
         (q, "numstacks", COARSE[1]),
         (q, "numquads", COARSE[2]),
@@ -78,8 +79,8 @@ def _looks(model: mujoco.MjModel) -> np.ndarray:
     return np.concatenate([np.ravel(a) for a in parts])
 
 
-def _renderer(model: mujoco.MjModel, height: int, width: int, flat_planes: bool):
-    with _render_settings(model, height, width, flat_planes):
+def _renderer(model: mujoco.MjModel, height: int, width: int, flat_planes: bool, samples: int = 0):
+    with _render_settings(model, height, width, flat_planes, samples):
         renderer = mujoco.Renderer(model, height=height, width=width)
     for flag in _OFF:
         renderer.scene.flags[flag] = 0
@@ -90,8 +91,9 @@ class Camera:
     """Frames of one named camera of `model` at height x width, uint8 RGB.
 
     The model's offscreen buffer is resized to the image and its multisampling turned
-    off (rendering only: the physics is untouched). `data` must have its kinematics
-    computed (`mj_forward`, or any `mj_step`): a freshly posed MjData renders garbage.
+    off, or set to `samples` a pixel (rendering only: the physics is untouched). `data`
+    must have its kinematics computed (`mj_forward`, or any `mj_step`): a freshly posed
+    MjData renders garbage.
     flat_planes: draw finite planes as a few quads while the model looks as it did when
     the camera was made (its colours, lights and cameras; so make it outside a
     `workers.visuals.randomised` scene); False: always with the model's grid.
@@ -104,13 +106,16 @@ class Camera:
         width: int = DEFAULT_SIZE[1],
         name: str = "shoulder",
         flat_planes: bool = True,
+        samples: int = 0,
     ):
         if not (16 <= height <= 2048 and 16 <= width <= 2048):
             raise ValueError(f"camera image must be 16-2048 pixels a side, got {height}x{width}")
+        if not 0 <= samples <= 16:
+            raise ValueError(f"camera multisamples must be 0-16 a pixel, got {samples}")
         self.model = model
-        self.height, self.width = height, width
+        self.height, self.width, self.samples = height, width, samples
         self.camera_id = model.camera(name).id
-        self.renderer = _renderer(model, height, width, flat_planes)
+        self.renderer = _renderer(model, height, width, flat_planes, samples)
         # The plain scene's floor is lit to saturation: its grid changes no pixel there
         # (tests/workers/test_camera.py) but does under other lights and colours, which
         # are drawn with the model's grid, by a second renderer made when first needed.
@@ -131,7 +136,7 @@ class Camera:
             _looks(self.model), self._plain_looks
         ):
             if self._gridded is None:
-                self._gridded = _renderer(self.model, self.height, self.width, False)
+                self._gridded = _renderer(self.model, self.height, self.width, False, self.samples)
             renderer = self._gridded
         out = np.empty((len(datas), self.height, self.width, 3), np.uint8)
         for data, image in zip(datas, out, strict=True):

@@ -52,6 +52,7 @@ class Eyes:
     first_image: whether the observation holds the first image's features too.
     camera_input: "features", "features+pose" or "pose" (the task option).
     camera_steps: the camera looks at the first camera_steps steps only (None: every step).
+    camera_samples: the camera's multisamples a pixel (`workers.camera.Camera`).
     """
 
     def __init__(
@@ -65,6 +66,7 @@ class Eyes:
         first_image: bool = True,
         camera_input: str = "features",
         camera_steps: int | None = None,
+        camera_samples: int = 0,
     ):
         if camera_input not in CAMERA_INPUTS:
             raise ValueError(f"camera_input {camera_input!r}: one of {', '.join(CAMERA_INPUTS)}")
@@ -84,7 +86,7 @@ class Eyes:
         self.camera_input = camera_input
         self.camera_steps = camera_steps
         self._last: np.ndarray | None = None  # the last image's features, with camera_steps
-        self.camera = Camera(task.model, height, width)
+        self.camera = Camera(task.model, height, width, samples=camera_samples)
         self.timing = EyesTiming()
         self._first: np.ndarray | None = None
         self._target: np.ndarray | None = None

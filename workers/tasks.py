@@ -103,6 +103,7 @@ def make_simulator(
             chosen.first_image,
             chosen.camera_input,
             chosen.camera_steps,
+            chosen.camera_samples,
         )
         sim.use_vision(eyes)
     return sim

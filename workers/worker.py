@@ -378,11 +378,12 @@ class Worker:
         from workers.camera import Camera
         from workers.pose_data import render_batch
 
-        size = (job.height, job.width)
-        if self._camera is None or (self._camera.height, self._camera.width) != size:
-            if self._camera is not None:
-                self._camera.close()
-            self._camera = Camera(self.sim.model, *size)
+        size = (job.height, job.width, job.samples)
+        camera = self._camera
+        if camera is None or (camera.height, camera.width, camera.samples) != size:
+            if camera is not None:
+                camera.close()
+            self._camera = Camera(self.sim.model, job.height, job.width, samples=job.samples)
         start = time.perf_counter()
         images, labels = render_batch(self.sim, self._camera, job.image_kind, job.seed, job.count)
         message = ImageBatch(

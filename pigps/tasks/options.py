@@ -90,6 +90,16 @@ class ArmOptions(TaskOptionsModel):
     )
     camera_height: int = Field(64, ge=16, le=2048, description="Camera image height, pixels.")
     camera_width: int = Field(80, ge=16, le=2048, description="Camera image width, pixels.")
+    camera_samples: int = Field(
+        0,
+        ge=0,
+        le=16,
+        description=(
+            "Multisamples per pixel of the camera's offscreen buffer (0: none). With 4 a "
+            "pixel at an object's edge is shaded by how much of it the object covers, "
+            "not all or nothing (the software renderer here draws at most 4)."
+        ),
+    )
     vision_precision: Literal["float32", "bfloat16", "auto"] = Field(
         "float32",
         description=(

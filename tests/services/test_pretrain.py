@@ -46,6 +46,26 @@ def test_the_images_depend_on_the_camera_not_on_how_the_policy_uses_them():
     # The label is in the images; off, the key is the one from before the option.
     assert "bottle_label" not in plain["task_options"]
     assert key("task_options.bottle_label=true")["task_options"]["bottle_label"] is True
+    # So is the multisampling; off, the key is again the one from before the option.
+    assert "camera_samples" not in plain["task_options"]
+    assert key("task_options.camera_samples=4")["task_options"]["camera_samples"] == 4
+
+
+def test_the_reference_and_the_workers_render_a_multisampled_batch_alike():
+    from workers.camera import Camera
+    from workers.pose_data import render_batch
+    from workers.tasks import make_simulator
+
+    config = _config("task_options.camera_samples=4")
+    job = render_jobs(dataset_key(config))[0]
+    images, labels = _render(job)
+    plain_images, plain_labels = _render(render_jobs(dataset_key(_config()))[0])
+    np.testing.assert_array_equal(labels, plain_labels)  # the same poses
+    assert not np.array_equal(images, plain_images)
+    sim = make_simulator("door", {"camera_samples": 4})  # as a worker's ImageJob renders
+    with Camera(sim.model, 64, 80, samples=4) as camera:
+        worker_images, _ = render_batch(sim, camera, job[2], job[3], job[4])
+    np.testing.assert_array_equal(worker_images, images)
 
 
 def test_pretraining_writes_weights_metrics_and_figure_and_reuses_the_images(tmp_path):

@@ -108,6 +108,20 @@ def test_the_model_s_own_render_settings_are_put_back_for_other_renderers():
 def test_the_camera_refuses_an_absurd_size():
     with pytest.raises(ValueError, match="16-2048"):
         Camera(DoorTask().model, 8, 80)
+    with pytest.raises(ValueError, match="0-16"):
+        Camera(DoorTask().model, samples=32)
+
+
+def test_multisampling_shades_the_edges_only_and_repeats_exactly():
+    task = BottleTask()
+    data = _posed(task, _poses(task, 0)[0])
+    with Camera(task.model) as plain, Camera(task.model, samples=4) as smooth:
+        a, b, again = plain.frame(data), smooth.frame(data), smooth.frame(data)
+    np.testing.assert_array_equal(b, again)
+    changed = np.any(a != b, axis=-1)
+    assert 0 < changed.mean() < 0.2  # the outlines, not the surfaces
+    # An edge pixel takes a value between the two sides' (more levels than without).
+    assert len(np.unique(b.reshape(-1, 3), axis=0)) > len(np.unique(a.reshape(-1, 3), axis=0))
 
 
 def test_the_rasterizer_s_thread_count_changes_no_pixel(tmp_path):
