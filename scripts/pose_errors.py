@@ -1,13 +1,15 @@
 """A run's pre-trained pose head on its held-out images, point by point.
 
 Run: python scripts/pose_errors.py RUN_DIR [--data-dir runs/datasets]
+     python scripts/pose_errors.py RUN_DIR --task bottle [--set KEY=VALUE ...]
 
-RUN_DIR is a camera run of `pigps train` (its config.json and pretrain/); its images are
-read from the cache pre-training keeps in --data-dir, and the held-out tenth is the one
-pre-training held out. Printed: the mean error (cm) of each of the object's three points and of
-the hand's, and how far (degrees) the yaw read from the predicted object points
-(`pose_from_points`) is from the true one, next to the yaw error of a constant guess (the
-held-out images' mean yaw), which sees nothing.
+RUN_DIR is a camera run of `pigps train` (its config.json and pretrain/), or the run
+directory of `pigps pretrain TASK --set ...`, given the same task and overrides (it keeps
+no config); its images are read from the cache pre-training keeps in --data-dir, and the
+held-out tenth is the one pre-training held out. Printed: the mean error (cm) of each
+of the object's three points and of the hand's, and how far (degrees) the yaw read from
+the predicted object points (`pose_from_points`) is from the true one, next to the yaw
+error of a constant guess (the held-out images' mean yaw), which sees nothing.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ import torch
 from safetensors.numpy import load_file
 
 from pigps.vision import features
+from services.config import resolve_config
 from services.evaluate import run_config
 from services.pretrain import dataset_dir, dataset_key, split, vision_seed
 from workers.eyes import load_vision
@@ -30,8 +33,19 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run_dir", type=Path)
     parser.add_argument("--data-dir", type=Path, default=Path("runs/datasets"))
+    parser.add_argument("--task", help="A `pigps pretrain` run directory's task.")
+    parser.add_argument(
+        "--set", action="append", default=[], help="... and its overrides, KEY=VALUE."
+    )
     args = parser.parse_args()
-    config = run_config(args.run_dir)
+    if (args.run_dir / "config.json").exists():
+        if args.task or args.set:
+            parser.error("a `pigps train` run has its own config: no --task or --set")
+        config = run_config(args.run_dir)
+    elif args.task:
+        config = resolve_config(None, args.set, args.task)
+    else:
+        parser.error(f"{args.run_dir} has no config.json: give the pretrain run's --task")
     where = dataset_dir(args.data_dir, dataset_key(config))
     if not (where / "images.safetensors").exists():
         raise SystemExit(f"no cached images for this run in {where}")
