@@ -90,6 +90,7 @@ def test_options_fill_in_every_default_and_check_the_rest():
         "visual_randomisation": False,
         "camera_height": 64,
         "camera_width": 80,
+        "camera_samples": 0,
         "vision_precision": "float32",
         "finger_gap": 0.10,
         "hand_yaw_follow": 0.0,
