@@ -374,7 +374,7 @@ def main() -> None:
         "--compare-serve-threads",
         type=int,
         metavar="K",
-        help="Also measure each fleet with K threads serving the learner's requests "
+        help="Also measure each fleet with K threads answering the learner's leases "
         "(services.transport.SERVE_THREADS by default).",
     )
     args = parser.parse_args()

@@ -42,6 +42,11 @@ from services.logs import RejectionLog
 log = logging.getLogger("pigps.collect")
 
 
+def camera_samples(options: object) -> int:
+    """The task options' camera multisamples a pixel (0 for a task without the option)."""
+    return int(getattr(options, "camera_samples", 0))
+
+
 class ImageCollector:
     """Hands out the image jobs `jobs` (services.pretrain.render_jobs), leased, and keeps
     each job's images once. `handle` never raises on what arrives."""
@@ -79,7 +84,7 @@ class ImageCollector:
                 count=count,
                 height=height,
                 width=width,
-                samples=int(getattr(self.options, "camera_samples", 0)),
+                samples=camera_samples(self.options),
             )
             for i, (_task, _options, kind, seed, count, height, width) in enumerate(jobs)
         }

@@ -17,7 +17,7 @@ import numpy as np
 from safetensors.numpy import load_file, save_file
 
 from pigps.mdgps import derive_seed
-from services.collect import collect_with_workers
+from services.collect import camera_samples, collect_with_workers
 from services.config import RunConfig
 
 BATCH = 100  # images per image job (1.5 MB at 64x80)
@@ -62,11 +62,6 @@ def dataset_key(config: RunConfig) -> dict:
         "task_images": v.task_images,
         "seed": vision_seed(config),
     }
-
-
-def camera_samples(options: object) -> int:
-    """The task options' camera multisamples a pixel (0 for a task without the option)."""
-    return int(getattr(options, "camera_samples", 0))
 
 
 def dataset_dir(data_root: Path, key: dict) -> Path:

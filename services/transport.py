@@ -54,7 +54,8 @@ class LearnerServer:
         threads: int = 2,
         serve_threads: int = SERVE_THREADS,
     ):
-        """`threads`: how many decode and judge batches; `serve_threads` serve the rest."""
+        """`threads`: how many decode and judge batches; `serve_threads` answer leases;
+        every other endpoint has one thread."""
         self.learner = learner
         self.keys = Keys(learner.config.run_id)
         self._events: queue.Queue = queue.Queue()
