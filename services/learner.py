@@ -162,7 +162,6 @@ class Learner:
         self.config = config
         self.run_dir = run_dir
         self.clock = clock
-        alg = config.algorithm
         task = config.task_definition()
         instances, controllers = task.fixed_instances, task.initial_controllers
         if controllers is None:
@@ -182,16 +181,9 @@ class Learner:
         self.physics = physics_of(config.task, config.task_options)
         self.signer = signer or run_signer(run_dir, config.run_id)
         self.vision_digest, self._vision_bytes = self._load_vision(config, run_dir)
-        self.algo = MDGPS(alg, task.spec, instances, controllers)
-        if config.end_to_end():  # the pre-trained layers, from now on the policy's own
-            from workers.eyes import load_vision
-
-            net, _ = load_vision(load_vision_weights(run_dir)[0])
-            self.algo.policy.attach_vision(net, bool(config.task_options.first_image))
         self._start = (instances, controllers)  # what a redone first iteration starts from
         self._pi2_process = Pi2Process() if config.service.pi2_process else None
-        if self._pi2_process is not None:
-            self.algo.pi2_runner = self._pi2_process
+        self.algo = self._new_algo()
         self.failed_fits = 0  # fits that raised in a row (`_redo_iteration`)
         self.limits = Limits(
             max_message_bytes=int(config.service.max_message_mb * 1024 * 1024),
@@ -264,6 +256,20 @@ class Learner:
         arrays, digest = loaded
         message = VisionWeights(run_id=config.run_id, digest=digest, arrays=pack_arrays(arrays))
         return digest, self.signer.seal(message)
+
+    def _new_algo(self) -> MDGPS:
+        """The algorithm at the run's start: the first iteration's, and a redone one's
+        before its checkpoint is loaded."""
+        config = self.config
+        algo = MDGPS(config.algorithm, self.spec, *self._start)
+        if config.end_to_end():  # the pre-trained layers, from now on the policy's own
+            from workers.eyes import load_vision
+
+            net, _ = load_vision(load_vision_weights(self.run_dir)[0])
+            algo.policy.attach_vision(net, bool(config.task_options.first_image))
+        if self._pi2_process is not None:
+            algo.pi2_runner = self._pi2_process
+        return algo
 
     def _resume(self) -> None:
         arrays = load_latest(self.run_dir)
@@ -1016,10 +1022,7 @@ class Learner:
             log.error("run %s: %s", self.config.run_id, self.warning)
             self.diverged = True
             return
-        alg, spec = self.config.algorithm, self.spec
-        self.algo = MDGPS(alg, spec, *self._start)
-        if self._pi2_process is not None:
-            self.algo.pi2_runner = self._pi2_process
+        self.algo = self._new_algo()
         arrays = load_latest(self.run_dir)
         if arrays is not None:
             self.algo.load_state_arrays(arrays)

@@ -10,9 +10,11 @@ import shutil
 
 import numpy as np
 import pytest
+import torch
 from PIL import Image
 
 from pigps.driver import evaluate_policy
+from pigps.mdgps import RESUME_ONLY
 from proto.arrays import WireArray
 from proto.codec import DecodeError, Limits, decode, encode
 from proto.messages import (
@@ -24,7 +26,7 @@ from proto.messages import (
     VisionRequest,
 )
 from proto.settings import ZenohSettings
-from services.checkpoint import DEMOS, VISION, load_vision_weights
+from services.checkpoint import DEMOS, VISION, load_vision_weights, save_checkpoint
 from services.config import resolve_config
 from services.evaluate import evaluate, load_policy, replay, run_simulator
 from services.learner import Learner
@@ -128,6 +130,16 @@ def test_a_trajectory_carrying_images_is_refused_by_the_size_limit(camera_run):
         decode(payload, (TrajectoryBatch,), config.run_id, Limits(max_message_bytes=8 * 2**20))
 
 
+def end_to_end(config):
+    """`config` with the vision layers trained in the fit (few, small steps)."""
+    policy = config.algorithm.policy.model_copy(
+        update={"vision_training": "end-to-end", "vision_steps": 6, "vision_batch_size": 4}
+    )
+    return config.model_copy(
+        update={"algorithm": config.algorithm.model_copy(update={"policy": policy})}
+    )
+
+
 def test_end_to_end_vision_layers_train_with_the_policy_and_travel_with_it(
     camera_run, endpoint, tmp_path
 ):
@@ -139,21 +151,7 @@ def test_end_to_end_vision_layers_train_with_the_policy_and_travel_with_it(
     (run_dir / "pretrain").mkdir(parents=True)
     shutil.copy(camera_dir / DEMOS, run_dir / DEMOS)
     shutil.copy(camera_dir / VISION, run_dir / VISION)
-    e2e = config.model_copy(
-        update={
-            "algorithm": config.algorithm.model_copy(
-                update={
-                    "policy": config.algorithm.policy.model_copy(
-                        update={
-                            "vision_training": "end-to-end",
-                            "vision_steps": 6,
-                            "vision_batch_size": 4,
-                        }
-                    )
-                }
-            )
-        }
-    )
+    e2e = end_to_end(config)
     learner = Learner(e2e, run_dir)
     pretrained = learner.algo.policy.vision.digest()
     assert pretrained == learner.vision_digest
@@ -206,3 +204,23 @@ def test_end_to_end_vision_layers_train_with_the_policy_and_travel_with_it(
     assert ack.status == "rejected" and "what the policy's layers see" in ack.reason
     ack = ask(learner, "results", TrajectoryBatch(**fields, **wire), (Ack,))
     assert ack.status == "accepted", ack.reason
+
+
+def test_a_redone_end_to_end_iteration_keeps_its_vision_layers(camera_run, tmp_path):
+    """A failed fit starts the iteration over from a fresh algorithm and the last
+    checkpoint: in an end-to-end run that algorithm's policy needs the layers too, and
+    the checkpoint's (trained) layers, not the pre-trained ones, come back."""
+    config, camera_dir = camera_run
+    run_dir = tmp_path / "redo"
+    (run_dir / "pretrain").mkdir(parents=True)
+    shutil.copy(camera_dir / DEMOS, run_dir / DEMOS)
+    shutil.copy(camera_dir / VISION, run_dir / VISION)
+    learner = Learner(end_to_end(config), run_dir)
+    with torch.no_grad():  # as a fit would have moved them
+        next(learner.algo.policy.vision.parameters()).add_(0.01)
+    trained = learner.algo.policy.vision.digest()
+    assert trained != learner.vision_digest
+    save_checkpoint(run_dir, learner.algo.state_arrays(), learner.algo.iteration, RESUME_ONLY)
+    learner._redo_iteration()
+    assert learner.failed_fits == 1 and not learner.diverged
+    assert learner.algo.policy.vision.digest() == trained
