@@ -136,6 +136,16 @@ class LQRConfig(_Strict):
             "iteration ends. Global-sampling steps always use the shared one."
         ),
     )
+    cost_model: Literal["fitted", "task"] = Field(
+        "fitted",
+        description=(
+            "The quadratic cost model of each step. fitted: regressed on the samples' "
+            "costs (the task's cost is a black box; `cost_window`, `cost_state`). task: the "
+            "task's declared cost (`TaskSpec.cost`: distances between points of the state "
+            "and the action's square, as `gym:Reacher-v5` and `gym:Pusher-v5` declare "
+            "theirs), expanded about the samples as the GPS work does with its known cost."
+        ),
+    )
     adapt_bound: bool = Field(
         False,
         description=(

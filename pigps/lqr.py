@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from pigps.cost_model import CostModel
 from pigps.dynamics import GaussianMixture, LinearDynamics, fit_dynamics, tuples
 from pigps.lingauss import LinearGaussianController
 from pigps.local import LocalStep
@@ -110,10 +111,15 @@ def fit_cost(
     window: int = 0,
     cost_state: str = "current",
     ridge: float = 1e-2,
+    known: CostModel | None = None,
 ) -> QuadraticCost:
     """The quadratic cost model of costs [N, T] in z_t = [x_t; u_t]. cost_state "current":
     fitted in z_t (`fit_quadratic_cost`); "next": the cost of step t is of x_{t+1} and
-    u_t, fitted there and carried back through `dyn` (`fold_next_state_cost`)."""
+    u_t, fitted there and carried back through `dyn` (`fold_next_state_cost`). With a
+    `known` cost (the task's `CostModel`), its expansion about the samples instead, of
+    the state it declares; `costs`, `window` and `cost_state` then play no part."""
+    if known is not None:
+        return known_cost(X, U, dyn, known)
     if cost_state == "current":
         return fit_quadratic_cost(X, U, costs, window=window, ridge=ridge)
     if cost_state != "next":
@@ -122,6 +128,19 @@ def fit_cost(
     # The last step has no x_T: its model stays in z, fitted to the steps its window pools.
     tail = slice(-(window + 1), None)
     last = fit_quadratic_cost(X[:, tail], U[:, tail], costs[:, tail], window=window, ridge=ridge)
+    return fold_next_state_cost(ahead, last, dyn)
+
+
+def known_cost(
+    X: np.ndarray, U: np.ndarray, dyn: LinearDynamics, model: CostModel
+) -> QuadraticCost:
+    """The task's own cost (`CostModel.expand`) about the samples X [N, T, dX], U [N, T,
+    dU], in z_t. Of the next state: expanded at [x_{t+1}; u_t] and carried back through
+    `dyn`; the last step, whose x_T was not recorded, about [x_{T-1}; u_{T-1}]."""
+    if model.state == "current":
+        return QuadraticCost(*model.expand(X, U))
+    ahead = QuadraticCost(*model.expand(X[:, 1:], U[:, :-1]))
+    last = QuadraticCost(*model.expand(X[:, -1:], U[:, -1:]))
     return fold_next_state_cost(ahead, last, dyn)
 
 
@@ -283,18 +302,19 @@ def fit_models(
     cost_window: int = 0,
     prior: GaussianMixture | None = None,
     cost_state: str = "current",
+    known: CostModel | None = None,
 ) -> tuple[LinearDynamics, QuadraticCost, list[np.ndarray]]:
     """The linear dynamics (under a GMM prior fitted to this batch's and the earlier
     `history`'s tuples, the last `prior_batches` batches, or under `prior` if one is
     given) and the quadratic cost model of `costs` [N, T] (`fit_cost`, of `cost_state`
-    "current" or "next"). history: each earlier batch's
+    "current" or "next"; with a `known` cost, its expansion). history: each earlier batch's
     `tuples`, oldest first -> (dynamics, cost, the history with this batch's tuples, at
     most `prior_batches` long)."""
     history = [*history, tuples(batch.X, batch.U)][-prior_batches:]
     if prior is None:
         prior = GaussianMixture(components, seed=seed).fit(np.concatenate(history))
     dyn = fit_dynamics(batch.X, batch.U, prior)
-    cost = fit_cost(batch.X, batch.U, costs, dyn, cost_window, cost_state)
+    cost = fit_cost(batch.X, batch.U, costs, dyn, cost_window, cost_state, known=known)
     return dyn, cost, history
 
 
@@ -352,11 +372,14 @@ def step_under_prior(
     seed: int,
     bisection_steps: int = 20,
     cost_state: str = "current",
+    known: CostModel | None = None,
 ) -> LQRStep:
     """A KL-constrained LQR step of at most `epsilon` from `controller`, which sampled
     `batch` (costs [N, T]), under dynamics fitted with `prior` (`shared_prior`); without
     one, with a prior fitted to this batch's own tuples."""
-    dyn, cost, _ = fit_models(batch, costs, [], 1, components, seed, cost_window, prior, cost_state)
+    dyn, cost, _ = fit_models(
+        batch, costs, [], 1, components, seed, cost_window, prior, cost_state, known
+    )
     return kl_constrained_step(dyn, cost, controller, epsilon, steps=bisection_steps)
 
 
@@ -406,6 +429,7 @@ def model_based_step(
     bound: StepBound | None = None,
     prior: GaussianMixture | None = None,
     cost_state: str = "current",
+    known: CostModel | None = None,
 ) -> tuple[LQRStep, list[np.ndarray], StepBound | None]:
     """One local step of the earlier GPS: fit the models (`fit_models`) to the samples
     `batch` of `controller` with costs [N, T], then a KL-constrained LQR step of at most
@@ -414,10 +438,19 @@ def model_based_step(
     instance's `StepBound`) the step's bound is epsilon x its adapted multiplier;
     without, it is epsilon and the bound returned is None. With `prior` (`shared_prior`)
     the dynamics are fitted under it instead of under a mixture of `history`, which is
-    still extended. `cost_state`: `fit_cost`'s.
+    still extended. `cost_state`, `known`: `fit_cost`'s.
     """
     dyn, cost, history = fit_models(
-        batch, costs, history, prior_batches, components, seed, cost_window, prior, cost_state
+        batch,
+        costs,
+        history,
+        prior_batches,
+        components,
+        seed,
+        cost_window,
+        prior,
+        cost_state,
+        known,
     )
     if bound is None:
         step = kl_constrained_step(dyn, cost, controller, epsilon, steps=bisection_steps)

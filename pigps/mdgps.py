@@ -16,6 +16,7 @@ from typing import Literal
 import numpy as np
 
 from pigps.config import AlgorithmConfig
+from pigps.cost_model import CostModel
 from pigps.dynamics import GaussianMixture, tuples
 from pigps.lingauss import LinearGaussianController
 from pigps.lqr import (
@@ -184,6 +185,11 @@ class MDGPS:
                 f"algorithm.continuation_end={config.continuation_end}: the instances of "
                 f"{spec.name} ({', '.join(spec.instances.names)}) only name instances, so "
                 "there is no area beyond their range to train on"
+            )
+        if config.lqr.cost_model == "task" and spec.cost is None:
+            raise ValueError(
+                f"algorithm.lqr.cost_model=task: {spec.name} declares no cost model "
+                "(TaskSpec.cost); use cost_model=fitted"
             )
         self.config = config
         self.spec = spec
@@ -505,6 +511,7 @@ class MDGPS:
             bound=self._lqr_bound[i] if cfg.lqr.adapt_bound else None,
             prior=self._iteration_prior() if cfg.lqr.prior == "shared" else None,
             cost_state=cfg.lqr.cost_state,
+            known=self._known_cost,
         )
         if bound is not None:
             self._lqr_bound[i] = bound
@@ -539,8 +546,14 @@ class MDGPS:
             cfg.lqr.components,
             seed=derive_seed(cfg.seed, _LQR_STREAM, self.iteration, i),
             cost_state=cfg.lqr.cost_state,
+            known=self._known_cost,
         )
         return _lqr_accepted(i, batch, step, cfg.lqr.epsilon, keep_tuples=True)
+
+    @property
+    def _known_cost(self) -> CostModel | None:
+        """The task's declared cost for the LQR step's model (`lqr.cost_model` task)."""
+        return self.spec.cost if self.config.lqr.cost_model == "task" else None
 
     def _iteration_prior(self) -> GaussianMixture | None:
         """The dynamics prior fitted to every instance's tuples of the last

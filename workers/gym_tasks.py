@@ -9,8 +9,10 @@ horizon (its `max_episode_steps` or the option `horizon`) and a MuJoCo state
   the same state and any worker recreates it;
 - the state x and the observation o are the environment's observation; cost = -reward;
   actions are clipped to the action space, and the batch records the clipped ones;
-- the local controllers start from zero with the algorithm's initial variance, and the
-  preset samples the global policy on new instances from the first iteration;
+- the local controllers start from zero with the algorithm's initial variance; the
+  preset samples them on fixed instances and steps them by LQR (`PRESET`);
+- the environments of `COSTS` declare their cost, so the LQR step may use it
+  (`algorithm.lqr.cost_model = "task"`) instead of a model fitted to the samples;
 - success is the environment's own test where it defines one (Reacher: the fingertip
   within 2 cm of the target at the end; `SUCCESS`), else none is counted.
 """
@@ -23,6 +25,7 @@ import numpy as np
 from pydantic import Field
 
 from pigps.actors import replay_actor
+from pigps.cost_model import CostModel, Distance
 from pigps.interfaces import Actor
 from pigps.lingauss import LinearGaussianController
 from pigps.samples import SampleBatch
@@ -54,6 +57,35 @@ SUCCESS: dict[str, tuple[Callable, str]] = {
 
 def _success_of(env_id: str) -> tuple[Callable | None, str]:
     return SUCCESS.get(env_id.split("-v")[0], (None, ""))
+
+
+def _reacher_cost(env) -> CostModel:
+    # obs[8:10]: fingertip - target (their heights are equal).
+    dist = Distance(float(env._reward_dist_weight), (8, 9))
+    return CostModel((dist,), float(env._reward_control_weight))
+
+
+def _pusher_cost(env) -> CostModel:
+    # obs[14:17]: the arm's tip, obs[17:20]: the object, obs[20:23]: the goal.
+    tip, obj, goal = (14, 15, 16), (17, 18, 19), (20, 21, 22)
+    near = Distance(float(env._reward_near_weight), obj, tip)
+    dist = Distance(float(env._reward_dist_weight), obj, goal)
+    return CostModel((near, dist), float(env._reward_control_weight))
+
+
+# Environment id -> minus its reward as a `CostModel` of the state a step leads to, with
+# the unwrapped env's own weights (`algorithm.lqr.cost_model = "task"`). Exact ids: another
+# version may observe other things.
+COSTS: dict[str, Callable[..., CostModel]] = {
+    "Reacher-v5": _reacher_cost,
+    "Pusher-v5": _pusher_cost,
+}
+
+
+def declared_cost(env_id: str, env) -> CostModel | None:
+    """The cost `COSTS` declares for `env_id`, of the unwrapped `env`; None if none is."""
+    make = COSTS.get(env_id)
+    return None if make is None else make(env)
 
 
 class GymOptions(TaskOptionsModel):
@@ -96,6 +128,7 @@ class GymSimulator:
             dU=act.shape[0],
             dO=obs.shape[0],
             instances=SEED_SPACE,
+            cost=declared_cost(env_id, first),
         )
 
     def _envs_for(self, n: int) -> list:

@@ -6,6 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pigps.cost_model import CostModel
+
 
 @dataclass(frozen=True)
 class InstanceSpace:
@@ -71,3 +73,4 @@ class TaskSpec:
     dO: int
     instances: InstanceSpace
     image_columns: int = 0
+    cost: CostModel | None = None  # the cost, where the task declares it (`lqr.cost_model`)

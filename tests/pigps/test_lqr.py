@@ -292,3 +292,29 @@ def test_a_step_under_a_shared_prior_keeps_its_bound_and_improves():
         X0, _ = simulate(ctrl, 50, seed=99)
         cost = lambda X: np.einsum("nti,ij,ntj->n", X, Q, X).mean()  # noqa: E731
         assert cost(X) < 0.8 * cost(X0)
+
+
+def test_a_declared_next_state_cost_is_carried_back_through_the_dynamics_exactly():
+    """One sample, noise-free linear dynamics: the known cost's model, expanded about
+    [x_{t+1}; u_t] and folded back, is exact at the sample's own z_t; the costs the
+    batch recorded play no part."""
+    from pigps.cost_model import CostModel, Distance
+    from pigps.lqr import fit_cost
+
+    rng = np.random.default_rng(6)
+    X, U = rng.normal(size=(1, 6, DX)), rng.normal(size=(1, 6, DU))
+    for t in range(5):
+        X[:, t + 1] = X[:, t] @ A.T + U[:, t] @ B.T
+    model = CostModel((Distance(1.5, (0, 1), (2, 3)),), action_weight=0.2)
+    dyn = LinearDynamics(
+        np.tile(F_TRUE, (5, 1, 1)), np.zeros((5, DX)), np.zeros((5, DX, DX)), X0, np.eye(DX)
+    )
+    cost = fit_cost(X, U, np.full((1, 6), np.nan), dyn, known=model)
+    Z = np.concatenate([X, U], axis=2)[0]
+    predicted = (
+        0.5 * np.einsum("ti,tij,tj->t", Z, cost.Cm, Z) + np.einsum("ti,ti->t", Z, cost.cv) + cost.c0
+    )
+    true = model.value(X[:, 1:], U[:, :-1])[0]
+    np.testing.assert_allclose(predicted[:-1], true, rtol=1e-10)
+    # The last step (no x_T) is the model about [x_{T-1}; u_{T-1}].
+    assert predicted[-1] == pytest.approx(model.value(X[:, -1:], U[:, -1:])[0, 0])

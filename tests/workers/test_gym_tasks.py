@@ -131,3 +131,33 @@ def test_an_evaluation_of_a_gym_run_has_no_success_by_seed_range(tmp_path):
     result = evaluate(tmp_path, 3, seed=4242)
     assert result["by_parameter"] is None and len(result["costs"]) == 3
     assert "by pose parameter" not in evaluation_text(result, "instances", tmp_path)
+
+
+@pytest.mark.parametrize("env_id", ["Reacher-v5", "Pusher-v5"])
+def test_a_declared_cost_is_minus_the_env_s_reward_of_the_next_state(env_id):
+    """COSTS: cost_t = model(x_{t+1}, u_t), with the cones' tips made sharp again."""
+    from dataclasses import replace
+
+    sim = make_simulator(f"gym:{env_id}", {})
+    model = sim.spec.cost
+    assert model is not None and model.state == "next"
+    noise = np.random.default_rng(2).standard_normal((3, sim.spec.T, sim.spec.dU))
+    batch = sim.rollout(np.array([5.0]), lambda t, x, o, e: e, noise)
+    sharp = replace(model, distances=tuple(replace(d, alpha=1e-15) for d in model.distances))
+    value = sharp.value(batch.X[:, 1:], batch.U[:, :-1])
+    np.testing.assert_allclose(value, batch.costs[:, :-1], rtol=1e-6, atol=1e-9)
+    # Rounded (alpha 1e-4), each distance is at most 1 cm off.
+    off = model.value(batch.X[:, 1:], batch.U[:, :-1]) - value
+    assert (off >= 0).all() and off.max() <= 0.01 * sum(d.weight for d in model.distances)
+
+
+def test_an_env_without_a_declared_cost_has_none_and_the_lqr_step_says_so():
+    from pigps.config import AlgorithmConfig
+    from pigps.mdgps import MDGPS
+
+    spec = make_simulator("gym:InvertedPendulum-v5", {}).spec
+    assert spec.cost is None
+    definition = task_definition("gym:InvertedPendulum-v5", {}, 0.1)
+    config = AlgorithmConfig.model_validate({"local_step": "lqr", "lqr": {"cost_model": "task"}})
+    with pytest.raises(ValueError, match="declares no cost model"):
+        MDGPS(config, spec, definition.fixed_instances, definition.initial_controllers)
