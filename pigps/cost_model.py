@@ -68,6 +68,7 @@ class CostModel:
         N, T, dX = X.shape
         dU = U.shape[-1]
         Z = np.concatenate([X, U], axis=-1)
+        value = self.action_weight * np.sum(U**2, axis=-1)
         grad = np.zeros((N, T, dX + dU))
         hess = np.zeros((N, T, dX + dU, dX + dU))
         grad[..., dX:] = 2.0 * self.action_weight * U
@@ -76,11 +77,11 @@ class CostModel:
             S = d.selection(dX)
             v = X @ S.T  # [N, T, k]
             s = np.sqrt(np.sum(v**2, axis=-1) + d.alpha)[..., None]  # [N, T, 1]
+            value = value + d.weight * s[..., 0]
             grad[..., :dX] += d.weight * (v / s) @ S
             k = v.shape[-1]
             inner = np.eye(k) / s[..., None] - np.einsum("nti,ntj->ntij", v, v) / s[..., None] ** 3
             hess[..., :dX, :dX] += d.weight * np.einsum("ki,ntkl,lj->ntij", S, inner, S)
-        value = self.value(X, U)
         Hz = np.einsum("ntij,ntj->nti", hess, Z)
         Cm = hess.mean(axis=0)
         cv = (grad - Hz).mean(axis=0)

@@ -237,6 +237,15 @@ class RunConfig(BaseModel):
             )
         return self
 
+    @model_validator(mode="after")
+    def _task_cost_is_declared(self) -> RunConfig:
+        if self.algorithm.lqr.cost_model == "task" and self.task_definition().spec.cost is None:
+            raise ValueError(
+                f"algorithm.lqr.cost_model=task: task {self.task} declares no cost "
+                "(TaskSpec.cost, docs/own_task.md); use cost_model=fitted"
+            )
+        return self
+
     def task_definition(self) -> TaskDefinition:
         """The run's task as the algorithm sees it: spec, fixed instances, controllers."""
         return task_definition(self.task, self.task_options, self.algorithm.initial_variance)

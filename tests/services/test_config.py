@@ -123,3 +123,11 @@ def test_a_presets_camera_runs_settings_apply_to_camera_runs_under_the_users_own
     base = {"task": "door", "camera_runs": {"algorithm": {"epsilon": 0.25}}}
     assert load_config(base=base).algorithm.epsilon == 1.0  # a state run: not applied
     assert load_config(overrides=[camera], base=base).algorithm.epsilon == 0.25
+
+
+def test_the_task_s_own_cost_needs_a_task_that_declares_one():
+    task_cost = "algorithm.lqr.cost_model=task"
+    config = load_config(overrides=["task=gym:Reacher-v5", task_cost])
+    assert config.task_definition().spec.cost is not None
+    with pytest.raises(ValidationError, match="declares no cost"):
+        load_config(overrides=["task=pointmass", task_cost])
