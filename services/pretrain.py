@@ -43,6 +43,7 @@ def dataset_key(config: RunConfig) -> dict:
     options = state_only(config.task_options).model_dump()
     # How features are computed and used, and the cost, not the images.
     options.pop("final_l1_weight", None)
+    options.pop("reach_weight", None)
     options.pop("vision_precision", None)
     options.pop("first_image", None)
     options.pop("camera_input", None)

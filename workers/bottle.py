@@ -36,6 +36,9 @@ GRASP_TURN = np.pi  # the hand's yaw relative to the bottle's (see BottleTask.gr
 SUCCESS_DISTANCE = 0.04
 L1_ALPHA = 1e-4  # m^2: the ramp's l1 term is quadratic within about a centimetre
 SUCCESS_TILT = np.deg2rad(15.0)
+# reach_weight's window: the steps about the demonstrations' grasp (the hand reaches the
+# grasp height and the fingers close at step 50).
+REACH_STEPS = range(45, 56)
 
 # camera_view="table": the shoulder camera from the same place, aimed at the bottle's
 # table and zoomed (50 -> 30 deg), so the bottle is larger in the image: the recorded
@@ -94,6 +97,7 @@ class BottleTask(ArmTask):
         camera_view: str = "shoulder",
         final_l1_weight: float = 0.0,
         label: bool = False,
+        reach_weight: float = 0.0,
     ):
         if camera_view not in CAMERAS:
             raise ValueError(f"camera_view {camera_view!r}: one of {sorted(CAMERAS)}")
@@ -111,6 +115,7 @@ class BottleTask(ArmTask):
         self.bottle_q = m.jnt_qposadr[m.joint("bottle").id]
         self.weights = final_weight, velocity_weight, control_weight
         self.final_l1_weight = final_l1_weight
+        self.reach_weight = reach_weight
         self.hand_yaw_follow = hand_yaw_follow
         self.torque_scale = np.append(TORQUE_LIMITS, 40.0)
         self.goal_points = np.array([GOAL[0], GOAL[1], TABLE_TOP + HALF[2]]) + AXIS_POINTS
@@ -148,15 +153,22 @@ class BottleTask(ArmTask):
 
     # -- cost -----------------------------------------------------------------------
     def readings(self, data: mujoco.MjData) -> np.ndarray:
-        """[16]: qvel (7) and the bottle's three axis points (9)."""
-        return np.concatenate([data.qvel[self.arm_dofs], self.bottle_points(data).ravel()])
+        """[18]: qvel (7), the bottle's three axis points (9) and the hand's `ee` x, y (2)."""
+        hand_xy = data.site_xpos[self.ee_site, :2]
+        return np.concatenate([data.qvel[self.arm_dofs], self.bottle_points(data).ravel(), hand_xy])
 
     def costs(self, readings: np.ndarray, t: int, U: np.ndarray, params: np.ndarray) -> np.ndarray:
         w_final, w_vel, w_u = self.weights
         qd = readings[:, :7]
         cost = w_vel * np.sum(qd**2, axis=1) + w_u * np.sum((U / self.torque_scale) ** 2, axis=1)
+        if self.reach_weight and t in REACH_STEPS:
+            # The hand's sideways miss of the bottle's middle while the fingers close:
+            # where no sample lifts the bottle the final cost hardly differs between
+            # them, and this tells PI² which came nearer to a grasp.
+            miss = readings[:, 16:18] - readings[:, 10:12]
+            cost = cost + self.reach_weight / len(REACH_STEPS) * np.sum(miss**2, axis=1)
         if t == self.T - 1:
-            points = readings[:, 7:].reshape(-1, 3, 3)
+            points = readings[:, 7:16].reshape(-1, 3, 3)
             # Summed as ever: a reordered sum moves the last bits, and contacts amplify them.
             cost = cost + w_final * np.sum((points - self.goal_points) ** 2, axis=(1, 2))
             if self.final_l1_weight:

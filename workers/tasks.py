@@ -40,6 +40,7 @@ def _bottle(options: BottleOptions) -> Simulator:
         hand_yaw_follow=options.hand_yaw_follow,
         camera_view=options.camera_view,
         final_l1_weight=options.final_l1_weight,
+        reach_weight=options.reach_weight,
         label=options.bottle_label,
     )
 

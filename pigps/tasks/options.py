@@ -139,6 +139,18 @@ class BottleOptions(ArmOptions):
             "the quadratic term (100 x sum d_p^2) hardly tells apart. 0: the quadratic alone."
         ),
     )
+    reach_weight: float = Field(
+        0.0,
+        ge=0,
+        le=1e5,
+        description=(
+            "Not the paper's cost: weight of the hand's sideways miss of the bottle while "
+            "the fingers close, w * mean over steps 45-55 of |ee_xy - bottle_xy|^2 "
+            "(metres), added to the cost of those steps. Where no sample lifts the bottle "
+            "its final cost hardly tells them apart; this says which came nearer a grasp. "
+            "0: the paper's cost."
+        ),
+    )
     camera_view: Literal["shoulder", "table"] = Field(
         "shoulder",
         description=(

@@ -99,8 +99,8 @@ def test_the_final_l1_term_adds_the_ramp_of_each_axis_points_distance():
 
     plain, sharp = BottleTask(), make_simulator("bottle", {"final_l1_weight": 10.0})
     offsets = np.array([0.0, 0.01, 0.05])  # the bottle on the goal, 1 cm and 5 cm off in x
-    readings = np.zeros((3, 16))
-    readings[:, 7:] = (
+    readings = np.zeros((3, 18))
+    readings[:, 7:16] = (
         plain.goal_points[None] + np.array([1.0, 0, 0]) * offsets[:, None, None]
     ).reshape(3, 9)
     U = np.zeros((3, 8))
@@ -144,3 +144,33 @@ def test_the_label_changes_what_the_camera_sees_and_nothing_of_the_physics():
     assert 0 < changed.sum() < 0.02 * changed.size  # a few of the bottle's pixels
     yellow = after[changed]
     assert np.all(yellow[:, 0] > yellow[:, 2]) and np.all(yellow[:, 1] > yellow[:, 2])
+
+
+def test_the_reach_term_costs_the_hands_sideways_miss_while_the_fingers_close():
+    from workers.bottle import REACH_STEPS
+    from workers.tasks import make_simulator
+
+    plain, reaching = BottleTask(), make_simulator("bottle", {"reach_weight": 110.0})
+    readings = np.zeros((3, 18))
+    readings[:, 10:12] = [0.5, -0.1]  # the bottle's middle
+    readings[:, 16:18] = [[0.5, -0.1], [0.53, -0.1], [0.5, -0.06]]  # on it, 3 cm, 4 cm off
+    U = np.zeros((3, 8))
+    t = REACH_STEPS[0]
+    extra = reaching.costs(readings, t, U, plain.nominal)
+    extra = extra - plain.costs(readings, t, U, plain.nominal)
+    np.testing.assert_allclose(extra, 110.0 / len(REACH_STEPS) * np.array([0.0, 0.03**2, 0.04**2]))
+    for outside in (REACH_STEPS[0] - 1, REACH_STEPS[-1] + 1):
+        np.testing.assert_array_equal(
+            reaching.costs(readings, outside, U, plain.nominal),
+            plain.costs(readings, outside, U, plain.nominal),
+        )
+
+
+def test_the_readings_carry_the_hands_x_y_after_the_bottles_points():
+    from workers.tasks import make_simulator
+
+    task = make_simulator("bottle", {"reach_weight": 1000.0})
+    data = task.new_data(task.nominal)
+    r = task.readings(data)
+    np.testing.assert_allclose(r[16:18], data.site_xpos[task.ee_site, :2])
+    np.testing.assert_allclose(r[10:12], data.xpos[task.bottle, :2])

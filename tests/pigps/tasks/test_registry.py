@@ -95,6 +95,7 @@ def test_options_fill_in_every_default_and_check_the_rest():
         "finger_gap": 0.10,
         "hand_yaw_follow": 0.0,
         "final_l1_weight": 0.0,
+        "reach_weight": 0.0,
         "camera_view": "shoulder",
         "bottle_label": False,
     }
