@@ -122,6 +122,17 @@ class ServiceConfig(BaseModel):
             "learners that share a host."
         ),
     )
+    blas_threads: int = Field(
+        1,
+        ge=1,
+        description=(
+            "numpy's BLAS threads in the learner (its LQR steps, dynamics fits and PI² "
+            "steps), fixed so that a run's numbers do not depend on the host's core count "
+            "or OMP_NUM_THREADS: the thread count changes a BLAS result's last bits. One "
+            "was also the faster on 2 cores beside two workers (docs/benchmarks.md). "
+            "Workers always run on one."
+        ),
+    )
     samples_per_job: Annotated[int, Field(ge=1)] | Literal["auto"] | None = Field(
         "auto",
         description=(

@@ -182,7 +182,9 @@ class Learner:
         self.signer = signer or run_signer(run_dir, config.run_id)
         self.vision_digest, self._vision_bytes = self._load_vision(config, run_dir)
         self._start = (instances, controllers)  # what a redone first iteration starts from
-        self._pi2_process = Pi2Process() if config.service.pi2_process else None
+        self._pi2_process = (
+            Pi2Process(config.service.blas_threads) if config.service.pi2_process else None
+        )
         self.algo = self._new_algo()
         self.failed_fits = 0  # fits that raised in a row (`_redo_iteration`)
         self.limits = Limits(

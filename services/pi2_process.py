@@ -19,12 +19,14 @@ from multiprocessing.connection import Connection
 from typing import Any
 
 from pigps.pi2 import PI2Result, pi2_step
+from pigps.threads import pin_blas_threads
 
 log = logging.getLogger("pigps.pi2_process")
 
 
-def _serve(conn: Connection) -> None:
+def _serve(conn: Connection, blas_threads: int) -> None:
     """The child: PI² steps until the pipe closes; each reply is (ok, result or error)."""
+    pin_blas_threads(blas_threads)  # the learner's count: a limit set at run time is not inherited
     while True:
         try:
             args, kwargs = conn.recv()
@@ -40,7 +42,8 @@ def _serve(conn: Connection) -> None:
 class Pi2Process:
     """A callable with `pi2_step`'s signature that runs it in a child process."""
 
-    def __init__(self) -> None:
+    def __init__(self, blas_threads: int = 1) -> None:
+        self.blas_threads = blas_threads
         self._lock = threading.Lock()
         self._conn: Connection | None = None
         self._child: mp.process.BaseProcess | None = None
@@ -48,9 +51,11 @@ class Pi2Process:
         self.fallbacks = 0  # run in process because the child had died
 
     def _start(self) -> Connection:
-        context = mp.get_context("spawn")  # inherits the environment: the same BLAS threads
+        context = mp.get_context("spawn")
         parent, child = context.Pipe()
-        process = context.Process(target=_serve, args=(child,), daemon=True, name="pigps-pi2")
+        process = context.Process(
+            target=_serve, args=(child, self.blas_threads), daemon=True, name="pigps-pi2"
+        )
         process.start()
         child.close()
         self._conn, self._child = parent, process

@@ -35,8 +35,11 @@ def serve_worker(
     `learner_key`: the learner's public key, which every reply must verify with."""
     import torch
 
+    from pigps.threads import pin_blas_threads
+
     # One worker per core: torch's intra-op threads would only fight the other workers.
     torch.set_num_threads(1)
+    pin_blas_threads(1)
     with ZenohLink(settings, run_id, worker_id) as link:
         worker = Worker(
             link,
