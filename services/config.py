@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import textwrap
 import tomllib
 from pathlib import Path
@@ -116,9 +115,10 @@ class ServiceConfig(BaseModel):
         "auto",
         description=(
             "Torch intra-op threads of the learner's supervised fit (the rest of the "
-            "learner runs on one); the fit's weights are the same at 1 and 2. 'auto': 2 "
-            "on a host of 2 or more cores, as the workers wait while the learner fits, "
-            "but 1 with stale sampling, whose fit runs beside the rollouts. Set 1 for "
+            "learner runs on one). 'auto': 2 on any host, as the workers wait while the "
+            "learner fits, but 1 with stale sampling, whose fit runs beside the rollouts. "
+            "The door's and bottle's fits give the same weights at 1 and 2, Pusher's "
+            "differ in the last bits, so the count is fixed, not the host's. Set 1 for "
             "learners that share a host."
         ),
     )
@@ -265,7 +265,7 @@ class RunConfig(BaseModel):
         """The learner's torch threads under service.fit_threads."""
         if self.service.fit_threads != "auto":
             return int(self.service.fit_threads)
-        return 1 if self.algorithm.stale_sampling else min(2, os.cpu_count() or 1)
+        return 1 if self.algorithm.stale_sampling else 2
 
     def may_split_jobs(self) -> bool:
         """Whether service.samples_per_job=auto may split this run's jobs: not a camera

@@ -78,14 +78,14 @@ def test_split_jobs_refuse_stale_sampling():
             load_config(overrides=[f"service.samples_per_job={wrong}"])
 
 
-def test_fit_threads_auto_is_two_unless_the_fit_runs_beside_the_rollouts(monkeypatch):
+def test_fit_threads_auto_is_two_on_any_host_unless_the_fit_runs_beside_the_rollouts(monkeypatch):
     assert load_config().service.fit_threads == "auto"
     monkeypatch.setattr("os.cpu_count", lambda: 16)
     assert load_config().fit_thread_count() == 2
     assert load_config(overrides=["algorithm.stale_sampling=true"]).fit_thread_count() == 1
     assert load_config(overrides=["service.fit_threads=3"]).fit_thread_count() == 3
     monkeypatch.setattr("os.cpu_count", lambda: 1)
-    assert load_config().fit_thread_count() == 1
+    assert load_config().fit_thread_count() == 2  # the host's cores do not change a run
     for wrong in ("0", "many"):
         with pytest.raises(ValidationError, match="fit_threads"):
             load_config(overrides=[f"service.fit_threads={wrong}"])
