@@ -170,6 +170,15 @@ class VisionConfig(BaseModel):
     epochs: int = Field(16, ge=1, description="Pre-training epochs.")
     batch_size: int = Field(32, ge=1, description="Pre-training minibatch size.")
     lr: float = Field(0.05, gt=0, description="SGD learning rate (momentum 0.9).")
+    threads: int = Field(
+        2,
+        ge=1,
+        description=(
+            "Torch threads of pre-training on the CPU. The layers' last bits depend on the "
+            "count, so it is fixed, not the host's core count: the same seed gives the same "
+            "layers on a host of any size (more threads train faster, and otherwise)."
+        ),
+    )
     seed: int | None = Field(
         None,
         ge=0,

@@ -175,7 +175,7 @@ def pretrain_run(
             "metrics": str(out / "metrics.csv"),
         }
     train_idx, held_idx = split(len(data["images"]), v.held_out, seed)
-    torch.set_num_threads(max(1, os.cpu_count() or 1))  # alone on the host while it trains
+    torch.set_num_threads(v.threads)
     net = FeatureNet(seed=seed).to(default_device())
     out.mkdir(parents=True, exist_ok=True)
     metrics = out / "metrics.csv"

@@ -145,3 +145,20 @@ def test_a_diverging_pretraining_exits_with_the_reason_and_writes_no_layers(tmp_
     assert "diverged" in result.output and "vision.lr" in result.output
     assert not (tmp_path / "run" / "pretrain" / "vision.safetensors").exists()
     assert list((tmp_path / "data").iterdir()), "the rendered images are kept for a retry"
+
+
+def test_the_layers_do_not_follow_the_host_s_core_count(tmp_path, monkeypatch):
+    import shutil
+
+    import torch
+
+    config = _config("vision.object_images=60", "vision.task_images=0")
+    digests = []
+    for cores in (1, 16):
+        monkeypatch.setattr("os.cpu_count", lambda cores=cores: cores)
+        summary = pretrain_run(config, tmp_path / f"run{cores}", tmp_path / "data", workers=1)
+        assert not summary["reused_layers"] and torch.get_num_threads() == config.vision.threads
+        digests.append(summary["digest"])
+        for trained in Path(summary["dataset"]).glob("trained-*"):
+            shutil.rmtree(trained)  # so that the next run trains afresh
+    assert digests[0] == digests[1]
