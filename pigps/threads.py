@@ -4,8 +4,9 @@ the host's core count or on OMP_NUM_THREADS.
 numpy's BLAS (OpenBLAS) splits some reductions over its threads, and the split changes
 the last bits of a result: the learner's LQR steps and dynamics fits on 1 and 2 BLAS
 threads gave a Pusher run's iteration 1 costs of 67.01471660646 and 67.01471660124
-(docs/gymnasium.md). Left alone, OpenBLAS takes one thread per core, or
-OMP_NUM_THREADS, so the same command repeated on another host would compute otherwise.
+(docs/benchmarks.md, "The learner's BLAS threads"). Left alone, OpenBLAS takes one
+thread per core, or OMP_NUM_THREADS, so the same command on another host would compute
+otherwise.
 """
 
 from __future__ import annotations

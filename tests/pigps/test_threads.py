@@ -9,7 +9,7 @@ from pigps.threads import pin_blas_threads
 
 # A fresh interpreter: the limit is process-wide and would outlive a test in this one.
 CHILD = """
-import json, sys
+import hashlib, json, sys
 import numpy as np
 from threadpoolctl import threadpool_info
 from pigps.threads import pin_blas_threads
@@ -17,7 +17,8 @@ pin_blas_threads(int(sys.argv[1]))
 blas = [i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"]
 rng = np.random.default_rng(0)
 A, x = rng.standard_normal((3000, 3000)), rng.standard_normal(3000)
-print(json.dumps({"blas": blas, "y": (A @ x).tobytes().hex()[:4000], "s": float(A.sum(0) @ x)}))
+y = hashlib.sha256((A @ x).tobytes()).hexdigest()
+print(json.dumps({"blas": blas, "y": y, "s": float(A.sum(0) @ x)}))
 """
 
 
