@@ -7,10 +7,20 @@ router and `pigps status` all open theirs here, so a setting means the same ever
 from __future__ import annotations
 
 import json
+import logging
+import threading
+import time
 
 import zenoh
 
 from proto.settings import ZenohSettings
+
+log = logging.getLogger("pigps.session")
+WARN_EVERY_S = 10.0  # while no router answers, how often a waiting session says so
+
+
+class SessionStopped(RuntimeError):
+    """Stopped while waiting for a router to answer (`open_session` with `stop`)."""
 
 
 def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
@@ -38,5 +48,27 @@ def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
     return conf
 
 
-def open_session(settings: ZenohSettings) -> zenoh.Session:
-    return zenoh.open(zenoh_config(settings))
+def open_session(settings: ZenohSettings, stop: threading.Event | None = None) -> zenoh.Session:
+    """Open a session. A client's open fails at once when no router answers (Zenoh's
+    `connect/timeout_ms` is 0 for clients); with `stop` it retries instead, from 100 ms
+    doubling to `connect_retry_max_ms`, until a router answers or `stop` is set
+    (`SessionStopped`), as a peer waits for its learner: workers may start before their
+    router, or while it is down."""
+    if stop is None or settings.mode != "client":
+        return zenoh.open(zenoh_config(settings))
+    wait, since, warned = 0.1, time.monotonic(), -WARN_EVERY_S
+    while True:
+        try:
+            return zenoh.open(zenoh_config(settings))
+        except zenoh.ZError as exc:
+            if "Unable to connect" not in str(exc):
+                raise
+            waited = time.monotonic() - since
+            if waited - warned >= WARN_EVERY_S:
+                log.warning(
+                    "no router answers at %s yet (%.0f s); retrying", settings.connect, waited
+                )
+                warned = waited
+        if stop.wait(wait):
+            raise SessionStopped(f"stopped before a router answered at {settings.connect}")
+        wait = min(2 * wait, settings.connect_retry_max_ms / 1000)

@@ -8,6 +8,7 @@ import threading
 import time
 from pathlib import Path
 
+from proto.session import SessionStopped
 from services.config import RunConfig
 from services.credentials import SIGNING_KEY, listening_side, load_signer
 from services.learner import Learner
@@ -58,7 +59,11 @@ def serve_learner(
         learner = Learner(config, run_dir, signer=signer)
         settings = listening_side(settings, credentials)
     log.info("policies and replies signed with key %s", learner.public_key)
-    server = LearnerServer(learner, settings)
+    try:
+        server = LearnerServer(learner, settings, stop=stop)
+    except SessionStopped:
+        log.warning("stopped before a router answered: nothing served")
+        return learner
     try:
         learner.run(stop)
         if learner.algo.done:

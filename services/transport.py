@@ -53,9 +53,11 @@ class LearnerServer:
         settings: ZenohSettings,
         threads: int = 2,
         serve_threads: int = SERVE_THREADS,
+        stop: threading.Event | None = None,
     ):
         """`threads`: how many decode and judge batches; `serve_threads` answer leases;
-        every other endpoint has one thread."""
+        every other endpoint has one thread. `stop`: a client session waits for its
+        router until it answers or this is set (`proto.session.open_session`)."""
         self.learner = learner
         self.keys = Keys(learner.config.run_id)
         self._events: queue.Queue = queue.Queue()
@@ -64,7 +66,7 @@ class LearnerServer:
         self.service_times: dict[str, deque[float]] = {
             endpoint: deque(maxlen=SERVICE_TIMES_KEPT) for endpoint in ENDPOINTS
         }
-        self.session = open_session(settings)
+        self.session = open_session(settings, stop)
         # DROP, not BLOCK: a frozen worker must not stall the learner's publication
         # (BLOCK waits on a full queue). Nothing depends on the push arriving: a worker
         # checks each job's policy version and queries the policy when it differs.

@@ -7,6 +7,7 @@ import socket
 import threading
 from collections.abc import Mapping
 
+from proto.session import SessionStopped
 from proto.settings import ZenohSettings
 from proto.signing import Verifier
 from workers.transport import ZenohLink
@@ -40,7 +41,11 @@ def serve_worker(
     # One worker per core: torch's intra-op threads would only fight the other workers.
     torch.set_num_threads(1)
     pin_blas_threads(1)
-    with ZenohLink(settings, run_id, worker_id) as link:
+    try:
+        link = ZenohLink(settings, run_id, worker_id, stop)
+    except SessionStopped:
+        return WorkerStats()
+    with link:
         worker = Worker(
             link,
             run_id,

@@ -19,10 +19,18 @@ log = logging.getLogger("pigps.worker.transport")
 class ZenohLink:
     """A worker's session: declares its liveliness token, keeps the newest policy push."""
 
-    def __init__(self, settings: ZenohSettings, run_id: str, worker_id: str):
+    def __init__(
+        self,
+        settings: ZenohSettings,
+        run_id: str,
+        worker_id: str,
+        stop: threading.Event | None = None,
+    ):
+        """`stop`: a client session waits for its router until it answers or this is set
+        (`proto.session.open_session`)."""
         self.keys = Keys(run_id)
         self.worker_id = worker_id
-        self.session = open_session(settings)
+        self.session = open_session(settings, stop)
         self._latest: bytes | None = None
         self._lock = threading.Lock()
         self._subscriber = self.session.declare_subscriber(self.keys.policy, self._on_policy)

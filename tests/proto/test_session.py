@@ -78,3 +78,44 @@ def test_shared_memory_is_off_unless_asked_for_and_large_messages_arrive_either_
             queryable.undeclare()
             client.close()
             server.close()
+
+
+def test_a_client_waits_for_its_router_and_gives_up_when_stopped():
+    import threading
+
+    import pytest
+
+    from proto.session import SessionStopped
+
+    endpoint = free_endpoint()
+    client = ZenohSettings(mode="client", connect=[endpoint], connect_retry_max_ms=200)
+    with pytest.raises(zenoh.ZError, match="Unable to connect"):
+        open_session(client)  # without `stop`, as Zenoh has it: at once
+    stop = threading.Event()
+    started = time.monotonic()
+    threading.Timer(0.5, stop.set).start()
+    with pytest.raises(SessionStopped):
+        open_session(client, stop)
+    assert time.monotonic() - started >= 0.5  # it kept trying until stopped
+
+    opened: dict = {}
+
+    def router_later() -> None:
+        time.sleep(0.5)
+        opened["router"] = open_session(ZenohSettings(mode="router", listen=[endpoint]))
+
+    router = threading.Thread(target=router_later)
+    router.start()
+    session = open_session(client, threading.Event())  # returns once the router is up
+    router.join()
+    try:
+        server = opened["router"]
+        server.declare_queryable("t/q", lambda query: query.reply("t/q", b"here"))
+        deadline, got = time.monotonic() + 10, None
+        while got is None and time.monotonic() < deadline:
+            for reply in session.get("t/q", timeout=1.0):
+                got = reply.ok.payload.to_bytes() if reply.ok else None
+        assert got == b"here"
+    finally:
+        session.close()
+        opened["router"].close()
