@@ -61,6 +61,7 @@ def open_session(settings: ZenohSettings, stop: threading.Event | None = None) -
         try:
             return zenoh.open(zenoh_config(settings))
         except zenoh.ZError as exc:
+            # zenoh-python has one error type; only "no endpoint answered" is worth a retry.
             if "Unable to connect" not in str(exc):
                 raise
             waited = time.monotonic() - since
