@@ -48,6 +48,15 @@ def zenoh_config(settings: ZenohSettings) -> zenoh.Config:
     return conf
 
 
+def connect_endpoints(conf: zenoh.Config) -> list[str]:
+    """The endpoints a session of `conf` connects to, wherever they were set: the JSON5
+    file of a deployment or the settings' `connect`."""
+    endpoints = json.loads(conf.get_json("connect/endpoints"))
+    if isinstance(endpoints, dict):  # Zenoh also takes them per mode: {router: [...], ...}
+        endpoints = [e for mode in endpoints.values() for e in mode]
+    return [str(e) for e in endpoints]
+
+
 def open_session(settings: ZenohSettings, stop: threading.Event | None = None) -> zenoh.Session:
     """Open a session. A client's open fails at once when no router answers (Zenoh's
     `connect/timeout_ms` is 0 for clients); with `stop` it retries instead, from 100 ms
@@ -57,6 +66,7 @@ def open_session(settings: ZenohSettings, stop: threading.Event | None = None) -
     if stop is None or settings.mode != "client":
         return zenoh.open(zenoh_config(settings))
     wait, since, warned = 0.1, time.monotonic(), -WARN_EVERY_S
+    where = ", ".join(connect_endpoints(zenoh_config(settings))) or "(no connect endpoints)"
     while True:
         try:
             return zenoh.open(zenoh_config(settings))
@@ -66,10 +76,8 @@ def open_session(settings: ZenohSettings, stop: threading.Event | None = None) -
                 raise
             waited = time.monotonic() - since
             if waited - warned >= WARN_EVERY_S:
-                log.warning(
-                    "no router answers at %s yet (%.0f s); retrying", settings.connect, waited
-                )
+                log.warning("no router answers at %s yet (%.0f s); retrying", where, waited)
                 warned = waited
         if stop.wait(wait):
-            raise SessionStopped(f"stopped before a router answered at {settings.connect}")
+            raise SessionStopped(f"stopped before a router answered at {where}")
         wait = min(2 * wait, settings.connect_retry_max_ms / 1000)

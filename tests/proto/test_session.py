@@ -119,3 +119,24 @@ def test_a_client_waits_for_its_router_and_gives_up_when_stopped():
     finally:
         session.close()
         opened["router"].close()
+
+
+def test_a_waiting_client_names_endpoints_set_in_its_json5_file(tmp_path):
+    """A deployment's endpoints live in its JSON5 file, not in `connect`: the wait's
+    warning and its end still say where the client is knocking."""
+    import threading
+
+    import pytest
+
+    from proto.session import SessionStopped, connect_endpoints, zenoh_config
+
+    endpoint = free_endpoint()
+    config_file = tmp_path / "worker.json5"
+    config_file.write_text(json.dumps({"mode": "client", "connect": {"endpoints": [endpoint]}}))
+    client = ZenohSettings(mode="client", config_file=config_file, connect_retry_max_ms=100)
+    assert client.connect == []
+    assert connect_endpoints(zenoh_config(client)) == [endpoint]
+    stop = threading.Event()
+    threading.Timer(0.3, stop.set).start()
+    with pytest.raises(SessionStopped, match=endpoint.replace(".", r"\.")):
+        open_session(client, stop)
