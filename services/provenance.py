@@ -8,6 +8,7 @@ each time it starts: a resumed run may go on elsewhere.
 from __future__ import annotations
 
 import json
+import os
 import platform
 import subprocess
 from datetime import UTC, datetime
@@ -15,6 +16,7 @@ from importlib import metadata
 from pathlib import Path
 
 import torch
+from threadpoolctl import threadpool_info
 
 ENVIRONMENT = "environment.json"
 PACKAGES = ("pigps", "numpy", "torch", "mujoco", "eclipse-zenoh", "scipy")
@@ -50,8 +52,38 @@ def source_state(directory: Path, tracked: str) -> tuple[str | None, list[str] |
     return commit, changes
 
 
+def processor(cpuinfo: Path = Path("/proc/cpuinfo")) -> dict:
+    """The CPU's model name and, on x86, its family and model numbers (which choose the
+    code paths of BLAS, torch and MuJoCo), and the cores this process may use."""
+    fields: dict[str, str] = {}
+    try:
+        for line in cpuinfo.read_text().splitlines():
+            key, _, value = line.partition(":")
+            if not key.strip():
+                break  # the first processor's block is enough
+            fields.setdefault(key.strip(), value.strip())
+    except OSError:
+        pass
+    return {
+        "model": fields.get("model name") or platform.processor() or None,
+        "family": fields.get("cpu family"),
+        "model_number": fields.get("model"),
+        "cores": len(os.sched_getaffinity(0))
+        if hasattr(os, "sched_getaffinity")
+        else os.cpu_count(),
+    }
+
+
+def thread_pools() -> list[dict]:
+    """The BLAS and OpenMP libraries loaded: which build, which CPU kernel (OpenBLAS picks
+    one per processor), how many threads."""
+    keys = ("internal_api", "version", "architecture", "threading_layer", "num_threads")
+    return [{k: pool.get(k) for k in keys} for pool in threadpool_info()]
+
+
 def environment() -> dict:
-    """This process's Python, platform, torch CPU capability, source and package versions."""
+    """This process's Python, platform, processor, torch CPU capability, thread pools,
+    source and package versions."""
     here = Path(__file__)
     commit, changes = source_state(here.parent, here.name)
     return {
@@ -59,6 +91,8 @@ def environment() -> dict:
         "python": platform.python_version(),
         "platform": platform.platform(),
         "cpu": torch.backends.cpu.get_cpu_capability(),
+        "processor": processor(),
+        "thread_pools": thread_pools(),
         "source_commit": commit,
         "source_changes": changes,
         "packages": {p: _version(p) for p in PACKAGES},

@@ -37,3 +37,23 @@ def test_the_source_state_names_the_commit_and_any_uncommitted_change(tmp_path):
     assert source_state(pkg, "provenance.py") == (commit, ["services/other.py"])
     # A copy that this checkout does not track records nothing of the checkout.
     assert source_state(pkg, "untracked.py") == (None, None)
+
+
+def test_the_processor_and_the_blas_kernel_are_recorded(tmp_path):
+    """Runs differ in their last bits between processors (BLAS picks its kernel per CPU):
+    the record says which processor and which kernel a run computed with."""
+    from services.provenance import environment, processor
+
+    cpuinfo = tmp_path / "cpuinfo"
+    cpuinfo.write_text(
+        "processor\t: 0\nvendor_id\t: AuthenticAMD\ncpu family\t: 26\nmodel\t\t: 2\n"
+        "model name\t: AMD EPYC 9B45\n\nprocessor\t: 1\nmodel name\t: other\n"
+    )
+    cpu = processor(cpuinfo)
+    assert (cpu["model"], cpu["family"], cpu["model_number"]) == ("AMD EPYC 9B45", "26", "2")
+    assert cpu["cores"] >= 1
+    assert processor(tmp_path / "missing")["cores"] >= 1  # not Linux: what platform knows
+    entry = environment()
+    assert entry["processor"]["cores"] >= 1
+    blas = [pool for pool in entry["thread_pools"] if pool["internal_api"] == "openblas"]
+    assert blas and blas[0]["architecture"]  # numpy's OpenBLAS and the kernel it chose
