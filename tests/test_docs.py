@@ -49,3 +49,11 @@ def test_the_check_finds_a_missing_page_and_a_missing_anchor(tmp_path):
 
 def test_the_readme_is_under_100_lines():
     assert len((ROOT / "README.md").read_text().splitlines()) < 100
+
+
+def test_the_index_links_every_page():
+    """docs/README.md says it indexes every page: a new report is not an orphan."""
+    index = (ROOT / "docs" / "README.md").read_text()
+    linked = set(re.findall(r"\]\(([\w.-]+\.md)(?:#[^)]*)?\)", index))
+    pages = {p.name for p in (ROOT / "docs").glob("*.md")} - {"README.md"}
+    assert pages - linked == set()
