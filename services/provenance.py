@@ -64,13 +64,12 @@ def processor(cpuinfo: Path = Path("/proc/cpuinfo")) -> dict:
             fields.setdefault(key.strip(), value.strip())
     except OSError:
         pass
+    usable = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
     return {
         "model": fields.get("model name") or platform.processor() or None,
         "family": fields.get("cpu family"),
         "model_number": fields.get("model"),
-        "cores": len(os.sched_getaffinity(0))
-        if hasattr(os, "sched_getaffinity")
-        else os.cpu_count(),
+        "cores": len(usable) if usable is not None else os.cpu_count(),
     }
 
 

@@ -55,5 +55,8 @@ def test_the_processor_and_the_blas_kernel_are_recorded(tmp_path):
     assert processor(tmp_path / "missing")["cores"] >= 1  # not Linux: what platform knows
     entry = environment()
     assert entry["processor"]["cores"] >= 1
-    blas = [pool for pool in entry["thread_pools"] if pool["internal_api"] == "openblas"]
-    assert blas and blas[0]["architecture"]  # numpy's OpenBLAS and the kernel it chose
+    pools = entry["thread_pools"]
+    assert any(pool["internal_api"] for pool in pools)  # numpy's BLAS at least
+    for pool in pools:
+        if pool["internal_api"] == "openblas":  # the Linux wheels': the kernel it chose
+            assert pool["architecture"]
