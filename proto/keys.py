@@ -98,6 +98,12 @@ class Keys:
         rest = key[len(head) :] if key.startswith(head) else ""
         return rest if _NAME.match(rest) else None
 
+    @property
+    def learner(self) -> str:
+        """Liveliness token of the learner serving the run: a second one sees it and
+        refuses to serve the same run beside it."""
+        return f"{self.root}/learner"
+
     def worker(self, worker_id: str) -> str:
         """Liveliness token of one worker."""
         return f"{self.root}/workers/{check_name('worker id', worker_id)}"

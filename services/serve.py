@@ -12,7 +12,7 @@ from proto.session import SessionStopped
 from services.config import RunConfig
 from services.credentials import SIGNING_KEY, listening_side, load_signer
 from services.learner import Learner
-from services.transport import LearnerServer
+from services.transport import LearnerAlreadyServing, LearnerServer
 
 log = logging.getLogger("pigps.learner")
 
@@ -61,8 +61,11 @@ def serve_learner(
     log.info("policies and replies signed with key %s", learner.public_key)
     try:
         server = LearnerServer(learner, settings, stop=stop)
-    except SessionStopped:
-        log.warning("stopped before a router answered: nothing served")
+    except SessionStopped as exc:
+        log.warning("%s: nothing served", exc)
+        return learner
+    except LearnerAlreadyServing as exc:
+        log.error("%s", exc)
         return learner
     try:
         learner.run(stop)

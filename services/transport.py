@@ -23,7 +23,7 @@ import zenoh
 from proto.codec import decode, encode
 from proto.keys import Keys
 from proto.messages import ENDPOINTS, ErrorReply, Signed, Status, StatusRequest
-from proto.session import open_session
+from proto.session import SessionStopped, open_session
 from proto.settings import ZenohSettings
 from proto.signing import Verifier
 
@@ -42,6 +42,16 @@ REQUESTS_QUEUED = 4096  # per endpoint, before the oldest is dropped
 # Batches waiting: a worker has one out at a time, and a door batch is 0.6 MB, a camera
 # run's with images 16 MB: at most 4 GB waiting, however many workers send.
 BATCHES_QUEUED = 256
+# Before serving, a learner looks for another's liveliness token on the run's key. A
+# learner that died without closing (a lost host) keeps its token until Zenoh's lease on
+# its link runs out (10 s by default), so a token still there is asked about again until
+# this long has passed before the new learner gives up.
+OTHER_LEARNER_GRACE_S = 12.0
+LEARNER_PROBE_S = 1.0  # how long one look waits for answers
+
+
+class LearnerAlreadyServing(RuntimeError):
+    """Another learner holds the run's liveliness token on this Zenoh network."""
 
 
 class LearnerServer:
@@ -67,6 +77,11 @@ class LearnerServer:
             endpoint: deque(maxlen=SERVICE_TIMES_KEPT) for endpoint in ENDPOINTS
         }
         self.session = open_session(settings, stop)
+        try:
+            self._token = self._claim_run(stop)
+        except BaseException:
+            self.session.close()
+            raise
         # DROP, not BLOCK: a frozen worker must not stall the learner's publication
         # (BLOCK waits on a full queue). Nothing depends on the push arriving: a worker
         # checks each job's policy version and queries the policy when it differs.
@@ -106,6 +121,31 @@ class LearnerServer:
             t.start()
         learner.on_policy = self.publish
         log.info("learner serving %s on %s", self.keys.root, settings.listen or settings.connect)
+
+    def _claim_run(self, stop: threading.Event | None) -> zenoh.LivelinessToken:
+        """The run's learner token, once no other learner holds it: two learners serving
+        one run would lease its jobs twice and split its batches between them.
+        LearnerAlreadyServing if another's token is still there after the grace period."""
+        key = self.keys.learner
+        waiting = stop if stop is not None else threading.Event()
+        deadline = time.monotonic() + OTHER_LEARNER_GRACE_S
+        while True:
+            replies = self.session.liveliness().get(key, timeout=LEARNER_PROBE_S)
+            if not any(reply.ok is not None for reply in replies):
+                return self.session.liveliness().declare_token(key)
+            if time.monotonic() >= deadline:
+                raise LearnerAlreadyServing(
+                    f"another learner already serves run {self.keys.run_id!r} on this Zenoh "
+                    f"network (its liveliness token {key}): stop it, or give this run "
+                    "another run_id"
+                )
+            log.warning(
+                "another learner holds %s; waiting up to %.0f s in case it has just died",
+                key,
+                OTHER_LEARNER_GRACE_S,
+            )
+            if waiting.wait(0.5):
+                raise SessionStopped("stopped while another learner held the run")
 
     def _serve(self, endpoint: str) -> None:
         channel = self._queryables[endpoint].handler
@@ -162,6 +202,7 @@ class LearnerServer:
             t.join(timeout=2.0)
         self._liveliness.undeclare()
         self._publisher.undeclare()
+        self._token.undeclare()
         self.session.close()
 
 

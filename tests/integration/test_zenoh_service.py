@@ -410,3 +410,29 @@ def test_a_full_batch_channel_drops_its_oldest_batch_and_never_blocks(
         server.close()
     assert answered == {0: 1, 1: 0, 2: 0, 3: 1, 4: 1}  # the two oldest waiting were dropped
     assert learner._inbox.qsize() == 1  # counted once
+
+
+def test_a_second_learner_of_the_same_run_refuses_to_serve_beside_the_first(
+    tmp_path, endpoint, monkeypatch
+):
+    """Two learners of one run on one Zenoh network would lease its jobs twice and split
+    its batches: the second sees the first's liveliness token and gives up after the
+    grace period; once the first has closed, a new one serves at once."""
+    import services.transport as transport
+    from services.transport import LearnerAlreadyServing
+
+    monkeypatch.setattr(transport, "OTHER_LEARNER_GRACE_S", 0.5)
+    config = small_config()
+    first = _serve(Learner(config, tmp_path / "a"), endpoint)
+    try:
+        second = Learner(config, tmp_path / "b")
+        started = time.monotonic()
+        with pytest.raises(LearnerAlreadyServing, match=config.run_id):
+            LearnerServer(second, ZenohSettings(connect=[endpoint]))
+        assert time.monotonic() - started >= 0.5  # it waited in case the first had died
+        other_run = small_config().model_copy(update={"run_id": "another-run"})
+        LearnerServer(Learner(other_run, tmp_path / "c"), ZenohSettings(connect=[endpoint])).close()
+    finally:
+        first.close()
+    again = LearnerServer(Learner(config, tmp_path / "d"), ZenohSettings(listen=[endpoint]))
+    again.close()
