@@ -44,9 +44,9 @@ REQUESTS_QUEUED = 4096  # per endpoint, before the oldest is dropped
 BATCHES_QUEUED = 256
 # Before serving, a learner looks for another's liveliness token on the run's key. A
 # learner that died without closing (a lost host) keeps its token until Zenoh's lease on
-# its link runs out (10 s by default), so a token still there is asked about again until
-# this long has passed before the new learner gives up.
-OTHER_LEARNER_GRACE_S = 12.0
+# its link runs out (`lease_ms`), so a token still there is asked about again until the
+# lease and this margin have passed before the new learner gives up.
+LEASE_MARGIN_S = 2.0
 LEARNER_PROBE_S = 1.0  # how long one look waits for answers
 
 
@@ -78,7 +78,7 @@ class LearnerServer:
         }
         self.session = open_session(settings, stop)
         try:
-            self._token = self._claim_run(stop)
+            self._token = self._claim_run(settings.lease_ms / 1000 + LEASE_MARGIN_S, stop)
         except BaseException:
             self.session.close()
             raise
@@ -122,13 +122,13 @@ class LearnerServer:
         learner.on_policy = self.publish
         log.info("learner serving %s on %s", self.keys.root, settings.listen or settings.connect)
 
-    def _claim_run(self, stop: threading.Event | None) -> zenoh.LivelinessToken:
+    def _claim_run(self, grace_s: float, stop: threading.Event | None) -> zenoh.LivelinessToken:
         """The run's learner token, once no other learner holds it: two learners serving
         one run would lease its jobs twice and split its batches between them.
-        LearnerAlreadyServing if another's token is still there after the grace period."""
+        LearnerAlreadyServing if another's token is still there after `grace_s`."""
         key = self.keys.learner
         waiting = stop if stop is not None else threading.Event()
-        deadline = time.monotonic() + OTHER_LEARNER_GRACE_S
+        deadline = time.monotonic() + grace_s
         while True:
             replies = self.session.liveliness().get(key, timeout=LEARNER_PROBE_S)
             if not any(reply.ok is not None for reply in replies):
@@ -142,7 +142,7 @@ class LearnerServer:
             log.warning(
                 "another learner holds %s; waiting up to %.0f s in case it has just died",
                 key,
-                OTHER_LEARNER_GRACE_S,
+                grace_s,
             )
             if waiting.wait(0.5):
                 raise SessionStopped("stopped while another learner held the run")

@@ -421,15 +421,15 @@ def test_a_second_learner_of_the_same_run_refuses_to_serve_beside_the_first(
     import services.transport as transport
     from services.transport import LearnerAlreadyServing
 
-    monkeypatch.setattr(transport, "OTHER_LEARNER_GRACE_S", 0.5)
+    monkeypatch.setattr(transport, "LEASE_MARGIN_S", 0.0)
     config = small_config()
     first = _serve(Learner(config, tmp_path / "a"), endpoint)
     try:
         second = Learner(config, tmp_path / "b")
         started = time.monotonic()
         with pytest.raises(LearnerAlreadyServing, match=config.run_id):
-            LearnerServer(second, ZenohSettings(connect=[endpoint]))
-        assert time.monotonic() - started >= 0.5  # it waited in case the first had died
+            LearnerServer(second, ZenohSettings(connect=[endpoint], lease_ms=500))
+        assert time.monotonic() - started >= 0.5  # a lease: in case the first had just died
         other_run = small_config().model_copy(update={"run_id": "another-run"})
         LearnerServer(Learner(other_run, tmp_path / "c"), ZenohSettings(connect=[endpoint])).close()
     finally:
