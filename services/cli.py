@@ -143,13 +143,17 @@ def learner(
 
     from pigps.threads import pin_blas_threads
     from services.logs import setup_logging
-    from services.serve import serve_learner
+    from services.serve import RunDirInUse, serve_learner
 
     cfg = load_run_config(config, set_)
     setup_logging(log_level, run_dir / "learner.log" if log_file else None)
     torch.set_num_threads(1)  # PI² steps beside the rollouts; the fit: fit_thread_count()
     pin_blas_threads(cfg.service.blas_threads)
-    learner = serve_learner(cfg, run_dir, stop_event(), credentials)
+    try:
+        learner = serve_learner(cfg, run_dir, stop_event(), credentials)
+    except RunDirInUse as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1) from None
     raise typer.Exit(0 if learner.algo.done else 1)
 
 

@@ -8,6 +8,8 @@ import threading
 import time
 from pathlib import Path
 
+from filelock import FileLock, Timeout
+
 from proto.session import SessionStopped
 from services.config import RunConfig
 from services.credentials import SIGNING_KEY, listening_side, load_signer
@@ -15,6 +17,11 @@ from services.learner import Learner
 from services.transport import LearnerAlreadyServing, LearnerServer
 
 log = logging.getLogger("pigps.learner")
+LOCK = "learner.lock"  # held by the learner serving a run directory, released when it ends
+
+
+class RunDirInUse(RuntimeError):
+    """Another learner process serves this run directory."""
 
 
 def stop_on_signals(stop: threading.Event) -> None:
@@ -44,7 +51,27 @@ def serve_learner(
 ) -> Learner:
     """Serve `config`'s run from `run_dir` until done or `stop`. `credentials`: a bundle
     (`services.credentials`) whose signing key and access rules to use; without one the
-    run signs with its own key and anyone who reaches the learner's port may connect."""
+    run signs with its own key and anyone who reaches the learner's port may connect.
+    RunDirInUse if another learner process holds the directory: two would resume from the
+    same checkpoint and write over each other's."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    lock = FileLock(run_dir / LOCK, timeout=0)  # the OS drops it with the process
+    try:
+        lock.acquire()
+    except Timeout:
+        raise RunDirInUse(
+            f"run directory {run_dir} is in use by another learner ({run_dir / LOCK} is "
+            "locked): stop that one first, or give this one another --run-dir"
+        ) from None
+    try:
+        return _serve(config, run_dir, stop, credentials)
+    finally:
+        lock.release()
+
+
+def _serve(
+    config: RunConfig, run_dir: Path, stop: threading.Event, credentials: Path | None
+) -> Learner:
     log.info("run %s, resolved configuration: %s", config.run_id, config.model_dump_json())
     settings = config.learner_zenoh
     if credentials is None:
