@@ -45,6 +45,7 @@ def train(
 ) -> None:
     """Train locally: the learner and N worker processes, Zenoh peers on loopback."""
     from services.launcher import launch
+    from services.rundir import RunDirInUse
 
     check_task(task)
     stamp = time.strftime("%Y%m%d-%H%M%S")
@@ -52,7 +53,11 @@ def train(
 
     cfg = load_run_config(config, [f"run_id={name_from(task)}-{stamp}", *(set_ or [])], task)
     run_dir = run_dir or Path("runs") / cfg.run_id
-    code = launch(cfg, run_dir, workers, log_level=log_level)
+    try:
+        code = launch(cfg, run_dir, workers, log_level=log_level)
+    except RunDirInUse as exc:
+        typer.echo(f"error: {exc}", err=True)
+        raise typer.Exit(1) from None
     if code == 0 and evaluate:
         from services.summary import summarise_run
 
@@ -143,7 +148,8 @@ def learner(
 
     from pigps.threads import pin_blas_threads
     from services.logs import setup_logging
-    from services.serve import RunDirInUse, serve_learner
+    from services.rundir import RunDirInUse
+    from services.serve import serve_learner
 
     cfg = load_run_config(config, set_)
     setup_logging(log_level, run_dir / "learner.log" if log_file else None)

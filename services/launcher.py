@@ -31,6 +31,7 @@ from services.checkpoint import DEMOS, VISION
 from services.config import RunConfig, save_config
 from services.credentials import client_side, load_verifier, make_bundle
 from services.jobs import round_split, split_samples
+from services.rundir import lock_run_dir
 from services.transport import StatusRefused, query_status
 
 log = logging.getLogger("pigps.launcher")
@@ -156,7 +157,9 @@ def launch(
     log_level: str = "INFO",
     console: Console | None = None,
 ) -> int:
-    """Run a whole training locally; returns the learner's exit code (0 when done)."""
+    """Run a whole training locally; returns the learner's exit code (0 when done).
+    RunDirInUse, before anything is written, if a learner serves `run_dir` already."""
+    lock_run_dir(run_dir).release()  # its learner takes the lock; this only looks
     console = console or Console(stderr=True)
     jobs = jobs_per_round(config, workers)
     if workers > jobs:

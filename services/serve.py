@@ -8,20 +8,14 @@ import threading
 import time
 from pathlib import Path
 
-from filelock import FileLock, Timeout
-
 from proto.session import SessionStopped
 from services.config import RunConfig
 from services.credentials import SIGNING_KEY, listening_side, load_signer
 from services.learner import Learner
+from services.rundir import lock_run_dir
 from services.transport import LearnerAlreadyServing, LearnerServer
 
 log = logging.getLogger("pigps.learner")
-LOCK = "learner.lock"  # held by the learner serving a run directory, released when it ends
-
-
-class RunDirInUse(RuntimeError):
-    """Another learner process serves this run directory."""
 
 
 def stop_on_signals(stop: threading.Event) -> None:
@@ -54,15 +48,7 @@ def serve_learner(
     run signs with its own key and anyone who reaches the learner's port may connect.
     RunDirInUse if another learner process holds the directory: two would resume from the
     same checkpoint and write over each other's."""
-    run_dir.mkdir(parents=True, exist_ok=True)
-    lock = FileLock(run_dir / LOCK, timeout=0)  # the OS drops it with the process
-    try:
-        lock.acquire()
-    except Timeout:
-        raise RunDirInUse(
-            f"run directory {run_dir} is in use by another learner ({run_dir / LOCK} is "
-            "locked): stop that one first, or give this one another --run-dir"
-        ) from None
+    lock = lock_run_dir(run_dir)
     try:
         return _serve(config, run_dir, stop, credentials)
     finally:

@@ -37,7 +37,8 @@ def test_one_learner_process_a_run_directory(tmp_path, endpoint):
     from proto.settings import ZenohSettings
     from services.cli import app
     from services.config import save_config
-    from services.serve import LOCK, RunDirInUse, serve_learner
+    from services.rundir import LOCK, RunDirInUse
+    from services.serve import serve_learner
 
     config = small_config().model_copy(update={"learner_zenoh": ZenohSettings(listen=[endpoint])})
     run_dir = tmp_path / "run"
@@ -54,6 +55,10 @@ def test_one_learner_process_a_run_directory(tmp_path, endpoint):
             ["learner", "--config", str(config_file), "--run-dir", str(run_dir), "--no-log-file"],
         )
         assert result.exit_code == 1 and "in use by another learner" in result.output
+        # `pigps train` on it neither: before its launcher writes a config or credentials
+        result = CliRunner().invoke(app, ["train", "pointmass", "--run-dir", str(run_dir)])
+        assert result.exit_code == 1 and "in use by another learner" in result.output
+        assert sorted(p.name for p in run_dir.iterdir()) == [LOCK]
     finally:
         held.release()
     stop = threading.Event()
