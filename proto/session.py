@@ -20,7 +20,8 @@ WARN_EVERY_S = 10.0  # while no router answers, how often a waiting session says
 
 
 class SessionStopped(RuntimeError):
-    """Stopped while waiting for a router to answer (`open_session` with `stop`)."""
+    """Stopped while waiting: for a router to answer (`open_session` with `stop`), or
+    for another learner's token to go (`services.transport.LearnerServer`)."""
 
 
 def zenoh_config(settings: ZenohSettings) -> zenoh.Config:

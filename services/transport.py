@@ -11,6 +11,7 @@ still come by a callback that only queues them.
 
 from __future__ import annotations
 
+import itertools
 import logging
 import queue
 import threading
@@ -129,7 +130,7 @@ class LearnerServer:
         key = self.keys.learner
         waiting = stop if stop is not None else threading.Event()
         deadline = time.monotonic() + grace_s
-        while True:
+        for look in itertools.count():
             replies = self.session.liveliness().get(key, timeout=LEARNER_PROBE_S)
             if not any(reply.ok is not None for reply in replies):
                 return self.session.liveliness().declare_token(key)
@@ -139,11 +140,12 @@ class LearnerServer:
                     f"network (its liveliness token {key}): stop it, or give this run "
                     "another run_id"
                 )
-            log.warning(
-                "another learner holds %s; waiting up to %.0f s in case it has just died",
-                key,
-                grace_s,
-            )
+            if look == 0:
+                log.warning(
+                    "another learner holds %s; waiting up to %.0f s in case it has just died",
+                    key,
+                    grace_s,
+                )
             if waiting.wait(0.5):
                 raise SessionStopped("stopped while another learner held the run")
 
