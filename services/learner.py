@@ -21,7 +21,6 @@ import numpy as np
 from pigps.mdgps import MDGPS, RESUME_ONLY, IterationReport, RolloutRequest
 from pigps.policy import FitInterrupted, one_torch_thread, torch_threads
 from pigps.samples import SampleBatch
-from pigps.vision import features
 from proto.arrays import pack_arrays
 from proto.codec import DecodeError, Limits, decode
 from proto.keys import WORKER_ENDPOINTS
@@ -43,7 +42,6 @@ from proto.messages import (
     VisionRequest,
     VisionWeights,
     WorkerHello,
-    batch_arrays,
 )
 from proto.signing import Signer
 from services.audit import Audit, Audits, audit_id, audited_id, choose, same_batch
@@ -61,6 +59,7 @@ from services.checkpoint import (
 from services.config import RunConfig, save_config
 from services.credentials import run_signer
 from services.jobs import JobBoard, Outcome, idle_wait_s, job_id, round_split, split_request
+from services.judge import BatchJudge, camera_size
 from services.logs import RejectionLog
 from services.pi2_process import Pi2Process
 from services.provenance import record_environment
@@ -71,22 +70,6 @@ from workers.tasks import close_simulator, make_simulator, physics_of
 from workers.wire import job_from_request, request_from_job
 
 log = logging.getLogger("pigps.learner")
-
-
-# Magnitudes no simulated state, action, observation or cost reaches: finite values past
-# them are refused (1e200 actions once passed every check and killed the fit).
-PLAUSIBLE = {"X": 1e9, "U": 1e9, "O": 1e9, "costs": 1e12}
-
-
-# End-to-end batches: images whose feature points the learner recomputes, and how far
-# (image coordinates in [-1, 1]) a worker's may be: bfloat16 layers are within 0.1 pixel.
-SPOT_CHECKED_IMAGES = 4
-FEATURE_TOLERANCE = 0.01
-
-
-def implausible(arrays: dict[str, np.ndarray]) -> list[str]:
-    """The names of the batch arrays with a value beyond PLAUSIBLE."""
-    return [k for k, bound in PLAUSIBLE.items() if np.abs(arrays[k]).max() > bound]
 
 
 def divergence(reports: list[IterationReport], factor: float, iterations: int) -> str | None:
@@ -177,8 +160,13 @@ class Learner:
                     f"{run_dir / DEMOS} was recorded for other poses than this config's"
                 )
         self.spec = task.spec
-        # What the task's physics allows, to judge what workers claim (`_accept`).
-        self.physics = physics_of(config.task, config.task_options)
+        # What workers claim, judged against what the task's physics allows (`_accept`).
+        self.judge = BatchJudge(
+            self.spec,
+            camera_size(config.task_options),
+            physics_of(config.task, config.task_options),
+            lambda version: self.algo.policy_of(version).vision,
+        )
         self.signer = signer or run_signer(run_dir, config.run_id)
         self.vision_digest, self._vision_bytes = self._load_vision(config, run_dir)
         self._start = (instances, controllers)  # what a redone first iteration starts from
@@ -192,7 +180,6 @@ class Learner:
             max_array_bytes=int(config.service.max_message_mb * 1024 * 1024),
         )
         self._lock = threading.Lock()
-        self._judge_lock = threading.Lock()  # see _judge
         self._inbox: queue.Queue[_Arrival] = queue.Queue()
         self.rejected: Counter[str] = Counter()
         self.rejections = RejectionLog(log)
@@ -207,7 +194,6 @@ class Learner:
         # Per job, the batches the physics check refused: job id -> [(worker, arrays)].
         self._refused: dict[str, list[tuple[str, dict[str, np.ndarray]]]] = {}
         self._referee = None  # the learner's own simulator, made at the first dispute
-        self._spot_rows = np.random.default_rng()  # unseeded: no worker may predict them
         self.reports: list[IterationReport] = []
         self._scalars = TensorBoardScalars(run_dir) if config.service.tensorboard else None
         self.samples_total = 0
@@ -557,7 +543,7 @@ class Learner:
             job = self._jobs[audited_id(msg.job_id) or msg.job_id]
         # Judged without the lock: leases and the PI² steps go on meanwhile (a gym
         # task's judge replays the batch, as long as the rollout took).
-        arrays, why = self._judge(msg, job)
+        arrays, why = self.judge.judge(msg, job)
         with self._lock:
             refusal = self._refusal(msg, worker)  # the run may have moved on meanwhile
             if refusal is not None:
@@ -637,51 +623,6 @@ class Learner:
         if not audited and not board.held_by(jid, worker):
             return "rejected", "not_holder: the job was never leased to this worker"
         return None
-
-    def _judge(self, msg: TrajectoryBatch, job: RolloutJob) -> tuple[dict | None, str]:
-        """The batch's arrays if they may be a rollout of `job`; else None and why."""
-        try:
-            arrays = batch_arrays(
-                msg, job.n_samples, self.spec.T, self.spec.dX, self.spec.dU, self.spec.dO
-            )
-            if job.frames:
-                o = self.config.task_options
-                if msg.frames is None:
-                    raise ValueError("the job asked for the camera images")
-                shape = (job.n_samples, self.spec.T, o.camera_height, o.camera_width, 3)
-                arrays["frames"] = msg.frames.numpy(shape, "uint8")
-            elif msg.frames is not None:
-                raise ValueError("images the job did not ask for")
-        except ValueError as exc:
-            return None, f"bad_arrays: {exc}"
-        absurd = implausible(arrays)
-        if absurd:
-            return None, f"implausible_values: {absurd}"
-        X, U, O, costs, success = (arrays[k] for k in ("X", "U", "O", "costs", "success"))
-        params = job.params.numpy().astype(np.float64)
-        with self._judge_lock:  # the physics judge may be a simulator, the vision a net
-            impossible = self.physics.implausible(params, X, U, costs, success, O)
-            if job.frames and not impossible:
-                impossible = self._unseen(job, arrays)
-        if impossible:
-            return arrays, f"impossible: {'; '.join(impossible)}"
-        return arrays, ""
-
-    def _unseen(self, job: RolloutJob, arrays: dict[str, np.ndarray]) -> list[str]:
-        """End-to-end, the images train the vision layers, so they must be those the
-        policy saw: at a few rows no worker can foresee, the batch's feature points must
-        be what the job's policy's layers see in its images. -> what disagrees, if any."""
-        vision = self.algo.policy_of(job.policy_version).vision
-        assert vision is not None, "an end-to-end policy has its own layers"
-        frames, O = arrays["frames"], arrays["O"]
-        n, T = O.shape[:2]
-        rows = self._spot_rows.integers(0, n * T, SPOT_CHECKED_IMAGES)
-        seen = features(vision, frames.reshape(n * T, *frames.shape[2:])[rows])
-        claimed = O.reshape(n * T, -1)[rows, : seen.shape[1]]
-        off = float(np.abs(seen - claimed).max())
-        if off <= FEATURE_TOLERANCE:
-            return []
-        return [f"feature points {off:.3g} off what the policy's layers see in the images"]
 
     def _refused_again(self, jid: str, worker: str, arrays: dict, why: str) -> None:
         """Note a batch the physics check refused. The same batch from two workers cannot

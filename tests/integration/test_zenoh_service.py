@@ -283,7 +283,7 @@ def test_a_lease_is_answered_while_every_batch_thread_is_busy(tmp_path, endpoint
     from tests.services.test_learner import HeldJudge, rollout
 
     learner = Learner(small_config(), tmp_path)
-    held = learner.physics = HeldJudge(learner.physics)
+    held = learner.judge.physics = HeldJudge(learner.judge.physics)
     server = _serve(learner, endpoint)
     client = open_session(ZenohSettings(connect=[endpoint]))
     keys, run = Keys(learner.config.run_id), learner.config.run_id
@@ -377,7 +377,7 @@ def test_a_full_batch_channel_drops_its_oldest_batch_and_never_blocks(
 
     monkeypatch.setattr(transport, "BATCHES_QUEUED", 2)
     learner = Learner(small_config(), tmp_path)
-    held = learner.physics = HeldJudge(learner.physics)
+    held = learner.judge.physics = HeldJudge(learner.judge.physics)
     server = LearnerServer(learner, ZenohSettings(listen=[endpoint]), threads=1)
     client = open_session(ZenohSettings(connect=[endpoint]))
     keys, run = Keys(learner.config.run_id), learner.config.run_id

@@ -689,7 +689,7 @@ def _submit_in_thread(learner, batch, worker) -> tuple[threading.Thread, list]:
 
 
 def test_leases_go_on_while_a_batch_is_judged(learner):
-    held = learner.physics = HeldJudge(learner.physics)
+    held = learner.judge.physics = HeldJudge(learner.judge.physics)
     first = lease(learner, "w0")
     thread, acks = _submit_in_thread(learner, rollout(learner, first), "w0")
     assert held.judging.wait(10)
@@ -702,7 +702,7 @@ def test_leases_go_on_while_a_batch_is_judged(learner):
 def test_batches_are_decoded_side_by_side_but_judged_one_at_a_time(learner):
     # The physics judge may be a simulator (a gym task's replays the batch): never two
     # batches in it at once. Decoding and the value checks need no such care.
-    held = learner.physics = HeldJudge(learner.physics)
+    held = learner.judge.physics = HeldJudge(learner.judge.physics)
     entered = []
     judge = held.implausible
     held.implausible = lambda *args: entered.append(threading.get_ident()) or judge(*args)
@@ -724,7 +724,7 @@ def test_batches_are_decoded_side_by_side_but_judged_one_at_a_time(learner):
 
 def test_a_worker_quarantined_while_its_batch_is_judged_gets_it_refused(learner):
     # An audit settled by the compute thread meanwhile: the judged batch must not count.
-    held = learner.physics = HeldJudge(learner.physics)
+    held = learner.judge.physics = HeldJudge(learner.judge.physics)
     job = lease(learner, "liar")
     thread, acks = _submit_in_thread(learner, rollout(learner, job), "liar")
     assert held.judging.wait(10)
