@@ -100,8 +100,8 @@ class Keys:
 
     @property
     def learner(self) -> str:
-        """Liveliness token of the learner serving the run: a second one sees it and
-        refuses to serve the same run beside it."""
+        """Where the learner serving the run holds its liveliness token (under its Zenoh
+        id, `learner/<zid>`): a second one sees it and refuses to serve beside it."""
         return f"{self.root}/learner"
 
     def worker(self, worker_id: str) -> str:

@@ -49,6 +49,11 @@ BATCHES_QUEUED = 256
 # lease and this margin have passed before the new learner gives up.
 LEASE_MARGIN_S = 2.0
 LEARNER_PROBE_S = 1.0  # how long one look waits for answers
+# Two learners that look in the same instant both find the key free. Each then holds its
+# token this long and looks again: longer than twice a token takes to reach the other
+# (milliseconds on a LAN, through a router), so both see both, and the token of the
+# lower Zenoh id keeps the run.
+LEARNER_SETTLE_S = 0.5
 
 
 class LearnerAlreadyServing(RuntimeError):
@@ -124,30 +129,47 @@ class LearnerServer:
         log.info("learner serving %s on %s", self.keys.root, settings.listen or settings.connect)
 
     def _claim_run(self, grace_s: float, stop: threading.Event | None) -> zenoh.LivelinessToken:
-        """The run's learner token, once no other learner holds it: two learners serving
+        """The run's learner token, once no other learner holds one: two learners serving
         one run would lease its jobs twice and split its batches between them.
-        LearnerAlreadyServing if another's token is still there after `grace_s`."""
-        key = self.keys.learner
+        LearnerAlreadyServing if another's token is still there after `grace_s`, or if
+        another learner claimed the run in the same instant and won the tie."""
+        own = f"{self.keys.learner}/{self.session.info.zid()}"
         waiting = stop if stop is not None else threading.Event()
         deadline = time.monotonic() + grace_s
         for look in itertools.count():
-            replies = self.session.liveliness().get(key, timeout=LEARNER_PROBE_S)
-            if not any(reply.ok is not None for reply in replies):
-                return self.session.liveliness().declare_token(key)
+            if not self._learner_tokens():
+                break
             if time.monotonic() >= deadline:
                 raise LearnerAlreadyServing(
                     f"another learner already serves run {self.keys.run_id!r} on this Zenoh "
-                    f"network (its liveliness token {key}): stop it, or give this run "
-                    "another run_id"
+                    f"network (its liveliness token under {self.keys.learner}): stop it, or "
+                    "give this run another run_id"
                 )
             if look == 0:
                 log.warning(
                     "another learner holds %s; waiting up to %.0f s in case it has just died",
-                    key,
+                    self.keys.learner,
                     grace_s,
                 )
             if waiting.wait(0.5):
                 raise SessionStopped("stopped while another learner held the run")
+        token = self.session.liveliness().declare_token(own)
+        if waiting.wait(LEARNER_SETTLE_S):
+            token.undeclare()
+            raise SessionStopped("stopped while claiming the run")
+        rivals = sorted(k for k in self._learner_tokens() if k != own)
+        if rivals and rivals[0] < own:
+            token.undeclare()
+            raise LearnerAlreadyServing(
+                f"another learner claimed run {self.keys.run_id!r} in the same instant "
+                f"({rivals[0]}) and keeps it: stop one of them before starting another"
+            )
+        return token
+
+    def _learner_tokens(self) -> set[str]:
+        """The keys of the learner tokens of this run on the network."""
+        replies = self.session.liveliness().get(f"{self.keys.learner}/*", timeout=LEARNER_PROBE_S)
+        return {str(reply.ok.key_expr) for reply in replies if reply.ok is not None}
 
     def _serve(self, endpoint: str) -> None:
         channel = self._queryables[endpoint].handler

@@ -436,3 +436,51 @@ def test_a_second_learner_of_the_same_run_refuses_to_serve_beside_the_first(
         first.close()
     again = LearnerServer(Learner(config, tmp_path / "d"), ZenohSettings(listen=[endpoint]))
     again.close()
+
+
+def test_of_two_learners_claiming_a_run_in_the_same_instant_one_serves(tmp_path, endpoint):
+    """Both look before either's token is out, so both find the run free: each holds its
+    token a moment and looks again, sees the other's, and the lower Zenoh id keeps it."""
+    from services.transport import LearnerAlreadyServing
+
+    config = small_config()
+    # The network both join as the multi-host configs do: clients of a router.
+    hub = open_session(ZenohSettings(mode="router", listen=[endpoint]))
+    learners = [Learner(config, tmp_path / name) for name in "ab"]
+    looked, outcomes = threading.Barrier(2), {}
+
+    def claim(i: int) -> None:
+        real = LearnerServer._learner_tokens
+
+        def tokens(server):  # the first look of each waits for the other's
+            found = real(server)
+            if not getattr(server, "looked", False):
+                server.looked = True
+                looked.wait(10)
+            return found
+
+        with pytest.MonkeyPatch.context() as patch:
+            patch.setattr(LearnerServer, "_learner_tokens", tokens)
+            try:
+                settings = ZenohSettings(mode="client", connect=[endpoint])
+                outcomes[i] = LearnerServer(learners[i], settings)
+            except LearnerAlreadyServing as exc:
+                outcomes[i] = exc
+
+    threads = [threading.Thread(target=claim, args=(i,)) for i in range(2)]
+    try:
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(30)
+        serving = [o for o in outcomes.values() if isinstance(o, LearnerServer)]
+        refused = [o for o in outcomes.values() if isinstance(o, LearnerAlreadyServing)]
+        assert len(serving) == 1 and len(refused) == 1, outcomes
+        assert "in the same instant" in str(refused[0])
+        winner = str(serving[0].session.info.zid())
+        assert winner in str(refused[0])  # the refused one names the token that won
+    finally:
+        for o in outcomes.values():
+            if isinstance(o, LearnerServer):
+                o.close()
+        hub.close()
