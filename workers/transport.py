@@ -31,6 +31,7 @@ class ZenohLink:
         self.keys = Keys(run_id)
         self.worker_id = worker_id
         self.session = open_session(settings, stop)
+        self.mode = settings.mode
         self._latest: bytes | None = None
         self._lock = threading.Lock()
         self._subscriber = self.session.declare_subscriber(self.keys.policy, self._on_policy)
@@ -58,9 +59,22 @@ class ZenohLink:
         if time.monotonic() - started < timeout / 2:
             # Zenoh ends a query at once when no queryable matches its key.
             raise LinkError(
-                f"nothing answers on {key} (learner not reachable yet, or not serving this run)"
+                f"nothing answers on {key} (learner not reachable yet, or not serving this "
+                f"run){self._behind_a_router()}"
             )
         raise LinkError(f"no reply on {key} within {timeout:.1f}s")
+
+    def _behind_a_router(self) -> str:
+        """A hint when this session is a peer whose only links are to routers: with
+        pigps's peer settings (no scouting, no gossip) a router passes nothing from one
+        peer to another, so the learner behind it is never reached."""
+        info = self.session.info
+        if self.mode != "peer" or list(info.peers_zid()) or not list(info.routers_zid()):
+            return ""
+        return (
+            "; this worker is a peer linked only to a router, which passes no peer's queries "
+            'on to another peer: behind a router, give workers and learner mode = "client"'
+        )
 
     def close(self) -> None:
         self._token.undeclare()

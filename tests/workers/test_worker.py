@@ -13,7 +13,9 @@ import pytest
 from pigps.lingauss import LinearGaussianController
 from proto.arrays import WireArray, pack_arrays
 from proto.codec import encode
+from proto.keys import Keys
 from proto.messages import NoJob, PolicyUpdate, RolloutJob, WorkerHello
+from proto.session import open_session
 from proto.settings import ZenohSettings
 from proto.signing import Signer
 from services.inprocess import LocalLink, train_local
@@ -74,6 +76,30 @@ def test_a_query_nobody_answers_says_so_over_real_zenoh(endpoint):
             link.request("hello", hello, timeout=20.0)
     finally:
         link.close()
+
+
+def test_a_peer_behind_a_router_is_told_to_be_a_client(endpoint):
+    # A learner serves the run as a peer of the router, and so does this worker: with
+    # pigps's peer settings the router passes nothing between them, and the worker's
+    # error says what to change; as a client of the same router it is answered.
+
+    router = open_session(ZenohSettings(mode="router", listen=[endpoint]))
+    learner = open_session(ZenohSettings(connect=[endpoint]))
+    key = Keys("behind").request_key("hello", "w0")
+    answering = learner.declare_queryable(key, lambda query: query.reply(key, b"hi"))
+    peer = ZenohLink(ZenohSettings(connect=[endpoint]), "behind", "w0")
+    client = ZenohLink(ZenohSettings(mode="client", connect=[endpoint]), "behind", "w0")
+    try:
+        time.sleep(0.5)  # the declarations reach the router
+        with pytest.raises(LinkError, match='give workers and learner mode = "client"'):
+            peer.request("hello", b"", timeout=20.0)
+        assert client.request("hello", b"", timeout=20.0) == b"hi"
+    finally:
+        peer.close()
+        client.close()
+        answering.undeclare()
+        learner.close()
+        router.close()
 
 
 def _job(**fields) -> RolloutJob:
