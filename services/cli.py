@@ -61,7 +61,9 @@ def train(
     if code == 0 and evaluate:
         from services.summary import summarise_run
 
-        typer.echo("evaluating the final policy on the test poses", err=True)
+        ordered = cfg.task_definition().spec.instances.ordered
+        where = "test poses" if ordered else "test instances"
+        typer.echo(f"evaluating the final policy on the {where}", err=True)
         typer.echo(summarise_run(run_dir))
     raise typer.Exit(code)
 
@@ -362,7 +364,7 @@ def eval_(
 ) -> None:
     """Success rate of a run's noiseless policy on random (or demonstrated) poses; writes JSON."""
     from services.evaluate import evaluate
-    from services.summary import eval_file_name, evaluation_text
+    from services.summary import eval_file_name, evaluation_text, instance_word
 
     if split is not None and seed is not None:
         raise typer.BadParameter("give --split or --seed, not both", param_hint="--split")
@@ -379,7 +381,8 @@ def eval_(
     path = run_dir / eval_file_name(poses, seed, iteration, demonstrated, scenes)
     path.write_text(json.dumps(result, indent=2))
     name = result["split"]
-    where = "demonstrated poses" if demonstrated else f"{name or 'random'} poses (seed {seed})"
+    word = instance_word(result)
+    where = "demonstrated poses" if demonstrated else f"{name or 'random'} {word} (seed {seed})"
     if scenes != "as-trained":
         where += f", {scenes} scenes"
     typer.echo(evaluation_text(result, where, path, by_parameter=not demonstrated))

@@ -53,6 +53,12 @@ def eval_file_name(
     return f"{stem}.json" if iteration is None else f"{stem}_{iteration:04d}.json"
 
 
+def instance_word(result: dict) -> str:
+    """What an `evaluate` result's instances are called: poses, or instances where they
+    are not poses (a gym task's reset seeds, which have no parameters to order)."""
+    return "poses" if result["by_parameter"] is not None else "instances"
+
+
 def evaluation_text(result: dict, where: str, path: Path, by_parameter: bool = True) -> str:
     """An `evaluate` result: success, failures by outcome and, on random poses, by pose
     parameter (services.evaluate.format_by_parameter)."""
@@ -116,12 +122,14 @@ def summarise_run(run_dir: Path, poses: int = EVAL_POSES, seed: int = EVAL_SEED)
     result = evaluate(run_dir, poses, seed)
     path = run_dir / eval_file_name(poses, seed, None, False)
     path.write_text(json.dumps(result, indent=2))
+    word = instance_word(result)
     return "\n".join(
         [
             "final policy, noiseless: "
-            + evaluation_text(result, f"test poses (seed {seed})", path, by_parameter=False),
+            + evaluation_text(result, f"test {word} (seed {seed})", path, by_parameter=False),
             f"training curve: {figure}",
-            f"per iteration: {run_dir / 'metrics.csv'}; per pose: {run_dir / 'instances.csv'}",
+            f"per iteration: {run_dir / 'metrics.csv'}; "
+            f"per {word[:-1]}: {run_dir / 'instances.csv'}",
             f"where it fails{', by pose' if result['by_parameter'] else ''}: pigps eval {run_dir}",
         ]
     )

@@ -141,6 +141,14 @@ def test_a_finished_run_is_summarised_with_its_test_pose_success_and_files(tmp_p
     assert f"pigps eval {tmp_path}" in text
 
 
+def test_instances_that_are_not_poses_are_not_called_poses():
+    # A gym task's instances are reset seeds: nothing to order, so no by_parameter.
+    from services.summary import instance_word
+
+    assert instance_word({"by_parameter": None}) == "instances"
+    assert instance_word({"by_parameter": {"x": []}}) == "poses"
+
+
 def test_a_config_that_names_another_task_than_train_is_refused(tmp_path):
     path = tmp_path / "run.toml"
     path.write_text('task = "door"\n')
