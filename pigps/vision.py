@@ -242,6 +242,13 @@ class PretrainReport:
     hand_error: list[float]
 
 
+def offsets(poses: np.ndarray) -> np.ndarray:
+    """poses [N, 18] -> [N, 12]: each triple's second and third points relative to its
+    first (the object's turn and tilt, the hand's orientation), metres."""
+    P = poses.reshape(len(poses), 6, 3)
+    return np.concatenate([P[:, 1:3] - P[:, :1], P[:, 4:6] - P[:, 3:4]], axis=1).reshape(-1, 12)
+
+
 def point_errors(predicted: np.ndarray, true: np.ndarray) -> tuple[float, float]:
     """predicted, true: [B, 18] -> the mean Euclidean error of the object's three points
     (the first 9 numbers) and of the end effector's (the last 9), metres."""
@@ -264,6 +271,7 @@ def pretrain(
     momentum: float = 0.9,
     clip: float = 1.0,
     decay_from: float = 0.75,
+    offset_weight: float = 0.0,
     seed: int = 0,
     on_epoch=None,
 ) -> tuple[nn.Linear, PretrainReport]:
@@ -271,7 +279,9 @@ def pretrain(
     poses [N, 18] (world-frame points, metres): SGD with momentum, Euclidean loss, the
     gradient's norm clipped at `clip`, the learning rate a tenth of `lr` from the
     `decay_from` fraction of the epochs on; the poses are standardised for the fit and
-    the head maps back to metres.
+    the head maps back to metres. With `offset_weight` > 0 the head also predicts
+    `offsets(poses)`, their errors weighed by it in the loss, and those outputs are
+    dropped once trained.
 
     held_out: (images, poses) never trained on, evaluated after every epoch;
     on_epoch(epoch, train_loss, object_error, hand_error) for progress.
@@ -281,11 +291,16 @@ def pretrain(
     if not (np.isfinite(poses).all() and np.isfinite(held_out[1]).all()):
         raise ValueError("pre-training poses must be finite")
     device = next(net.parameters()).device
+    weights = None  # every output alike: the paper's loss, its arithmetic untouched
+    if offset_weight > 0:
+        poses = np.concatenate([poses, offsets(poses)], axis=1)
+        weights = torch.ones(poses.shape[1], device=device)
+        weights[POSE_DIM:] = offset_weight
     mean = torch.tensor(poses.mean(axis=0), dtype=torch.float32, device=device)
     scale = torch.tensor(poses.std(axis=0) + 1e-3, dtype=torch.float32, device=device)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)  # the head's initial weights too are a function of seed
-        head = nn.Linear(2 * FEATURE_MAPS, POSE_DIM).to(device)
+        head = nn.Linear(2 * FEATURE_MAPS, poses.shape[1]).to(device)
     params = [*net.parameters(), *head.parameters()]
     opt = torch.optim.SGD(params, lr=lr, momentum=momentum)
     gen = torch.Generator().manual_seed(seed)
@@ -298,7 +313,7 @@ def pretrain(
                 head(net(to_tensor(frames[i : i + 128], device)))
                 for i in range(0, len(frames), 128)
             ]
-        return (torch.cat(out) * scale + mean).cpu().numpy()
+        return (torch.cat(out) * scale + mean).cpu().numpy()[:, :POSE_DIM]
 
     for epoch in range(1, epochs + 1):
         for group in opt.param_groups:
@@ -309,7 +324,8 @@ def pretrain(
         for start in range(0, len(images), batch_size):
             idx = order[start : start + batch_size]
             x = to_tensor(images[idx.numpy()], device)
-            loss = ((head(net(x)) - targets[idx.to(device)]) ** 2).sum(dim=-1).mean()
+            squared = (head(net(x)) - targets[idx.to(device)]) ** 2
+            loss = (squared if weights is None else weights * squared).sum(dim=-1).mean()
             losses.append(loss.item())
             if not np.isfinite(losses[-1]):
                 raise PretrainDiverged(
@@ -338,4 +354,9 @@ def pretrain(
     with torch.no_grad():
         head.weight.mul_(scale[:, None])
         head.bias.mul_(scale).add_(mean)
+        if weights is not None:  # the pose head is the first 18 outputs
+            points = nn.Linear(2 * FEATURE_MAPS, POSE_DIM).to(device).eval()
+            points.weight.copy_(head.weight[:POSE_DIM])
+            points.bias.copy_(head.bias[:POSE_DIM])
+            head = points
     return head, report

@@ -170,6 +170,16 @@ class VisionConfig(BaseModel):
     epochs: int = Field(16, ge=1, description="Pre-training epochs.")
     batch_size: int = Field(32, ge=1, description="Pre-training minibatch size.")
     lr: float = Field(0.05, gt=0, description="SGD learning rate (momentum 0.9).")
+    offset_weight: float = Field(
+        0.0,
+        ge=0,
+        description=(
+            "Weight of an auxiliary pre-training target, off at 0 (the paper's loss): each "
+            "triple's second and third points relative to its first (the object's turn, the "
+            "hand's orientation), 12 more outputs of the linear head, dropped after "
+            "pre-training. A turn is a small share of the points' loss (docs/vision.md)."
+        ),
+    )
     threads: int = Field(
         2,
         ge=1,

@@ -164,7 +164,9 @@ def pretrain_run(
     v = config.vision.model_copy(update={"seed": seed})
     out = run_dir / "pretrain"
     # The same images and settings give the same layers: a later run copies them.
-    trained = where / ("trained-" + hashlib.sha256(v.model_dump_json().encode()).hexdigest()[:16])
+    # (Settings at their default that came later are left out, so older layers still match.)
+    settings = v.model_dump_json(exclude={"offset_weight"} if not v.offset_weight else None)
+    trained = where / ("trained-" + hashlib.sha256(settings.encode()).hexdigest()[:16])
     if (trained / "summary.json").exists():
         shutil.copytree(trained, out, dirs_exist_ok=True)
         summary = json.loads((trained / "summary.json").read_text())
@@ -197,6 +199,7 @@ def pretrain_run(
             epochs=v.epochs,
             batch_size=v.batch_size,
             lr=v.lr,
+            offset_weight=v.offset_weight,
             seed=seed,
             on_epoch=epoch_done,
         )

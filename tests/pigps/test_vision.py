@@ -9,6 +9,7 @@ from pigps.vision import (
     FeatureNet,
     PretrainDiverged,
     features,
+    offsets,
     point_errors,
     pretrain,
     spatial_soft_argmax,
@@ -71,6 +72,24 @@ def test_pretraining_locates_an_object_in_held_out_images():
     assert report.object_error[-1] < 0.03 < before / 5  # under 3 px on images never seen
     predicted = head(torch.from_numpy(features(net, held[0]))).detach().numpy()
     assert point_errors(predicted, held[1])[0] == pytest.approx(report.object_error[-1], rel=1e-4)
+
+
+def test_an_auxiliary_offset_target_leaves_an_18_number_pose_head():
+    # Each square's 'hand' points lie 4 cm to the side of its centre, to the left or the
+    # right as the square is in the image's top or bottom half: offsets to predict.
+    rng = np.random.default_rng(1)
+    (frames, poses), held = _squares(512, rng), _squares(128, rng)
+    for P in (poses, held[1]):
+        side = np.where(P[:, 1] < 0.32, 0.04, -0.04)
+        P[:, 12] += side
+        P[:, 15] += side
+    net = FeatureNet(seed=0)
+    head, report = pretrain(net, frames, poses, held_out=held, epochs=6, offset_weight=1.0)
+    assert (head.in_features, head.out_features) == (64, 18)
+    assert report.object_error[-1] < 0.03  # the points are still learned
+    predicted = head(torch.from_numpy(features(net, held[0]))).detach().numpy()
+    assert point_errors(predicted, held[1])[1] == pytest.approx(report.hand_error[-1], rel=1e-4)
+    assert np.abs(offsets(predicted)[:, 6] - offsets(held[1])[:, 6]).mean() < 0.02
 
 
 def test_frozen_vision_layers_are_bit_unchanged_by_training_on_top_of_them():
