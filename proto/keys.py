@@ -104,6 +104,14 @@ class Keys:
         id, `learner/<zid>`): a second one sees it and refuses to serve beside it."""
         return f"{self.root}/learner"
 
+    def learner_token(self, zid: str) -> str:
+        """Liveliness token of the learner of Zenoh id `zid`."""
+        return f"{self.learner}/{check_name('Zenoh id', zid)}"
+
+    @property
+    def learner_tokens(self) -> str:
+        return f"{self.learner}/*"
+
     def worker(self, worker_id: str) -> str:
         """Liveliness token of one worker."""
         return f"{self.root}/workers/{check_name('worker id', worker_id)}"

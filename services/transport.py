@@ -133,7 +133,7 @@ class LearnerServer:
         one run would lease its jobs twice and split its batches between them.
         LearnerAlreadyServing if another's token is still there after `grace_s`, or if
         another learner claimed the run in the same instant and won the tie."""
-        own = f"{self.keys.learner}/{self.session.info.zid()}"
+        own = self.keys.learner_token(str(self.session.info.zid()))
         waiting = stop if stop is not None else threading.Event()
         deadline = time.monotonic() + grace_s
         for look in itertools.count():
@@ -168,7 +168,7 @@ class LearnerServer:
 
     def _learner_tokens(self) -> set[str]:
         """The keys of the learner tokens of this run on the network."""
-        replies = self.session.liveliness().get(f"{self.keys.learner}/*", timeout=LEARNER_PROBE_S)
+        replies = self.session.liveliness().get(self.keys.learner_tokens, timeout=LEARNER_PROBE_S)
         return {str(reply.ok.key_expr) for reply in replies if reply.ok is not None}
 
     def _serve(self, endpoint: str) -> None:

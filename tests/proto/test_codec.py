@@ -187,11 +187,15 @@ def test_keys_refuse_wildcards_and_separators():
     keys = Keys("run-1")
     assert keys.jobs == "pigps/run-1/jobs"
     assert keys.worker_id_of(keys.worker("w-3")) == "w-3"
+    assert keys.learner_token("1f2e") == "pigps/run-1/learner/1f2e"
+    assert keys.learner_tokens == "pigps/run-1/learner/*"
     for bad in ("a/b", "*", "x$y", ""):
         with pytest.raises(ValueError):
             Keys(bad)
         with pytest.raises(ValueError):
             keys.worker(bad)
+        with pytest.raises(ValueError):
+            keys.learner_token(bad)
 
 
 def test_a_bomb_of_empty_containers_is_refused_before_it_is_built():
