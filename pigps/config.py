@@ -67,6 +67,16 @@ class PolicyConfig(_Strict):
             "(state-based runs, camera_input = pose). 0: off, the paper."
         ),
     )
+    fit_dtype: Literal["float32", "bfloat16", "auto"] = Field(
+        "float32",
+        description=(
+            "The arithmetic of the fit's forward and backward passes: bfloat16 runs them "
+            "under torch's autocast (the weights, Adam and the loss stay float32), about "
+            "2.5x faster a step on a CPU with bfloat16 instructions (AVX512_BF16, AMX) and "
+            "slower on one without (benchmarks.bench_fit --dtype); auto: bfloat16 where the "
+            "CPU has it natively. The policy acts in float32 either way."
+        ),
+    )
     vision_training: Literal["frozen", "end-to-end"] = Field(
         "frozen",
         description=(

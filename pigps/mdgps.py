@@ -684,6 +684,7 @@ class MDGPS:
             min_obs_std=cfg.policy.min_obs_std,
             dropout_columns=self.spec.image_columns,
             dropout=cfg.policy.feature_dropout if self.spec.image_columns else 0.0,
+            dtype=cfg.policy.fit_dtype,
         )
         if frames is None or cfg.policy.vision_steps == 0:
             return fit, None

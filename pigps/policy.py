@@ -12,7 +12,7 @@ from torch import nn
 from torch.optim.adam import adam as adam_step
 
 from pigps.tasks.spec import TaskSpec
-from pigps.vision import FEATURE_MAPS, FeatureNet, features, to_tensor
+from pigps.vision import FEATURE_MAPS, FeatureNet, features, inference_dtype, to_tensor
 
 _NET_PREFIX = "net."
 _VISION_PREFIX = "vision."  # an end-to-end policy's own vision layers
@@ -134,6 +134,14 @@ class _EarlyStop:
             self.net.load_state_dict(self.best_state)
 
 
+def _fit_arithmetic(dtype: str) -> Callable[[], contextlib.AbstractContextManager]:
+    """A fit's `dtype` (float32, bfloat16, or auto: bfloat16 where the CPU computes it
+    natively) -> the context its forward passes run in."""
+    if inference_dtype(dtype, torch.device("cpu")) == torch.float32:
+        return contextlib.nullcontext
+    return lambda: torch.autocast("cpu", dtype=torch.bfloat16)
+
+
 def _weighted_loss(err: torch.Tensor, lam: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
     """err: [B, dU], lam: [B, dU, dU], w: [B] -> mean_b w_b err_b^T lam_b err_b."""
     return (w * torch.einsum("bu,buv,bv->b", err, lam, err)).mean()
@@ -243,6 +251,7 @@ class GlobalPolicy:
         min_obs_std: float = MIN_OBS_STD,
         dropout_columns: int = 0,
         dropout: float = 0.0,
+        dtype: str = "float32",
     ) -> FitReport:
         """Minimise mean_m w_m (mu_m - f(o_m))^T Lambda_m (mu_m - f(o_m)) with Adam.
 
@@ -261,8 +270,13 @@ class GlobalPolicy:
         With `dropout` > 0 that share of each minibatch's rows (drawn from a generator of
         their own, so the minibatches are those of the fit without it) has its first
         `dropout_columns` observation columns set to their mean (0 once normalised).
+
+        With `dtype` "bfloat16" (or "auto" on a CPU with native bfloat16) the steps'
+        forward and backward passes run under torch's autocast; the weights, Adam's
+        state, the loss and the held-out and `closed` scores stay float32.
         """
         M = O.shape[0]
+        arithmetic = _fit_arithmetic(dtype)
         if dropout > 0 and not 0 < dropout_columns <= self.dO:
             raise ValueError(f"fit: dropout needs 1 to {self.dO} columns, got {dropout_columns}")
         y, lam, w = self._objective_tensors(O, targets, precision, weights)
@@ -302,7 +316,9 @@ class GlobalPolicy:
             zb = z[idx]  # a copy: indexing by a tensor gathers
             if hiding is not None:
                 zb[torch.rand(batch, generator=hiding) < dropout, :dropout_columns] = 0.0
-            loss = _weighted_loss(y[idx] - self.net(zb), lam[idx], w[idx])
+            with arithmetic():
+                out = self.net(zb)
+            loss = _weighted_loss(y[idx] - out.float(), lam[idx], w[idx])
             opt.zero_grad()
             loss.backward()
             opt.step()
