@@ -1,6 +1,6 @@
 """The learner's supervised fit at 1 and 2 torch threads, and where a fit's time goes.
 
-Run: python -m benchmarks.bench_fit [--breakdown | --closed]
+Run: python -m benchmarks.bench_fit [--breakdown | --closed | --dtype]
 
 `GlobalPolicy.fit` with the door and bottle presets' networks and batch sizes on
 random data of a run's shapes (the fit's speed depends on the shapes, not the values),
@@ -15,6 +15,11 @@ default Adam and its fused one.
 `--closed` times whole fits of the door and bottle presets (their steps, batch, network
 and a full replay's rows, on `service.fit_threads`' 2 threads) with the fit's `closed`
 diagnostic on every row against on the evenly spaced rows it uses, alternating.
+
+`--dtype` times the same whole preset fits in float32 against bfloat16 autocast
+(`algorithm.policy.fit_dtype`), at 1 and 2 threads, alternating, with each pair's final
+training loss: the speed-up depends on whether the CPU has bfloat16 instructions
+(printed), the loss says what the shorter arithmetic costs the fit.
 """
 
 from __future__ import annotations
@@ -30,6 +35,7 @@ import torch
 from pigps import policy as policy_module
 from pigps.policy import GlobalPolicy
 from pigps.tasks.registry import task_definition
+from pigps.vision import inference_dtype
 from services.presets import preset
 
 CASES = {  # name: (preset, hidden, batch size, time input, rows)
@@ -50,27 +56,39 @@ def observation_size(task: str) -> int:
 
 
 def timed_fit(
-    task: str, hidden: tuple[int, ...], batch: int, time_input: bool, rows: int, steps: int
-) -> tuple[float, GlobalPolicy, float]:
-    """One fit of random data of a run's shapes -> its seconds, the policy, its `closed`."""
+    task: str,
+    hidden: tuple[int, ...],
+    batch: int,
+    time_input: bool,
+    rows: int,
+    steps: int,
+    dtype: str = "float32",
+    smooth: bool = False,
+) -> tuple[float, GlobalPolicy, float, float]:
+    """One fit of random data of a run's shapes -> its seconds, the policy, its `closed`,
+    its final loss. `smooth` targets are a function of the observations plus noise, so
+    that the loss says how close a fit gets; otherwise they are noise."""
     rng = np.random.default_rng(0)
     dO = observation_size(task)
     policy = GlobalPolicy(dO, DU, hidden, 1.0, 0, T if time_input else None)
     O, Y = rng.normal(size=(rows, dO)), rng.normal(size=(rows, DU))
+    if smooth:
+        Y = np.tanh(O @ rng.normal(size=(dO, DU)) / np.sqrt(dO)) + 0.1 * Y
     precision = np.broadcast_to(np.eye(DU), (rows, DU, DU))
     t = np.tile(np.arange(T), rows // T)
     start = time.perf_counter()
     report = policy.fit(
-        O, Y, precision, np.ones(rows), t=t, lr=1e-3, steps=steps, batch_size=batch, seed=0
-    )
-    return time.perf_counter() - start, policy, report.closed
+        O, Y, precision, np.ones(rows), t=t, lr=1e-3, steps=steps, batch_size=batch, seed=0,
+        dtype=dtype,
+    )  # fmt: skip
+    return time.perf_counter() - start, policy, report.closed, report.final_loss
 
 
 def steps_per_s(
     task: str, hidden: tuple[int, ...], batch: int, time_input: bool, rows: int
 ) -> tuple[float, list[np.ndarray]]:
     """Adam steps per second of one fit, and the fitted weights."""
-    seconds, policy, _ = timed_fit(task, hidden, batch, time_input, rows, STEPS)
+    seconds, policy, _, _ = timed_fit(task, hidden, batch, time_input, rows, STEPS)
     return STEPS / seconds, [p.detach().numpy().copy() for p in policy.net.parameters()]
 
 
@@ -137,7 +155,7 @@ def closed_cost() -> None:
         for _ in range(ROUNDS + 2):
             for how, cap in (("every row", 10**9), ("sampled rows", sampled_rows)):
                 policy_module._CLOSED_ROWS = cap
-                seconds, _, closed[how] = timed_fit(*case)
+                seconds, _, closed[how], _ = timed_fit(*case)
                 best[how] = min(best[how], seconds)
         policy_module._CLOSED_ROWS = sampled_rows
         print(
@@ -149,11 +167,34 @@ def closed_cost() -> None:
         )
 
 
+def dtype_cost() -> None:
+    native = inference_dtype("auto", torch.device("cpu")) == torch.bfloat16
+    print(f"this CPU computes bfloat16 natively: {'yes' if native else 'no'}")
+    for name, case in PRESET_FITS.items():
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            best = {"float32": np.inf, "bfloat16": np.inf}
+            loss = {}
+            for _ in range(ROUNDS):
+                for dtype in best:
+                    seconds, _, _, loss[dtype] = timed_fit(*case, dtype=dtype, smooth=True)
+                    best[dtype] = min(best[dtype], seconds)
+            print(
+                f"{name} ({case[5]} steps of {case[2]}), {threads} thread(s): float32 "
+                f"{best['float32']:.3f} s a fit (final loss {loss['float32']:.4f}), bfloat16 "
+                f"{best['bfloat16']:.3f} s (final loss {loss['bfloat16']:.4f}): "
+                f"{best['float32'] / best['bfloat16']:.2f}x"
+            )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--breakdown", action="store_true", help="where a fit's time goes")
     parser.add_argument("--closed", action="store_true", help="the closed diagnostic's cost")
+    parser.add_argument("--dtype", action="store_true", help="float32 against bfloat16 fits")
     args = parser.parse_args()
+    if args.dtype:
+        return dtype_cost()
     if args.breakdown:
         return breakdown()
     if args.closed:

@@ -125,12 +125,17 @@ PRESETS: dict[str, dict] = {
                 "steps": 750,
                 "batch_size": 512,
                 "time_input": True,
+                # Fits in bfloat16 where the CPU has it: 43 s of fits a run against 75, and
+                # validation success 87.3% against 81.0% (3 seeds; docs/variants_bottle_bf16.md).
+                # On a CPU without it (auto) the fits stay float32, the preset before.
+                "fit_dtype": "auto",
             },
         },
         # Camera runs hide the current image's feature points from 3 in 10 of each
         # minibatch's rows: their policies waited with the bottle grasped for an image of
         # it lifted. On validation poses 76.3% against 69.3% (seeds 0-3, each +6 to +8
         # points, the same vision layers; docs/vision.md, "Hiding the image: feature dropout").
-        "camera_runs": {"algorithm": {"policy": {"feature_dropout": 0.3}}},
+        # They fit in float32: bfloat16 was checked on state-based runs only.
+        "camera_runs": {"algorithm": {"policy": {"feature_dropout": 0.3, "fit_dtype": "float32"}}},
     },
 }

@@ -346,3 +346,25 @@ def test_feature_dropout_leaves_the_minibatches_and_needs_columns():
     assert not np.array_equal(plain.mean_actions(O), covered.mean_actions(O))
     with pytest.raises(ValueError, match="dropout needs 1 to 4 columns"):
         GlobalPolicy(4, 2, (8,), 1.0, seed=0).fit(*args, **kwargs, dropout=0.5)
+
+
+def test_a_bfloat16_fit_reaches_the_float32_fits_loss_in_float32_weights():
+    rng = np.random.default_rng(0)
+    O = rng.normal(size=(500, 3))
+    targets = np.stack([np.sin(O[:, 0]), O[:, 1] * O[:, 2]], axis=1)
+    args = (O, targets, np.broadcast_to(np.eye(2), (500, 2, 2)), np.ones(500))
+    kwargs = dict(lr=5e-3, steps=500, batch_size=64, seed=0)
+    single, half = (GlobalPolicy(3, 2, (40, 40), 1.0, seed=0) for _ in range(2))
+    plain = single.fit(*args, **kwargs)
+    bf16 = half.fit(*args, **kwargs, dtype="bfloat16")
+    assert bf16.final_loss < 0.2 * bf16.initial_loss
+    assert bf16.final_loss == pytest.approx(plain.final_loss, rel=0.25)
+    assert bf16.final_loss != plain.final_loss  # the passes did run in bfloat16
+    assert all(p.dtype == torch.float32 for p in half.net.parameters())
+    assert half.mean_actions(O).dtype == np.float64
+    # float32 is the plain fit, bit for bit; an unknown format is refused
+    again = GlobalPolicy(3, 2, (40, 40), 1.0, seed=0)
+    again.fit(*args, **kwargs, dtype="float32")
+    np.testing.assert_array_equal(again.mean_actions(O), single.mean_actions(O))
+    with pytest.raises(ValueError, match="float16"):
+        GlobalPolicy(3, 2, (8,), 1.0, seed=0).fit(*args, **kwargs, dtype="float16")
