@@ -8,6 +8,7 @@ uint8 [B, H, W, 3]); feature points are the expected image coordinates of each o
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 from dataclasses import dataclass
 from functools import lru_cache
@@ -272,6 +273,7 @@ def pretrain(
     clip: float = 1.0,
     decay_from: float = 0.75,
     offset_weight: float = 0.0,
+    dtype: str = "float32",
     seed: int = 0,
     on_epoch=None,
 ) -> tuple[nn.Linear, PretrainReport]:
@@ -281,7 +283,9 @@ def pretrain(
     `decay_from` fraction of the epochs on; the poses are standardised for the fit and
     the head maps back to metres. With `offset_weight` > 0 the head also predicts
     `offsets(poses)`, their errors weighed by it in the loss, and those outputs are
-    dropped once trained.
+    dropped once trained. With `dtype` "bfloat16" the minibatches' forward and backward
+    passes run under torch's autocast; the weights, SGD, the loss and the held-out
+    predictions stay float32.
 
     held_out: (images, poses) never trained on, evaluated after every epoch;
     on_epoch(epoch, train_loss, object_error, hand_error) for progress.
@@ -291,6 +295,13 @@ def pretrain(
     if not (np.isfinite(poses).all() and np.isfinite(held_out[1]).all()):
         raise ValueError("pre-training poses must be finite")
     device = next(net.parameters()).device
+    if dtype not in ("float32", "bfloat16"):
+        raise ValueError(f"pre-training: dtype must be float32 or bfloat16, got {dtype!r}")
+    arithmetic = (
+        contextlib.nullcontext
+        if dtype == "float32"
+        else lambda: torch.autocast(device.type, dtype=torch.bfloat16)
+    )
     weights = None  # every output alike: the paper's loss, its arithmetic untouched
     if offset_weight > 0:
         poses = np.concatenate([poses, offsets(poses)], axis=1)
@@ -324,7 +335,9 @@ def pretrain(
         for start in range(0, len(images), batch_size):
             idx = order[start : start + batch_size]
             x = to_tensor(images[idx.numpy()], device)
-            squared = (head(net(x)) - targets[idx.to(device)]) ** 2
+            with arithmetic():
+                out = head(net(x))
+            squared = (out.float() - targets[idx.to(device)]) ** 2
             loss = (squared if weights is None else weights * squared).sum(dim=-1).mean()
             losses.append(loss.item())
             if not np.isfinite(losses[-1]):

@@ -165,7 +165,8 @@ def pretrain_run(
     out = run_dir / "pretrain"
     # The same images and settings give the same layers: a later run copies them.
     # (Settings at their default that came later are left out, so older layers still match.)
-    settings = v.model_dump_json(exclude={"offset_weight"} if not v.offset_weight else None)
+    later = {"offset_weight": 0.0, "dtype": "float32"}
+    settings = v.model_dump_json(exclude={k for k, d in later.items() if getattr(v, k) == d})
     trained = where / ("trained-" + hashlib.sha256(settings.encode()).hexdigest()[:16])
     if (trained / "summary.json").exists():
         shutil.copytree(trained, out, dirs_exist_ok=True)
@@ -200,6 +201,7 @@ def pretrain_run(
             batch_size=v.batch_size,
             lr=v.lr,
             offset_weight=v.offset_weight,
+            dtype=v.dtype,
             seed=seed,
             on_epoch=epoch_done,
         )
