@@ -180,13 +180,14 @@ class VisionConfig(BaseModel):
             "pre-training. A turn is a small share of the points' loss (docs/vision.md)."
         ),
     )
-    dtype: Literal["float32", "bfloat16"] = Field(
+    dtype: Literal["float32", "bfloat16", "auto"] = Field(
         "float32",
         description=(
             "The arithmetic of pre-training's forward and backward passes: bfloat16 runs "
             "them under torch's autocast (the weights, SGD and the loss stay float32), "
-            "faster a step on a device with bfloat16 instructions. The frozen layers then "
-            "compute in `task_options.vision_precision` as before."
+            "faster on a device with bfloat16 instructions and slower on one without; "
+            "auto: bfloat16 where the device has them. The frozen layers then compute in "
+            "`task_options.vision_precision` as before."
         ),
     )
     threads: int = Field(

@@ -18,7 +18,7 @@ from safetensors.numpy import load_file, save_file
 
 from pigps.mdgps import derive_seed
 from services.collect import camera_samples, collect_with_workers
-from services.config import RunConfig
+from services.config import RunConfig, VisionConfig
 
 BATCH = 100  # images per image job (1.5 MB at 64x80)
 _KIND_STREAM = {"objects": 21, "task": 22}
@@ -141,6 +141,19 @@ def split(n: int, held_out: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
     return np.sort(order[cut:]), np.sort(order[:cut])
 
 
+# Vision settings added after layers were first cached, with the default that keeps
+# the earlier arithmetic: left out of the key at that default, so older layers still match.
+_LATER_SETTINGS = {"offset_weight": 0.0, "dtype": "float32"}
+
+
+def layers_name(v: VisionConfig) -> str:
+    """The cache entry of the layers that these settings (seed included) train: the same
+    images and settings give the same layers, so a later run copies them."""
+    at_default = {k for k, d in _LATER_SETTINGS.items() if getattr(v, k) == d}
+    settings = v.model_dump_json(exclude=at_default or None)
+    return "trained-" + hashlib.sha256(settings.encode()).hexdigest()[:16]
+
+
 def pretrain_run(
     config: RunConfig,
     run_dir: Path,
@@ -157,17 +170,18 @@ def pretrain_run(
 
     import torch
 
-    from pigps.vision import FeatureNet, default_device, pretrain
+    from pigps.vision import FeatureNet, default_device, inference_dtype, pretrain
 
     data, where, reused = load_or_collect(config, data_root, workers, on_batch)
     seed = vision_seed(config)
-    v = config.vision.model_copy(update={"seed": seed})
+    device = default_device()
+    # The layers are keyed by the arithmetic that trains them, not by "auto".
+    arithmetic = (
+        "bfloat16" if inference_dtype(config.vision.dtype, device) == torch.bfloat16 else "float32"
+    )
+    v = config.vision.model_copy(update={"seed": seed, "dtype": arithmetic})
     out = run_dir / "pretrain"
-    # The same images and settings give the same layers: a later run copies them.
-    # (Settings at their default that came later are left out, so older layers still match.)
-    later = {"offset_weight": 0.0, "dtype": "float32"}
-    settings = v.model_dump_json(exclude={k for k, d in later.items() if getattr(v, k) == d})
-    trained = where / ("trained-" + hashlib.sha256(settings.encode()).hexdigest()[:16])
+    trained = where / layers_name(v)
     if (trained / "summary.json").exists():
         shutil.copytree(trained, out, dirs_exist_ok=True)
         summary = json.loads((trained / "summary.json").read_text())
@@ -179,7 +193,7 @@ def pretrain_run(
         }
     train_idx, held_idx = split(len(data["images"]), v.held_out, seed)
     torch.set_num_threads(v.threads)
-    net = FeatureNet(seed=seed).to(default_device())
+    net = FeatureNet(seed=seed).to(device)
     out.mkdir(parents=True, exist_ok=True)
     metrics = out / "metrics.csv"
     with metrics.open("w", newline="") as fh:
@@ -229,6 +243,7 @@ def pretrain_run(
         "digest": net.digest(),
         # The layers are a function of the seed and of this (the order of the sums).
         "torch_threads": torch.get_num_threads(),
+        "dtype": arithmetic,  # what trained them (vision.dtype = auto resolves per device)
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     shutil.copytree(out, trained, dirs_exist_ok=True)

@@ -18,6 +18,8 @@ from pathlib import Path
 import torch
 from threadpoolctl import threadpool_info
 
+from pigps.vision import inference_dtype
+
 ENVIRONMENT = "environment.json"
 PACKAGES = ("pigps", "numpy", "torch", "mujoco", "eclipse-zenoh", "scipy")
 
@@ -81,8 +83,8 @@ def thread_pools() -> list[dict]:
 
 
 def environment() -> dict:
-    """This process's Python, platform, processor, torch CPU capability, thread pools,
-    source and package versions."""
+    """This process's Python, platform, processor, torch CPU capability and whether it
+    computes bfloat16 natively, thread pools, source and package versions."""
     here = Path(__file__)
     commit, changes = source_state(here.parent, here.name)
     return {
@@ -90,6 +92,8 @@ def environment() -> dict:
         "python": platform.python_version(),
         "platform": platform.platform(),
         "cpu": torch.backends.cpu.get_cpu_capability(),
+        # What the "auto" number formats (fit_dtype, vision_precision) resolve to here.
+        "native_bfloat16": inference_dtype("auto", torch.device("cpu")) == torch.bfloat16,
         "processor": processor(),
         "thread_pools": thread_pools(),
         "source_commit": commit,

@@ -63,7 +63,10 @@ PRESETS: dict[str, dict] = {
         },
         # Camera runs fit 250 steps: with 125 their policies placed 93.0% of the
         # validation poses against 98.3% (3 seeds, docs/variants_door_vision_steps.md).
-        "camera_runs": {"algorithm": {"policy": {"steps": 250}}},
+        # They pre-train in bfloat16 where the CPU has it: 153-162 s against 186-207 s,
+        # the same pose errors, validation 97.7% against 95.3% (3 seeds,
+        # docs/variants_door_vision_ptbf16.md); elsewhere (auto) in float32 as before.
+        "camera_runs": {"algorithm": {"policy": {"steps": 250}}, "vision": {"dtype": "auto"}},
     },
     "bottle": {
         "task": "bottle",

@@ -74,6 +74,19 @@ def test_pretraining_locates_an_object_in_held_out_images():
     assert point_errors(predicted, held[1])[0] == pytest.approx(report.object_error[-1], rel=1e-4)
 
 
+def test_pretraining_in_bfloat16_locates_the_object_too_in_float32_layers():
+    rng = np.random.default_rng(0)
+    train, held = _squares(512, rng), _squares(128, rng)
+    plain, half = FeatureNet(seed=0), FeatureNet(seed=0)
+    _, a = pretrain(plain, *train, held_out=held, epochs=6, batch_size=32)
+    _, b = pretrain(half, *train, held_out=held, epochs=6, batch_size=32, dtype="bfloat16")
+    assert b.object_error[-1] < 0.03  # under 3 px on images never seen
+    assert b.object_error[-1] != a.object_error[-1]  # the passes did run in bfloat16
+    assert all(p.dtype == torch.float32 for p in half.parameters())
+    with pytest.raises(ValueError, match="float16"):
+        pretrain(FeatureNet(seed=0), *train, held_out=held, epochs=1, dtype="float16")
+
+
 def test_an_auxiliary_offset_target_leaves_an_18_number_pose_head():
     # Each square's 'hand' points lie 4 cm to the side of its centre, to the left or the
     # right as the square is in the image's top or bottom half: offsets to predict.

@@ -162,3 +162,36 @@ def test_the_layers_do_not_follow_the_host_s_core_count(tmp_path, monkeypatch):
         for trained in Path(summary["dataset"]).glob("trained-*"):
             shutil.rmtree(trained)  # so that the next run trains afresh
     assert digests[0] == digests[1]
+
+
+def test_settings_added_later_leave_the_layer_cache_key_at_their_defaults():
+    import hashlib
+
+    from services.config import VisionConfig
+    from services.pretrain import layers_name
+
+    v = VisionConfig(seed=3)
+    before = v.model_dump_json(exclude={"offset_weight", "dtype"})  # the key they had
+    assert layers_name(v) == "trained-" + hashlib.sha256(before.encode()).hexdigest()[:16]
+    names = {layers_name(v)}
+    for changed in ({"dtype": "bfloat16"}, {"offset_weight": 1.0}, {"epochs": 32}):
+        # (pretrain_run keys layers by the arithmetic that trained them, never "auto")
+        names.add(layers_name(v.model_copy(update=changed)))
+    assert len(names) == 4  # each setting trains other layers
+
+
+def test_auto_arithmetic_trains_the_layers_of_the_format_it_resolves_to(tmp_path):
+    import torch
+
+    from pigps.vision import inference_dtype
+
+    here = (
+        "bfloat16" if inference_dtype("auto", torch.device("cpu")) == torch.bfloat16 else "float32"
+    )
+    images = ("vision.object_images=60", "vision.task_images=0")
+    first = pretrain_run(_config(*images, "vision.dtype=auto"), tmp_path / "a", tmp_path / "d", 1)
+    assert first["dtype"] == here and not first["reused_layers"]
+    second = pretrain_run(
+        _config(*images, f"vision.dtype={here}"), tmp_path / "b", tmp_path / "d", 1
+    )
+    assert second["reused_layers"] and second["digest"] == first["digest"]

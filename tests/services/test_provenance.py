@@ -14,6 +14,7 @@ def test_the_learner_records_its_environment_at_every_start(tmp_path):
     assert set(entry["packages"]) == set(PACKAGES)
     assert entry["packages"]["torch"].startswith("2.13.0")
     assert entry["packages"]["mujoco"] is not None and entry["cpu"]
+    assert isinstance(entry["native_bfloat16"], bool)  # what "auto" number formats chose
     Learner(small_config(), tmp_path)  # a resume, which may be on another machine
     assert len(json.loads((tmp_path / ENVIRONMENT).read_text())) == 2
 
