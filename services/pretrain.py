@@ -50,6 +50,8 @@ def dataset_key(config: RunConfig) -> dict:
     options.pop("camera_steps", None)
     if not options.get("bottle_label", False):  # the images of before the option had none
         options.pop("bottle_label", None)
+    if not options.get("bottle_two_tone", False):
+        options.pop("bottle_two_tone", None)
     if not options.get("camera_samples", 0):  # nor multisampling
         options.pop("camera_samples", None)
     return {

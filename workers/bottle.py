@@ -57,6 +57,13 @@ _LABEL = "".join(
     'mass="0"/>'
     for side in (-1, 1)
 )
+# bottle_two_tone: the bottle's +x half (its narrow end and half of each other face) in
+# yellow, 0.5 mm proud, visual only. Unlike the two ends' label above it is not the same
+# under a half turn, so the centres of its yellow and blue halves, 3 cm apart, show the turn.
+_HALF_LABEL = (
+    f'<geom type="box" size="{HALF[0] / 2 + 0.0005} {HALF[1] + 0.0005} {HALF[2] + 0.0005}" '
+    f'pos="{HALF[0] / 2} 0 0" rgba=".95 .85 .1 1" contype="0" conaffinity="0" mass="0"/>'
+)
 
 _OBJECTS = f"""
 <body name="table" pos="0.5 0.05 {TABLE_TOP / 2}">
@@ -98,12 +105,15 @@ class BottleTask(ArmTask):
         final_l1_weight: float = 0.0,
         label: bool = False,
         reach_weight: float = 0.0,
+        two_tone: bool = False,
     ):
         if camera_view not in CAMERAS:
             raise ValueError(f"camera_view {camera_view!r}: one of {sorted(CAMERAS)}")
         super().__init__(
             scene_xml(
-                _OBJECTS.replace("{label}", _LABEL if label else ""),
+                _OBJECTS.replace(
+                    "{label}", (_LABEL if label else "") + (_HALF_LABEL if two_tone else "")
+                ),
                 finger_gap=finger_gap,
                 shoulder=CAMERAS[camera_view],
             ),

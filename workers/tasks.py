@@ -42,6 +42,7 @@ def _bottle(options: BottleOptions) -> Simulator:
         final_l1_weight=options.final_l1_weight,
         reach_weight=options.reach_weight,
         label=options.bottle_label,
+        two_tone=options.bottle_two_tone,
     )
 
 

@@ -167,6 +167,14 @@ class BottleOptions(ArmOptions):
             "sees the yaw no better with it (docs/vision.md)."
         ),
     )
+    bottle_two_tone: bool = Field(
+        False,
+        description=(
+            "Camera runs: the bottle's +x half coloured yellow (visual only: no mass, no "
+            "contact), a marking that, unlike bottle_label's, is not the same under a half "
+            "turn (docs/vision.md measures it)."
+        ),
+    )
 
 
 # The built-in tasks' options (a plugin's are its own `TaskOptionsModel`).

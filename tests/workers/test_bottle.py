@@ -114,14 +114,15 @@ def test_the_final_l1_term_adds_the_ramp_of_each_axis_points_distance():
     np.testing.assert_array_equal(sharp.costs(readings, mid, U, plain.nominal), 0.0)
 
 
-def test_the_label_changes_what_the_camera_sees_and_nothing_of_the_physics():
-    """bottle_label: two visual-only geoms; masses, inertias, a noisy rollout's states and
-    costs are the same bit for bit, and the camera sees a few of the bottle's pixels turn
-    yellow (red and green over blue), nothing else."""
+@pytest.mark.parametrize("marking", [{"label": True}, {"two_tone": True}])
+def test_the_label_changes_what_the_camera_sees_and_nothing_of_the_physics(marking):
+    """bottle_label (two visual-only geoms) and bottle_two_tone (one): masses, inertias,
+    a noisy rollout's states and costs are the same bit for bit, and the camera sees a
+    few of the bottle's pixels turn yellow (red and green over blue), nothing else."""
     from workers.camera import Camera
 
-    plain, labelled = BottleTask(), BottleTask(label=True)
-    assert labelled.model.ngeom == plain.model.ngeom + 2
+    plain, labelled = BottleTask(), BottleTask(**marking)
+    assert labelled.model.ngeom == plain.model.ngeom + (2 if "label" in marking else 1)
     np.testing.assert_array_equal(labelled.model.body_mass, plain.model.body_mass)
     np.testing.assert_array_equal(labelled.model.body_inertia, plain.model.body_inertia)
     pose = np.array([0.55, -0.2, 0.7])
@@ -144,6 +145,30 @@ def test_the_label_changes_what_the_camera_sees_and_nothing_of_the_physics():
     assert 0 < changed.sum() < 0.02 * changed.size  # a few of the bottle's pixels
     yellow = after[changed]
     assert np.all(yellow[:, 0] > yellow[:, 2]) and np.all(yellow[:, 1] > yellow[:, 2])
+
+
+def test_only_the_two_tone_marking_tells_a_half_turn_apart():
+    """The bottle with its two ends labelled looks the same turned by half a turn (the
+    pose head cannot see the turn from it); with its +x half yellow it does not: turned
+    so that the yellow end faces the camera, many more of its pixels are yellow."""
+    from workers.camera import Camera
+
+    def image(task: BottleTask, yaw: float) -> np.ndarray:
+        pose = np.array([0.5, -0.1, yaw])
+        task.apply_instance(pose)
+        with Camera(task.model, 64, 80) as camera:
+            return camera.frame(task.new_data(pose)).astype(int)
+
+    def changed(a: np.ndarray, b: np.ndarray) -> int:
+        return int(np.any(a != b, axis=-1).sum())
+
+    plain, ends, halves = BottleTask(), BottleTask(label=True), BottleTask(two_tone=True)
+    away, facing = 0.3, 0.3 + np.pi  # the camera looks along about +x, from behind the robot
+    assert changed(image(ends, away), image(ends, facing)) == 0
+    assert changed(image(halves, away), image(halves, facing)) >= 8
+    yellow_away = changed(image(halves, away), image(plain, away))
+    yellow_facing = changed(image(halves, facing), image(plain, facing))
+    assert yellow_facing >= yellow_away + 8
 
 
 def test_the_reach_term_costs_the_hands_sideways_miss_while_the_fingers_close():

@@ -98,6 +98,7 @@ def test_options_fill_in_every_default_and_check_the_rest():
         "reach_weight": 0.0,
         "camera_view": "shoulder",
         "bottle_label": False,
+        "bottle_two_tone": False,
     }
     assert read_options("door", {}) == read_options("door", {"demo_spread": 0.6})
     assert read_options("pointmass", {}).model_dump() == {"fixed_instances": 1, "step_delay_s": 0.0}
