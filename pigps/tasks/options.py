@@ -172,7 +172,8 @@ class BottleOptions(ArmOptions):
         description=(
             "Camera runs: the bottle's +x half coloured yellow (visual only: no mass, no "
             "contact), a marking that, unlike bottle_label's, is not the same under a half "
-            "turn (docs/vision.md measures it)."
+            "turn; at 64x80 and 128x160 the pose head sees the yaw no better with it "
+            "(docs/vision.md)."
         ),
     )
 
