@@ -138,7 +138,8 @@ PRESETS: dict[str, dict] = {
         # minibatch's rows: their policies waited with the bottle grasped for an image of
         # it lifted. On validation poses 76.3% against 69.3% (seeds 0-3, each +6 to +8
         # points, the same vision layers; docs/vision.md, "Hiding the image: feature dropout").
-        # They fit in float32: bfloat16 was checked on state-based runs only.
-        "camera_runs": {"algorithm": {"policy": {"feature_dropout": 0.3, "fit_dtype": "float32"}}},
+        # Their fits are bfloat16 where the CPU has it too, as above: validation 79.7% against
+        # 76.7%, fits 56 s a run against 84 (3 seeds; docs/variants_bottle_vision_bf16.md).
+        "camera_runs": {"algorithm": {"policy": {"feature_dropout": 0.3}}},
     },
 }
