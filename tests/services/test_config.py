@@ -120,6 +120,8 @@ def test_a_presets_camera_runs_settings_apply_to_camera_runs_under_the_users_own
     bottle = resolve_config(overrides=[camera], task="bottle").algorithm.policy
     assert bottle.feature_dropout == 0.3 and bottle.steps == 750
     assert bottle.fit_dtype == "auto"  # the state-based bottle's, not pinned for the camera
+    assert resolve_config(overrides=[camera], task="bottle").vision.dtype == "auto"
+    assert resolve_config(task="bottle").vision.dtype == "float32"  # no camera: untouched
     assert resolve_config(task="bottle").algorithm.policy.feature_dropout == 0.0
     base = {"task": "door", "camera_runs": {"algorithm": {"epsilon": 0.25}}}
     assert load_config(base=base).algorithm.epsilon == 1.0  # a state run: not applied
