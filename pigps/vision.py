@@ -216,6 +216,12 @@ def inference_dtype(precision: str, device: torch.device | None = None) -> torch
     return torch.bfloat16 if native else torch.float32
 
 
+def resolved_precision(precision: str, device: torch.device | None = None) -> str:
+    """What `precision` (auto, float32, bfloat16) computes in on `device`, by name:
+    "bfloat16" or "float32" (never "auto": what keys layers and provenance)."""
+    return "bfloat16" if inference_dtype(precision, device) == torch.bfloat16 else "float32"
+
+
 def default_device() -> torch.device:
     """CUDA when present; everything works on the CPU."""
     return torch.device("cuda" if torch.cuda.is_available() else "cpu")

@@ -172,15 +172,13 @@ def pretrain_run(
 
     import torch
 
-    from pigps.vision import FeatureNet, default_device, inference_dtype, pretrain
+    from pigps.vision import FeatureNet, default_device, pretrain, resolved_precision
 
     data, where, reused = load_or_collect(config, data_root, workers, on_batch)
     seed = vision_seed(config)
     device = default_device()
     # The layers are keyed by the arithmetic that trains them, not by "auto".
-    arithmetic = (
-        "bfloat16" if inference_dtype(config.vision.dtype, device) == torch.bfloat16 else "float32"
-    )
+    arithmetic = resolved_precision(config.vision.dtype, device)
     v = config.vision.model_copy(update={"seed": seed, "dtype": arithmetic})
     out = run_dir / "pretrain"
     trained = where / layers_name(v)

@@ -18,7 +18,7 @@ from pathlib import Path
 import torch
 from threadpoolctl import threadpool_info
 
-from pigps.vision import inference_dtype
+from pigps.vision import resolved_precision
 
 ENVIRONMENT = "environment.json"
 PACKAGES = ("pigps", "numpy", "torch", "mujoco", "eclipse-zenoh", "scipy")
@@ -93,7 +93,7 @@ def environment() -> dict:
         "platform": platform.platform(),
         "cpu": torch.backends.cpu.get_cpu_capability(),
         # What the "auto" number formats (fit_dtype, vision_precision) resolve to here.
-        "native_bfloat16": inference_dtype("auto", torch.device("cpu")) == torch.bfloat16,
+        "native_bfloat16": resolved_precision("auto", torch.device("cpu")) == "bfloat16",
         "processor": processor(),
         "thread_pools": thread_pools(),
         "source_commit": commit,

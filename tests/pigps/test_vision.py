@@ -151,7 +151,7 @@ def test_frozen_layers_compute_the_reference_maps_bit_for_bit(H, W, on_first_gri
 def test_bfloat16_vision_layers_place_the_points_within_a_fifth_of_a_pixel_of_float32():
     import copy
 
-    from pigps.vision import features, inference_dtype
+    from pigps.vision import features, inference_dtype, resolved_precision
 
     net = FeatureNet()
     images = (np.random.default_rng(3).random((6, 64, 80, 3)) * 255).astype(np.uint8)
@@ -163,6 +163,8 @@ def test_bfloat16_vision_layers_place_the_points_within_a_fifth_of_a_pixel_of_fl
     np.testing.assert_array_equal(fast, features(copy.deepcopy(net).freeze("bfloat16"), images))
     assert inference_dtype("float32") == torch.float32
     assert inference_dtype("auto") in (torch.float32, torch.bfloat16)
+    assert resolved_precision("bfloat16") == "bfloat16"
+    assert resolved_precision("auto") == str(inference_dtype("auto")).removeprefix("torch.")
     with pytest.raises(ValueError, match="precision"):
         inference_dtype("float16")
 

@@ -183,11 +183,9 @@ def test_settings_added_later_leave_the_layer_cache_key_at_their_defaults():
 def test_auto_arithmetic_trains_the_layers_of_the_format_it_resolves_to(tmp_path):
     import torch
 
-    from pigps.vision import inference_dtype
+    from pigps.vision import resolved_precision
 
-    here = (
-        "bfloat16" if inference_dtype("auto", torch.device("cpu")) == torch.bfloat16 else "float32"
-    )
+    here = resolved_precision("auto", torch.device("cpu"))
     images = ("vision.object_images=60", "vision.task_images=0")
     first = pretrain_run(_config(*images, "vision.dtype=auto"), tmp_path / "a", tmp_path / "d", 1)
     assert first["dtype"] == here and not first["reused_layers"]
