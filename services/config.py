@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import json
 import textwrap
 import tomllib
@@ -414,11 +415,13 @@ def config_errors(exc: ValidationError) -> str:
 
 
 def _merge(into: dict, other: dict) -> None:
+    """Merge `other` into `into`, copying: `into` never shares a dict with `other`, so a
+    later merge into `into` cannot change `other` (load_config merges the user's tree twice)."""
     for k, v in other.items():
         if isinstance(v, dict) and isinstance(into.get(k), dict):
             _merge(into[k], v)
         else:
-            into[k] = v
+            into[k] = copy.deepcopy(v)
 
 
 def save_config(config: RunConfig, run_dir: Path) -> Path:

@@ -128,6 +128,24 @@ def test_a_presets_camera_runs_settings_apply_to_camera_runs_under_the_users_own
     assert load_config(overrides=[camera], base=base).algorithm.epsilon == 0.25
 
 
+def test_the_users_setting_wins_over_camera_runs_in_a_section_the_preset_does_not_name():
+    # The presets have no `vision` section of their own; camera_runs sets vision.dtype.
+    # The user's section was once merged in by reference, camera_runs then wrote into it,
+    # and `--set vision.dtype=float32` on a camera run silently trained in bfloat16.
+    camera = "task_options.observation=vision"
+    for task in ("door", "bottle"):
+        mine = resolve_config(overrides=[camera, "vision.dtype=float32"], task=task)
+        assert mine.vision.dtype == "float32"
+        both = [camera, "vision.dtype=bfloat16", "vision.epochs=3"]
+        assert resolve_config(overrides=both, task=task).vision.dtype == "bfloat16"
+    base = {"task": "door", "camera_runs": {"vision": {"dtype": "auto", "epochs": 2}}}
+    overrides = [camera, "vision.dtype=float32"]
+    config = load_config(overrides=overrides, base=base)
+    assert (config.vision.dtype, config.vision.epochs) == ("float32", 2)
+    assert load_config(base=base).vision.dtype == "float32"  # a state run: not applied
+    assert base["camera_runs"]["vision"] == {"dtype": "auto", "epochs": 2}  # left as it was
+
+
 def test_the_task_s_own_cost_needs_a_task_that_declares_one():
     task_cost = "algorithm.lqr.cost_model=task"
     config = load_config(overrides=["task=gym:Reacher-v5", task_cost])
