@@ -264,7 +264,16 @@ def point_errors(predicted: np.ndarray, true: np.ndarray) -> tuple[float, float]
 
 
 class PretrainDiverged(FloatingPointError):
-    """Pre-training's loss or held-out error became non-finite: nothing worth keeping."""
+    """Pre-training's loss or held-out error became non-finite, or stopped falling at
+    the start (STALL_EPOCH): nothing worth keeping."""
+
+
+# A pre-training whose held-out errors, object and hand both, are no lower after this
+# epoch than after the first has blown up without reaching NaN. Measured on the bottle
+# (float32, learning rate 0.05, seeds 3 and 4 on a 2026-12-25 host): at this epoch 1.06x
+# and 1.24x the first epoch's object error, where the 8 bottle runs of that host that
+# trained were at 0.26-0.49x (object) and 0.43-0.76x (hand).
+STALL_EPOCH = 4
 
 
 def pretrain(
@@ -292,6 +301,10 @@ def pretrain(
     dropped once trained. With `dtype` "bfloat16" the minibatches' forward and backward
     passes run under torch's autocast; the weights, SGD, the loss and the held-out
     predictions stay float32.
+
+    Raises PretrainDiverged when the loss or the held-out error is not finite, or when,
+    in a run of at least 2 * STALL_EPOCH epochs, neither held-out error after epoch
+    STALL_EPOCH is below the first epoch's.
 
     held_out: (images, poses) never trained on, evaluated after every epoch;
     on_epoch(epoch, train_loss, object_error, hand_error) for progress.
@@ -368,6 +381,16 @@ def pretrain(
         report.hand_error.append(hand)
         if on_epoch is not None:
             on_epoch(epoch, report.train_loss[-1], obj, hand)
+        if epoch == STALL_EPOCH and epochs >= 2 * STALL_EPOCH:
+            first = (report.object_error[0], report.hand_error[0])
+            if obj >= first[0] and hand >= first[1]:
+                raise PretrainDiverged(
+                    f"pre-training is not learning: after epoch {epoch} the held-out error "
+                    f"is {100 * obj:.1f} cm (object) and {100 * hand:.1f} cm (hand), no "
+                    f"lower than after epoch 1 ({100 * first[0]:.1f} and "
+                    f"{100 * first[1]:.1f} cm; learning rate {lr:g}); lower the learning "
+                    "rate (vision.lr)"
+                )
     head.eval()
     # The head in metres: y = (W f + b) * scale + mean.
     with torch.no_grad():

@@ -191,6 +191,16 @@ class VisionConfig(BaseModel):
             "`task_options.vision_precision` as before."
         ),
     )
+    divergence_retries: int = Field(
+        2,
+        ge=0,
+        description=(
+            "When pre-training diverges (its loss or held-out error not finite), train "
+            "again from the start at half the learning rate, up to this many times; "
+            "RUN_DIR/pretrain/summary.json records each try. 0: stop with the error. A "
+            "pre-training that does not diverge is the same whatever this is."
+        ),
+    )
     threads: int = Field(
         2,
         ge=1,

@@ -266,6 +266,8 @@ def _pretrain(
         console.print(f"[red]pre-training failed:\n{done.stderr[-2000:]}")
     else:
         summary = json.loads(done.stdout)
+        for d in summary.get("diverged", []):  # absent in older caches
+            console.print(f"[yellow]{d['error']}: trained again at half the learning rate")
         objects = summary.get("by_kind", {}).get("objects")  # absent in older caches
         at_rest = ""
         if objects:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import csv
 import hashlib
 import json
+import logging
 import os
 from collections.abc import Callable
 from pathlib import Path
@@ -19,6 +20,8 @@ from safetensors.numpy import load_file, save_file
 from pigps.mdgps import derive_seed
 from services.collect import camera_samples, collect_with_workers
 from services.config import RunConfig, VisionConfig
+
+log = logging.getLogger("pigps.pretrain")
 
 BATCH = 100  # images per image job (1.5 MB at 64x80)
 _KIND_STREAM = {"objects": 21, "task": 22}
@@ -152,7 +155,9 @@ def layers_name(v: VisionConfig) -> str:
     """The cache entry of the layers that these settings (seed included) train: the same
     images and settings give the same layers, so a later run copies them."""
     at_default = {k for k, d in _LATER_SETTINGS.items() if getattr(v, k) == d}
-    settings = v.model_dump_json(exclude=at_default or None)
+    # Retries change nothing unless the first try diverges, and a diverged try leaves no
+    # layers to cache: they are never part of the key.
+    settings = v.model_dump_json(exclude=at_default | {"divergence_retries"})
     return "trained-" + hashlib.sha256(settings.encode()).hexdigest()[:16]
 
 
@@ -172,7 +177,7 @@ def pretrain_run(
 
     import torch
 
-    from pigps.vision import FeatureNet, default_device, pretrain, resolved_precision
+    from pigps.vision import FeatureNet, PretrainDiverged, default_device, resolved_precision
 
     data, where, reused = load_or_collect(config, data_root, workers, on_batch)
     seed = vision_seed(config)
@@ -193,32 +198,26 @@ def pretrain_run(
         }
     train_idx, held_idx = split(len(data["images"]), v.held_out, seed)
     torch.set_num_threads(v.threads)
-    net = FeatureNet(seed=seed).to(device)
     out.mkdir(parents=True, exist_ok=True)
     metrics = out / "metrics.csv"
-    with metrics.open("w", newline="") as fh:
-        writer = csv.writer(fh)
-        writer.writerow(["epoch", "train_loss", "object_error_m", "hand_error_m"])
-
-        def epoch_done(epoch: int, loss: float, obj: float, hand: float) -> None:
-            writer.writerow([epoch, loss, obj, hand])
-            fh.flush()
-            if on_epoch is not None:
-                on_epoch(epoch, loss, obj, hand)
-
-        head, report = pretrain(
-            net,
-            data["images"][train_idx],
-            data["labels"][train_idx],
-            held_out=(data["images"][held_idx], data["labels"][held_idx]),
-            epochs=v.epochs,
-            batch_size=v.batch_size,
-            lr=v.lr,
-            offset_weight=v.offset_weight,
-            dtype=v.dtype,
-            seed=seed,
-            on_epoch=epoch_done,
-        )
+    diverged: list[dict] = []
+    lr = v.lr
+    while True:
+        net = FeatureNet(seed=seed).to(device)
+        try:
+            head, report = _pretrain_logged(
+                net, data, train_idx, held_idx, v, lr, seed, metrics, on_epoch
+            )
+            break
+        except PretrainDiverged as exc:
+            diverged.append({"lr": lr, "error": str(exc)})
+            if len(diverged) > v.divergence_retries:
+                tries = "; ".join(f"at {d['lr']:g}: {d['error']}" for d in diverged)
+                raise PretrainDiverged(
+                    f"pre-training diverged on every try, {len(diverged)} ({tries})"
+                ) from exc
+            log.warning("%s; training again from the start at half of it", exc)
+            lr /= 2
     net = net.cpu().freeze()
     head = head.cpu()
     arrays = {f"net/{k}": a for k, a in net.to_arrays().items()}
@@ -244,10 +243,52 @@ def pretrain_run(
         # The layers are a function of the seed and of this (the order of the sums).
         "torch_threads": torch.get_num_threads(),
         "dtype": arithmetic,  # what trained them (vision.dtype = auto resolves per device)
+        "lr": lr,  # vision.lr unless a try diverged
+        "diverged": diverged,  # the tries that did, each its learning rate and error
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     shutil.copytree(out, trained, dirs_exist_ok=True)
     return {**summary, "reused_layers": False, "figure": str(figure_path), "metrics": str(metrics)}
+
+
+def _pretrain_logged(
+    net,
+    data: dict,
+    train_idx,
+    held_idx,
+    v: VisionConfig,
+    lr: float,
+    seed: int,
+    metrics: Path,
+    on_epoch: Callable[[int, float, float, float], None] | None,
+):
+    """One try of `pigps.vision.pretrain` at `lr`, its epochs written to `metrics` (a try
+    starts the file afresh) -> (head, report); PretrainDiverged if it diverges."""
+    from pigps.vision import pretrain
+
+    with metrics.open("w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(["epoch", "train_loss", "object_error_m", "hand_error_m"])
+
+        def epoch_done(epoch: int, loss: float, obj: float, hand: float) -> None:
+            writer.writerow([epoch, loss, obj, hand])
+            fh.flush()
+            if on_epoch is not None:
+                on_epoch(epoch, loss, obj, hand)
+
+        return pretrain(
+            net,
+            data["images"][train_idx],
+            data["labels"][train_idx],
+            held_out=(data["images"][held_idx], data["labels"][held_idx]),
+            epochs=v.epochs,
+            batch_size=v.batch_size,
+            lr=lr,
+            offset_weight=v.offset_weight,
+            dtype=v.dtype,
+            seed=seed,
+            on_epoch=epoch_done,
+        )
 
 
 def held_out_by_kind(net, head, data: dict[str, np.ndarray], held_idx: np.ndarray) -> dict:

@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from pigps.vision import (
+    STALL_EPOCH,
     FeatureNet,
     PretrainDiverged,
     features,
@@ -176,6 +177,21 @@ def test_a_diverging_pretraining_stops_with_a_clear_error_instead_of_nan_layers(
     train, held = _squares(64, rng), _squares(16, rng)
     with pytest.raises(PretrainDiverged, match=r"epoch \d+.*vision.lr"):
         pretrain(FeatureNet(seed=0), *train, held_out=held, epochs=20, batch_size=16, lr=1e8)
+    # Not learning at all (a zero learning rate): the errors after STALL_EPOCH are the
+    # first epoch's, so a run long enough to tell stops there; a shorter one is left be.
+    seen = []
+    with pytest.raises(PretrainDiverged, match=r"not learning.*vision\.lr"):
+        pretrain(
+            FeatureNet(seed=0),
+            *train,
+            held_out=held,
+            epochs=2 * STALL_EPOCH,
+            batch_size=16,
+            lr=0.0,
+            on_epoch=lambda epoch, *_: seen.append(epoch),
+        )
+    assert seen == list(range(1, STALL_EPOCH + 1))
+    pretrain(FeatureNet(seed=0), *train, held_out=held, epochs=2 * STALL_EPOCH - 1, lr=0.0)
     bad = train[1].copy()
     bad[3, 0] = np.nan
     with pytest.raises(ValueError, match="finite"):

@@ -5,6 +5,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pytest
 from safetensors import safe_open
 
 from pigps.vision import FeatureNet
@@ -147,6 +148,50 @@ def test_a_diverging_pretraining_exits_with_the_reason_and_writes_no_layers(tmp_
     assert list((tmp_path / "data").iterdir()), "the rendered images are kept for a retry"
 
 
+def test_a_diverged_pretraining_trains_again_at_half_the_learning_rate(tmp_path, monkeypatch):
+    from pigps.vision import PretrainDiverged
+    from services import pretrain as module
+
+    real, tries = module._pretrain_logged, []
+
+    def first_try_diverges(net, data, train_idx, held_idx, v, lr, *rest):
+        tries.append(lr)
+        if len(tries) == 1:
+            raise PretrainDiverged(f"pre-training diverged: the loss is nan (learning rate {lr:g})")
+        return real(net, data, train_idx, held_idx, v, lr, *rest)
+
+    monkeypatch.setattr(module, "_pretrain_logged", first_try_diverges)
+    config = _config("vision.object_images=60", "vision.task_images=0", "vision.lr=0.04")
+    summary = pretrain_run(config, tmp_path / "run", tmp_path / "data", workers=1)
+    assert tries == [0.04, 0.02] and summary["lr"] == 0.02
+    assert [d["lr"] for d in summary["diverged"]] == [0.04]
+    assert "nan" in summary["diverged"][0]["error"]
+    rows = (tmp_path / "run" / "pretrain" / "metrics.csv").read_text().splitlines()
+    assert len(rows) == 1 + config.vision.epochs  # the try that finished, not both
+    # The layers are those of a run at that rate from the start (a fresh network).
+    monkeypatch.setattr(module, "_pretrain_logged", real)
+    halved = pretrain_run(
+        _config("vision.object_images=60", "vision.task_images=0", "vision.lr=0.02"),
+        tmp_path / "direct",
+        tmp_path / "data",
+        workers=1,
+    )
+    assert not halved["reused_layers"] and halved["digest"] == summary["digest"]
+    assert halved["diverged"] == [] and halved["lr"] == 0.02
+
+    tries.clear()
+    monkeypatch.setattr(module, "_pretrain_logged", first_try_diverges)
+    none = _config(
+        "vision.object_images=60",
+        "vision.task_images=0",
+        "vision.lr=0.03",
+        "vision.divergence_retries=0",
+    )
+    with pytest.raises(PretrainDiverged, match="every try, 1"):
+        pretrain_run(none, tmp_path / "none", tmp_path / "data", workers=1)
+    assert tries == [0.03]
+
+
 def test_the_layers_do_not_follow_the_host_s_core_count(tmp_path, monkeypatch):
     import shutil
 
@@ -171,8 +216,9 @@ def test_settings_added_later_leave_the_layer_cache_key_at_their_defaults():
     from services.pretrain import layers_name
 
     v = VisionConfig(seed=3)
-    before = v.model_dump_json(exclude={"offset_weight", "dtype"})  # the key they had
+    before = v.model_dump_json(exclude={"offset_weight", "dtype", "divergence_retries"})
     assert layers_name(v) == "trained-" + hashlib.sha256(before.encode()).hexdigest()[:16]
+    assert layers_name(v.model_copy(update={"divergence_retries": 0})) == layers_name(v)
     names = {layers_name(v)}
     for changed in ({"dtype": "bfloat16"}, {"offset_weight": 1.0}, {"epochs": 32}):
         # (pretrain_run keys layers by the arithmetic that trained them, never "auto")
