@@ -195,8 +195,9 @@ class VisionConfig(BaseModel):
         2,
         ge=0,
         description=(
-            "When pre-training diverges (its loss or held-out error not finite), train "
-            "again from the start at half the learning rate, up to this many times; "
+            "When pre-training diverges (its loss or held-out error not finite, or both "
+            "held-out errors after epoch 4 no lower than after epoch 1), train again from "
+            "the start at half the learning rate, up to this many times; "
             "RUN_DIR/pretrain/summary.json records each try. 0: stop with the error. A "
             "pre-training that does not diverge is the same whatever this is."
         ),
