@@ -141,7 +141,8 @@ PRESETS: dict[str, dict] = {
         # Their fits are bfloat16 where the CPU has it too, as above: validation 79.7% against
         # 76.7%, fits 56 s a run against 84 (3 seeds; docs/variants_bottle_vision_bf16.md).
         # They pre-train in bfloat16 where the CPU has it, as the door's do: 1.3-1.8x faster,
-        # validation 76.7% against 79.7% (-3.0, within one s.e. of 3.4; the same page).
+        # validation 76.7% against 79.7% (-3.0, within one s.e. of 3.4; the same page). Two
+        # more seeds each way kept it: float32 pre-training at this rate failed on both.
         "camera_runs": {
             "algorithm": {"policy": {"feature_dropout": 0.3}},
             "vision": {"dtype": "auto"},
